@@ -1,0 +1,1 @@
+"""Daemon HTTP/JSON API and GUI assets."""

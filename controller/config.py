@@ -1,0 +1,273 @@
+"""Typed, validated cell configuration (TOML).
+
+Loaded once and validated in full before anything moves: an unknown key, a
+wrong type or an inconsistent value raises ConfigError naming the key
+(e.g. ``robot.joint_max_deg``). Units: mm, degrees, seconds unless a name says
+otherwise (``_ms``, ``_px``, ``_kpa``).
+
+Sections (names fixed by DESIGN.md §4): [robot], [[axes]], [can], [chuck],
+[camera], [calibration], [cell]; plus [sim] (simulated backend) and [daemon].
+Each section has one class below; extend the class of your section only.
+"""
+from __future__ import annotations
+
+import tomllib
+from pathlib import Path
+from typing import Annotated, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+from controller import CONFIG_DIR
+from controller.errors import UserError
+
+
+class ConfigError(UserError):
+    """A configuration file is missing, malformed or inconsistent (names the key)."""
+
+
+class Section(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+Vec4 = Annotated[list[float], Field(min_length=4, max_length=4)]
+
+
+class Pose(Section):
+    x: float = 0.0
+    y: float = 0.0
+    z: float = -1500.0
+    yaw_deg: float = 0.0
+
+
+class RobotConfig(Section):
+    """Geometry (paper Table 5) and limits of the 4-DOF rotary delta."""
+
+    base_radius: float = Field(300.0, gt=0)  # R, D in the paper
+    platform_radius: float = Field(78.0, gt=0)  # r, d
+    upper_arm: float = Field(800.0, gt=0)  # L, La
+    forearm: float = Field(2000.0, gt=0)  # l
+    joint_min_deg: Vec4 = [-60.0, -60.0, -60.0, -360.0]  # soft limits
+    joint_max_deg: Vec4 = [100.0, 100.0, 100.0, 360.0]
+    mech_min_deg: Vec4 = [-75.0, -75.0, -75.0, -400.0]  # mechanical limits
+    mech_max_deg: Vec4 = [115.0, 115.0, 115.0, 400.0]
+    joint_vel_max_deg_s: Vec4 = [600.0, 600.0, 600.0, 1500.0]
+    joint_acc_max_deg_s2: Vec4 = [20000.0, 20000.0, 20000.0, 30000.0]
+    joint_jerk_max_deg_s3: Vec4 = [1.0e6, 1.0e6, 1.0e6, 1.5e6]
+    tcp_speed_max: float = Field(10000.0, gt=0)  # mm/s
+    tcp_acc_max: float = Field(100000.0, gt=0)  # mm/s^2
+    max_condition_number: float = Field(8.0, gt=1)
+    jog_speed_max: float = Field(250.0, gt=0, le=250.0)  # mm/s, ISO 10218 reduced speed
+    control_period_s: float = Field(0.002, gt=0)
+
+    @model_validator(mode="after")
+    def _limits_consistent(self) -> "RobotConfig":
+        for i in range(4):
+            if not self.joint_min_deg[i] < self.joint_max_deg[i]:
+                raise ValueError(f"joint_min_deg[{i}] must be below joint_max_deg[{i}]")
+            if self.joint_min_deg[i] < self.mech_min_deg[i] or self.joint_max_deg[i] > self.mech_max_deg[i]:
+                raise ValueError(f"soft limit of joint {i} lies outside the mechanical limits "
+                                 f"[{self.mech_min_deg[i]}, {self.mech_max_deg[i]}]")
+        for name in ("joint_vel_max_deg_s", "joint_acc_max_deg_s2", "joint_jerk_max_deg_s3"):
+            if min(getattr(self, name)) <= 0:
+                raise ValueError(f"{name} must be positive")
+        return self
+
+
+class AxisConfig(Section):
+    name: str
+    node_id: int = Field(ge=1, le=127)
+    eds: str = "eds/deltacell_sim_drive.eds"  # relative to the config file's folder
+    counts_per_rev: int = Field(131072, gt=0)  # encoder counts per motor revolution
+    gear_ratio: float = Field(10.0, gt=0)  # motor revolutions per joint revolution
+    homing: Literal["mode6", "absolute"] = "absolute"
+    homing_method: int = 35  # CiA 402 homing method (35/37: current position)
+    following_error_max_deg: float = Field(1.0, gt=0)
+    invert: bool = False
+
+
+class CanConfig(Section):
+    interface: Literal["virtual", "udp_multicast", "socketcan"] = "virtual"
+    channel: str = "deltacell"
+    bitrate: int = Field(1_000_000, gt=0)
+    sync_period_ms: float = Field(2.0, gt=0)
+    heartbeat_period_ms: int = Field(100, gt=0)  # producer time of master and drives
+    heartbeat_timeout_factor: float = Field(3.0, ge=1.5)  # consumer time = factor * period
+    boot_timeout_s: float = Field(5.0, gt=0)
+    master_node_id: int = Field(127, ge=1, le=127)
+
+
+class ChuckConfig(Section):
+    port: str = "sim"  # a tty path, or "sim" for the pty emulator
+    baudrate: int = Field(115200, gt=0)
+    protocol: Literal["line", "modbus"] = "line"
+    timeout_s: float = Field(0.2, gt=0)
+    retries: int = Field(3, ge=0)
+    grip_vacuum_kpa: float = Field(40.0, gt=0)  # a grip is confirmed above this vacuum
+    modbus_unit: int = Field(1, ge=1, le=247)
+
+
+class CameraConfig(Section):
+    driver: Literal["sim", "opencv", "folder"] = "sim"
+    device: str = "0"  # opencv: device index or URL
+    folder: str = ""  # folder camera: images replayed in name order
+    width_px: int = Field(500, gt=0)
+    height_px: int = Field(500, gt=0)
+    stale_after_s: float = Field(1.0, gt=0)
+
+
+class CalibrationConfig(Section):
+    """Image px -> table mm homography (3x3, row-major) and the yaw offset it implies."""
+
+    homography: list[list[float]] | None = None
+    yaw_offset_deg: float = 0.0
+    mirror: bool = False  # true when the image is mirrored w.r.t. the table (det < 0)
+    rms_residual_mm: float | None = None
+    points: int = 0
+
+    @model_validator(mode="after")
+    def _shape(self) -> "CalibrationConfig":
+        h = self.homography
+        if h is not None and (len(h) != 3 or any(len(row) != 3 for row in h)):
+            raise ValueError("homography must be a 3x3 list of rows")
+        return self
+
+
+class AssemblyStep(Section):
+    pick: str
+    place: str
+    method: Literal["fd", "svm", "fused"] | None = None  # None: the cell's default
+
+
+class CellConfig(Section):
+    table_z: float = -1800.0
+    home: Pose = Pose()
+    clearance_mm: float = Field(10.0, ge=0)
+    library: str = "parts"  # relative to the config file's folder
+    method: Literal["fd", "svm", "fused"] = "fd"
+    pose: Literal["msm", "fft"] = "fft"
+    interp: Literal["ruckig", "bspline"] = "ruckig"
+    placement_tolerance_mm: float = Field(1.0, gt=0)
+    placement_tolerance_deg: float = Field(0.5, gt=0)
+    grip_time_s: float = Field(0.035, ge=0)
+    release_time_s: float = Field(0.035, ge=0)
+    tasks: list[AssemblyStep] = []
+
+
+class SimPart(Section):
+    label: str
+    x: float  # mm, table frame
+    y: float
+    yaw_deg: float = 0.0
+    flipped: bool = False
+
+
+class SimCameraTruth(Section):
+    """The simulated camera's true pose: image centre over (x, y), mm per px, image yaw."""
+
+    center_x: float = 0.0
+    center_y: float = 0.0
+    mm_per_px: float = Field(2.0, gt=0)
+    yaw_deg: float = 0.0
+    mirror: bool = True  # image y points down while table y points up
+
+
+class SimConfig(Section):
+    seed: int = 0
+    parts: list[SimPart] = []
+    camera: SimCameraTruth = SimCameraTruth()
+    noise_sigma: float = Field(2.0, ge=0)  # gray levels
+    light_gradient: float = Field(0.1, ge=0, le=0.5)
+
+
+class DaemonConfig(Section):
+    tcp_port: int | None = Field(None, ge=0, le=65535)  # None: Unix socket only; 0: pick a port
+    tcp_host: Literal["127.0.0.1", "::1"] = "127.0.0.1"
+    lock_lease_s: float = Field(5.0, gt=0)
+    jog_lease_s: float = Field(0.3, gt=0)  # hold-to-run: a jog stops when not renewed
+    session_ttl_s: float = Field(3600.0, gt=0)
+
+
+class CellFileConfig(Section):
+    robot: RobotConfig = RobotConfig()
+    axes: list[AxisConfig] = []
+    can: CanConfig = CanConfig()
+    chuck: ChuckConfig = ChuckConfig()
+    camera: CameraConfig = CameraConfig()
+    calibration: CalibrationConfig = CalibrationConfig()
+    cell: CellConfig = CellConfig()
+    sim: SimConfig | None = None
+    daemon: DaemonConfig = DaemonConfig()
+
+    #: folder of the config file; relative paths (eds, library) resolve against it
+    base_dir: Path = Field(default=CONFIG_DIR, exclude=True)
+
+    @model_validator(mode="after")
+    def _axes_consistent(self) -> "CellFileConfig":
+        ids = [a.node_id for a in self.axes]
+        for node_id in set(ids):
+            if ids.count(node_id) > 1:
+                raise ValueError(f"axes: node_id {node_id} is used by more than one axis")
+        names = [a.name for a in self.axes]
+        if len(set(names)) != len(names):
+            raise ValueError("axes: axis names must be unique")
+        if self.can.master_node_id in ids:
+            raise ValueError(f"can.master_node_id {self.can.master_node_id} conflicts with an axis node_id")
+        return self
+
+    def resolve(self, relative: str) -> Path:
+        """A path from the config made absolute against the config file's folder."""
+        p = Path(relative).expanduser()
+        return p if p.is_absolute() else (self.base_dir / p)
+
+    @property
+    def library_dir(self) -> Path:
+        return self.resolve(self.cell.library)
+
+
+def default_config_path(sim: bool) -> Path:
+    """config/sim.toml with --sim or when no hardware config exists, else config/cell.toml."""
+    hardware = CONFIG_DIR / "cell.toml"
+    return CONFIG_DIR / "sim.toml" if sim or not hardware.exists() else hardware
+
+
+def _key_path(loc: tuple) -> str:
+    parts: list[str] = []
+    for item in loc:
+        if isinstance(item, int):
+            parts[-1:] = [f"{parts[-1]}[{item}]"] if parts else [f"[{item}]"]
+        else:
+            parts.append(str(item))
+    return ".".join(parts)
+
+
+def parse_config(data: dict, source: str = "<config>", base_dir: Path | None = None) -> CellFileConfig:
+    """Validate a parsed TOML document; raise ConfigError naming the first bad key."""
+    try:
+        return CellFileConfig(**data, base_dir=base_dir or CONFIG_DIR)
+    except ValidationError as exc:
+        err = exc.errors()[0]
+        key = _key_path(tuple(err["loc"])) or "(top level)"
+        msg = err["msg"]
+        if err["type"] == "extra_forbidden":
+            msg = "unknown key"
+        raise ConfigError(f"{source}: {key}: {msg}") from None
+    except TypeError as exc:  # e.g. a section given as a scalar
+        raise ConfigError(f"{source}: {exc}") from None
+
+
+def load_config(path: Path | str | None = None, sim: bool = False) -> CellFileConfig:
+    """Load and validate a config file (default per ``default_config_path``)."""
+    path = Path(path) if path is not None else default_config_path(sim)
+    try:
+        text = path.read_bytes().decode("utf-8")
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: no such config file") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ConfigError(f"{path}: cannot read config: {exc}") from None
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path}: malformed TOML: {exc}") from None
+    if "base_dir" in data:
+        raise ConfigError(f"{path}: base_dir: unknown key")
+    return parse_config(data, source=str(path), base_dir=path.resolve().parent)

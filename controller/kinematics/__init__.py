@@ -1,0 +1,1 @@
+"""Rotary delta kinematics: IK / FK / Jacobian / workspace. Units mm and degrees."""

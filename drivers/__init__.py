@@ -1,0 +1,1 @@
+"""Hardware seen through small interfaces (drivers.interfaces) and their real implementations."""
