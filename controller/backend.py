@@ -1,0 +1,90 @@
+"""The hardware set the cell controller drives: camera, motion bus, chuck (+ the sim's extras).
+
+``build_backend(config, sim=...)`` builds either the real drivers (CiA 402 over
+CANopen, serial chuck, OpenCV/folder camera) or the in-process simulated cell
+(drive emulators on a virtual CAN bus, chuck emulator on a pty, rendered
+camera over the world model; see sim_backend/sim_cell.py). Either way the
+controller sees only the ``drivers.interfaces`` classes; ``Backend.sim`` is
+set only for the simulated cell (world truth, fault injection) and is used by
+``deltacell run --sim`` and the benches, never by the state machine.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Callable
+
+from controller.config import CellFileConfig
+from controller.errors import UserError
+from drivers.interfaces import Camera, Chuck, DriverConfigError, DriverError, MotionBus
+
+
+@dataclass
+class Backend:
+    """The devices of one cell. ``close()`` shuts every device down (idempotent)."""
+
+    camera: Camera
+    bus: MotionBus
+    chuck: Chuck
+    sim: Any | None = None  # sim_backend.sim_cell.SimCell for the simulated cell
+    #: called between assembly cycles (the simulated cell lays the table out again)
+    prepare_cycle: Callable[[int], None] | None = None
+    _closers: list[Callable[[], None]] = field(default_factory=list)
+
+    def configure(self) -> None:
+        """Configure every device (opens ports, checks identities; nothing moves)."""
+        for dev in (self.camera, self.chuck, self.bus):
+            try:
+                dev.configure()
+            except DriverConfigError as exc:
+                raise UserError(f"{type(dev).__name__}: {exc}") from None
+
+    def close(self) -> None:
+        for dev in (self.bus, self.chuck, self.camera):
+            try:
+                dev.shutdown()
+            except Exception:  # noqa: BLE001 - shutting down: keep closing the rest
+                pass
+        while self._closers:
+            try:
+                self._closers.pop()()
+            except Exception:  # noqa: BLE001
+                pass
+
+
+def build_backend(config: CellFileConfig, sim: bool) -> Backend:
+    """Build (and configure) the devices named by ``config``; UserError naming a bad setting."""
+    if sim:
+        if config.sim is None:
+            raise UserError("--sim needs a [sim] section in the config (see config/sim.toml)")
+        from sim_backend.sim_cell import SimCell
+
+        cell = SimCell(config)
+        backend = Backend(camera=cell.camera, bus=cell.bus, chuck=cell.chuck, sim=cell,
+                          prepare_cycle=cell.prepare_cycle, _closers=[cell.close])
+    else:
+        backend = _real_backend(config)
+    try:
+        backend.configure()
+    except (UserError, DriverError):
+        backend.close()
+        raise
+    return backend
+
+
+def _real_backend(config: CellFileConfig) -> Backend:
+    """Real drives (canopen), serial chuck and the configured camera."""
+    if not config.axes:
+        raise UserError("axes: no [[axes]] configured")
+    if config.chuck.port == "sim":
+        raise UserError("chuck.port: 'sim' needs --sim (or a tty path for a real chuck)")
+    if config.camera.driver == "sim":
+        raise UserError("camera.driver: 'sim' needs --sim (use 'opencv' or 'folder')")
+    from drivers.canopen import open_motion_bus  # type: ignore[attr-defined]
+    from drivers.chuck_serial import SerialChuck  # type: ignore[attr-defined]
+
+    if config.camera.driver == "opencv":
+        from drivers.camera_opencv import OpenCVCamera as CameraClass  # type: ignore
+    else:
+        from drivers.camera_folder import FolderCamera as CameraClass  # type: ignore
+    return Backend(camera=CameraClass(config.camera), bus=open_motion_bus(config),
+                   chuck=SerialChuck(config.chuck))
