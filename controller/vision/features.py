@@ -1,0 +1,168 @@
+"""Appearance features of one segmented part for the SVM (paper §2.3, §3.3 SVM-MSM steps 2-3).
+
+For each region: the square crop around its centroid sized by its maximum
+radius, turned to the region's own orientation (second-order moments of the
+silhouette, sign fixed by the third-order moments, so a rotated or mirrored
+part gives nearly the same crop), pixels outside the silhouette filled with
+the local background; then
+
+- HOG of the crop (``skimage.feature.hog``),
+- GLCM at distance 1 and the paper's offsets [0,1], [-1,1], [-1,0], [-1,-1]
+  (0, 45, 90, 135 deg), restricted to silhouette pixels, summarised by
+  contrast, correlation, energy and homogeneity (``skimage.feature``),
+- a few silhouette/intensity extras (radius, fill ratio, mean and spread of
+  gray level inside the part).
+
+Standardisation is done by the model (``StandardScaler`` in controller.vision.svm).
+Units: pixels and degrees. ``FEATURE_VERSION`` changes whenever the vector changes;
+model files record it and are refused when it differs.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+from skimage.feature import graycomatrix, graycoprops, hog
+
+#: Bump when anything below changes the feature vector (model files record it).
+FEATURE_VERSION = "hog-glcm-2"
+
+HOG_CROP_PX = 48  # the radius-sized square is resampled to this side
+HOG_CELL_PX = 8
+HOG_BLOCK_CELLS = 2
+HOG_ORIENTATIONS = 9
+GLCM_CROP_PX = 48  # native-scale square (texture keeps its pixel frequency)
+GLCM_LEVELS = 16
+GLCM_DISTANCES = (1, 2)
+GLCM_ANGLES_DEG = (0.0, 45.0, 90.0, 135.0)  # paper offsets [0,1], [-1,1], [-1,0], [-1,-1]
+GLCM_PROPS = ("contrast", "correlation", "energy", "homogeneity")
+_CROSS_3X3 = cv2.getStructuringElement(cv2.MORPH_CROSS, (3, 3))
+
+
+@dataclass(frozen=True)
+class PartView:
+    """Where a part lies in a gray image: what the feature extractor needs of a region.
+
+    ``contour_px`` is the outer contour (N x 2, x right, y down); ``mask`` a bool
+    array of the filled silhouette, either the whole image or the box whose
+    top-left pixel is ``mask_origin_px`` (x, y).
+    """
+
+    centroid_px: tuple[float, float]
+    radius_px: float
+    contour_px: np.ndarray
+    mask: np.ndarray
+    mask_origin_px: tuple[int, int] = (0, 0)
+
+
+def moment_orientation(contour_px: np.ndarray) -> tuple[float, bool]:
+    """Intrinsic orientation of a filled contour: (angle of its major axis in deg, mirrored).
+
+    The angle is measured from +x toward +y (image frame); it is turned by 180 deg so the
+    third moment along the axis is positive, and ``mirrored`` says the third moment
+    across it is negative. Crops sampled along that frame look alike whatever the
+    part's rotation or flip (for parts whose moments are not degenerate).
+    """
+    m = cv2.moments(np.asarray(contour_px, dtype=np.float32).reshape(-1, 1, 2))
+    if m["m00"] == 0:
+        return 0.0, False
+    theta = 0.5 * math.atan2(2.0 * m["mu11"], m["mu20"] - m["mu02"])
+    c, s = math.cos(theta), math.sin(theta)
+    mu30, mu21, mu12, mu03 = m["mu30"], m["mu21"], m["mu12"], m["mu03"]
+    skew_u = c**3 * mu30 + 3 * c * c * s * mu21 + 3 * c * s * s * mu12 + s**3 * mu03
+    if skew_u < 0:
+        theta += math.pi
+        c, s = -c, -s
+    skew_v = -(s**3) * mu30 + 3 * s * s * c * mu21 - 3 * s * c * c * mu12 + c**3 * mu03
+    return math.degrees(theta), bool(skew_v < 0)
+
+
+def _crop_transform(center: tuple[float, float], angle_deg: float, mirrored: bool,
+                    px_per_crop_px: float, side: int) -> np.ndarray:
+    """2x3 affine map from crop pixel (u, v) to image pixel (x, y)."""
+    t = math.radians(angle_deg)
+    c, s = math.cos(t), math.sin(t)
+    flip = -1.0 if mirrored else 1.0
+    a = np.array([[c, -s * flip], [s, c * flip]]) * px_per_crop_px
+    half = (side - 1) / 2.0
+    offset = np.asarray(center, dtype=float) - a @ np.array([half, half])
+    return np.hstack([a, offset[:, None]])
+
+
+def _warp(image: np.ndarray, transform: np.ndarray, side: int, border: int,
+          origin: tuple[int, int] = (0, 0)) -> np.ndarray:
+    m = transform.copy()
+    m[:, 2] -= origin
+    return cv2.warpAffine(image, m, (side, side), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                          borderMode=border, borderValue=0)
+
+
+def normalised_crops(gray: np.ndarray, view: PartView, *, orient: bool = True
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(hog_crop, hog_mask, glcm_crop, glcm_mask): the part's square crops, uint8 / bool.
+
+    glcm_mask is the silhouette eroded by 2 px (texture only, no edge blur).
+
+    The HOG crop spans the square of side 2 * radius, resampled to HOG_CROP_PX; the GLCM
+    crop is GLCM_CROP_PX at the image's own scale. Pixels outside the silhouette are set
+    to the median of the background seen in the crop. ``orient=False`` keeps the
+    crops axis-aligned (for measuring the benefit of the normalisation).
+    """
+    angle, mirrored = moment_orientation(view.contour_px) if orient else (0.0, False)
+    mask_u8 = view.mask.astype(np.uint8) * 255
+    crops = []
+    for side, scale in ((HOG_CROP_PX, 2.0 * max(view.radius_px, 1.0) / HOG_CROP_PX),
+                        (GLCM_CROP_PX, 1.0)):
+        tf = _crop_transform(view.centroid_px, angle, mirrored, scale, side)
+        crop = _warp(gray, tf, side, cv2.BORDER_REPLICATE)
+        inside = _warp(mask_u8, tf, side, cv2.BORDER_CONSTANT, view.mask_origin_px) >= 128
+        outside = ~inside
+        if outside.any() and inside.any():
+            crop[outside] = np.uint8(np.median(crop[outside]))
+        crops += [crop, inside]
+    # texture is measured away from the silhouette edge, where blur mixes in the background
+    core = cv2.erode(crops[3].astype(np.uint8), _CROSS_3X3, iterations=2).astype(bool)
+    return crops[0], crops[1], crops[2], core if core.sum() >= 16 else crops[3]
+
+
+def hog_vector(crop: np.ndarray) -> np.ndarray:
+    """HOG of a HOG_CROP_PX square crop (L2-Hys blocks), float64."""
+    return hog(crop, orientations=HOG_ORIENTATIONS, pixels_per_cell=(HOG_CELL_PX, HOG_CELL_PX),
+               cells_per_block=(HOG_BLOCK_CELLS, HOG_BLOCK_CELLS), block_norm="L2-Hys",
+               feature_vector=True)
+
+
+def glcm_vector(crop: np.ndarray, inside: np.ndarray) -> np.ndarray:
+    """GLCM props (GLCM_PROPS x distances x angles) over pixel pairs both inside the part."""
+    levels = (crop.astype(np.uint16) * GLCM_LEVELS // 256).astype(np.uint8) + 1
+    levels[~inside] = 0  # level 0 = not part of the silhouette; its pairs are dropped below
+    p = graycomatrix(levels, distances=list(GLCM_DISTANCES),
+                     angles=[math.radians(a) for a in GLCM_ANGLES_DEG],
+                     levels=GLCM_LEVELS + 1, symmetric=True, normed=False)[1:, 1:].astype(np.float64)
+    totals = p.sum(axis=(0, 1), keepdims=True)
+    p /= np.where(totals > 0, totals, 1.0)
+    return np.concatenate([np.nan_to_num(graycoprops(p, prop).ravel()) for prop in GLCM_PROPS])
+
+
+def extras_vector(view: PartView, crop: np.ndarray, inside: np.ndarray) -> np.ndarray:
+    """[radius_px, fill ratio (area / pi r^2), mean and std of gray inside the part]."""
+    area = float(view.mask.sum())
+    values = crop[inside] if inside.any() else crop.ravel()
+    return np.array([view.radius_px, area / (math.pi * max(view.radius_px, 1.0) ** 2),
+                     float(values.mean()), float(values.std())])
+
+
+def part_features(gray: np.ndarray, view: PartView, *, orient: bool = True) -> np.ndarray:
+    """The raw (unstandardised) feature vector of one part: HOG | GLCM | extras."""
+    hog_crop, _, glcm_crop, glcm_inside = normalised_crops(gray, view, orient=orient)
+    return np.concatenate([hog_vector(hog_crop), glcm_vector(glcm_crop, glcm_inside),
+                           extras_vector(view, glcm_crop, glcm_inside)])
+
+
+def feature_length() -> int:
+    """Length of the vector ``part_features`` returns."""
+    cells = HOG_CROP_PX // HOG_CELL_PX - HOG_BLOCK_CELLS + 1
+    n_hog = cells * cells * HOG_BLOCK_CELLS**2 * HOG_ORIENTATIONS
+    return n_hog + len(GLCM_PROPS) * len(GLCM_DISTANCES) * len(GLCM_ANGLES_DEG) + 4

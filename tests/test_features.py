@@ -1,0 +1,112 @@
+"""HOG + GLCM features of a part crop (controller.vision.features)."""
+from __future__ import annotations
+
+import math
+
+import cv2
+import numpy as np
+import pytest
+
+from controller.vision import features as F
+
+L_SHAPE = [(-30, -20), (30, -20), (30, -5), (-10, -5), (-10, 25), (-30, 25)]
+T_SHAPE = [(-30, -20), (30, -20), (30, -8), (6, -8), (6, 25), (-6, 25), (-6, -8), (-30, -8)]
+
+
+def draw_part(poly, angle_deg=0.0, flipped=False, *, stripes=True, seed=0, size=200, fg=90.0, bg=200.0):
+    """A textured polygon turned CCW on screen by angle_deg (optionally mirrored) -> (gray, PartView)."""
+    rng = np.random.default_rng(seed)
+    p = np.asarray(poly, float) * [(-1.0 if flipped else 1.0), 1.0]
+    t = math.radians(angle_deg)
+    rot = np.array([[math.cos(t), math.sin(t)], [-math.sin(t), math.cos(t)]])
+    centre = np.array([size / 2, size / 2])
+    q = p @ rot.T + centre
+    mask = np.zeros((size, size), np.uint8)
+    cv2.fillPoly(mask, [np.round(q * 16).astype(np.int32)], 1, shift=4)
+    yy, xx = np.mgrid[:size, :size].astype(float)
+    u = (xx - centre[0]) * math.cos(t) - (yy - centre[1]) * math.sin(t)  # texture turns with the part
+    texture = fg + 25 * np.sin(u * 1.3) if stripes else fg + rng.normal(0, 15, (size, size))
+    img = np.full((size, size), bg)
+    img[mask > 0] = texture[mask > 0]
+    img = np.clip(img + rng.normal(0, 2, img.shape), 0, 255).astype(np.uint8)
+    contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    contour = max(contours, key=cv2.contourArea).reshape(-1, 2).astype(float)
+    m = cv2.moments(mask, True)
+    c = (m["m10"] / m["m00"], m["m01"] / m["m00"])
+    r = float(np.hypot(contour[:, 0] - c[0], contour[:, 1] - c[1]).max())
+    return img, F.PartView(c, r, contour, mask.astype(bool))
+
+
+def test_vector_has_the_documented_length_and_is_finite():
+    img, view = draw_part(L_SHAPE)
+    v = F.part_features(img, view)
+    assert v.shape == (F.feature_length(),)
+    assert np.all(np.isfinite(v))
+
+
+@pytest.mark.parametrize("angle", [0.0, 37.0, 123.0, 250.0])
+def test_moment_orientation_follows_the_rotation(angle):
+    a0, m0 = F.moment_orientation(draw_part(L_SHAPE)[1].contour_px)
+    a, m = F.moment_orientation(draw_part(L_SHAPE, angle)[1].contour_px)
+    # image frame angle runs from +x to +y (clockwise on screen), the part turned CCW
+    assert abs((a0 - a - angle + 180) % 360 - 180) < 2.0
+    assert m == m0
+
+
+def test_mirrored_part_reports_mirrored_orientation():
+    _, m0 = F.moment_orientation(draw_part(L_SHAPE)[1].contour_px)
+    _, m1 = F.moment_orientation(draw_part(L_SHAPE, 40.0, flipped=True)[1].contour_px)
+    assert m1 != m0
+
+
+def _hog_distance(a, b):
+    n = len(F.hog_vector(np.zeros((F.HOG_CROP_PX, F.HOG_CROP_PX), np.uint8)))
+    return float(np.linalg.norm(a[:n] - b[:n]))
+
+
+@pytest.mark.parametrize("angle,flipped", [(37.0, False), (200.0, False), (75.0, True)])
+def test_oriented_features_are_rotation_and_mirror_tolerant(angle, flipped):
+    ref = F.part_features(*draw_part(L_SHAPE))
+    turned = F.part_features(*draw_part(L_SHAPE, angle, flipped, seed=3))
+    other = F.part_features(*draw_part(T_SHAPE, angle, flipped, seed=3))
+    assert _hog_distance(ref, turned) < 0.6 * _hog_distance(ref, other)
+
+
+def test_without_orientation_a_turned_part_looks_different():
+    ref = F.part_features(*draw_part(L_SHAPE), orient=False)
+    turned = F.part_features(*draw_part(L_SHAPE, 60.0, seed=3), orient=False)
+    oriented = _hog_distance(F.part_features(*draw_part(L_SHAPE)),
+                             F.part_features(*draw_part(L_SHAPE, 60.0, seed=3)))
+    assert _hog_distance(ref, turned) > 1.5 * oriented
+
+
+def test_glcm_tells_stripes_from_noise_and_ignores_the_background():
+    striped = F.part_features(*draw_part(L_SHAPE, stripes=True))
+    noisy = F.part_features(*draw_part(L_SHAPE, stripes=False))
+    n_glcm = len(F.GLCM_PROPS) * len(F.GLCM_DISTANCES) * len(F.GLCM_ANGLES_DEG)
+    n_hog = F.feature_length() - n_glcm - 4
+    g_s, g_n = striped[n_hog:n_hog + n_glcm], noisy[n_hog:n_hog + n_glcm]
+    # correlation (2nd prop block): high along smooth stripes, near zero for white noise
+    k = len(F.GLCM_DISTANCES) * len(F.GLCM_ANGLES_DEG)
+    assert g_s[k:2 * k].max() > 0.5
+    assert np.abs(g_n[k:2 * k]).max() < 0.3
+    light = F.part_features(*draw_part(L_SHAPE, bg=230.0))
+    dark = F.part_features(*draw_part(L_SHAPE, bg=170.0))
+    assert np.allclose(light[n_hog:n_hog + n_glcm], dark[n_hog:n_hog + n_glcm], atol=0.05)
+
+
+def test_mask_given_as_a_box_with_origin_gives_the_same_features():
+    img, view = draw_part(L_SHAPE, 20.0)
+    ys, xs = np.nonzero(view.mask)
+    x0, y0 = int(xs.min()) - 1, int(ys.min()) - 1
+    box = view.mask[y0:ys.max() + 2, x0:xs.max() + 2]
+    boxed = F.PartView(view.centroid_px, view.radius_px, view.contour_px, box, (x0, y0))
+    assert np.allclose(F.part_features(img, view), F.part_features(img, boxed))
+
+
+def test_a_part_at_the_image_border_still_gives_finite_features():
+    img, view = draw_part(L_SHAPE, 10.0, size=200)
+    shifted = F.PartView((view.centroid_px[0] - 90, view.centroid_px[1]), view.radius_px,
+                         view.contour_px - [90, 0], np.roll(view.mask, -90, axis=1))
+    v = F.part_features(np.roll(img, -90, axis=1), shifted)
+    assert np.all(np.isfinite(v))
