@@ -40,21 +40,28 @@ class Pose(Section):
 
 
 class RobotConfig(Section):
-    """Geometry (paper Table 5) and limits of the 4-DOF rotary delta."""
+    """Geometry (paper Table 5) and limits of the 4-DOF rotary delta.
+
+    Joint limits: q0..q2 arm angles (0 horizontal outward, + down), q3 tool yaw.
+    The soft limits cover the working volume r <= 700 mm, z = -1800 (table) ..
+    -1300 mm (arms between -88 and +35 deg there); the TCP limits are norms.
+    """
 
     base_radius: float = Field(300.0, gt=0)  # R, D in the paper
     platform_radius: float = Field(78.0, gt=0)  # r, d
     upper_arm: float = Field(800.0, gt=0)  # L, La
     forearm: float = Field(2000.0, gt=0)  # l
-    joint_min_deg: Vec4 = [-60.0, -60.0, -60.0, -360.0]  # soft limits
-    joint_max_deg: Vec4 = [100.0, 100.0, 100.0, 360.0]
-    mech_min_deg: Vec4 = [-75.0, -75.0, -75.0, -400.0]  # mechanical limits
-    mech_max_deg: Vec4 = [115.0, 115.0, 115.0, 400.0]
-    joint_vel_max_deg_s: Vec4 = [600.0, 600.0, 600.0, 1500.0]
+    tool_length: float = Field(100.0, ge=0)  # TCP (chuck tip) below the platform's joint plane, mm
+    joint_min_deg: Vec4 = [-90.0, -90.0, -90.0, -360.0]  # soft limits
+    joint_max_deg: Vec4 = [60.0, 60.0, 60.0, 360.0]
+    mech_min_deg: Vec4 = [-100.0, -100.0, -100.0, -400.0]  # mechanical limits
+    mech_max_deg: Vec4 = [75.0, 75.0, 75.0, 400.0]
+    joint_vel_max_deg_s: Vec4 = [600.0, 600.0, 600.0, 1500.0]  # 1000 rpm motor through 10:1
     joint_acc_max_deg_s2: Vec4 = [20000.0, 20000.0, 20000.0, 30000.0]
     joint_jerk_max_deg_s3: Vec4 = [1.0e6, 1.0e6, 1.0e6, 1.5e6]
-    tcp_speed_max: float = Field(10000.0, gt=0)  # mm/s
-    tcp_acc_max: float = Field(100000.0, gt=0)  # mm/s^2
+    tcp_speed_max: float = Field(10000.0, gt=0)  # mm/s, norm
+    tcp_acc_max: float = Field(100000.0, gt=0)  # mm/s^2, norm
+    tcp_jerk_max: float = Field(5.0e6, gt=0)  # mm/s^3 (the acceleration limit reached in 20 ms)
     max_condition_number: float = Field(8.0, gt=1)
     jog_speed_max: float = Field(250.0, gt=0, le=250.0)  # mm/s, ISO 10218 reduced speed
     control_period_s: float = Field(0.002, gt=0)

@@ -1,0 +1,206 @@
+"""Rotary delta (3 rotary arms + tool yaw) kinematics, vectorised over poses.
+
+Conventions (DESIGN.md §2): robot frame z up, origin at the centre of the
+motor plane. Motor i (i = 0, 1, 2) sits at azimuth 120*i deg, its axis tangent
+to the circle of radius R. q_i = 0 with the upper arm horizontal pointing
+radially outward; positive turns it downward. Knee-out branch (the elbow on
+the outer side of the plane through the motor axis and the platform joint).
+
+The TCP is the chuck tip, ``tool_length`` mm straight below the centre of the
+platform's joint plane (the platform of a delta stays parallel to the base, so
+the offset is a constant -z shift). Units: mm and degrees at the interface;
+``jacobian`` is in mm/deg.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from controller.config import RobotConfig
+
+_AZIMUTH = np.deg2rad([0.0, 120.0, 240.0])
+_U = np.stack([np.cos(_AZIMUTH), np.sin(_AZIMUTH), np.zeros(3)], axis=1)  # radial unit vectors (3,3)
+_V = np.stack([-np.sin(_AZIMUTH), np.cos(_AZIMUTH), np.zeros(3)], axis=1)  # tangential unit vectors
+_Z = np.array([0.0, 0.0, 1.0])
+
+
+def _as_rows(a: np.ndarray | list, width: int, name: str) -> np.ndarray:
+    arr = np.asarray(a, dtype=float)
+    if arr.ndim == 1:
+        arr = arr[None, :]
+    if arr.ndim != 2 or arr.shape[1] != width:
+        raise ValueError(f"{name} must have shape (n, {width}), got {np.shape(a)}")
+    return arr
+
+
+@dataclass(frozen=True)
+class RotaryDelta:
+    """The 4-DOF rotary delta of one RobotConfig (lengths mm, angles deg)."""
+
+    base_radius: float  # R
+    platform_radius: float  # r
+    upper_arm: float  # La
+    forearm: float  # l
+    tool_length: float  # TCP below the platform joint plane
+    joint_min_deg: tuple[float, float, float, float]
+    joint_max_deg: tuple[float, float, float, float]
+    max_condition_number: float
+
+    @classmethod
+    def from_config(cls, robot: RobotConfig) -> "RotaryDelta":
+        return cls(robot.base_radius, robot.platform_radius, robot.upper_arm, robot.forearm,
+                   robot.tool_length, tuple(robot.joint_min_deg), tuple(robot.joint_max_deg),
+                   robot.max_condition_number)
+
+    # ------------------------------------------------------------------ IK
+    def ik(self, xyz: np.ndarray) -> np.ndarray:
+        """Joint angles (n,3) deg of the three arms for TCP positions (n,3) mm; NaN rows where unreachable.
+
+        Joint limits are not applied here (see ``reachable``).
+        """
+        p = _as_rows(xyz, 3, "xyz")
+        # each arm in its own vertical plane: x_l radial, y_l tangential
+        x_l = p @ _U.T  # (n,3): radial coordinate of the platform centre for each arm
+        y_l = p @ _V.T
+        z = (p[:, 2] + self.tool_length)[:, None]  # platform joint plane
+        a = x_l + self.platform_radius - self.base_radius
+        la, l = self.upper_arm, self.forearm
+        # |C - B|^2 = l^2 with B = (R + La cos q, -La sin q) in the arm plane:
+        #   A cos q + B sin q = K
+        big_a = -2.0 * a * la
+        big_b = 2.0 * z * la
+        k = l * l - a * a - y_l * y_l - z * z - la * la
+        rho = np.hypot(big_a, big_b)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            c = k / rho
+            q = np.arctan2(big_b, big_a) + np.arccos(c)  # '+' root: knee-out
+        q = np.where(np.abs(c) <= 1.0, q, np.nan)
+        q = (q + np.pi) % (2.0 * np.pi) - np.pi  # wrap to [-180, 180)
+        return np.rad2deg(q)
+
+    def ik_pose(self, xyz: np.ndarray, yaw_deg: np.ndarray | float = 0.0) -> np.ndarray:
+        """Joint vector (n,4) deg [q0, q1, q2, q3 = yaw] for TCP positions (n,3) mm and yaw deg."""
+        q = self.ik(xyz)
+        yaw = np.broadcast_to(np.asarray(yaw_deg, dtype=float), (q.shape[0],))
+        return np.column_stack([q, yaw])
+
+    # ------------------------------------------------------------------ FK
+    def elbows(self, q_deg: np.ndarray) -> np.ndarray:
+        """Elbow positions (n,3,3) mm (arm index on axis 1) for joint angles (n,3) deg."""
+        q = np.deg2rad(_as_rows(q_deg, 3, "q"))
+        radial = self.base_radius + self.upper_arm * np.cos(q)  # (n,3)
+        e = radial[:, :, None] * _U[None, :, :]
+        e[:, :, 2] = -self.upper_arm * np.sin(q)
+        return e
+
+    def fk(self, q_deg: np.ndarray) -> np.ndarray:
+        """TCP positions (n,3) mm for joint angles (n,3) deg (three-sphere intersection); NaN rows where
+        the forearms cannot close. The lower of the two intersections (platform below the base)."""
+        q = _as_rows(q_deg, 3, "q")[:, :3]
+        # spheres of radius l around the elbows shifted inward by the platform radius
+        c = self.elbows(q) - self.platform_radius * _U[None, :, :]
+        c1, c2, c3 = c[:, 0], c[:, 1], c[:, 2]
+        a = c1 - c3
+        b = c2 - c3
+        axb = np.cross(a, b)
+        axb2 = np.einsum("ij,ij->i", axb, axb)
+        aa = np.einsum("ij,ij->i", a, a)
+        bb = np.einsum("ij,ij->i", b, b)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            centre = c3 + np.cross(aa[:, None] * b - bb[:, None] * a, axb) / (2.0 * axb2[:, None])
+            normal = axb / np.sqrt(axb2)[:, None]
+            d = c1 - centre
+            h = np.sqrt(self.forearm ** 2 - np.einsum("ij,ij->i", d, d))
+        normal = normal * np.where(normal[:, 2] > 0, -1.0, 1.0)[:, None]  # point downward
+        p = centre + h[:, None] * normal
+        p[:, 2] -= self.tool_length
+        return p
+
+    # ------------------------------------------------------------------ Jacobian
+    def jacobian(self, q_deg: np.ndarray) -> np.ndarray:
+        """dTCP/dq (n,3,3) in mm/deg for joint angles (n,3) deg (NaN where the pose does not close)."""
+        q = _as_rows(q_deg, 3, "q")[:, :3]
+        p = self.fk(q)
+        return self._jacobian_at(p, q)
+
+    def _jacobian_at(self, p: np.ndarray, q: np.ndarray) -> np.ndarray:
+        qr = np.deg2rad(q)
+        plat = p + np.array([0.0, 0.0, self.tool_length])
+        s = plat[:, None, :] + self.platform_radius * _U[None] - self.elbows(q)  # elbow -> platform joint (n,3,3)
+        d_elbow = -self.upper_arm * (np.sin(qr)[:, :, None] * _U[None] + np.cos(qr)[:, :, None] * _Z[None])
+        # s_i . dX = (s_i . dB_i/dq_i) dq_i   =>   J = S^-1 diag(s_i . dB_i/dq_i), S^-1 by the adjugate
+        bdiag = np.einsum("nij,nij->ni", s, d_elbow) * (np.pi / 180.0)
+        c0 = np.cross(s[:, 1], s[:, 2])
+        c1 = np.cross(s[:, 2], s[:, 0])
+        c2 = np.cross(s[:, 0], s[:, 1])
+        det = np.einsum("ij,ij->i", s[:, 0], c0)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            inv = np.stack([c0, c1, c2], axis=2) / det[:, None, None]  # columns are the adjugate's
+            j = inv * bdiag[:, None, :]
+        j[~(np.abs(det) > 1e-9)] = np.nan
+        return j
+
+    def condition_number(self, q_deg: np.ndarray) -> np.ndarray:
+        """2-norm condition number (n,) of the Jacobian (inf where singular or not closing)."""
+        j = self.jacobian(q_deg)
+        return _cond(j)
+
+    def condition_number_at(self, xyz: np.ndarray, q_deg: np.ndarray) -> np.ndarray:
+        """As ``condition_number`` when the TCP positions (n,3) belonging to q (n,3) are known already."""
+        return _cond(self._jacobian_at(_as_rows(xyz, 3, "xyz"), _as_rows(q_deg, 3, "q")[:, :3]))
+
+    # ------------------------------------------------------------------ workspace
+    def within_joint_limits(self, q_deg: np.ndarray) -> np.ndarray:
+        """(n,) True where every given joint (3 or 4 columns) lies inside the soft limits."""
+        q = np.asarray(q_deg, dtype=float)
+        q = q[None, :] if q.ndim == 1 else q
+        m = q.shape[1]
+        lo = np.asarray(self.joint_min_deg[:m])
+        hi = np.asarray(self.joint_max_deg[:m])
+        with np.errstate(invalid="ignore"):
+            return np.all((q >= lo) & (q <= hi), axis=1)
+
+    def reachable(self, xyz: np.ndarray) -> np.ndarray:
+        """(n,) True where the TCP position has an IK solution inside the joint limits and the
+        Jacobian's condition number is at most ``max_condition_number``."""
+        p = _as_rows(xyz, 3, "xyz")
+        q = self.ik(p)
+        ok = np.isfinite(q).all(axis=1) & self.within_joint_limits(q)
+        cond = self.condition_number_at(p, np.nan_to_num(q))
+        return ok & (cond <= self.max_condition_number)
+
+    def why_unreachable(self, xyz: np.ndarray | list) -> str | None:
+        """None when one TCP position (3,) is reachable, else the reason in a few words."""
+        p = _as_rows(xyz, 3, "xyz")[:1]
+        q = self.ik(p)
+        if not np.isfinite(q).all():
+            return "outside the arms' reach"
+        if not self.within_joint_limits(q)[0]:
+            bad = [f"q{i}={q[0, i]:.1f}" for i in range(3)
+                   if not self.joint_min_deg[i] <= q[0, i] <= self.joint_max_deg[i]]
+            return "beyond the joint limits (" + ", ".join(bad) + ")"
+        cond = float(self.condition_number_at(p, q)[0])
+        if not cond <= self.max_condition_number:
+            return f"poorly conditioned (condition number {cond:.1f} > {self.max_condition_number:g})"
+        return None
+
+
+def _cond(j: np.ndarray) -> np.ndarray:
+    """2-norm condition numbers (n,) of 3x3 matrices (n,3,3): closed-form eigenvalues of J^T J."""
+    m = np.einsum("nki,nkj->nij", j, j)
+    a11, a22, a33 = m[:, 0, 0], m[:, 1, 1], m[:, 2, 2]
+    a12, a13, a23 = m[:, 0, 1], m[:, 0, 2], m[:, 1, 2]
+    mean = (a11 + a22 + a33) / 3.0
+    d11, d22, d33 = a11 - mean, a22 - mean, a33 - mean
+    off = a12 * a12 + a13 * a13 + a23 * a23
+    with np.errstate(invalid="ignore", divide="ignore"):
+        spread = np.sqrt((d11 * d11 + d22 * d22 + d33 * d33 + 2.0 * off) / 6.0)
+        det_b = (d11 * (d22 * d33 - a23 * a23) - a12 * (a12 * d33 - a23 * a13)
+                 + a13 * (a12 * a23 - d22 * a13)) / spread ** 3
+        phi = np.arccos(np.clip(det_b / 2.0, -1.0, 1.0)) / 3.0
+        lam_max = mean + 2.0 * spread * np.cos(phi)
+        lam_min = mean + 2.0 * spread * np.cos(phi + 2.0 * np.pi / 3.0)
+        cond = np.sqrt(lam_max / lam_min)
+    cond = np.where(spread <= 1e-12 * np.abs(mean), 1.0, cond)  # isotropic: J^T J = c I
+    return np.where(np.isfinite(cond) & (lam_min > 0), cond, np.inf)
