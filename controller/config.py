@@ -110,7 +110,14 @@ class ChuckConfig(Section):
     timeout_s: float = Field(0.2, gt=0)
     retries: int = Field(3, ge=0)
     grip_vacuum_kpa: float = Field(40.0, gt=0)  # a grip is confirmed above this vacuum
+    release_vacuum_kpa: float = Field(5.0, ge=0)  # a release is confirmed below this vacuum
     modbus_unit: int = Field(1, ge=1, le=247)
+
+    @model_validator(mode="after")
+    def _thresholds(self) -> "ChuckConfig":
+        if not self.release_vacuum_kpa < self.grip_vacuum_kpa:
+            raise ValueError("release_vacuum_kpa must be below grip_vacuum_kpa")
+        return self
 
 
 class CameraConfig(Section):

@@ -1,0 +1,263 @@
+"""Vacuum chuck on a serial line (pyserial), protocol in docs/chuck_protocol.md.
+
+Every command is one transaction: a frame with a fresh sequence number, then
+wait up to ``timeout_s`` for the reply echoing it; on silence, a NAK 3 (bad
+checksum) or only garbage, the same frame (same seq, so the device does not
+execute it twice) is sent again, ``retries`` times. Lines are resynced on
+newlines and ``$``; frames with a bad checksum and replies to older sequence
+numbers are dropped. A port that disappears (EIO, unplugged adapter) or a
+device that stops answering latches a fault (``error()``); ``recover()``
+reopens the port and says HELLO again.
+"""
+from __future__ import annotations
+
+import termios
+import threading
+import time
+
+import serial
+
+from drivers import chuck_protocol as proto
+from drivers.interfaces import Chuck, ChuckState, DriverConfigError, DriverError, LifecycleState
+
+#: what pyserial raises when a tty vanishes under it (termios.error is no OSError)
+_PORT_ERRORS = (serial.SerialException, OSError, termios.error)
+POLL_PERIOD_S = 0.004  # status polling while waiting for a grip/release confirmation
+_READ_SLICE_S = 0.01  # serial read timeout; bounds how late a deadline is noticed
+
+
+class ChuckNak(DriverError):
+    """The chuck refused a command with a NAK code."""
+
+    def __init__(self, message: str, code: int) -> None:
+        super().__init__(message)
+        self.code = code
+
+
+class SerialChuck(Chuck):
+    """``drivers.interfaces.Chuck`` over the line protocol on a tty (pyserial)."""
+
+    def __init__(self, port: str, baudrate: int = 115200, timeout_s: float = 0.2, retries: int = 3,
+                 grip_vacuum_kpa: float = 40.0, release_vacuum_kpa: float = 5.0) -> None:
+        if not release_vacuum_kpa < grip_vacuum_kpa:
+            raise DriverConfigError(f"chuck: release_vacuum_kpa {release_vacuum_kpa} must be below "
+                                    f"grip_vacuum_kpa {grip_vacuum_kpa}")
+        self.port = port
+        self.baudrate = baudrate
+        self.timeout_s = timeout_s
+        self.retries = retries
+        self.grip_vacuum_kpa = grip_vacuum_kpa
+        self.release_vacuum_kpa = release_vacuum_kpa
+        self._serial: serial.Serial | None = None
+        self._rx = proto.LineBuffer()
+        self._lock = threading.RLock()
+        self._seq = 0
+        self._state = LifecycleState.UNCONFIGURED
+        self._fault: str | None = None
+        self._commanded = "none"
+        self._holding = False  # a grip was confirmed and not released since
+        self.device_name = ""
+        #: counters for diagnostics: retries sent, lines dropped (garbage, bad checksum, stale seq)
+        self.retries_sent = 0
+        self.lines_dropped = 0
+
+    @classmethod
+    def from_config(cls, cfg, port: str | None = None) -> "SerialChuck":
+        """From a ``controller.config.ChuckConfig``; ``port`` overrides ``cfg.port`` (e.g. the emulator's tty)."""
+        return cls(port or cfg.port, cfg.baudrate, cfg.timeout_s, cfg.retries,
+                   cfg.grip_vacuum_kpa, cfg.release_vacuum_kpa)
+
+    # ------------------------------------------------------------ lifecycle
+    @property
+    def lifecycle_state(self) -> LifecycleState:
+        return self._state
+
+    def configure(self) -> None:
+        """Open the port and check the device answers HELLO; DriverConfigError otherwise."""
+        with self._lock:
+            if self._state not in (LifecycleState.UNCONFIGURED, LifecycleState.FINALIZED):
+                return
+            self._fault = None
+            try:
+                self._open()
+                self._hello()
+            except DriverError as exc:
+                self._close()
+                raise DriverConfigError(str(exc)) from None
+            self._state = LifecycleState.INACTIVE
+
+    def activate(self) -> None:
+        with self._lock:
+            self._require(LifecycleState.INACTIVE, LifecycleState.ACTIVE)
+            self._status()  # the device answers and its reading parses
+            self._state = LifecycleState.ACTIVE
+
+    def deactivate(self) -> None:
+        with self._lock:
+            if self._state is LifecycleState.ACTIVE:
+                self._state = LifecycleState.INACTIVE
+
+    def shutdown(self) -> None:
+        with self._lock:
+            self._close()
+            self._state = LifecycleState.FINALIZED
+
+    def error(self) -> str | None:
+        return self._fault
+
+    def recover(self) -> None:
+        """Reopen the port, HELLO again and clear the latched fault; DriverError while the cause persists."""
+        with self._lock:
+            if self._state in (LifecycleState.UNCONFIGURED, LifecycleState.FINALIZED):
+                raise DriverError(f"chuck {self.port}: not configured")
+            self._close()
+            try:
+                self._open()
+                self._hello()
+            except DriverError as exc:
+                self._close()
+                raise DriverError(str(exc)) from None  # a runtime fault now, not a configuration error
+            self._fault = None
+            self._holding = False
+            self._state = LifecycleState.INACTIVE
+
+    # ------------------------------------------------------------ commands
+    def grip(self, timeout_s: float = 0.5) -> ChuckState:
+        """Vacuum on, then wait until the reading crosses ``grip_vacuum_kpa``; DriverError if it does not."""
+        with self._lock:
+            self._require_ready()
+            self._transact(proto.GRIP)
+            self._commanded = "grip"
+            self._holding = False
+            state = self._wait(lambda s: s.vacuum_kpa >= self.grip_vacuum_kpa, timeout_s)
+            if state is None:
+                last = self._status()
+                raise DriverError(f"chuck {self.port}: grip not confirmed: vacuum {last.vacuum_kpa:.1f} kPa "
+                                  f"below {self.grip_vacuum_kpa:.1f} kPa after {timeout_s:.2f} s (no part?)")
+            self._holding = True
+            return state
+
+    def release(self, timeout_s: float = 0.5) -> ChuckState:
+        """Vacuum off (blow-off), then wait until the reading falls below ``release_vacuum_kpa``."""
+        with self._lock:
+            self._require_ready()
+            self._transact(proto.RELEASE)
+            self._commanded = "release"
+            self._holding = False
+            state = self._wait(lambda s: s.vacuum_kpa < self.release_vacuum_kpa, timeout_s)
+            if state is None:
+                last = self._status()
+                raise DriverError(f"chuck {self.port}: release not confirmed: vacuum still {last.vacuum_kpa:.1f} kPa "
+                                  f"after {timeout_s:.2f} s")
+            return state
+
+    def read(self) -> ChuckState:
+        """Poll the chuck. A held part whose vacuum falls below the grip threshold latches 'vacuum lost'."""
+        with self._lock:
+            self._require(LifecycleState.INACTIVE, LifecycleState.ACTIVE, LifecycleState.ERROR)
+            return self._to_state(self._status())
+
+    # ------------------------------------------------------------ internals
+    def _require(self, *states: LifecycleState) -> None:
+        if self._state not in states:
+            raise DriverError(f"chuck {self.port}: not possible in state {self._state.value}")
+
+    def _require_ready(self) -> None:
+        if self._fault is not None:
+            raise DriverError(f"chuck {self.port}: fault latched ({self._fault}); recover() first")
+        self._require(LifecycleState.ACTIVE)
+
+    def _to_state(self, status: proto.Status) -> ChuckState:
+        gripped = status.valve == "GRIP" and status.vacuum_kpa >= self.grip_vacuum_kpa
+        if self._holding and self._commanded == "grip" and not gripped and self._fault is None:
+            self._latch(f"vacuum lost while holding a part: {status.vacuum_kpa:.1f} kPa "
+                        f"below {self.grip_vacuum_kpa:.1f} kPa")
+            self._holding = False
+        return ChuckState(self._commanded, gripped, status.vacuum_kpa, self._fault)
+
+    def _wait(self, done, timeout_s: float) -> ChuckState | None:
+        deadline = time.monotonic() + timeout_s
+        while True:
+            state = self._to_state(self._status())
+            if done(state):
+                return state
+            if time.monotonic() >= deadline:
+                return None
+            time.sleep(POLL_PERIOD_S)
+
+    def _status(self) -> proto.Status:
+        reply = self._transact(proto.STATUS)
+        try:
+            return proto.parse_status(reply)
+        except ValueError as exc:
+            raise self._latch(f"malformed status reply: {exc}")
+
+    def _hello(self) -> None:
+        reply = self._transact(proto.HELLO)
+        if len(reply.fields) != 3 or reply.fields[0] != proto.HELLO:
+            raise self._latch(f"unexpected HELLO reply {reply.fields}")
+        if reply.fields[2] != str(proto.PROTOCOL_VERSION):
+            raise DriverError(f"chuck {self.port}: device {reply.fields[1]!r} speaks protocol version "
+                              f"{reply.fields[2]}, expected {proto.PROTOCOL_VERSION}")
+        self.device_name = reply.fields[1]
+
+    def _latch(self, cause: str) -> DriverError:
+        self._fault = cause
+        if self._state is not LifecycleState.UNCONFIGURED:
+            self._state = LifecycleState.ERROR
+        return DriverError(f"chuck {self.port}: {cause}")
+
+    def _open(self) -> None:
+        try:
+            self._serial = serial.Serial(self.port, self.baudrate, timeout=_READ_SLICE_S, write_timeout=1.0)
+        except (*_PORT_ERRORS, ValueError) as exc:
+            raise DriverConfigError(f"chuck.port {self.port!r}: cannot open: {exc}") from None
+        self._rx.clear()
+
+    def _close(self) -> None:
+        if self._serial is not None:
+            try:
+                self._serial.close()
+            except _PORT_ERRORS:
+                pass
+            self._serial = None
+
+    def _transact(self, verb: str) -> proto.Message:
+        """Send ``verb`` with a new seq and return the matching ACK/STAT; retries on silence."""
+        if self._serial is None:
+            raise self._latch("port is closed")
+        self._seq = proto.next_seq(self._seq)
+        frame = proto.encode(proto.Message(self._seq, verb))
+        for attempt in range(self.retries + 1):
+            if attempt:
+                self.retries_sent += 1
+            try:
+                self._serial.reset_input_buffer()
+                self._serial.write(frame)
+                reply = self._await(self._seq, time.monotonic() + self.timeout_s)
+            except _PORT_ERRORS as exc:
+                self._close()
+                raise self._latch(f"port gone: {exc}") from None
+            if reply is None:
+                continue
+            if reply.verb == proto.NAK:
+                code = int(reply.fields[0]) if reply.fields and reply.fields[0].isdigit() else -1
+                if code == proto.NakCode.BAD_CHECKSUM:
+                    continue  # our frame was corrupted on the line: send it again
+                name = proto.NakCode(code).name if code in proto.NakCode._value2member_map_ else "unknown"
+                raise ChuckNak(f"chuck {self.port}: {verb} refused: NAK {code} ({name})", code)
+            return reply
+        raise self._latch(f"no reply to {verb} after {self.retries + 1} attempts of {self.timeout_s:.3f} s")
+
+    def _await(self, seq: int, deadline: float) -> proto.Message | None:
+        """Read lines until the reply to ``seq`` or the deadline; drop everything else."""
+        assert self._serial is not None
+        while time.monotonic() < deadline:
+            data = self._serial.read(self._serial.in_waiting or 1)
+            for line in self._rx.feed(data):
+                msg = proto.decode_line(line)
+                if isinstance(msg, proto.Message) and msg.seq == seq and msg.verb in (proto.ACK, proto.STAT, proto.NAK):
+                    return msg
+                if msg is not None or line.strip():
+                    self.lines_dropped += 1
+        return None

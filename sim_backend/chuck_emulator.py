@@ -1,0 +1,314 @@
+"""A vacuum chuck that speaks docs/chuck_protocol.md on a real pseudo-terminal.
+
+``ChuckEmulator.start()`` opens a pty pair, runs the device side in a thread
+and returns a stable path (a symlink to the pty's slave, like a udev
+``/dev/serial/by-id`` link) that the real pyserial driver opens. The vacuum
+follows a first-order model: it rises over tens of ms towards ``sealed_kpa``
+when the cup grips a part, towards ``open_kpa`` (a leak) when it grips
+nothing, and decays to 0 on release.
+
+The world model hooks in with two callables: ``has_part_under_tool()`` is
+asked on each GRIP (does the cup seal?) and ``on_event(name)`` hears
+"grip", "release" and "vacuum_lost".
+
+Faults for the reliability work are switched with ``inject`` / ``clear``;
+``port_gone()`` closes the pty (the host sees EIO, the link disappears) and
+``restore_port()`` brings a new one up behind the same link.
+"""
+from __future__ import annotations
+
+import enum
+import math
+import os
+import random
+import select
+import tempfile
+import threading
+import time
+import tty
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+from drivers import chuck_protocol as proto
+
+
+class ChuckFault(enum.Enum):
+    NO_REPLY = "no_reply"  # commands are read but neither executed nor answered (hung device)
+    DROP_REPLY = "drop_reply"  # command executed, its reply lost on the line
+    GARBAGE = "garbage"  # random bytes (partial lines, binary noise) before each reply
+    BAD_CHECKSUM = "bad_checksum"  # replies go out with a corrupted CRC
+    PARTIAL_LINE = "partial_line"  # a reply is cut short before its newline
+    DUPLICATE_REPLY = "duplicate_reply"  # each reply is sent twice
+    VACUUM_LOSS = "vacuum_loss"  # the seal breaks (part knocked off / hose leak)
+    SUPPLY_LOST = "supply_lost"  # no supply air: GRIP refused with NAK 4
+
+
+_REPLY_FAULTS = (ChuckFault.NO_REPLY, ChuckFault.DROP_REPLY, ChuckFault.GARBAGE, ChuckFault.BAD_CHECKSUM,
+                 ChuckFault.PARTIAL_LINE, ChuckFault.DUPLICATE_REPLY)
+
+
+@dataclass(frozen=True)
+class VacuumModel:
+    """First-order vacuum build-up and decay (kPa below ambient, seconds)."""
+
+    sealed_kpa: float = 75.0  # steady vacuum with a part sealing the cup
+    open_kpa: float = 6.0  # steady vacuum with the cup open (nothing gripped)
+    rise_tau_s: float = 0.015
+    fall_tau_s: float = 0.008  # release with blow-off pulse
+    noise_kpa: float = 0.3
+
+
+def vacuum_at(v0_kpa: float, target_kpa: float, tau_s: float, dt_s: float) -> float:
+    """Vacuum ``dt_s`` after a step of the target, starting from ``v0_kpa`` (first-order lag)."""
+    return target_kpa + (v0_kpa - target_kpa) * math.exp(-max(dt_s, 0.0) / tau_s)
+
+
+class ChuckEmulator:
+    """The device side of the chuck protocol on a pty, in a thread."""
+
+    DEVICE_NAME = "deltacell-chuck-emu"
+
+    def __init__(self, has_part_under_tool: Callable[[], bool] | None = None,
+                 on_event: Callable[[str], None] | None = None,
+                 model: VacuumModel = VacuumModel(), seed: int = 0,
+                 link_dir: str | os.PathLike | None = None) -> None:
+        self._has_part = has_part_under_tool or (lambda: False)
+        self._on_event = on_event or (lambda name: None)
+        self._model = model
+        self._rng = random.Random(seed)
+        self._own_dir = link_dir is None
+        self._dir = Path(link_dir) if link_dir is not None else Path(tempfile.mkdtemp(prefix="deltacell-chuck-"))
+        self.link_path = self._dir / "chuck-tty"
+        self._lock = threading.Lock()
+        self._master: int | None = None
+        self._slave: int | None = None
+        self._thread: threading.Thread | None = None
+        self._stop = threading.Event()
+        self._rx = proto.LineBuffer()
+        self._faults: dict[ChuckFault, int | None] = {}
+        # device state (guarded by _lock)
+        self._valve = "NONE"
+        self._sealed = False
+        self._v0 = 0.0
+        self._t0 = time.monotonic()
+        self._target = 0.0
+        self._tau = model.fall_tau_s
+        self._last: tuple[bytes, list[bytes]] | None = None  # (request body, reply frames) for dedup
+        #: every command executed, in order (verbs); retries answered from the dedup cache are not in it
+        self.executed: list[str] = []
+        #: frames received and dropped (bad checksum, malformed)
+        self.rejected = 0
+
+    # ------------------------------------------------------------ lifecycle
+    def start(self) -> str:
+        """Open the pty and serve it; returns the tty path for the driver."""
+        if self._thread is not None:
+            return str(self.link_path)
+        self._open_pty()
+        self._stop.clear()
+        self._thread = threading.Thread(target=self._serve, name="chuck-emulator", daemon=True)
+        self._thread.start()
+        return str(self.link_path)
+
+    def stop(self) -> None:
+        """Stop the thread, close the pty and remove the link. Safe to call twice."""
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=2.0)
+            self._thread = None
+        self._close_pty()
+        if self._own_dir:
+            try:
+                self._dir.rmdir()
+            except OSError:
+                pass
+
+    def __enter__(self) -> "ChuckEmulator":
+        self.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    def port_gone(self) -> None:
+        """The port disappears (cable pulled): pty closed, link removed."""
+        with self._lock:
+            self._close_pty()
+
+    def restore_port(self) -> str:
+        """A new pty behind the same link (the adapter re-enumerated)."""
+        with self._lock:
+            if self._master is None:
+                self._open_pty()
+        return str(self.link_path)
+
+    # ------------------------------------------------------------ faults and state
+    def inject(self, fault: ChuckFault, count: int | None = None) -> None:
+        """Switch a fault on; reply faults affect the next ``count`` replies (None: until cleared)."""
+        with self._lock:
+            self._faults[fault] = count
+            if fault is ChuckFault.VACUUM_LOSS and self._valve == "GRIP" and self._sealed:
+                self._sealed = False
+                self._retarget(self._model.open_kpa, self._model.rise_tau_s)
+                lost = True
+            else:
+                lost = False
+        if lost:
+            self._on_event("vacuum_lost")
+
+    def clear(self, fault: ChuckFault | None = None) -> None:
+        """Switch one fault (or all) off."""
+        with self._lock:
+            if fault is None:
+                self._faults.clear()
+            else:
+                self._faults.pop(fault, None)
+
+    def vacuum_kpa(self) -> float:
+        """The true vacuum now (no sensor noise)."""
+        with self._lock:
+            return self._vacuum_now()
+
+    @property
+    def valve(self) -> str:
+        with self._lock:
+            return self._valve
+
+    # ------------------------------------------------------------ internals
+    def _open_pty(self) -> None:
+        master, slave = os.openpty()
+        tty.setraw(slave)  # no echo, no newline translation, before anyone opens it
+        self._master, self._slave = master, slave
+        self._rx.clear()
+        tmp = self._dir / "chuck-tty.new"
+        if tmp.is_symlink():
+            tmp.unlink()
+        tmp.symlink_to(os.ttyname(slave))
+        tmp.replace(self.link_path)
+
+    def _close_pty(self) -> None:
+        for fd in (self._master, self._slave):
+            if fd is not None:
+                try:
+                    os.close(fd)
+                except OSError:
+                    pass
+        self._master = self._slave = None
+        if self.link_path.is_symlink():
+            self.link_path.unlink()
+
+    def _serve(self) -> None:
+        while not self._stop.is_set():
+            master = self._master
+            if master is None:
+                time.sleep(0.005)
+                continue
+            try:
+                ready, _, _ = select.select([master], [], [], 0.01)
+                data = os.read(master, 4096) if ready else b""
+            except (OSError, ValueError):  # closed under us by port_gone()
+                time.sleep(0.005)
+                continue
+            for line in self._rx.feed(data):
+                self._handle(line)
+
+    def _take(self, fault: ChuckFault) -> bool:
+        """True when ``fault`` applies to this reply (consumes one count)."""
+        if fault not in self._faults:
+            return False
+        n = self._faults[fault]
+        if n is not None:
+            if n <= 1:
+                del self._faults[fault]
+            else:
+                self._faults[fault] = n - 1
+        return True
+
+    def _handle(self, line: bytes) -> None:
+        msg = proto.decode_line(line)
+        if msg is None:
+            return
+        events: list[str] = []
+        with self._lock:
+            if self._take(ChuckFault.NO_REPLY):
+                return
+            if isinstance(msg, proto.BadFrame):
+                self.rejected += 1
+                if msg.reason != "bad checksum" or msg.seq is None:
+                    return
+                replies = [proto.encode(proto.Message(msg.seq, proto.NAK, (str(int(proto.NakCode.BAD_CHECKSUM)),)))]
+            else:
+                body = line[line.rfind(b"$") + 1:line.rfind(b"*")]
+                if self._last is not None and self._last[0] == body:
+                    replies = self._last[1]  # a retry: answer again, do not execute twice
+                else:
+                    replies = [proto.encode(self._execute(msg, events))]
+                    self._last = (body, replies)
+            if self._take(ChuckFault.DROP_REPLY):
+                out = b""
+            else:
+                out = b"".join(self._corrupt(r) for r in replies)
+            master = self._master
+        for name in events:
+            self._on_event(name)
+        if out and master is not None:
+            try:
+                os.write(master, out)
+            except OSError:
+                pass
+
+    def _corrupt(self, frame: bytes) -> bytes:
+        """Apply the reply faults that are switched on to one outgoing frame."""
+        out = frame
+        if self._take(ChuckFault.BAD_CHECKSUM):
+            star = out.rfind(b"*")
+            crc = int(out[star + 1:star + 5], 16) ^ 0x5A5A
+            out = out[:star + 1] + f"{crc:04X}".encode() + b"\n"
+        if self._take(ChuckFault.PARTIAL_LINE):
+            out = out[: max(2, len(out) // 2)]  # no newline: the host must resync on the next frame
+        if self._take(ChuckFault.GARBAGE):
+            noise = bytes(self._rng.randrange(256) for _ in range(self._rng.randrange(4, 40)))
+            out = noise.replace(b"\n", b"") + (b"\n" if self._rng.random() < 0.5 else b"") + out
+        if self._take(ChuckFault.DUPLICATE_REPLY):
+            out = out + out
+        return out
+
+    def _execute(self, msg: proto.Message, events: list[str]) -> proto.Message:
+        """Run one command (lock held); the reply to send."""
+        self.executed.append(msg.verb)
+        if msg.verb not in proto.COMMANDS:
+            return proto.Message(msg.seq, proto.NAK, (str(int(proto.NakCode.UNKNOWN_COMMAND)),))
+        if msg.fields:
+            return proto.Message(msg.seq, proto.NAK, (str(int(proto.NakCode.BAD_ARGUMENT)),))
+        if msg.verb == proto.HELLO:
+            self._last = None
+            return proto.Message(msg.seq, proto.ACK, (proto.HELLO, self.DEVICE_NAME, str(proto.PROTOCOL_VERSION)))
+        if msg.verb == proto.STATUS:
+            noisy = self._vacuum_now() + self._rng.gauss(0.0, self._model.noise_kpa)
+            return proto.status_reply(msg.seq, self._valve, max(noisy, 0.0))
+        if msg.verb == proto.GRIP:
+            if ChuckFault.SUPPLY_LOST in self._faults:
+                return proto.Message(msg.seq, proto.NAK, (str(int(proto.NakCode.DEVICE_FAULT)),))
+            if self._valve != "GRIP":
+                self._valve = "GRIP"
+                self._sealed = bool(self._has_part()) and ChuckFault.VACUUM_LOSS not in self._faults
+                m = self._model
+                self._retarget(m.sealed_kpa if self._sealed else m.open_kpa, m.rise_tau_s)
+                events.append("grip")
+            return proto.Message(msg.seq, proto.ACK, (proto.GRIP,))
+        # RELEASE
+        if self._valve != "RELEASE":
+            self._valve = "RELEASE"
+            self._sealed = False
+            self._retarget(0.0, self._model.fall_tau_s)
+            events.append("release")
+        return proto.Message(msg.seq, proto.ACK, (proto.RELEASE,))
+
+    def _vacuum_now(self) -> float:
+        return vacuum_at(self._v0, self._target, self._tau, time.monotonic() - self._t0)
+
+    def _retarget(self, target_kpa: float, tau_s: float) -> None:
+        now = time.monotonic()
+        self._v0 = vacuum_at(self._v0, self._target, self._tau, now - self._t0)
+        self._t0, self._target, self._tau = now, target_kpa, tau_s

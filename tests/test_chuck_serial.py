@@ -1,0 +1,218 @@
+"""The pyserial chuck driver against the chuck emulator on a real pseudo-terminal."""
+import os
+import time
+
+import pytest
+import serial
+
+from controller.config import ConfigError, parse_config
+from drivers import chuck_protocol as proto
+from drivers.chuck_serial import ChuckNak, SerialChuck
+from drivers.interfaces import DriverConfigError, DriverError, LifecycleState
+from sim_backend.chuck_emulator import ChuckEmulator, ChuckFault, VacuumModel, vacuum_at
+
+
+class Bench:
+    """An emulator with a switchable part under the tool, recording its events."""
+
+    def __init__(self):
+        self.part_under_tool = True
+        self.events: list[str] = []
+        self.emu = ChuckEmulator(lambda: self.part_under_tool, self.events.append)
+
+
+@pytest.fixture
+def bench():
+    b = Bench()
+    b.emu.start()
+    yield b
+    b.emu.stop()
+
+
+def make_chuck(bench, **kw):
+    kw = {"timeout_s": 0.1, "retries": 3, **kw}
+    chuck = SerialChuck(str(bench.emu.link_path), **kw)
+    chuck.configure()
+    chuck.activate()
+    return chuck
+
+
+@pytest.fixture
+def chuck(bench):
+    c = make_chuck(bench)
+    yield c
+    c.shutdown()
+
+
+def test_emulator_path_is_a_real_tty(bench):
+    fd = os.open(bench.emu.link_path, os.O_RDWR | os.O_NOCTTY)
+    try:
+        assert os.isatty(fd)
+    finally:
+        os.close(fd)
+
+
+def test_grip_confirmed_by_vacuum_and_release(bench, chuck):
+    assert chuck.device_name == ChuckEmulator.DEVICE_NAME
+    state = chuck.grip()
+    assert state.gripped and state.commanded == "grip" and state.vacuum_kpa >= chuck.grip_vacuum_kpa
+    assert chuck.read().gripped
+    state = chuck.release()
+    assert not state.gripped and state.commanded == "release" and state.vacuum_kpa < chuck.release_vacuum_kpa
+    assert bench.events == ["grip", "release"]
+    assert chuck.error() is None
+
+
+def test_grip_on_nothing_is_not_confirmed_and_not_latched(bench, chuck):
+    bench.part_under_tool = False
+    with pytest.raises(DriverError, match="grip not confirmed"):
+        chuck.grip(timeout_s=0.15)
+    assert chuck.error() is None
+    assert chuck.lifecycle_state is LifecycleState.ACTIVE
+    assert 0 < chuck.read().vacuum_kpa < chuck.grip_vacuum_kpa
+
+
+def test_vacuum_model_rises_over_tens_of_ms():
+    m = VacuumModel()
+    assert vacuum_at(0.0, m.sealed_kpa, m.rise_tau_s, 0.005) < 40.0
+    assert vacuum_at(0.0, m.sealed_kpa, m.rise_tau_s, 0.05) > 40.0
+    assert vacuum_at(0.0, m.open_kpa, m.rise_tau_s, 10.0) == pytest.approx(m.open_kpa)
+
+
+def test_garbage_before_replies_is_survived(bench, chuck):
+    bench.emu.inject(ChuckFault.GARBAGE)
+    for _ in range(10):
+        assert chuck.read().commanded == "none"
+    assert chuck.grip().gripped
+    assert chuck.error() is None
+
+
+@pytest.mark.parametrize("fault", [ChuckFault.DROP_REPLY, ChuckFault.PARTIAL_LINE, ChuckFault.BAD_CHECKSUM])
+def test_lost_reply_is_retried_without_executing_twice(bench, chuck, fault):
+    n_before = len(bench.emu.executed)
+    bench.emu.inject(fault, count=1)
+    chuck._transact(proto.GRIP)
+    assert bench.emu.executed[n_before:] == ["GRIP"]  # the retry (same seq) was answered from the cache
+    assert chuck.retries_sent >= 1
+    assert chuck.error() is None
+
+
+def test_duplicate_replies_do_not_confuse_later_transactions(bench, chuck):
+    bench.emu.inject(ChuckFault.DUPLICATE_REPLY)
+    chuck.grip()
+    for _ in range(5):
+        state = chuck.read()
+        assert state.gripped
+    assert chuck.error() is None
+
+
+def test_device_that_stops_answering_latches_a_fault(bench):
+    chuck = make_chuck(bench, retries=2)
+    chuck.timeout_s = 0.05
+    try:
+        retries_before = chuck.retries_sent
+        bench.emu.inject(ChuckFault.NO_REPLY)
+        with pytest.raises(DriverError, match="no reply to STATUS after 3 attempts"):
+            chuck.read()
+        assert chuck.retries_sent - retries_before == 2
+        assert chuck.lifecycle_state is LifecycleState.ERROR
+        assert "no reply" in chuck.error()
+        n = len(bench.emu.executed)
+        with pytest.raises(DriverError, match="fault latched"):
+            chuck.grip()
+        assert len(bench.emu.executed) == n  # nothing was sent while latched
+        bench.emu.clear()
+        chuck.recover()
+        assert chuck.error() is None and chuck.lifecycle_state is LifecycleState.INACTIVE
+        chuck.activate()
+        assert chuck.grip().gripped
+    finally:
+        chuck.shutdown()
+
+
+def test_port_gone_latches_and_recover_reopens(bench, chuck):
+    chuck.grip()
+    bench.emu.port_gone()
+    with pytest.raises(DriverError, match="port gone"):
+        chuck.read()
+    assert chuck.lifecycle_state is LifecycleState.ERROR
+    with pytest.raises(DriverError, match="cannot open"):
+        chuck.recover()
+    bench.emu.restore_port()
+    chuck.recover()
+    chuck.activate()
+    state = chuck.read()
+    assert state.fault is None and state.commanded == "grip"
+
+
+def test_vacuum_lost_mid_transfer_latches(bench, chuck):
+    chuck.grip()
+    bench.emu.inject(ChuckFault.VACUUM_LOSS)
+    assert bench.events == ["grip", "vacuum_lost"]
+    deadline = time.monotonic() + 2.0
+    state = chuck.read()
+    while state.fault is None and time.monotonic() < deadline:
+        state = chuck.read()
+    assert not state.gripped
+    assert "vacuum lost" in state.fault
+    assert chuck.lifecycle_state is LifecycleState.ERROR
+
+
+def test_supply_lost_is_a_nak(bench, chuck):
+    bench.emu.inject(ChuckFault.SUPPLY_LOST)
+    with pytest.raises(ChuckNak, match=r"NAK 4 \(DEVICE_FAULT\)") as exc:
+        chuck.grip()
+    assert exc.value.code == proto.NakCode.DEVICE_FAULT
+    assert bench.emu.valve == "NONE"
+
+
+def test_commands_refused_before_activate(bench):
+    chuck = SerialChuck(str(bench.emu.link_path), timeout_s=0.1)
+    try:
+        with pytest.raises(DriverError, match="not possible in state unconfigured"):
+            chuck.grip()
+        chuck.configure()
+        with pytest.raises(DriverError, match="inactive"):
+            chuck.grip()
+        assert bench.emu.valve == "NONE"
+    finally:
+        chuck.shutdown()
+
+
+def test_absent_port_is_a_config_error(tmp_path):
+    chuck = SerialChuck(str(tmp_path / "ttyUSB9"))
+    with pytest.raises(DriverConfigError, match=r"chuck\.port .*ttyUSB9.*cannot open"):
+        chuck.configure()
+
+
+def test_silent_device_at_configure_is_a_config_error(bench):
+    bench.emu.inject(ChuckFault.NO_REPLY)
+    chuck = SerialChuck(str(bench.emu.link_path), timeout_s=0.03, retries=1)
+    with pytest.raises(DriverConfigError, match="no reply to HELLO"):
+        chuck.configure()
+    assert chuck.lifecycle_state is LifecycleState.UNCONFIGURED
+
+
+def raw_exchange(path, line: bytes) -> proto.Message | proto.BadFrame | None:
+    with serial.Serial(str(path), timeout=1.0) as port:
+        port.write(line)
+        return proto.decode_line(port.readline())
+
+
+def test_emulator_naks_bad_checksum_and_unknown_commands(bench):
+    good = proto.encode(proto.Message(77, "STATUS"))
+    corrupted = good[:-2] + (b"0" if good[-2:-1] != b"0" else b"1") + b"\n"
+    assert raw_exchange(bench.emu.link_path, corrupted) == proto.Message(77, "NAK", ("3",))
+    assert raw_exchange(bench.emu.link_path, proto.encode(proto.Message(78, "EXPLODE"))) == \
+        proto.Message(78, "NAK", ("1",))
+    assert raw_exchange(bench.emu.link_path, proto.encode(proto.Message(79, "GRIP", ("now",)))) == \
+        proto.Message(79, "NAK", ("2",))
+    assert bench.emu.valve == "NONE"
+
+
+def test_chuck_config_thresholds_consistent():
+    with pytest.raises(ConfigError, match="release_vacuum_kpa must be below"):
+        parse_config({"chuck": {"grip_vacuum_kpa": 10.0, "release_vacuum_kpa": 20.0}})
+    cfg = parse_config({"chuck": {"port": "/dev/ttyACM0", "retries": 1}}).chuck
+    chuck = SerialChuck.from_config(cfg)
+    assert (chuck.port, chuck.retries, chuck.grip_vacuum_kpa) == ("/dev/ttyACM0", 1, 40.0)
