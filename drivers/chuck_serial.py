@@ -17,6 +17,7 @@ import time
 
 import serial
 
+from controller.config import ChuckConfig
 from drivers import chuck_protocol as proto
 from drivers.interfaces import Chuck, ChuckState, DriverConfigError, DriverError, LifecycleState
 
@@ -37,17 +38,15 @@ class ChuckNak(DriverError):
 class SerialChuck(Chuck):
     """``drivers.interfaces.Chuck`` over the line protocol on a tty (pyserial)."""
 
-    def __init__(self, port: str, baudrate: int = 115200, timeout_s: float = 0.2, retries: int = 3,
-                 grip_vacuum_kpa: float = 40.0, release_vacuum_kpa: float = 5.0) -> None:
-        if not release_vacuum_kpa < grip_vacuum_kpa:
-            raise DriverConfigError(f"chuck: release_vacuum_kpa {release_vacuum_kpa} must be below "
-                                    f"grip_vacuum_kpa {grip_vacuum_kpa}")
-        self.port = port
-        self.baudrate = baudrate
-        self.timeout_s = timeout_s
-        self.retries = retries
-        self.grip_vacuum_kpa = grip_vacuum_kpa
-        self.release_vacuum_kpa = release_vacuum_kpa
+    def __init__(self, config: ChuckConfig, port: str | None = None) -> None:
+        """From ``[chuck]``; ``port`` overrides ``config.port`` (e.g. the emulator's tty)."""
+        self.port = port or config.port
+        self.baudrate = config.baudrate
+        self.timeout_s = config.timeout_s  # per attempt
+        self.retries = config.retries
+        self.grip_vacuum_kpa = config.grip_vacuum_kpa
+        self.release_vacuum_kpa = config.release_vacuum_kpa
+        self.protocol = config.protocol
         self._serial: serial.Serial | None = None
         self._rx = proto.LineBuffer()
         self._lock = threading.RLock()
@@ -61,12 +60,6 @@ class SerialChuck(Chuck):
         self.retries_sent = 0
         self.lines_dropped = 0
 
-    @classmethod
-    def from_config(cls, cfg, port: str | None = None) -> "SerialChuck":
-        """From a ``controller.config.ChuckConfig``; ``port`` overrides ``cfg.port`` (e.g. the emulator's tty)."""
-        return cls(port or cfg.port, cfg.baudrate, cfg.timeout_s, cfg.retries,
-                   cfg.grip_vacuum_kpa, cfg.release_vacuum_kpa)
-
     # ------------------------------------------------------------ lifecycle
     @property
     def lifecycle_state(self) -> LifecycleState:
@@ -77,6 +70,8 @@ class SerialChuck(Chuck):
         with self._lock:
             if self._state not in (LifecycleState.UNCONFIGURED, LifecycleState.FINALIZED):
                 return
+            if self.protocol != "line":
+                raise DriverConfigError(f"chuck.protocol {self.protocol!r}: SerialChuck speaks the 'line' protocol only")
             self._fault = None
             try:
                 self._open()

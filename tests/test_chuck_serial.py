@@ -5,7 +5,7 @@ import time
 import pytest
 import serial
 
-from controller.config import ConfigError, parse_config
+from controller.config import ChuckConfig, ConfigError, parse_config
 from drivers import chuck_protocol as proto
 from drivers.chuck_serial import ChuckNak, SerialChuck
 from drivers.interfaces import DriverConfigError, DriverError, LifecycleState
@@ -29,9 +29,12 @@ def bench():
     b.emu.stop()
 
 
+def chuck_config(**kw) -> ChuckConfig:
+    return ChuckConfig(**{"timeout_s": 0.1, "retries": 3, **kw})
+
+
 def make_chuck(bench, **kw):
-    kw = {"timeout_s": 0.1, "retries": 3, **kw}
-    chuck = SerialChuck(str(bench.emu.link_path), **kw)
+    chuck = SerialChuck(chuck_config(**kw), port=str(bench.emu.link_path))
     chuck.configure()
     chuck.activate()
     return chuck
@@ -167,7 +170,7 @@ def test_supply_lost_is_a_nak(bench, chuck):
 
 
 def test_commands_refused_before_activate(bench):
-    chuck = SerialChuck(str(bench.emu.link_path), timeout_s=0.1)
+    chuck = SerialChuck(chuck_config(), port=str(bench.emu.link_path))
     try:
         with pytest.raises(DriverError, match="not possible in state unconfigured"):
             chuck.grip()
@@ -180,14 +183,14 @@ def test_commands_refused_before_activate(bench):
 
 
 def test_absent_port_is_a_config_error(tmp_path):
-    chuck = SerialChuck(str(tmp_path / "ttyUSB9"))
+    chuck = SerialChuck(chuck_config(port=str(tmp_path / "ttyUSB9")))
     with pytest.raises(DriverConfigError, match=r"chuck\.port .*ttyUSB9.*cannot open"):
         chuck.configure()
 
 
 def test_silent_device_at_configure_is_a_config_error(bench):
     bench.emu.inject(ChuckFault.NO_REPLY)
-    chuck = SerialChuck(str(bench.emu.link_path), timeout_s=0.03, retries=1)
+    chuck = SerialChuck(chuck_config(timeout_s=0.03, retries=1), port=str(bench.emu.link_path))
     with pytest.raises(DriverConfigError, match="no reply to HELLO"):
         chuck.configure()
     assert chuck.lifecycle_state is LifecycleState.UNCONFIGURED
@@ -214,5 +217,12 @@ def test_chuck_config_thresholds_consistent():
     with pytest.raises(ConfigError, match="release_vacuum_kpa must be below"):
         parse_config({"chuck": {"grip_vacuum_kpa": 10.0, "release_vacuum_kpa": 20.0}})
     cfg = parse_config({"chuck": {"port": "/dev/ttyACM0", "retries": 1}}).chuck
-    chuck = SerialChuck.from_config(cfg)
+    chuck = SerialChuck(cfg)
     assert (chuck.port, chuck.retries, chuck.grip_vacuum_kpa) == ("/dev/ttyACM0", 1, 40.0)
+
+
+def test_other_protocol_refused_at_configure(bench):
+    chuck = SerialChuck(chuck_config(protocol="modbus"), port=str(bench.emu.link_path))
+    with pytest.raises(DriverConfigError, match="chuck.protocol 'modbus'"):
+        chuck.configure()
+    assert bench.emu.executed == []
