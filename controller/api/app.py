@@ -1,0 +1,493 @@
+"""The daemon's HTTP/JSON API (FastAPI) over a ``CellController``.
+
+``build_api(controller, tokens, settings)`` returns the ASGI app the server
+runs: the FastAPI app behind the Host/Origin guard and security headers.
+The endpoints, roles and error codes are described in docs/api.md; in short:
+
+- every ``/api/`` route needs a credential: ``Authorization: Bearer TOKEN``, or
+  the browser session cookie (then a state-changing request also needs a
+  matching ``Origin``); a credential in the query string is refused (401);
+- role ``viewer`` reads and may e-stop; ``operator`` also commands;
+- commands that can move the robot (power-on, start, resume, jog, goto,
+  teach, calibrate, reset, delete point) also need the control lock:
+  ``X-Deltacell-Lock: LOCK_ID`` from ``POST /api/lock``; stop, pause,
+  power-off, jog stop and e-stop never wait for the lock;
+- errors are ``{"error": "one line"}``: 400 bad input, 401 no/wrong
+  credential, 403 wrong role or refused Host/Origin, 404 nothing there, 409
+  wrong state, 422 malformed body, 423 lock missing/held by another, 503 cell fault.
+"""
+import logging
+from dataclasses import dataclass
+from importlib import metadata
+from pathlib import Path
+from typing import Annotated, Any, Callable, Literal
+
+from fastapi import Depends, FastAPI, Header, Query, Request
+from fastapi import Path as PathParam
+from fastapi.exceptions import HTTPException, RequestValidationError
+from fastapi.responses import FileResponse, JSONResponse, Response
+from fastapi.security import APIKeyCookie, HTTPAuthorizationCredentials, HTTPBearer
+from fastapi.sse import EventSourceResponse, ServerSentEvent
+from fastapi.staticfiles import StaticFiles
+from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.types import ASGIApp
+
+from controller.api import models as m
+from controller.api.auth import (CREDENTIAL_QUERY_KEYS, SESSION_COOKIE, Role, SessionStore, TokenStore,
+                                 role_allows)
+from controller.api.events import event_stream
+from controller.api.guard import HostOriginGuard, SecurityHeaders
+from controller.api.lock import ControlLock, HoldToRun, LockError
+from controller.cell import POINT_NAME_RE
+from controller.cell_states import StateError
+from controller.errors import CellFault, UserError
+from drivers.interfaces import DriverError
+
+log = logging.getLogger("deltacell.api")
+
+STATIC_DIR = Path(__file__).resolve().parent / "static"
+LOCK_HEADER = "X-Deltacell-Lock"
+UNSAFE_METHODS = frozenset({"POST", "PUT", "PATCH", "DELETE"})
+
+
+@dataclass(frozen=True)
+class ApiSettings:
+    """What the API needs besides the controller (seconds; mm/s)."""
+
+    lock_lease_s: float = 5.0
+    jog_lease_s: float = 0.3
+    session_ttl_s: float = 3600.0
+    jog_speed_max: float = 250.0
+    tcp_host: str | None = None
+    tcp_port: int | None = None  # the bound port (never 0 here)
+    sim: bool = False
+    static_dir: Path = STATIC_DIR
+    min_status_hz: float = 10.0
+
+
+@dataclass(frozen=True)
+class Principal:
+    role: Role
+    via: Literal["token", "cookie"]
+
+
+def _err(*codes: int) -> dict[int | str, dict[str, Any]]:
+    return {code: {"model": m.ErrorOut} for code in codes}
+
+
+def _error_response(status: int, message: str, headers: dict | None = None) -> JSONResponse:
+    return JSONResponse({"error": message}, status_code=status, headers=headers)
+
+
+def _one_line(exc: BaseException) -> str:
+    text = str(exc).strip().splitlines()
+    return text[0] if text else type(exc).__name__
+
+
+def _install_error_handlers(app: FastAPI) -> None:
+    async def http_error(request: Request, exc: StarletteHTTPException) -> JSONResponse:
+        return _error_response(exc.status_code, str(exc.detail), getattr(exc, "headers", None))
+
+    async def validation_error(request: Request, exc: RequestValidationError) -> JSONResponse:
+        errors = exc.errors()
+        first = errors[0] if errors else {"loc": (), "msg": "invalid request"}
+        where = ".".join(str(p) for p in first.get("loc", ()))
+        detail = [{"loc": list(e.get("loc", ())), "msg": str(e.get("msg", "")), "type": str(e.get("type", ""))}
+                  for e in errors]
+        return JSONResponse({"error": f"{where}: {first.get('msg', 'invalid')}", "detail": detail},
+                            status_code=422)
+
+    async def state_error(request: Request, exc: StateError) -> JSONResponse:
+        return _error_response(409, _one_line(exc))
+
+    async def user_error(request: Request, exc: UserError) -> JSONResponse:
+        return _error_response(400, _one_line(exc))
+
+    async def lock_error(request: Request, exc: LockError) -> JSONResponse:
+        return _error_response(423, _one_line(exc))
+
+    async def cell_fault(request: Request, exc: Exception) -> JSONResponse:
+        log.warning("cell fault on %s %s: %s", request.method, request.url.path, exc)
+        return _error_response(503, f"cell fault: {_one_line(exc)}")
+
+    async def not_implemented(request: Request, exc: NotImplementedError) -> JSONResponse:
+        return _error_response(501, f"{request.url.path}: not implemented by this controller")
+
+    async def unexpected(request: Request, exc: Exception) -> JSONResponse:
+        log.exception("internal error on %s %s", request.method, request.url.path)
+        return _error_response(500, f"internal error: {type(exc).__name__}")
+
+    app.add_exception_handler(StarletteHTTPException, http_error)
+    app.add_exception_handler(RequestValidationError, validation_error)
+    app.add_exception_handler(StateError, state_error)
+    app.add_exception_handler(UserError, user_error)
+    app.add_exception_handler(LockError, lock_error)
+    app.add_exception_handler(CellFault, cell_fault)
+    app.add_exception_handler(DriverError, cell_fault)
+    app.add_exception_handler(NotImplementedError, not_implemented)
+    app.add_exception_handler(Exception, unexpected)
+
+
+def create_app(controller: Any, tokens: TokenStore, settings: ApiSettings,
+               sessions: SessionStore | None = None, lock: ControlLock | None = None) -> FastAPI:
+    """The FastAPI app over ``controller`` (a ``controller.cell.CellController`` or a look-alike)."""
+    sessions = sessions or SessionStore(settings.session_ttl_s)
+    lock = lock or ControlLock(settings.lock_lease_s)
+
+    def stop_unrenewed_jog() -> None:
+        try:
+            if controller.status()["state"] == "JOG":
+                log.warning("hold-to-run lease expired: stopping the jog")
+                controller.jog_stop()
+        except Exception:  # noqa: BLE001 - the watchdog must keep running
+            log.exception("hold-to-run: stopping the jog failed")
+
+    hold = HoldToRun(settings.jog_lease_s, stop_unrenewed_jog)
+
+    try:
+        version = metadata.version("deltacell")
+    except metadata.PackageNotFoundError:
+        version = "0"
+    app = FastAPI(title="deltacell daemon API", version=version,
+                  description="Cell controller of a vision-guided delta robot. See docs/api.md.",
+                  docs_url="/api/docs", redoc_url=None, openapi_url="/openapi.json")
+    app.state.hold_to_run = hold
+    app.state.lock = lock
+    app.state.sessions = sessions
+    _install_error_handlers(app)
+
+    bearer = HTTPBearer(auto_error=False, description="a token from the state dir's tokens.json")
+    cookie = APIKeyCookie(name=SESSION_COOKIE, auto_error=False,
+                          description="browser session from POST /api/session")
+
+    def principal(request: Request,
+                  cred: Annotated[HTTPAuthorizationCredentials | None, Depends(bearer)],
+                  session: Annotated[str | None, Depends(cookie)]) -> Principal:
+        if CREDENTIAL_QUERY_KEYS & {k.lower() for k in request.query_params}:
+            raise HTTPException(401, "credentials in the query string are refused; "
+                                     "send Authorization: Bearer TOKEN", {"WWW-Authenticate": "Bearer"})
+        if request.headers.get("authorization") is not None:
+            role = tokens.role_of(cred.credentials) if cred is not None else None
+            if role is None:
+                raise HTTPException(401, "wrong token", {"WWW-Authenticate": "Bearer"})
+            return Principal(role, "token")
+        if session:
+            role = sessions.role_of(session)
+            if role is None:
+                raise HTTPException(401, "the session has expired; open the link from `deltacell gui` again",
+                                    {"WWW-Authenticate": "Bearer"})
+            if request.method in UNSAFE_METHODS and "origin" not in request.headers:
+                raise HTTPException(403, "a state-changing request with a session cookie needs an Origin header")
+            return Principal(role, "cookie")
+        raise HTTPException(401, "no credential: send Authorization: Bearer TOKEN",
+                            {"WWW-Authenticate": "Bearer"})
+
+    def requires(role: Role) -> Callable[..., Principal]:
+        def check(who: Annotated[Principal, Depends(principal)]) -> Principal:
+            if not role_allows(who.role, role):
+                raise HTTPException(403, f"this needs the {role} role (this credential is {who.role})")
+            return who
+        return check
+
+    Viewer = Annotated[Principal, Depends(requires("viewer"))]
+    Operator = Annotated[Principal, Depends(requires("operator"))]
+
+    def lock_holder(who: Operator,
+                    lock_id: Annotated[str | None, Header(alias=LOCK_HEADER,
+                                                          description="id from POST /api/lock")] = None) -> str:
+        return lock.check(lock_id).lock_id
+
+    Holder = Annotated[str, Depends(lock_holder)]
+    LockId = Annotated[str | None, Header(alias=LOCK_HEADER, description="id from POST /api/lock")]
+
+    def lock_state() -> dict:
+        lease = lock.current()
+        if lease is None:
+            return {"held": False, "holder": None, "expires_in_s": None}
+        return {"held": True, "holder": lease.holder,
+                "expires_in_s": round(lease.remaining_s(lock.now()), 3)}
+
+    def api_status() -> dict:
+        return {**controller.status(), "lock": lock_state()}
+
+    viewer_errors = _err(401, 403)
+    operator_errors = _err(400, 401, 403, 409, 503)
+    holder_errors = _err(400, 401, 403, 409, 423, 503)
+
+    # ---------------------------------------------------------------- reading
+    @app.get("/api/status", response_model=m.StatusOut, responses=viewer_errors, tags=["state"])
+    def get_status(who: Viewer) -> dict:
+        """The cell's state, pose, chuck, cycle, fault and the control lock."""
+        return api_status()
+
+    @app.get("/api/events", response_class=EventSourceResponse, responses=viewer_errors, tags=["state"])
+    async def get_events(who: Viewer,
+                         limit: Annotated[int | None, Query(ge=1, le=10000,
+                                                            description="end the stream after this many events")] = None):
+        """Server-sent events: ``status`` (>= 10/s), ``transition``, ``log``, ``acquisition``,
+        ``plan``, ``cycle``; each ``data`` is JSON."""
+        async for event in event_stream(controller, api_status, lambda d: {**d, "lock": lock_state()},
+                                        limit=limit, min_status_hz=settings.min_status_hz):
+            yield event
+
+    @app.get("/api/info", response_model=m.InfoOut, responses=viewer_errors, tags=["state"])
+    def get_info(who: Viewer) -> dict:
+        """Version, listening address and the leases the daemon uses."""
+        return {"version": version, "sim": settings.sim, "tcp_host": settings.tcp_host,
+                "tcp_port": settings.tcp_port, "lock_lease_s": lock.lease_s,
+                "jog_lease_s": hold.lease_s, "jog_speed_max": settings.jog_speed_max}
+
+    @app.get("/api/whoami", response_model=m.WhoAmIOut, responses=viewer_errors, tags=["auth"])
+    def whoami(who: Viewer) -> dict:
+        return {"role": who.role, "via": who.via}
+
+    @app.get("/api/points", response_model=list[m.PointOut], responses=viewer_errors, tags=["points"])
+    def get_points(who: Viewer) -> list[dict]:
+        """Every taught point, by name."""
+        return controller.points()
+
+    @app.get("/api/acquisition", responses={200: {"content": {"application/json": {}}}, **_err(401, 403, 404)},
+             tags=["state"])
+    def get_acquisition(who: Viewer) -> dict[str, Any]:
+        """The last acquisition (DESIGN.md acquire JSON plus each part's robot-frame pose)."""
+        acq = controller.last_acquisition()
+        if acq is None:
+            raise HTTPException(404, "no acquisition yet")
+        return acq
+
+    @app.get("/api/plan", responses={200: {"content": {"application/json": {}}}, **_err(401, 403, 404)},
+             tags=["state"])
+    def get_plan(who: Viewer) -> dict[str, Any]:
+        """The last plan: path, trajectory rows, segments and scene."""
+        plan = controller.last_plan()
+        if plan is None:
+            raise HTTPException(404, "no plan yet")
+        return plan
+
+    @app.get("/api/camera.png", response_class=Response,
+             responses={200: {"content": {"image/png": {}}, "description": "the latest frame"},
+                        **_err(401, 403, 404, 503)}, tags=["state"])
+    def get_camera(who: Viewer, overlay: bool = True) -> Response:
+        """The latest camera frame as PNG (the last acquisition drawn over it unless overlay=false)."""
+        png = controller.camera_png(overlay=overlay)
+        if not png:
+            raise HTTPException(404, "no camera frame yet")
+        return Response(png, media_type="image/png")
+
+    # ---------------------------------------------------------------- lock
+    @app.get("/api/lock", response_model=m.LockStateOut, responses=viewer_errors, tags=["lock"])
+    def get_lock(who: Viewer) -> dict:
+        return lock_state()
+
+    def lease_out(lease) -> dict:
+        return {"lock_id": lease.lock_id, "holder": lease.holder, "lease_s": lock.lease_s,
+                "expires_in_s": round(lease.remaining_s(lock.now()), 3)}
+
+    @app.post("/api/lock", response_model=m.LockOut, responses=_err(401, 403, 422, 423), tags=["lock"])
+    def take_lock(who: Operator, body: m.LockIn | None = None) -> dict:
+        """Take the control lock (423 while another client holds it). Renew with PUT before it expires."""
+        return lease_out(lock.acquire((body or m.LockIn()).holder))
+
+    @app.put("/api/lock", response_model=m.LockOut, responses=_err(401, 403, 423), tags=["lock"])
+    def renew_lock(who: Operator, lock_id: LockId = None) -> dict:
+        """Extend the lease by lock_lease_s from now."""
+        return lease_out(lock.renew(lock_id))
+
+    @app.delete("/api/lock", response_model=m.OkOut, responses=_err(401, 403, 423), tags=["lock"])
+    def release_lock(who: Operator, lock_id: LockId = None) -> dict:
+        lock.release(lock_id)
+        return {"ok": True}
+
+    # ---------------------------------------------------------------- commands
+    @app.post("/api/estop", response_model=m.StatusOut, responses=_err(401, 403, 503), tags=["commands"])
+    def estop(who: Viewer) -> dict:
+        """Emergency stop from any authenticated client (no lock needed); latched until reset."""
+        hold.end()
+        controller.estop(reason=f"e-stop via the API ({who.role}, {who.via})")
+        return api_status()
+
+    @app.post("/api/stop", response_model=m.StatusOut, responses=operator_errors, tags=["commands"])
+    def stop(who: Operator) -> dict:
+        """Finish the current step, then IDLE (no lock needed)."""
+        controller.stop()
+        return api_status()
+
+    @app.post("/api/pause", response_model=m.StatusOut, responses=operator_errors, tags=["commands"])
+    def pause(who: Operator) -> dict:
+        """Decelerate along the path and hold (no lock needed)."""
+        controller.pause()
+        return api_status()
+
+    @app.post("/api/power-off", response_model=m.StatusOut, responses=operator_errors, tags=["commands"])
+    def power_off(who: Operator) -> dict:
+        """IDLE -> DISABLED: disable the drives (no lock needed)."""
+        controller.power_off()
+        return api_status()
+
+    @app.post("/api/power-on", response_model=m.StatusOut, responses=holder_errors, tags=["commands"])
+    def power_on(lock_id: Holder) -> dict:
+        """DISABLED -> HOMING -> IDLE: enable and home the axes (blocks until IDLE)."""
+        controller.power_on()
+        return api_status()
+
+    @app.post("/api/start", response_model=m.StartOut, responses=holder_errors, tags=["commands"])
+    def start(lock_id: Holder, body: m.StartIn | None = None) -> dict:
+        """Run assembly cycles (returns at once; follow /api/events)."""
+        body = body or m.StartIn()
+        steps = [s.model_dump(exclude_none=True) for s in body.steps] if body.steps else None
+        return controller.start(cycles=body.cycles, method=body.method, steps=steps)
+
+    @app.post("/api/resume", response_model=m.StatusOut, responses=holder_errors, tags=["commands"])
+    def resume(lock_id: Holder) -> dict:
+        controller.resume()
+        return api_status()
+
+    @app.post("/api/reset", response_model=m.StatusOut, responses=holder_errors, tags=["commands"])
+    def reset(lock_id: Holder) -> dict:
+        """FAULT/ESTOP -> DISABLED: clear the latch (power on again to move)."""
+        controller.reset()
+        return api_status()
+
+    # ---------------------------------------------------------------- jog
+    def start_jog(move: Callable[[], dict]) -> dict:
+        jog_id = hold.begin()
+        try:
+            result = move()
+        except BaseException:
+            hold.end()
+            raise
+        return {"jog_id": jog_id, "lease_s": hold.lease_s, "result": result}
+
+    @app.post("/api/jog", response_model=m.JogOut, responses=holder_errors, tags=["jog"])
+    def jog_step(lock_id: Holder, body: m.JogIn) -> dict:
+        """One jog step (TCP <= jog_speed_max). Hold-to-run: renew within lease_s or it stops."""
+        return start_jog(lambda: controller.jog(body.mode, body.axis, body.delta, speed=body.speed,
+                                                wait=False))
+
+    @app.post("/api/jog/velocity", response_model=m.JogOut, responses=holder_errors, tags=["jog"])
+    def jog_velocity(lock_id: Holder, body: m.JogVelocityIn) -> dict:
+        """Jog at a velocity until stopped or no longer renewed (hold-to-run)."""
+        return start_jog(lambda: controller.jog_velocity(body.mode, body.axis, body.velocity))
+
+    @app.post("/api/jog/renew", response_model=m.JogOut, responses=holder_errors, tags=["jog"])
+    def jog_renew(lock_id: Holder, body: m.JogRenewIn) -> dict:
+        """Keep the running jog going for another lease_s."""
+        try:
+            hold.renew(body.jog_id)
+        except LockError as exc:
+            raise StateError(str(exc)) from None
+        result: dict = {}
+        if controller.status().get("jog") is not None:
+            result = controller.jog_renew()
+        return {"jog_id": body.jog_id, "lease_s": hold.lease_s, "result": result or {}}
+
+    @app.delete("/api/jog", response_model=m.StatusOut, responses=operator_errors, tags=["jog"])
+    def jog_stop(who: Operator) -> dict:
+        """Stop a jog now (no lock needed)."""
+        hold.end()
+        if controller.status()["state"] == "JOG":
+            controller.jog_stop()
+        return api_status()
+
+    # ---------------------------------------------------------------- points
+    @app.post("/api/teach", response_model=m.PointOut, responses=holder_errors, tags=["points"])
+    def teach(lock_id: Holder, body: m.TeachIn) -> dict:
+        """Store the current pose under a name (with ``pixel``: a calibration correspondence)."""
+        return controller.teach(body.name, pixel=tuple(body.pixel) if body.pixel else None)
+
+    @app.delete("/api/points/{name}", response_model=m.OkOut, responses=holder_errors, tags=["points"])
+    def delete_point(lock_id: Holder, name: Annotated[str, PathParam(pattern=POINT_NAME_RE)]) -> dict:
+        controller.delete_point(name)
+        return {"ok": True}
+
+    @app.post("/api/goto", response_model=m.GotoOut, responses=holder_errors, tags=["points"])
+    def goto(lock_id: Holder, body: m.GotoIn) -> dict:
+        """Plan a collision-free move to a taught point and start it (returns once planned)."""
+        return controller.goto(body.name, wait=False)
+
+    @app.post("/api/calibrate", response_model=m.CalibrateOut, responses=holder_errors, tags=["points"])
+    def calibrate(lock_id: Holder, body: m.CalibrateIn | None = None) -> dict:
+        """Image -> table homography from >= 4 correspondences (default: taught points with a pixel)."""
+        rows = body.correspondences if body is not None else None
+        return controller.calibrate([tuple(r) for r in rows] if rows else None)
+
+    # ---------------------------------------------------------------- browser login
+    @app.post("/api/gui-code", response_model=m.GuiCodeOut, responses=_err(401, 403), tags=["auth"])
+    def gui_code(who: Viewer) -> dict:
+        """A one-time code for the browser (only with a header token), granting this token's role."""
+        if who.via != "token":
+            raise HTTPException(403, "a one-time code needs a token in the Authorization header")
+        code = sessions.issue_code(who.role)
+        url = (f"http://{_url_host(settings.tcp_host)}:{settings.tcp_port}/?code={code}"
+               if settings.tcp_port else None)
+        return {"code": code, "role": who.role, "expires_in_s": sessions.code_ttl_s, "url": url}
+
+    @app.post("/api/session", response_model=m.SessionOut, responses=_err(401, 422), tags=["auth"])
+    def open_session(body: m.SessionIn, response: Response) -> dict:
+        """Trade a one-time code for an HttpOnly, SameSite=Strict session cookie."""
+        got = sessions.redeem(body.code)
+        if got is None:
+            raise HTTPException(401, "unknown or expired one-time code; run `deltacell gui` again")
+        session_id, role = got
+        response.set_cookie(SESSION_COOKIE, session_id, max_age=int(sessions.session_ttl_s),
+                            httponly=True, samesite="strict", path="/")
+        return {"role": role, "expires_in_s": sessions.session_ttl_s}
+
+    @app.delete("/api/session", response_model=m.OkOut, responses=viewer_errors, tags=["auth"])
+    def close_session(request: Request, response: Response, who: Viewer) -> dict:
+        sid = request.cookies.get(SESSION_COOKIE)
+        if sid:
+            sessions.revoke(sid)
+        response.delete_cookie(SESSION_COOKIE, path="/", httponly=True, samesite="strict")
+        return {"ok": True}
+
+    # ---------------------------------------------------------------- GUI assets
+    @app.get("/", include_in_schema=False)
+    def index() -> Response:
+        page = settings.static_dir / "index.html"
+        if not page.is_file():
+            return _error_response(404, "no GUI assets installed (controller/api/static/index.html)")
+        return FileResponse(page, headers={"Cache-Control": "no-store"})
+
+    app.mount("/static", StaticFiles(directory=settings.static_dir, check_dir=False), name="static")
+    _declare_sse_as_openapi_31(app)
+    return app
+
+
+def _declare_sse_as_openapi_31(app: FastAPI) -> None:
+    """FastAPI describes SSE bodies with OpenAPI 3.2's ``itemSchema`` inside a 3.1 document,
+    which 3.1 validators (and schemathesis) refuse; describe the stream as a string instead."""
+    generate = app.openapi
+
+    def openapi() -> dict[str, Any]:
+        spec = generate()
+        for item in spec.get("paths", {}).values():
+            for op in item.values():
+                for answer in op.get("responses", {}).values():
+                    for media in answer.get("content", {}).values():
+                        if "itemSchema" in media:
+                            del media["itemSchema"]
+                            media["schema"] = {"type": "string", "description": "SSE events; each "
+                                               "data line is JSON"}
+        return spec
+
+    app.openapi = openapi  # type: ignore[method-assign]
+
+
+def _url_host(host: str | None) -> str:
+    return "[::1]" if host == "::1" else "127.0.0.1"
+
+
+def build_api(controller: Any, tokens: TokenStore, settings: ApiSettings,
+              sessions: SessionStore | None = None, lock: ControlLock | None = None) -> ASGIApp:
+    """The app to serve: ``create_app`` behind the Host/Origin guard and the security headers."""
+    app = create_app(controller, tokens, settings, sessions=sessions, lock=lock)
+    served = SecurityHeaders(HostOriginGuard(app, settings.tcp_port))
+    served.fastapi = app  # type: ignore[attr-defined]  # for close_api and tests
+    return served
+
+
+def close_api(served: ASGIApp) -> None:
+    """Stop the background parts of an app from ``build_api`` (the hold-to-run watchdog)."""
+    app = getattr(served, "fastapi", served)
+    app.state.hold_to_run.close()

@@ -1,0 +1,45 @@
+"""The daemon's log output: readable lines, or JSON Lines (python-json-logger) for a log collector.
+
+Fields passed with ``extra=`` (e.g. ``cycle_id``, ``state``) appear in both
+forms: as JSON keys, or appended as ``key=value`` to the readable line.
+"""
+from __future__ import annotations
+
+import logging
+import sys
+from typing import TextIO
+
+from pythonjsonlogger.json import JsonFormatter
+
+#: LogRecord attributes that are not ``extra=`` fields.
+_STANDARD = frozenset(vars(logging.LogRecord("", 0, "", 0, "", None, None))) | {"message", "asctime"}
+
+
+class ReadableFormatter(logging.Formatter):
+    """``time level logger: message key=value ...`` with the record's extra fields."""
+
+    def __init__(self) -> None:
+        super().__init__("%(asctime)s %(levelname)s %(name)s: %(message)s")
+
+    def format(self, record: logging.LogRecord) -> str:
+        line = super().format(record)
+        extras = {k: v for k, v in vars(record).items() if k not in _STANDARD}
+        return line + "".join(f" {k}={v}" for k, v in extras.items())
+
+
+def configure_logging(json_lines: bool = False, level: str = "INFO",
+                      stream: TextIO | None = None) -> logging.Handler:
+    """Send the ``deltacell`` loggers (and uvicorn's errors) to ``stream`` (stderr by default)."""
+    handler = logging.StreamHandler(stream or sys.stderr)
+    if json_lines:
+        handler.setFormatter(JsonFormatter("%(asctime)s %(levelname)s %(name)s %(message)s",
+                                           rename_fields={"levelname": "level", "name": "logger",
+                                                          "asctime": "time"}))
+    else:
+        handler.setFormatter(ReadableFormatter())
+    for name in ("deltacell", "controller", "drivers", "sim_backend", "uvicorn.error"):
+        logger = logging.getLogger(name)
+        logger.handlers[:] = [handler]
+        logger.setLevel(level)
+        logger.propagate = False
+    return handler

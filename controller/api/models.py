@@ -1,0 +1,257 @@
+"""Request and response bodies of the daemon API (pydantic; they make the OpenAPI description).
+
+Requests forbid unknown keys and non-finite numbers. Responses declare every
+field the controller documents (controller/cell.py) and allow extra ones, so a
+field the controller adds later passes through and still matches the schema.
+Units: mm, degrees, seconds; times named ``at``/``time`` are seconds since the epoch.
+"""
+from __future__ import annotations
+
+from typing import Annotated, Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+from controller.cell import POINT_NAME_RE
+
+Method = Literal["fd", "svm", "fused"]
+PointName = Annotated[str, Field(pattern=POINT_NAME_RE, examples=["cal-1"])]
+JOG_AXES_CARTESIAN = ("x", "y", "z", "yaw")
+N_JOINTS = 4
+
+
+class Request(BaseModel):
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+
+
+class Response(BaseModel):
+    model_config = ConfigDict(extra="allow")
+
+
+# ------------------------------------------------------------------ errors
+class ErrorOut(BaseModel):
+    error: str = Field(description="one line: what was refused and why")
+
+
+# ------------------------------------------------------------------ status
+class FaultOut(Response):
+    kind: str
+    text: str
+    at: float
+
+
+class CycleOut(Response):
+    id: int
+    index: int
+    of: int
+    step_index: int
+    steps: int
+    pick: str | None = None
+    place: str | None = None
+    started_at: float
+
+
+class TcpOut(Response):
+    x: float
+    y: float
+    z: float
+    yaw_deg: float
+
+
+class ChuckOut(Response):
+    commanded: str
+    gripped: bool
+    vacuum_kpa: float
+
+
+class JogStatusOut(Response):
+    mode: str
+    axis: int | str
+    velocity: float
+    lease_s: float
+
+
+class CountersOut(Response):
+    cycles_done: int
+    steps_done: int
+    steps_failed: int
+    faults: int
+
+
+class LockStateOut(BaseModel):
+    held: bool
+    holder: str | None = None
+    expires_in_s: float | None = None
+
+
+class StatusOut(Response):
+    state: str = Field(description="CellState: DISABLED, HOMING, IDLE, JOG, CAPTURE, ACQUIRE, PLAN, "
+                                   "EXECUTE, GRIP, RELEASE, VERIFY, PAUSED, FAULT, ESTOP")
+    fault: FaultOut | None
+    homed: bool
+    calibrated: bool
+    cycle: CycleOut | None
+    tcp: TcpOut
+    joints_deg: list[float]
+    chuck: ChuckOut
+    jog: JogStatusOut | None
+    allowed: list[str] = Field(description="events the state machine accepts now")
+    counters: CountersOut
+    last_error: str | None
+    seq: int
+    time: float
+    lock: LockStateOut = Field(description="the control lock (added by the API)")
+
+
+# ------------------------------------------------------------------ lock, session
+class LockIn(Request):
+    holder: Annotated[str, Field(min_length=1, max_length=80)] = "client"
+
+
+class LockOut(BaseModel):
+    lock_id: str = Field(description="send it as the X-Deltacell-Lock header")
+    holder: str
+    lease_s: float
+    expires_in_s: float
+
+
+class OkOut(BaseModel):
+    ok: bool = True
+
+
+class SessionIn(Request):
+    code: Annotated[str, Field(min_length=1, max_length=200)]
+
+
+class SessionOut(BaseModel):
+    role: str
+    expires_in_s: float
+
+
+class GuiCodeOut(BaseModel):
+    code: str = Field(description="one-time code; the page trades it at POST /api/session")
+    role: str
+    expires_in_s: float
+    url: str | None = Field(description="http://127.0.0.1:PORT/?code=... when the daemon serves TCP")
+
+
+class WhoAmIOut(BaseModel):
+    role: str
+    via: Literal["token", "cookie"]
+
+
+class InfoOut(BaseModel):
+    version: str
+    sim: bool
+    tcp_host: str | None
+    tcp_port: int | None
+    lock_lease_s: float
+    jog_lease_s: float
+    jog_speed_max: float = Field(description="mm/s at the TCP (ISO 10218 reduced speed <= 250)")
+
+
+# ------------------------------------------------------------------ commands
+class StepIn(Request):
+    pick: Annotated[str, Field(min_length=1, max_length=64)]
+    place: Annotated[str, Field(min_length=1, max_length=64)]
+    method: Method | None = None
+
+
+class StartIn(Request):
+    cycles: Annotated[int, Field(ge=1, le=100000)] = 1
+    method: Method | None = None
+    steps: Annotated[list[StepIn], Field(min_length=1, max_length=100)] | None = None
+
+
+class StartOut(Response):
+    cycle_id: int
+    steps: list[Any]
+    cycles: int
+
+
+def _check_axis(mode: str, axis: int | str) -> None:
+    if mode == "joint" and not (isinstance(axis, int) and 0 <= axis < N_JOINTS):
+        raise ValueError(f"axis: a joint jog names joint 0..{N_JOINTS - 1}")
+    if mode == "cartesian" and axis not in JOG_AXES_CARTESIAN:
+        raise ValueError(f"axis: a cartesian jog names one of {', '.join(JOG_AXES_CARTESIAN)}")
+
+
+class JogIn(Request):
+    """One jog step: ``delta`` deg (joint) or mm / deg for yaw (cartesian)."""
+
+    mode: Literal["joint", "cartesian"]
+    axis: int | str = Field(description="joint 0..3, or x | y | z | yaw")
+    delta: Annotated[float, Field(ge=-1000, le=1000)]
+    speed: Annotated[float, Field(gt=0, le=250)] | None = Field(
+        None, description="mm/s at the TCP; capped at [robot].jog_speed_max (<= 250)")
+
+    @model_validator(mode="after")
+    def _axis(self) -> "JogIn":
+        _check_axis(self.mode, self.axis)
+        return self
+
+
+class JogVelocityIn(Request):
+    """Hold-to-run jog: ``velocity`` deg/s (joint) or mm/s / deg/s for yaw (cartesian)."""
+
+    mode: Literal["joint", "cartesian"]
+    axis: int | str = Field(description="joint 0..3, or x | y | z | yaw")
+    velocity: Annotated[float, Field(ge=-250, le=250)]
+
+    @model_validator(mode="after")
+    def _axis(self) -> "JogVelocityIn":
+        _check_axis(self.mode, self.axis)
+        return self
+
+
+class JogRenewIn(Request):
+    jog_id: Annotated[str, Field(min_length=1, max_length=100)]
+
+
+class JogOut(BaseModel):
+    jog_id: str = Field(description="renew with POST /api/jog/renew within lease_s, or the jog stops")
+    lease_s: float
+    result: dict[str, Any] = Field(description="what the controller answered")
+
+
+class TeachIn(Request):
+    name: PointName
+    pixel: Annotated[list[float], Field(min_length=2, max_length=2)] | None = Field(
+        None, description="(u_px, v_px) of the image mark under the TCP: a calibration point")
+
+
+class PointOut(Response):
+    name: str
+    x: float
+    y: float
+    z: float
+    yaw_deg: float
+    joints_deg: list[float]
+    pixel: list[float] | None
+    taught_at: float
+
+
+class GotoIn(Request):
+    name: PointName
+
+
+class GotoOut(Response):
+    name: str
+    duration_s: float
+
+
+class CalibrateIn(Request):
+    correspondences: Annotated[
+        list[Annotated[list[float], Field(min_length=4, max_length=4)]],
+        Field(min_length=4, max_length=1000)] | None = Field(
+        None, description="rows (u_px, v_px, x_mm, y_mm); omitted: the taught points with a pixel")
+
+
+class CalibrateOut(Response):
+    homography: list[list[float]]
+    yaw_offset_deg: float
+    mirror: bool
+    rms_residual_mm: float
+    max_residual_mm: float
+    residuals_mm: list[float]
+    points: int
+    condition: float

@@ -1,0 +1,128 @@
+"""Serve the API with uvicorn on the state dir's Unix socket (mode 0660) and optionally loopback TCP.
+
+Sockets are bound here (not by uvicorn) so that the socket's mode is ours
+(uvicorn would make it 0666), a TCP port of 0 is known before the app is
+built, and nothing but 127.0.0.1 / ::1 is ever bound. SIGINT/SIGTERM end the
+server gracefully; the caller then shuts the controller down.
+"""
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import ipaddress
+import logging
+import os
+import signal
+import socket
+from pathlib import Path
+from typing import Callable, Iterator
+
+import uvicorn
+from starlette.types import ASGIApp
+
+from controller.api.paths import MAX_SOCKET_PATH_BYTES
+from controller.errors import UserError
+
+log = logging.getLogger("deltacell.daemon")
+
+SOCKET_MODE = 0o660
+
+
+def bind_unix(path: Path, mode: int = SOCKET_MODE) -> socket.socket:
+    """Bind a listening Unix socket at ``path`` with ``mode``; refuse when a daemon answers there."""
+    if len(os.fsencode(path)) > MAX_SOCKET_PATH_BYTES:
+        raise UserError(f"{path}: socket path longer than {MAX_SOCKET_PATH_BYTES} bytes; "
+                        "choose a shorter --state-dir")
+    if path.exists() or path.is_symlink():
+        probe = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+        try:
+            probe.connect(str(path))
+        except OSError:
+            path.unlink()  # stale socket of a daemon that died
+        else:
+            raise UserError(f"{path}: a daemon is already running on this state dir")
+        finally:
+            probe.close()
+    sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    old_umask = os.umask(0o777 & ~mode)  # no window in which the socket is wider than mode
+    try:
+        sock.bind(str(path))
+    except OSError as exc:
+        sock.close()
+        raise UserError(f"{path}: cannot bind the daemon socket: {exc.strerror}") from None
+    finally:
+        os.umask(old_umask)
+    os.chmod(path, mode)
+    sock.listen(128)
+    sock.setblocking(False)
+    return sock
+
+
+def bind_loopback(host: str, port: int) -> socket.socket:
+    """Bind a listening TCP socket on a loopback address only (127.0.0.1 or ::1)."""
+    try:
+        addr = ipaddress.ip_address(host)
+    except ValueError:
+        raise UserError(f"daemon.tcp_host {host!r}: not an IP address") from None
+    if not addr.is_loopback:
+        raise UserError(f"daemon.tcp_host {host!r}: only a loopback address may be bound "
+                        "(127.0.0.1 or ::1), never all interfaces")
+    family = socket.AF_INET6 if addr.version == 6 else socket.AF_INET
+    sock = socket.socket(family, socket.SOCK_STREAM)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    if family == socket.AF_INET6:
+        sock.setsockopt(socket.IPPROTO_IPV6, socket.IPV6_V6ONLY, 1)
+    try:
+        sock.bind((host, port))
+    except OSError as exc:
+        sock.close()
+        raise UserError(f"--tcp-port {port}: cannot bind {host}:{port}: {exc.strerror}") from None
+    sock.listen(128)
+    sock.setblocking(False)
+    return sock
+
+
+class _Server(uvicorn.Server):
+    """uvicorn's server without its signal capture (which re-raises the signal after shutdown)."""
+
+    @contextlib.contextmanager
+    def capture_signals(self) -> Iterator[None]:
+        yield
+
+
+def make_server(app: ASGIApp, log_level: str = "warning") -> uvicorn.Server:
+    config = uvicorn.Config(app, log_config=None, log_level=log_level, access_log=False,
+                            lifespan="off", timeout_graceful_shutdown=1, ws="none")
+    return _Server(config)
+
+
+def serve(app: ASGIApp, sockets: list[socket.socket],
+          on_started: Callable[[], None] | None = None) -> None:
+    """Serve ``app`` on ``sockets`` until SIGINT or SIGTERM; return after a graceful shutdown."""
+    server = make_server(app)
+
+    async def main() -> None:
+        loop = asyncio.get_running_loop()
+
+        def request_exit(sig: signal.Signals) -> None:
+            log.info("signal %s: shutting down", sig.name)
+            server.should_exit = True
+
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            loop.add_signal_handler(sig, request_exit, sig)
+
+        async def announce() -> None:
+            while not server.started and not server.should_exit:
+                await asyncio.sleep(0.01)
+            if server.started and on_started is not None:
+                on_started()
+
+        watcher = asyncio.create_task(announce())
+        try:
+            await server.serve(sockets=sockets)
+        finally:
+            watcher.cancel()
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                loop.remove_signal_handler(sig)
+
+    asyncio.run(main())

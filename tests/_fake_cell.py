@@ -1,0 +1,181 @@
+"""A fast stand-in for controller.cell.CellController, for testing the API layer.
+
+It runs the real transition table (controller.cell_states) but moves nothing:
+commands change the state and are recorded in ``calls``, so a test can check
+that a refused request reached no motion command.
+"""
+from __future__ import annotations
+
+import queue
+import threading
+import time
+
+import cv2
+import numpy as np
+
+from controller.cell_states import CellState, Event, StateError, StateMachine, allowed_events
+from controller.errors import UserError
+
+MOTION_CALLS = frozenset({"power_on", "start", "resume", "jog", "jog_velocity", "goto", "calibrate"})
+
+
+class FakeCell:
+    def __init__(self) -> None:
+        self.calls: list[tuple] = []
+        self._subs: list[queue.Queue] = []
+        self._sm = StateMachine(CellState.DISABLED, listener=self._on_transition)
+        self._points: dict[str, dict] = {}
+        self._jog: dict | None = None
+        self._seq = 0
+        self._mutex = threading.Lock()
+
+    # ------------------------------------------------------------ helpers for tests
+    @property
+    def state(self) -> CellState:
+        return self._sm.state
+
+    def moved(self) -> bool:
+        return any(c[0] in MOTION_CALLS for c in self.calls)
+
+    def _on_transition(self, tr) -> None:
+        self._seq += 1
+        self._publish({"type": "transition", "data": {"from": tr.source.value, "event": tr.event.value,
+                                                      "to": tr.target.value, "at": tr.at}})
+
+    def _publish(self, item: dict) -> None:
+        for q in list(self._subs):
+            q.put_nowait(item)
+
+    # ------------------------------------------------------------ the CellController API
+    def status(self) -> dict:
+        state = self._sm.state
+        return {"state": state.value, "fault": None, "homed": state not in (CellState.DISABLED,),
+                "calibrated": False, "cycle": None,
+                "tcp": {"x": 0.0, "y": 0.0, "z": -1500.0, "yaw_deg": 0.0},
+                "joints_deg": [30.0, 30.0, 30.0, 0.0],
+                "chuck": {"commanded": "release", "gripped": False, "vacuum_kpa": 0.0},
+                "jog": self._jog, "allowed": [e.value for e in allowed_events(state)],
+                "counters": {"cycles_done": 0, "steps_done": 0, "steps_failed": 0, "faults": 0},
+                "last_error": None, "seq": self._seq, "time": time.time()}
+
+    def subscribe(self) -> queue.Queue:
+        q: queue.Queue = queue.Queue()
+        self._subs.append(q)
+        q.put_nowait({"type": "status", "data": self.status()})
+        return q
+
+    def unsubscribe(self, q: queue.Queue) -> None:
+        if q in self._subs:
+            self._subs.remove(q)
+
+    def power_on(self) -> dict:
+        self.calls.append(("power_on",))
+        self._sm.fire(Event.POWER_ON)
+        self._sm.fire(Event.HOMED)
+        return self.status()
+
+    def power_off(self) -> dict:
+        self.calls.append(("power_off",))
+        self._sm.fire(Event.POWER_OFF)
+        return self.status()
+
+    def start(self, cycles: int = 1, method: str | None = None, steps: list | None = None) -> dict:
+        self._sm.fire(Event.START)
+        self.calls.append(("start", cycles, method, steps))
+        return {"cycle_id": 1, "steps": steps or [{"pick": "bracket", "place": "plate"}], "cycles": cycles}
+
+    def stop(self) -> dict:
+        self.calls.append(("stop",))
+        self._sm.fire(Event.STOP)
+        return self.status()
+
+    def pause(self) -> dict:
+        self._sm.fire(Event.PAUSE)
+        return self.status()
+
+    def resume(self) -> dict:
+        self._sm.fire(Event.RESUME)
+        self.calls.append(("resume",))
+        return self.status()
+
+    def estop(self, reason: str = "operator e-stop") -> dict:
+        self.calls.append(("estop", reason))
+        self._jog = None
+        self._sm.fire(Event.ESTOP)
+        return self.status()
+
+    def reset(self) -> dict:
+        self.calls.append(("reset",))
+        self._sm.fire(Event.RESET)
+        return self.status()
+
+    def jog(self, mode, axis, delta, speed=None, wait=True) -> dict:
+        if abs(delta) > 50:
+            raise UserError(f"jog {axis} by {delta}: beyond the soft limits")
+        self._sm.fire(Event.JOG)
+        self.calls.append(("jog", mode, axis, delta, speed))
+        return {"mode": mode, "axis": axis, "delta": delta}
+
+    def jog_velocity(self, mode, axis, velocity) -> dict:
+        self._sm.fire(Event.JOG)
+        self.calls.append(("jog_velocity", mode, axis, velocity))
+        self._jog = {"mode": mode, "axis": axis, "velocity": velocity, "lease_s": 0.3}
+        return {"mode": mode, "axis": axis, "velocity": velocity}
+
+    def jog_renew(self) -> dict:
+        if self._jog is None:
+            raise StateError("no hold-to-run jog is running")
+        self.calls.append(("jog_renew",))
+        return {"renewed": True}
+
+    def jog_stop(self) -> dict:
+        self.calls.append(("jog_stop",))
+        self._jog = None
+        self._sm.fire(Event.JOG_DONE)
+        return self.status()
+
+    def teach(self, name: str, pixel=None) -> dict:
+        self.calls.append(("teach", name, pixel))
+        point = {"name": name, "x": 0.0, "y": 0.0, "z": -1500.0, "yaw_deg": 0.0,
+                 "joints_deg": [30.0, 30.0, 30.0, 0.0], "pixel": list(pixel) if pixel else None,
+                 "taught_at": time.time()}
+        self._points[name] = point
+        return point
+
+    def points(self) -> list[dict]:
+        return [self._points[k] for k in sorted(self._points)]
+
+    def delete_point(self, name: str) -> None:
+        if self._points.pop(name, None) is None:
+            raise UserError(f"no taught point named {name!r}")
+
+    def goto(self, name: str, wait: bool = False) -> dict:
+        if name not in self._points:
+            raise UserError(f"goto {name!r}: no taught point of that name")
+        self._sm.fire(Event.GOTO)
+        self.calls.append(("goto", name))
+        self._sm.fire(Event.PLANNED)
+        self._sm.fire(Event.ARRIVED)
+        return {"name": name, "duration_s": 0.5}
+
+    def calibrate(self, correspondences=None) -> dict:
+        rows = correspondences or [(*p["pixel"], p["x"], p["y"]) for p in self._points.values() if p["pixel"]]
+        if len(rows) < 4:
+            raise UserError(f"calibrate: {len(rows)} correspondences; at least 4 are needed")
+        self.calls.append(("calibrate", len(rows)))
+        return {"homography": [[2.0, 0, -500], [0, -2.0, 500], [0, 0, 1]], "yaw_offset_deg": 0.0,
+                "mirror": True, "rms_residual_mm": 0.1, "max_residual_mm": 0.2,
+                "residuals_mm": [0.1] * len(rows), "points": len(rows), "condition": 10.0}
+
+    def last_acquisition(self):
+        return None
+
+    def last_plan(self):
+        return {"duration_s": 1.0, "segments": []}
+
+    def camera_png(self, overlay: bool = True) -> bytes:
+        ok, buf = cv2.imencode(".png", np.zeros((4, 4), np.uint8))
+        return buf.tobytes()
+
+    def shutdown(self) -> None:
+        self.calls.append(("shutdown",))

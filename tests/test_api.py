@@ -1,0 +1,427 @@
+"""The daemon API over a fake controller: auth, roles, Host/Origin, lock, errors, SSE, OpenAPI."""
+import threading
+import time
+
+import pytest
+from fastapi.testclient import TestClient
+from openapi_spec_validator import validate
+
+from _fake_cell import FakeCell
+from controller.api.app import ApiSettings, build_api, close_api
+from controller.api.auth import SESSION_COOKIE, TokenStore
+from controller.api.lock import ControlLock
+from controller.cell_states import CellState
+
+OP = "operator-token-0123456789abcdef"
+VIEW = "viewer-token-0123456789abcdef"
+PORT = 8765
+BASE = f"http://127.0.0.1:{PORT}"
+ORIGIN = {"Origin": BASE}
+
+
+class FakeClock:
+    def __init__(self):
+        self.t = 1000.0
+
+    def __call__(self):
+        return self.t
+
+
+@pytest.fixture
+def clock():
+    return FakeClock()
+
+
+@pytest.fixture
+def cell():
+    return FakeCell()
+
+
+@pytest.fixture
+def api(cell, clock, tmp_path):
+    (tmp_path / "index.html").write_text("<!doctype html><title>deltacell</title>")
+    settings = ApiSettings(lock_lease_s=5.0, jog_lease_s=0.1, tcp_host="127.0.0.1", tcp_port=PORT,
+                           static_dir=tmp_path)
+    served = build_api(cell, TokenStore({OP: "operator", VIEW: "viewer"}), settings,
+                       lock=ControlLock(5.0, clock=clock))
+    yield served
+    close_api(served)
+
+
+def client(api, token=OP, **kw):
+    headers = {"Authorization": f"Bearer {token}"} if token else {}
+    return TestClient(api, base_url=BASE, headers=headers, **kw)
+
+
+def take_lock(c, holder="test"):
+    r = c.post("/api/lock", json={"holder": holder})
+    assert r.status_code == 200, r.text
+    return {"X-Deltacell-Lock": r.json()["lock_id"]}
+
+
+# ---------------------------------------------------------------- authentication
+def test_no_token_is_401(api):
+    r = client(api, token=None).get("/api/status")
+    assert r.status_code == 401
+    assert "no credential" in r.json()["error"]
+    assert r.headers["www-authenticate"] == "Bearer"
+
+
+def test_wrong_token_is_401(api):
+    assert client(api, token="x" * 30).get("/api/status").status_code == 401
+    r = TestClient(api, base_url=BASE, headers={"Authorization": f"Basic {OP}"}).get("/api/status")
+    assert r.status_code == 401
+
+
+@pytest.mark.parametrize("key", ["token", "access_token", "Authorization"])
+def test_token_in_query_string_is_401_even_with_header(api, key):
+    assert client(api, token=None).get("/api/status", params={key: OP}).status_code == 401
+    r = client(api).get("/api/status", params={key: OP})
+    assert r.status_code == 401
+    assert "query string" in r.json()["error"]
+
+
+def test_right_tokens_get_status_with_lock_field(api):
+    for token in (OP, VIEW):
+        r = client(api, token).get("/api/status")
+        assert r.status_code == 200
+        body = r.json()
+        assert body["state"] == "DISABLED"
+        assert body["lock"] == {"held": False, "holder": None, "expires_in_s": None}
+
+
+def test_viewer_cannot_command_403(api, cell):
+    c = client(api, VIEW)
+    for path in ("/api/lock", "/api/stop", "/api/power-on", "/api/start"):
+        r = c.post(path)
+        assert r.status_code == 403, path
+        assert "operator role" in r.json()["error"]
+    assert not cell.moved()
+
+
+# ---------------------------------------------------------------- Host / Origin
+@pytest.mark.parametrize("host", ["evil.example:8765", f"127.0.0.1:{PORT + 1}", "localhost", "127.0.0.2:8765"])
+def test_foreign_host_header_is_refused(api, host):
+    r = client(api).get("/api/status", headers={"Host": host})
+    assert r.status_code == 403
+    assert "Host header" in r.json()["error"]
+
+
+@pytest.mark.parametrize("host", [f"localhost:{PORT}", f"[::1]:{PORT}", f"127.0.0.1:{PORT}"])
+def test_loopback_host_headers_are_accepted(api, host):
+    assert client(api).get("/api/status", headers={"Host": host}).status_code == 200
+
+
+@pytest.mark.parametrize("origin", ["http://evil.example", f"http://127.0.0.1:{PORT + 1}", "null",
+                                    f"https://127.0.0.1:{PORT}"])
+def test_foreign_origin_is_refused_even_for_estop(api, cell, origin):
+    r = client(api).post("/api/estop", headers={"Origin": origin})
+    assert r.status_code == 403
+    assert "Origin" in r.json()["error"]
+    assert cell.state == CellState.DISABLED
+
+
+def test_unix_socket_requests_skip_host_check_but_not_origin():
+    from controller.api.guard import refusal
+
+    scope = {"type": "http", "server": ("/run/deltacell/daemon.sock", None),
+             "headers": [(b"host", b"anything")]}
+    assert refusal(scope, tcp_port=None) is None
+    scope["headers"].append((b"origin", b"http://evil.example"))
+    assert "Origin" in refusal(scope, tcp_port=None)
+
+
+# ---------------------------------------------------------------- browser session
+def test_one_time_code_trades_for_strict_httponly_cookie_once(api):
+    code_answer = client(api).post("/api/gui-code").json()
+    assert code_answer["url"] == f"{BASE}/?code={code_answer['code']}"
+    browser = TestClient(api, base_url=BASE)
+    r = browser.post("/api/session", json={"code": code_answer["code"]}, headers=ORIGIN)
+    assert r.status_code == 200 and r.json()["role"] == "operator"
+    cookie = r.headers["set-cookie"]
+    assert f"{SESSION_COOKIE}=" in cookie and "HttpOnly" in cookie
+    assert "samesite=strict" in cookie.lower() and "Max-Age=" in cookie
+    assert browser.get("/api/status").status_code == 200
+    again = TestClient(api, base_url=BASE).post("/api/session", json={"code": code_answer["code"]})
+    assert again.status_code == 401
+
+
+def test_cookie_state_change_needs_matching_origin(api, cell):
+    code = client(api).post("/api/gui-code").json()["code"]
+    browser = TestClient(api, base_url=BASE)
+    browser.post("/api/session", json={"code": code}, headers=ORIGIN)
+    r = browser.post("/api/estop")
+    assert r.status_code == 403 and "Origin" in r.json()["error"]
+    assert cell.state == CellState.DISABLED
+    assert browser.post("/api/estop", headers=ORIGIN).status_code == 200
+    assert cell.state == CellState.ESTOP
+
+
+def test_gui_code_needs_header_token_not_cookie(api):
+    code = client(api).post("/api/gui-code").json()["code"]
+    browser = TestClient(api, base_url=BASE)
+    browser.post("/api/session", json={"code": code}, headers=ORIGIN)
+    assert browser.post("/api/gui-code", headers=ORIGIN).status_code == 403
+
+
+def test_viewer_code_gives_viewer_session(api, cell):
+    code = client(api, VIEW).post("/api/gui-code").json()["code"]
+    browser = TestClient(api, base_url=BASE)
+    assert browser.post("/api/session", json={"code": code}, headers=ORIGIN).json()["role"] == "viewer"
+    assert browser.post("/api/lock", headers=ORIGIN).status_code == 403
+
+
+# ---------------------------------------------------------------- control lock
+def test_only_the_lock_holder_moves(api, cell):
+    a, b = client(api), client(api)
+    lock_a = take_lock(a, "a")
+    r = b.post("/api/lock", json={"holder": "b"})
+    assert r.status_code == 423 and "'a'" in r.json()["error"]
+    assert b.post("/api/power-on").status_code == 423
+    assert b.post("/api/power-on", headers={"X-Deltacell-Lock": "forged"}).status_code == 423
+    assert not cell.moved()
+    assert a.post("/api/power-on", headers=lock_a).status_code == 200
+    assert cell.state == CellState.IDLE
+    assert a.get("/api/status").json()["lock"]["holder"] == "a"
+
+
+def test_lock_lease_expires_and_renewal_extends_it(api, cell, clock):
+    a, b = client(api), client(api)
+    lock_a = take_lock(a, "a")
+    clock.t += 4.0
+    assert a.put("/api/lock", headers=lock_a).status_code == 200
+    clock.t += 4.0  # 8 s after taking it, 4 s after renewing: still held
+    assert b.post("/api/lock").status_code == 423
+    clock.t += 1.5  # holder vanished: no renewal
+    lock_b = take_lock(b, "b")
+    assert a.post("/api/power-on", headers=lock_a).status_code == 423
+    assert a.put("/api/lock", headers=lock_a).status_code == 423
+    assert b.post("/api/power-on", headers=lock_b).status_code == 200
+
+
+def test_release_frees_the_lock(api):
+    a, b = client(api), client(api)
+    lock_a = take_lock(a)
+    assert a.delete("/api/lock", headers=lock_a).status_code == 200
+    take_lock(b)
+
+
+def test_estop_from_viewer_without_lock_while_someone_holds_it(api, cell):
+    a = client(api)
+    lock_a = take_lock(a)
+    a.post("/api/power-on", headers=lock_a)
+    r = client(api, VIEW).post("/api/estop")
+    assert r.status_code == 200 and r.json()["state"] == "ESTOP"
+    assert cell.state == CellState.ESTOP
+    assert "viewer" in cell.calls[-1][1]
+
+
+# ---------------------------------------------------------------- wrong state, bad input
+def test_wrong_state_is_409_with_reason_and_nothing_moves(api, cell):
+    a = client(api)
+    lock = take_lock(a)
+    r = a.post("/api/start", json={"cycles": 2}, headers=lock)
+    assert r.status_code == 409
+    assert "DISABLED" in r.json()["error"]
+    assert a.post("/api/reset", headers=lock).status_code == 409
+    assert not cell.moved()
+
+
+def test_start_passes_cycles_method_and_steps(api, cell):
+    a = client(api)
+    lock = take_lock(a)
+    a.post("/api/power-on", headers=lock)
+    r = a.post("/api/start", json={"cycles": 3, "method": "svm",
+                                   "steps": [{"pick": "bracket", "place": "plate"}]}, headers=lock)
+    assert r.status_code == 200 and r.json()["cycles"] == 3
+    assert cell.calls[-1] == ("start", 3, "svm", [{"pick": "bracket", "place": "plate"}])
+
+
+@pytest.mark.parametrize("body", [
+    {"mode": "joint", "axis": 1, "delta": 2.0, "speed": 300.0},  # above ISO 10218 reduced speed
+    {"mode": "joint", "axis": 7, "delta": 2.0},
+    {"mode": "cartesian", "axis": "w", "delta": 2.0},
+    {"mode": "joint", "axis": 1},
+    {"mode": "joint", "axis": 1, "delta": 2.0, "colour": "red"},
+])
+def test_bad_jog_is_422_and_nothing_moves(api, cell, body):
+    a = client(api)
+    lock = take_lock(a)
+    a.post("/api/power-on", headers=lock)
+    r = a.post("/api/jog", json=body, headers=lock)
+    assert r.status_code == 422
+    assert r.json()["error"]
+    assert cell.state == CellState.IDLE and not any(c[0] == "jog" for c in cell.calls)
+
+
+def test_non_finite_number_is_422(api, cell):
+    a = client(api)
+    lock = take_lock(a)
+    r = a.post("/api/jog", content=b'{"mode": "joint", "axis": 0, "delta": NaN}',
+               headers={**lock, "Content-Type": "application/json"})
+    assert r.status_code == 422
+
+
+def test_controller_user_error_is_400_with_reason(api, cell):
+    a = client(api)
+    lock = take_lock(a)
+    a.post("/api/power-on", headers=lock)
+    r = a.post("/api/jog", json={"mode": "joint", "axis": 0, "delta": 80.0}, headers=lock)
+    assert r.status_code == 400 and "soft limits" in r.json()["error"]
+    r = a.post("/api/goto", json={"name": "nowhere"}, headers=lock)
+    assert r.status_code == 400 and "nowhere" in r.json()["error"]
+    assert a.post("/api/teach", json={"name": "../etc"}, headers=lock).status_code == 422
+    assert not cell.moved() or cell.calls[-1][0] == "power_on"
+
+
+def test_unknown_route_is_json_404(api):
+    r = client(api).get("/api/nothing")
+    assert r.status_code == 404 and r.json() == {"error": "Not Found"}
+
+
+# ---------------------------------------------------------------- jog hold-to-run
+def _wait_for(predicate, timeout_s=5.0):
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        time.sleep(0.01)
+    return False
+
+
+def test_jog_stops_when_not_renewed(api, cell):
+    a = client(api)
+    lock = take_lock(a)
+    a.post("/api/power-on", headers=lock)
+    r = a.post("/api/jog/velocity", json={"mode": "cartesian", "axis": "x", "velocity": 50.0}, headers=lock)
+    assert r.status_code == 200 and r.json()["lease_s"] == 0.1
+    assert cell.state == CellState.JOG
+    assert _wait_for(lambda: cell.state == CellState.IDLE)
+    assert ("jog_stop",) in cell.calls
+    # the expired jog cannot be renewed
+    r = a.post("/api/jog/renew", json={"jog_id": r.json()["jog_id"]}, headers=lock)
+    assert r.status_code == 409
+
+
+def test_jog_renewal_reaches_the_controller_and_stop_ends_it(api, cell):
+    a = client(api)
+    lock = take_lock(a)
+    a.post("/api/power-on", headers=lock)
+    jog_id = a.post("/api/jog/velocity", json={"mode": "joint", "axis": 2, "velocity": -5.0},
+                    headers=lock).json()["jog_id"]
+    r = a.post("/api/jog/renew", json={"jog_id": jog_id}, headers=lock)
+    if r.status_code == 200:  # renewed before the 0.1 s lease ran out (a loaded machine may be slower)
+        assert ("jog_renew",) in cell.calls
+    a.delete("/api/jog")
+    assert cell.state == CellState.IDLE
+
+
+def test_hold_to_run_unit_with_fake_clock():
+    from controller.api.lock import HoldToRun, LockError
+
+    clock = FakeClock()
+    stopped = []
+    hold = HoldToRun(0.3, lambda: stopped.append(clock.t), clock=clock, poll_s=60)
+    try:
+        jog = hold.begin()
+        clock.t += 0.2
+        hold.renew(jog)
+        clock.t += 0.2
+        assert not hold.check_now() and not stopped
+        clock.t += 0.2
+        assert hold.check_now() and stopped == [clock.t]
+        with pytest.raises(LockError):
+            hold.renew(jog)
+    finally:
+        hold.close()
+
+
+# ---------------------------------------------------------------- teach, points, calibrate, views
+def test_teach_points_goto_calibrate(api, cell):
+    a = client(api)
+    lock = take_lock(a)
+    a.post("/api/power-on", headers=lock)
+    for i in range(4):
+        r = a.post("/api/teach", json={"name": f"cal-{i}", "pixel": [10.0 * i, 20.0]}, headers=lock)
+        assert r.status_code == 200 and r.json()["pixel"] == [10.0 * i, 20.0]
+    names = [p["name"] for p in client(api, VIEW).get("/api/points").json()]
+    assert names == ["cal-0", "cal-1", "cal-2", "cal-3"]
+    assert a.post("/api/goto", json={"name": "cal-2"}, headers=lock).json()["name"] == "cal-2"
+    r = a.post("/api/calibrate", headers=lock)
+    assert r.status_code == 200 and r.json()["points"] == 4
+    assert a.delete("/api/points/cal-0", headers=lock).status_code == 200
+    assert a.post("/api/calibrate", headers=lock).status_code == 400
+
+
+def test_views(api):
+    c = client(api, VIEW)
+    assert c.get("/api/acquisition").status_code == 404
+    assert c.get("/api/plan").json()["duration_s"] == 1.0
+    r = c.get("/api/camera.png")
+    assert r.headers["content-type"] == "image/png" and r.content.startswith(b"\x89PNG")
+    info = c.get("/api/info").json()
+    assert info["tcp_port"] == PORT and info["jog_speed_max"] <= 250
+
+
+def test_static_page_and_security_headers(api):
+    r = TestClient(api, base_url=BASE).get("/")
+    assert r.status_code == 200 and "deltacell" in r.text
+    assert r.headers["x-frame-options"] == "DENY"
+    assert r.headers["referrer-policy"] == "no-referrer"
+    assert client(api).get("/api/status").headers["cache-control"] == "no-store"
+
+
+# ---------------------------------------------------------------- events
+def _read_events(c, n, until=None):
+    """Up to n (event, data) pairs; stop early after the first for which until(event, data)."""
+    events, name = [], None
+    with c.stream("GET", "/api/events", params={"limit": n}) as r:
+        assert r.status_code == 200
+        assert r.headers["content-type"].startswith("text/event-stream")
+        for line in r.iter_lines():
+            if line.startswith("event:"):
+                name = line.split(":", 1)[1].strip()
+            elif line.startswith("data:"):
+                import json
+                events.append((name, json.loads(line.split(":", 1)[1])))
+                if until is not None and until(*events[-1]):
+                    break
+    return events
+
+
+def test_events_stream_status_updates(api):
+    events = _read_events(client(api, VIEW), 4)
+    assert len(events) == 4
+    assert all(name == "status" for name, _ in events)
+    assert all("lock" in data and data["state"] == "DISABLED" for _, data in events)
+
+
+def test_events_stream_delivers_transitions(api, cell):
+    c = client(api, VIEW)
+    timer = threading.Timer(0.3, cell.estop)
+    timer.start()
+    try:
+        events = _read_events(c, 300, until=lambda name, d: name == "status" and d["state"] == "ESTOP")
+    finally:
+        timer.cancel()
+    transitions = [d for name, d in events if name == "transition"]
+    assert {"from": "DISABLED", "event": "estop", "to": "ESTOP"}.items() <= transitions[0].items()
+    assert events[-1][1]["state"] == "ESTOP"
+
+
+def test_events_need_auth(api):
+    assert client(api, token=None).get("/api/events", params={"limit": 1}).status_code == 401
+
+
+# ---------------------------------------------------------------- OpenAPI
+def test_openapi_is_valid_and_documents_errors(api):
+    spec = client(api, token=None).get("/openapi.json").json()
+    validate(spec)
+    ops = [(path, method, op) for path, item in spec["paths"].items() for method, op in item.items()]
+    assert len(ops) >= 25
+    for path, method, op in ops:
+        if path != "/api/session" or method != "post":
+            assert "401" in op["responses"], (method, path)
+    assert spec["paths"]["/api/jog"]["post"]["responses"]["423"]
+    assert "text/event-stream" in spec["paths"]["/api/events"]["get"]["responses"]["200"]["content"]
+    assert {"HTTPBearer", "APIKeyCookie"} <= set(spec["components"]["securitySchemes"])
