@@ -122,11 +122,15 @@ class ChuckConfig(Section):
 
 class CameraConfig(Section):
     driver: Literal["sim", "opencv", "folder"] = "sim"
-    device: str = "0"  # opencv: device index or URL
+    device: str = "0"  # opencv: device index (/dev/videoN) or URL / video file
     folder: str = ""  # folder camera: images replayed in name order
-    width_px: int = Field(500, gt=0)
+    loop: bool = True  # folder camera: start again after the last image
+    width_px: int = Field(500, gt=0)  # opencv: requested, and every frame must have it
     height_px: int = Field(500, gt=0)
+    open_timeout_s: float = Field(5.0, gt=0)  # opencv: network streams
+    read_timeout_s: float = Field(2.0, gt=0)
     stale_after_s: float = Field(1.0, gt=0)
+    socket: str = ""  # sim camera served by `deltacell sim-cell`: its Unix socket ("" = in-process)
 
 
 class CalibrationConfig(Section):

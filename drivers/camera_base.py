@@ -1,0 +1,140 @@
+"""What every camera shares: the lifecycle bookkeeping, frame numbering and the frame check.
+
+A concrete camera implements ``_open`` (raise DriverConfigError when the
+camera cannot be used: nothing moves), ``_grab`` (one image, or DriverError)
+and ``_close``. ``capture`` checks each image with ``frame_problem``: a
+malformed or torn frame raises ``CorruptFrame`` (transient, not latched);
+any other DriverError from ``_grab`` latches the camera's fault until
+``recover()``.
+"""
+from __future__ import annotations
+
+import abc
+import threading
+import time
+
+import numpy as np
+
+from drivers.interfaces import Camera, DriverError, Frame, LifecycleState
+
+#: exactly-zero rows at the bottom, at least this fraction of the height: a torn transfer (zero-filled buffer)
+TORN_ROWS_FRACTION = 0.05
+
+
+class CorruptFrame(DriverError):
+    """A frame arrived but is unusable (wrong shape or type, zero-filled rows). Not latched."""
+
+
+def frame_problem(image: object, size_px: tuple[int, int] | None = None) -> str | None:
+    """Why ``image`` is not a usable frame, or None. ``size_px`` is (width, height) when it is fixed."""
+    if not isinstance(image, np.ndarray) or image.dtype != np.uint8:
+        return f"not a uint8 image ({getattr(image, 'dtype', type(image).__name__)})"
+    if image.ndim not in (2, 3) or (image.ndim == 3 and image.shape[2] != 3) or image.size == 0:
+        return f"bad shape {image.shape} (want HxW gray or HxWx3 BGR)"
+    h, w = image.shape[:2]
+    if size_px is not None and (w, h) != tuple(size_px):
+        return f"size {w}x{h} px, expected {size_px[0]}x{size_px[1]}"
+    rows_zero = ~image.reshape(h, -1).any(axis=1)
+    if rows_zero.all():
+        return "all-black frame"
+    # an incomplete transfer leaves the rest of the buffer zero-filled: a run of black rows at the bottom
+    tail = h - int(np.flatnonzero(~rows_zero)[-1]) - 1
+    if tail >= max(2, TORN_ROWS_FRACTION * h):
+        return f"last {tail} rows zero-filled (torn transfer)"
+    return None
+
+
+def is_stale(frame: Frame, previous: Frame | None, now_s: float, stale_after_s: float) -> bool:
+    """A frame is stale when it repeats the previous sequence number or is older than ``stale_after_s``."""
+    return (previous is not None and frame.sequence <= previous.sequence) or now_s - frame.timestamp_s > stale_after_s
+
+
+class CameraBase(Camera):
+    """Lifecycle, fault latch and frame numbering for a camera; subclasses open, grab and close."""
+
+    #: names the camera in messages, e.g. "camera.device '0'"
+    name: str = "camera"
+    #: (width, height) the frames must have, or None for any size
+    size_px: tuple[int, int] | None = None
+
+    def __init__(self) -> None:
+        self._state = LifecycleState.UNCONFIGURED
+        self._fault: str | None = None
+        self._sequence = 0
+        self._lock = threading.Lock()
+
+    @abc.abstractmethod
+    def _open(self) -> None:
+        """Open and check the source; DriverConfigError when it cannot be used."""
+
+    @abc.abstractmethod
+    def _grab(self) -> np.ndarray:
+        """One image; DriverError when the source fails."""
+
+    def _close(self) -> None:
+        """Release the source (default: nothing to release)."""
+
+    @property
+    def lifecycle_state(self) -> LifecycleState:
+        return self._state
+
+    def configure(self) -> None:
+        with self._lock:
+            if self._state in (LifecycleState.UNCONFIGURED, LifecycleState.FINALIZED):
+                self._open()
+                self._fault = None
+                self._state = LifecycleState.INACTIVE
+
+    def activate(self) -> None:
+        with self._lock:
+            if self._state is not LifecycleState.INACTIVE and self._state is not LifecycleState.ACTIVE:
+                raise DriverError(f"{self.name}: cannot activate in state {self._state.value}")
+            self._state = LifecycleState.ACTIVE
+
+    def deactivate(self) -> None:
+        with self._lock:
+            if self._state is LifecycleState.ACTIVE:
+                self._state = LifecycleState.INACTIVE
+
+    def shutdown(self) -> None:
+        with self._lock:
+            self._close()
+            self._state = LifecycleState.FINALIZED
+
+    def error(self) -> str | None:
+        return self._fault
+
+    def recover(self) -> None:
+        """Reopen the source and clear the fault; DriverError while it still cannot be opened."""
+        with self._lock:
+            if self._state in (LifecycleState.UNCONFIGURED, LifecycleState.FINALIZED):
+                raise DriverError(f"{self.name}: not configured")
+            if self._fault is not None:
+                self._close()
+                try:
+                    self._open()
+                except DriverError as exc:
+                    raise DriverError(str(exc)) from None
+            self._fault = None
+            self._state = LifecycleState.INACTIVE
+
+    def capture(self) -> Frame:
+        with self._lock:
+            if self._fault is not None:
+                raise DriverError(f"{self.name}: fault latched ({self._fault}); recover() first")
+            if self._state is not LifecycleState.ACTIVE:
+                raise DriverError(f"{self.name}: cannot capture in state {self._state.value}")
+            try:
+                image = self._grab()
+            except CorruptFrame:
+                raise
+            except DriverError as exc:
+                self._fault = str(exc)
+                self._state = LifecycleState.ERROR
+                raise
+            stamp = time.monotonic()
+            problem = frame_problem(image, self.size_px)
+            if problem is not None:
+                raise CorruptFrame(f"{self.name}: corrupt frame: {problem}")
+            self._sequence += 1
+            return Frame(image, stamp, self._sequence)
