@@ -1,0 +1,83 @@
+"""Fourier-descriptor recognition (paper §2.2, Table 2).
+
+The outer contour as complex numbers z = x + j*y (resampled to FD_POINTS
+points equally spaced by arc length, oriented so that F(1) is the dominant
+harmonic), its FFT F(k); translation removed by F(0) = 0, scale by dividing
+by |F(1)|, rotation and starting point by taking magnitudes. The descriptor
+keeps harmonics k = -K..K except 0 and 1. The distance to a library part is
+the least-squares (sum of squared differences) error of the descriptors.
+
+Magnitudes are unchanged by mirroring (a flipped part has the same
+descriptor), so flipped parts are recognised without extra work.
+
+    fourier_descriptor(contour_px) -> np.ndarray
+    fd_distances(descriptor, library) -> dict[str, float]
+    make_recogniser(library) -> Callable[[Region, np.ndarray], Recognition]
+
+Score calibration: score = 2 ** (-d / FD_REJECT_DISTANCE), so 0.5 at the
+rejection threshold; a region whose best distance exceeds the threshold gets
+label None (an unknown object, still an obstacle).
+"""
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, Callable
+
+import numpy as np
+
+from controller.vision.recognition import Recognition
+
+if TYPE_CHECKING:
+    from controller.vision.library import Library
+    from controller.vision.preprocess import Region
+
+FD_POINTS = 256
+FD_HARMONICS = 16
+#: least-squares FD distance at which score = 0.5 and beyond which a region is unknown
+FD_REJECT_DISTANCE = 0.004
+
+
+def resample_closed(contour: np.ndarray, n: int) -> np.ndarray:
+    """``n`` points equally spaced by arc length along a closed polyline (N, 2)."""
+    p = np.asarray(contour, float)
+    seg = np.hypot(*(np.roll(p, -1, axis=0) - p).T)
+    s = np.concatenate([[0.0], np.cumsum(seg)])
+    closed = np.vstack([p, p[:1]])
+    t = np.linspace(0.0, s[-1], n, endpoint=False)
+    return np.stack([np.interp(t, s, closed[:, 0]), np.interp(t, s, closed[:, 1])], axis=1)
+
+
+def fourier_descriptor(contour_px: np.ndarray, harmonics: int = FD_HARMONICS, points: int = FD_POINTS) -> np.ndarray:
+    """Normalised FD magnitudes |F(k)|/|F(1)| for k = 2..K and -K..-1 (length 2K - 1)."""
+    p = resample_closed(contour_px, points)
+    x, y = p[:, 0], p[:, 1]
+    if float(np.dot(x, np.roll(y, -1)) - np.dot(np.roll(x, -1), y)) < 0:
+        p = p[::-1]  # y down: positive shoelace = increasing phase = F(1) dominant
+    f = np.fft.fft(p[:, 0] + 1j * p[:, 1])
+    f[0] = 0.0
+    mag = np.abs(f) / max(abs(f[1]), 1e-12)
+    return np.concatenate([mag[2:harmonics + 1], mag[-harmonics:]])
+
+
+def fd_distances(descriptor: np.ndarray, library: "Library") -> dict[str, float]:
+    """Least-squares FD distance to every library part."""
+    d = ((library.fd_matrix - descriptor[None, :]) ** 2).sum(axis=1)
+    return {name: float(v) for name, v in zip(library.names, d)}
+
+
+def score_of(distance: float) -> float:
+    """Calibrated score in [0, 1]: 1 for a perfect match, 0.5 at the rejection threshold."""
+    return float(2.0 ** (-distance / FD_REJECT_DISTANCE))
+
+
+def recognise_fd(region: "Region", library: "Library") -> Recognition:
+    """(label | None, score, per-part distances) for one region."""
+    dist = fd_distances(fourier_descriptor(region.contour_px), library)
+    best = min(dist, key=dist.get)
+    score = score_of(dist[best])
+    label = best if dist[best] <= FD_REJECT_DISTANCE else None
+    return Recognition(label, score, dist)
+
+
+def make_recogniser(library: "Library", **_options) -> Callable[["Region", np.ndarray], Recognition]:
+    """The FD recogniser bound to a library (the gray image is not needed)."""
+    return lambda region, gray: recognise_fd(region, library)

@@ -1,0 +1,56 @@
+"""Pluggable recognition: ``method`` name -> module with ``make_recogniser``.
+
+A recogniser module (controller/vision/fd.py, svm.py, fused.py) defines
+
+    make_recogniser(library: Library, **options) -> Callable[[Region, np.ndarray], Recognition]
+
+where the callable gets one segmented region and the full gray image. The
+pipeline looks the module up here by name, so adding a method is one line in
+``METHOD_MODULES``. A method whose module is absent is refused with a
+UserError.
+"""
+from __future__ import annotations
+
+import importlib
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Callable
+
+import numpy as np
+
+from controller.errors import UserError
+
+if TYPE_CHECKING:
+    from controller.vision.library import Library
+    from controller.vision.preprocess import Region
+
+METHOD_MODULES = {
+    "fd": "controller.vision.fd",
+    "svm": "controller.vision.svm",
+    "fused": "controller.vision.fused",
+}
+
+
+@dataclass(frozen=True)
+class Recognition:
+    """A recogniser's answer: the part name or None (unknown), a score in [0, 1], per-part distances."""
+
+    label: str | None
+    score: float
+    distances: dict[str, float] = field(default_factory=dict)
+
+
+Recogniser = Callable[["Region", np.ndarray], Recognition]
+
+
+def get_recogniser(method: str, library: "Library", **options) -> Recogniser:
+    """Build the recogniser for ``method``; UserError when it is unknown or not available."""
+    if method not in METHOD_MODULES:
+        raise UserError(f"--method {method}: unknown recognition method (choose from {', '.join(METHOD_MODULES)})")
+    name = METHOD_MODULES[method]
+    try:
+        module = importlib.import_module(name)
+    except ModuleNotFoundError as exc:
+        if exc.name != name:
+            raise
+        raise UserError(f"--method {method}: not available in this build (no module {name})") from None
+    return module.make_recogniser(library, **options)
