@@ -101,6 +101,24 @@ class CanConfig(Section):
     heartbeat_timeout_factor: float = Field(3.0, ge=1.5)  # consumer time = factor * period
     boot_timeout_s: float = Field(5.0, gt=0)
     master_node_id: int = Field(127, ge=1, le=127)
+    # udp_multicast only: channel is the multicast group (e.g. 239.74.163.2), this its UDP port
+    udp_port: int = Field(43113, ge=1024, le=65535)
+
+    @model_validator(mode="after")
+    def _channel_fits_interface(self) -> "CanConfig":
+        if self.interface == "udp_multicast":
+            import ipaddress
+
+            try:
+                group = ipaddress.ip_address(self.channel)
+            except ValueError:
+                raise ValueError(f"channel {self.channel!r}: udp_multicast needs a multicast group "
+                                 "address such as 239.74.163.2") from None
+            if not group.is_multicast:
+                raise ValueError(f"channel {self.channel!r} is not a multicast address")
+        if self.heartbeat_period_ms < 2 * self.sync_period_ms:
+            raise ValueError("heartbeat_period_ms must be at least two SYNC periods")
+        return self
 
 
 class ChuckConfig(Section):
@@ -168,6 +186,7 @@ class CellConfig(Section):
     placement_tolerance_deg: float = Field(0.5, gt=0)
     grip_time_s: float = Field(0.035, ge=0)
     release_time_s: float = Field(0.035, ge=0)
+    unknown_part_height_mm: float = Field(100.0, gt=0)  # obstacle height of a region no part matches
     tasks: list[AssemblyStep] = []
 
 

@@ -1,0 +1,52 @@
+"""CiA 402 servo drives over CANopen (canopen 2.4.1 + python-can).
+
+One module per service: ``can_bus`` (opening the bus), ``object_dictionary``
+(EDS loading and object checks), ``boot`` (NMT and heartbeat monitor),
+``sdo_config`` (units, interpolation period, heartbeats, reactions),
+``pdo_mapping`` (mapping by SDO with read-back), ``state_machine`` (CiA 402),
+``emcy`` (emergency texts), ``cyclic`` (the SYNC/setpoint loop and watchdogs),
+``motion_bus`` (the MotionBus implementation).
+"""
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+from drivers.cia402.motion_bus import AxisSpec, BusSpec, CiA402MotionBus
+
+if TYPE_CHECKING:
+    from controller.config import CellFileConfig
+
+__all__ = ["AxisSpec", "BusSpec", "CiA402MotionBus", "bus_spec", "axis_specs", "open_motion_bus"]
+
+
+def axis_specs(config: "CellFileConfig", eds_override: str | None = None) -> list[AxisSpec]:
+    """The configured axes as the driver needs them (EDS paths resolved against the config's folder)."""
+    return [AxisSpec(name=a.name, node_id=a.node_id, eds=config.resolve(eds_override or a.eds),
+                     counts_per_rev=a.counts_per_rev, gear_ratio=a.gear_ratio, homing=a.homing,
+                     homing_method=a.homing_method, following_error_max_deg=a.following_error_max_deg,
+                     invert=a.invert) for a in config.axes]
+
+
+def bus_spec(config: "CellFileConfig") -> BusSpec:
+    c = config.can
+    return BusSpec(interface=c.interface, channel=c.channel, bitrate=c.bitrate,
+                   sync_period_s=c.sync_period_ms / 1000.0, heartbeat_period_ms=c.heartbeat_period_ms,
+                   heartbeat_timeout_factor=c.heartbeat_timeout_factor, boot_timeout_s=c.boot_timeout_s,
+                   master_node_id=c.master_node_id, udp_port=c.udp_port)
+
+
+def open_motion_bus(config: "CellFileConfig", activate: bool = True, eds_override: str | None = None) -> CiA402MotionBus:
+    """The real CiA 402 MotionBus for ``config.axes`` on ``config.can``: configured, and activated
+    (SYNC running, CSP selected, axes still disabled) unless ``activate`` is False.
+
+    Raises DriverConfigError (bad EDS, bus, node id, a drive that never boots) or DriverError.
+    """
+    bus = CiA402MotionBus(axis_specs(config, eds_override), bus_spec(config))
+    bus.configure()
+    if activate:
+        try:
+            bus.activate()
+        except BaseException:
+            bus.shutdown()
+            raise
+    return bus

@@ -1,0 +1,272 @@
+"""The bus loop: SYNC + one RPDO setpoint per axis every cycle, TPDO feedback, watchdogs.
+
+It runs in its own thread with nothing else on its path: ``stream`` only
+appends to a preloaded queue, the loop pops one row per cycle. Each cycle it
+sends SYNC, then each axis's RPDO (controlword + target position, applied by
+the drive at the next SYNC), the master heartbeat every heartbeat period,
+and checks the watchdogs (heartbeat consumer, TPDO freshness, following error,
+drive faults). Any fault latches: every axis gets a quick-stop controlword on
+the next cycle and the queue empties.
+
+Timing: sleep until shortly before the deadline, then spin on
+``time.perf_counter``; a late wake-up by more than a period counts missed cycles.
+"""
+from __future__ import annotations
+
+import collections
+import os
+import struct
+import threading
+import time
+from dataclasses import dataclass, field
+
+import can
+import numpy as np
+
+from drivers.cia402 import state_machine as sm
+from drivers.cia402.boot import HeartbeatMonitor
+from drivers.cia402.sdo_config import PositionScale
+from drivers.interfaces import DriveState
+
+NMT_OPERATIONAL = 5
+
+
+@dataclass(eq=False)
+class AxisChannel:
+    """One axis as the loop drives it: its PDOs and its live state (mutated by the loop and CAN thread)."""
+
+    name: str
+    node_id: int
+    scale: PositionScale
+    following_error_max_deg: float
+    heartbeat: HeartbeatMonitor
+    rpdo_cob: int
+    rpdo_fmt: str  # controlword, target position
+    tpdo1_cob: int
+    tpdo1_fmt: str  # statusword, position actual[, mode display]
+    tpdo2_cob: int
+    tpdo2_fmt: str  # following error actual | position demand
+    tpdo2_is_demand: bool
+    # live state
+    controlword: int = 0
+    setpoint: int = 0  # units, sent as target position
+    track_actual: bool = True  # setpoint follows the actual position (not enabled yet)
+    statusword: int = 0
+    position: int = 0
+    mode_display: int = 0
+    following_error_units: float = 0.0
+    velocity_deg_s: float = 0.0
+    rx_cycle: int = -1  # loop cycle of the last TPDO1
+    rx_time: float = 0.0
+    homed: bool = False
+    errors: collections.deque = field(default_factory=lambda: collections.deque(maxlen=16))
+
+    @property
+    def drive_state(self) -> DriveState:
+        return sm.decode_statusword(self.statusword) if self.rx_cycle >= 0 else DriveState.UNKNOWN
+
+
+@dataclass
+class LoopStats:
+    """Timing of the loop since start (seconds)."""
+
+    cycles: int = 0
+    missed: int = 0
+    lateness_s: np.ndarray = field(default_factory=lambda: np.zeros(0))
+
+
+class CyclicLoop:
+    """The SYNC/RPDO loop over ``axes`` on ``bus`` (see the module doc)."""
+
+    def __init__(self, bus: can.BusABC, send_lock: threading.Lock, axes: list[AxisChannel], period_s: float,
+                 master_node_id: int, heartbeat_period_s: float, consumer_timeout_s: float,
+                 feedback_timeout_cycles: int = 25, spin_s: float = 0.0004,
+                 history: int = 65536, realtime_priority: int | None = 50) -> None:
+        self.bus, self.send_lock, self.axes = bus, send_lock, axes
+        self.period_s = period_s
+        self.consumer_timeout_s = consumer_timeout_s
+        self.feedback_timeout_cycles = feedback_timeout_cycles
+        self.spin_s = spin_s
+        self.realtime_priority = realtime_priority
+        self.cycle = 0
+        self.missed = 0
+        self.fault: str | None = None
+        self.fault_time_s: float | None = None
+        self.streaming = False  # all axes enabled in CSP: rows may be popped
+        self.monitor_states = False  # axes are expected to be OPERATION ENABLED
+        self.expect_operational = False  # nodes are expected in NMT OPERATIONAL (after NMT start)
+        self._lateness = np.zeros(history)
+        self._queue: collections.deque[np.ndarray] = collections.deque()
+        self._head = 0
+        self.queued = 0
+        self._qlock = threading.Lock()
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._hb_every = max(1, int(round(heartbeat_period_s / period_s)))
+        self._sync = can.Message(arbitration_id=0x80, data=b"", is_extended_id=False)
+        self._heartbeat = can.Message(arbitration_id=0x700 + master_node_id, data=b"\x05", is_extended_id=False)
+        self._rpdo = [can.Message(arbitration_id=a.rpdo_cob, data=bytes(struct.calcsize(a.rpdo_fmt)),
+                                  is_extended_id=False) for a in axes]
+        #: optional hook ``trace(cycle, t_sync, setpoints)`` for bench/bus.py; None in production
+        self.trace = None
+        self.bus_errors = 0
+
+    # ------------------------------------------------------------------ thread
+    def start(self) -> None:
+        self._stop.clear()
+        self._thread = threading.Thread(target=self._run, name="cia402-bus-loop", daemon=True)
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=2.0)
+            self._thread = None
+
+    @property
+    def running(self) -> bool:
+        return self._thread is not None and self._thread.is_alive()
+
+    def stats(self) -> LoopStats:
+        n = min(self.cycle, len(self._lateness))
+        return LoopStats(self.cycle, self.missed, self._lateness[:n].copy())
+
+    def _set_priority(self) -> None:
+        if self.realtime_priority is None:
+            return
+        try:  # pid 0 is the calling thread on Linux; needs CAP_SYS_NICE, harmless without
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(self.realtime_priority))
+        except (AttributeError, PermissionError, OSError):
+            pass
+
+    def _send(self, msg: can.Message) -> None:
+        try:
+            with self.send_lock:
+                self.bus.send(msg)
+        except (can.CanError, OSError) as exc:
+            self.bus_errors += 1
+            if self.bus_errors >= 3:
+                self.latch(f"CAN bus error: {exc}")
+
+    def _run(self) -> None:
+        self._set_priority()
+        period, spin = self.period_s, self.spin_s
+        clock, sleep = time.perf_counter, time.sleep
+        deadline = clock()
+        history = len(self._lateness)
+        while not self._stop.is_set():
+            deadline += period
+            remaining = deadline - clock()
+            if remaining > spin:
+                sleep(remaining - spin)
+            while clock() < deadline:
+                pass
+            now = clock()
+            late = now - deadline
+            if late >= period:
+                skipped = int(late // period)
+                self.missed += skipped
+                deadline += skipped * period
+            self._lateness[self.cycle % history] = late
+            self._send(self._sync)
+            t_sync = now
+            self._send_setpoints()
+            if self.cycle % self._hb_every == 0:
+                self._send(self._heartbeat)
+            if self.trace is not None:
+                self.trace(self.cycle, t_sync, [a.setpoint for a in self.axes])
+            self._monitor(time.monotonic())
+            self.cycle += 1
+
+    # ------------------------------------------------------------------ setpoints
+    def _send_setpoints(self) -> None:
+        row = self._pop_row() if self.streaming else None
+        for i, axis in enumerate(self.axes):
+            if axis.track_actual:
+                axis.setpoint = axis.position
+            elif row is not None:
+                axis.setpoint = int(row[i])
+            msg = self._rpdo[i]
+            msg.data = bytearray(struct.pack(axis.rpdo_fmt, axis.controlword, axis.setpoint))
+            self._send(msg)
+
+    def _pop_row(self) -> np.ndarray | None:
+        with self._qlock:
+            if not self._queue:
+                return None
+            chunk = self._queue[0]
+            row = chunk[self._head]
+            self._head += 1
+            self.queued -= 1
+            if self._head >= len(chunk):
+                self._queue.popleft()
+                self._head = 0
+            return row
+
+    def enqueue(self, rows_units: np.ndarray) -> None:
+        with self._qlock:
+            self._queue.append(rows_units)
+            self.queued += len(rows_units)
+
+    def clear_queue(self) -> None:
+        with self._qlock:
+            self._queue.clear()
+            self._head = 0
+            self.queued = 0
+
+    # ------------------------------------------------------------------ faults
+    def latch(self, reason: str) -> None:
+        """Latch a fault: quick stop every axis on the next cycle, empty the queue (first reason kept)."""
+        if self.fault is None:
+            self.fault = reason
+            self.fault_time_s = time.monotonic()
+        self.streaming = False
+        self.monitor_states = False
+        self.clear_queue()
+        for axis in self.axes:  # quick stop from OPERATION ENABLED; elsewhere it disables the voltage
+            axis.controlword = sm.CW_QUICK_STOP
+            axis.track_actual = True
+
+    def _monitor(self, now: float) -> None:
+        if self.fault is not None:
+            return
+        for axis in self.axes:
+            age = axis.heartbeat.age_s(now)
+            label = f"axis {axis.name} (node {axis.node_id})"
+            if age > self.consumer_timeout_s:
+                self._fault(axis, f"{label}: heartbeat lost (none for {min(age, 999.0) * 1000:.0f} ms)")
+            elif self.expect_operational and axis.heartbeat.state != NMT_OPERATIONAL:
+                self._fault(axis, f"{label}: left NMT OPERATIONAL (heartbeat state 0x{axis.heartbeat.state:02X})")
+            elif axis.rx_cycle >= 0 and self.cycle - axis.rx_cycle > self.feedback_timeout_cycles:
+                self._fault(axis, f"{label}: no TPDO feedback for {self.cycle - axis.rx_cycle} cycles")
+            elif self.monitor_states:
+                state = axis.drive_state
+                if state != DriveState.OPERATION_ENABLED:
+                    self._fault(axis, f"{label}: drive left OPERATION ENABLED ({state.value})")
+                elif abs(axis.following_error_units) > axis.following_error_max_deg * axis.scale.units_per_deg:
+                    fe = abs(axis.scale.to_deg(axis.following_error_units))
+                    self._fault(axis, f"{label}: following error {fe:.3f} deg exceeds "
+                                      f"{axis.following_error_max_deg:g} deg")
+            if self.fault is not None:
+                return
+
+    def _fault(self, axis: AxisChannel, reason: str) -> None:
+        axis.errors.append(reason)
+        self.latch(reason)
+
+    # ------------------------------------------------------------------ feedback (CAN thread)
+    def on_tpdo1(self, axis: AxisChannel, data: bytes) -> None:
+        values = struct.unpack_from(axis.tpdo1_fmt, data)
+        position = values[1]
+        if axis.rx_cycle >= 0:
+            cycles = max(1, self.cycle - axis.rx_cycle)
+            axis.velocity_deg_s = axis.scale.to_deg(position - axis.position) / (cycles * self.period_s)
+        axis.statusword, axis.position = values[0], position
+        if len(values) > 2:
+            axis.mode_display = values[2]
+        axis.rx_cycle = self.cycle
+        axis.rx_time = time.monotonic()
+
+    def on_tpdo2(self, axis: AxisChannel, data: bytes) -> None:
+        (value,) = struct.unpack_from(axis.tpdo2_fmt, data)
+        axis.following_error_units = (value - axis.position) if axis.tpdo2_is_demand else value

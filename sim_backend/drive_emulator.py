@@ -1,0 +1,492 @@
+"""A CiA 402 servo drive emulated on canopen's LocalNode, loading any EDS as its object dictionary.
+
+What a master sees is a drive: NMT boot-up and heartbeat producer (0x1017),
+an SDO server over the EDS's objects, PDOs configured by the master through
+14xx/16xx/18xx/1Axx (synchronous RPDOs latched at SYNC, TPDOs sent on SYNC),
+the CiA 402 power state machine on 0x6040/0x6041, cyclic synchronous position
+mode (8) following a motor model with inertia and limits, homing (mode 6,
+methods 35/37) where the EDS lists it in 0x6502, position factor 0x6093,
+interpolation period 0x60C2, following-error window 0x6065/0x6066, quick stop
+(0x605A, 0x6085), fault reaction (0x605E), EMCY, and its own heartbeat
+consumer (0x1016) reacting to a vanished master per 0x6007.
+
+Faults for reliability work are switched on with ``inject(kind, ...)``:
+``heartbeat_loss`` (stops producing heartbeats), ``never_boots`` (silent from
+the start), ``emcy`` (``code=0x8611``: the drive faults and sends that EMCY),
+``following_error`` (the axis jams), ``tpdo_frozen`` (TPDOs stop), ``bus_off``
+(the node neither sends nor hears anything). ``clear(kind)`` switches one off.
+
+Units: positions on the bus in the drive's user units (counts / position
+factor), the motor model in encoder counts, time in seconds.
+"""
+from __future__ import annotations
+
+import struct
+import threading
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import canopen
+from canopen import objectdictionary as odm
+from canopen.sdo import SdoAbortedError
+
+from drivers.cia402 import state_machine as sm
+from drivers.cia402.object_dictionary import load_eds
+from drivers.cia402.pdo_mapping import PDO_INVALID, MappingEntry, payload_format
+from drivers.interfaces import DriveState
+from sim_backend.motor_model import MotorParams, MotorState, step, stop_step
+
+FAULT_KINDS = ("heartbeat_loss", "never_boots", "emcy", "following_error", "tpdo_frozen", "bus_off")
+EMCY_FOLLOWING_ERROR = 0x8611
+EMCY_HEARTBEAT = 0x8130  # life guard error or heartbeat error
+
+_DYNAMIC = (0x6040, 0x6041, 0x6060, 0x6061, 0x6062, 0x6064, 0x606C, 0x607A, 0x60F4, 0x60FC, 0x603F, 0x1001)
+
+
+class DriveEmulator:
+    """One emulated drive on ``network`` (a canopen Network shared by the emulated nodes)."""
+
+    def __init__(self, network: canopen.Network, node_id: int, eds: Path | str, motor: MotorParams,
+                 sync_period_s: float, name: str = "") -> None:
+        self.name = name or f"node{node_id}"
+        self.node_id = node_id
+        self.od = load_eds(eds, node_id)
+        self.motor_params = motor
+        self._network = network
+        self._default_period = sync_period_s
+        self._lock = threading.RLock()
+        self._faults: dict[str, dict] = {}
+        self.node = canopen.LocalNode(node_id, self.od)
+        network.add_node(self.node)
+        # gate the SDO server and NMT slave so that a silent node (never_boots, bus_off) stays silent
+        network.unsubscribe(self.node.sdo.rx_cobid, self.node.sdo.on_request)
+        network.unsubscribe(0, self.node.nmt.on_command)
+        network.subscribe(self.node.sdo.rx_cobid, self._on_sdo)
+        network.subscribe(0, self._on_nmt)
+        self._sync_cob = self._get_value(0x1005, 0) & 0x7FF if 0x1005 in self.od else 0x80
+        network.subscribe(self._sync_cob, self._on_sync)
+        self.node.add_read_callback(self._on_read)
+        self.node.add_write_callback(self._on_write)
+        self._consumers: dict[int, float] = {}  # watched node id -> consumer time (s)
+        self._heard: dict[int, float] = {}  # watched node id -> last heartbeat (monotonic)
+        self._reset_application()
+        self._pdo_dirty = True
+        self._rpdos: list[tuple[int, tuple[MappingEntry, ...], str, int]] = []
+        self._tpdos: list[tuple[int, tuple[MappingEntry, ...], str, int]] = []
+        self._rpdo_latched: dict[int, bytes] = {}
+        self.sync_count = 0
+        self.booted = False
+
+    # ------------------------------------------------------------------ state
+    def _reset_application(self) -> None:
+        self._state = DriveState.SWITCH_ON_DISABLED
+        self._cw = 0
+        self._cw_prev = 0
+        self._mode = 0
+        self._requested_mode = 0
+        self._motor = MotorState()
+        self._offset = 0.0  # counts added to the encoder by homing
+        self._target_user = 0
+        self._prev_target = 0.0
+        self._demand = 0.0  # counts
+        self._error_code = 0
+        self._error_register = 0
+        self._fe_since: float | None = None
+        self._homing_attained = False
+        self._homing_error = False
+        self._master_lost = False
+        self._last_step = time.monotonic()
+        self._last_sync = 0.0
+
+    @property
+    def drive_state(self) -> DriveState:
+        return self._state
+
+    @property
+    def nmt_state(self) -> str:
+        return self.node.nmt.state
+
+    @property
+    def position_user(self) -> int:
+        return round((self._motor.position + self._offset) / self._factor())
+
+    def _silent(self) -> bool:
+        return "bus_off" in self._faults or "never_boots" in self._faults
+
+    # ------------------------------------------------------------------ faults
+    def inject(self, kind: str, **params) -> None:
+        """Switch on a fault (see the module doc); ``emcy`` takes ``code`` (default 0x5000)."""
+        if kind not in FAULT_KINDS:
+            raise ValueError(f"unknown fault kind {kind!r}; one of {', '.join(FAULT_KINDS)}")
+        with self._lock:
+            if kind == "emcy":
+                self._enter_fault(int(params.get("code", 0x5000)))
+                return
+            self._faults[kind] = params
+            if kind in ("heartbeat_loss", "bus_off", "never_boots"):
+                self.node.nmt.stop_heartbeat()
+
+    def clear(self, kind: str | None = None) -> None:
+        """Switch a fault off (all when ``kind`` is None); a drive FAULT still needs a fault reset."""
+        with self._lock:
+            kinds = list(self._faults) if kind is None else [kind]
+            for k in kinds:
+                self._faults.pop(k, None)
+            if not self._silent() and "heartbeat_loss" not in self._faults and self.booted:
+                self._start_heartbeat()
+            if "bus_off" in kinds:
+                self._heard = {n: time.monotonic() for n in self._heard}
+
+    def _enter_fault(self, code: int) -> None:
+        if self._state in (DriveState.FAULT, DriveState.FAULT_REACTION_ACTIVE):
+            return
+        self._error_code = code
+        self._error_register |= 0x01 | (0x20 if code & 0xF000 == 0x8000 else 0) | (0x10 if code & 0xFF00 == 0x8100 else 0)
+        self._state = DriveState.FAULT_REACTION_ACTIVE
+        self._push_error_history(code)
+        if not self._silent():
+            self.node.emcy.send(code, self._error_register)
+
+    def _push_error_history(self, code: int) -> None:
+        if 0x1003 not in self.od:
+            return
+        obj = self.od[0x1003]
+        depth = max(s for s in obj.subindices) if hasattr(obj, "subindices") else 0
+        store = self.node.data_store.setdefault(0x1003, {})
+        old = [int.from_bytes(store.get(s, b"\0\0\0\0"), "little") for s in range(1, depth + 1)]
+        new = [code] + old[:-1]
+        for s, v in enumerate(new, start=1):
+            store[s] = struct.pack("<I", v)
+        store[0] = bytes([min(depth, sum(1 for v in new if v))])
+
+    # ------------------------------------------------------------------ boot / NMT
+    def start(self) -> None:
+        """Power on: boot-up message, PRE-OPERATIONAL, heartbeat per 0x1017 (unless never_boots)."""
+        with self._lock:
+            if "never_boots" in self._faults:
+                return
+            self._boot()
+
+    def _boot(self) -> None:
+        self.node.nmt.stop_heartbeat()
+        self.node.nmt.send_command(0x81)  # INITIALISING: sends the boot-up message
+        self.node.nmt.send_command(0x80)  # PRE-OPERATIONAL: starts the heartbeat producer
+        self.booted = True
+        if "heartbeat_loss" in self._faults:
+            self.node.nmt.stop_heartbeat()
+
+    def _start_heartbeat(self) -> None:
+        period = self._get_value(0x1017, 0)
+        if period:
+            self.node.nmt.start_heartbeat(period)
+
+    def _on_nmt(self, can_id: int, data: bytes, timestamp: float) -> None:
+        with self._lock:
+            if self._silent() or len(data) < 2:
+                return
+            command, target = data[0], data[1]
+            if target not in (0, self.node_id):
+                return
+            if command in (0x81, 0x82):  # reset node / reset communication
+                for index in [i for i in self.node.data_store if command == 0x81 or 0x1000 <= i < 0x2000]:
+                    del self.node.data_store[index]
+                if command == 0x81:
+                    self._reset_application()
+                self._consumers.clear()
+                self._heard.clear()
+                self._pdo_dirty = True
+                self._boot()
+                return
+            self.node.nmt.on_command(can_id, data, timestamp)
+            if "heartbeat_loss" in self._faults:
+                self.node.nmt.stop_heartbeat()
+            if self.node.nmt.state == "OPERATIONAL":
+                self._rebuild_pdos()
+
+    def _on_sdo(self, can_id: int, data: bytes, timestamp: float) -> None:
+        if not self._silent():
+            with self._lock:
+                self.node.sdo.on_request(can_id, data, timestamp)
+
+    def _on_heartbeat(self, can_id: int, data: bytes, timestamp: float) -> None:
+        if "bus_off" not in self._faults:
+            self._heard[can_id - 0x700] = time.monotonic()
+
+    # ------------------------------------------------------------------ object access
+    def _factor(self) -> float:
+        """Encoder counts per user unit (0x6093 numerator / divisor)."""
+        if 0x6093 not in self.od:
+            return 1.0
+        num, div = self._get_value(0x6093, 1), self._get_value(0x6093, 2)
+        return num / div if num and div else 1.0
+
+    def _interpolation_period(self) -> float:
+        try:
+            units, index = self._get_value(0x60C2, 1), self._get_value(0x60C2, 2)
+            period = units * 10.0 ** index
+            return period if period > 0 else self._default_period
+        except (KeyError, SdoAbortedError, TypeError):
+            return self._default_period
+
+    def _dynamic(self, index: int) -> int:
+        f = self._factor()
+        actual = self._motor.position + self._offset
+        return {
+            0x6040: self._cw,
+            0x6041: self._statusword(),
+            0x6060: self._requested_mode,
+            0x6061: self._mode,
+            0x6062: round((self._demand + self._offset) / f),
+            0x60FC: round(self._demand + self._offset),
+            0x6064: round(actual / f),
+            0x606C: round(self._motor.velocity / f),
+            0x607A: self._target_user,
+            0x60F4: round((self._demand - self._motor.position) / f),
+            0x603F: self._error_code,
+            0x1001: self._error_register,
+        }[index]
+
+    def _get_value(self, index: int, subindex: int = 0) -> int:
+        if index in _DYNAMIC and subindex == 0:
+            return self._dynamic(index)
+        var = self._od_var(index, subindex)
+        return var.decode_raw(self.node.get_data(index, subindex))
+
+    def _od_var(self, index: int, subindex: int) -> odm.ODVariable:
+        obj = self.od[index]
+        return obj if isinstance(obj, odm.ODVariable) else obj[subindex]
+
+    def _set_value(self, index: int, subindex: int, value: int) -> None:
+        if index == 0x6040:
+            self._cw_prev, self._cw = self._cw, value
+            self._apply_controlword()
+        elif index == 0x607A:
+            self._target_user = value
+        elif index == 0x6060:
+            self._requested_mode = value
+            if sm.supports_mode(self._get_value(0x6502, 0), value):
+                self._mode = value  # an unsupported mode is accepted but never displayed in 0x6061
+                self._homing_attained = self._homing_error = False
+        else:
+            self.node.data_store.setdefault(index, {})[subindex] = self._od_var(index, subindex).encode_raw(value)
+
+    def _on_read(self, index: int, subindex: int, od: odm.ODVariable):
+        if index in _DYNAMIC and subindex == 0:
+            return self._dynamic(index)
+        return None
+
+    def _on_write(self, index: int, subindex: int, od: odm.ODVariable, data: bytes) -> None:
+        value = od.decode_raw(data)
+        if index in (0x6040, 0x607A, 0x6060):
+            self._set_value(index, subindex, value)
+        elif index == 0x1016 and subindex > 0:
+            watched, ms = value >> 16 & 0x7F, value & 0xFFFF
+            if ms and watched:
+                self._consumers[watched] = ms / 1000.0
+                self._network.subscribe(0x700 + watched, self._on_heartbeat)
+            else:
+                self._consumers.pop(watched, None)
+        elif 0x1400 <= index <= 0x1BFF:
+            self._pdo_dirty = True
+        elif index == 0x1017 and ("heartbeat_loss" in self._faults or self._silent()):
+            self.node.nmt.stop_heartbeat()  # nmt.on_write (registered first) has just restarted it
+
+    # ------------------------------------------------------------------ PDOs
+    def _rebuild_pdos(self) -> None:
+        for cob in [c for c, *_ in self._rpdos]:
+            self._network.unsubscribe(cob, self._on_rpdo)
+        self._rpdos, self._tpdos = self._read_pdos(0x1400, 0x1600), self._read_pdos(0x1800, 0x1A00)
+        for cob, *_ in self._rpdos:
+            self._network.subscribe(cob, self._on_rpdo)
+        self._pdo_dirty = False
+
+    def _read_pdos(self, comm_base: int, map_base: int) -> list:
+        pdos = []
+        for n in range(512):
+            comm, mapping = comm_base + n, map_base + n
+            if comm not in self.od or mapping not in self.od:
+                break
+            cob = self._get_value(comm, 1)
+            if cob & PDO_INVALID:
+                continue
+            count = self._get_value(mapping, 0)
+            entries = tuple(MappingEntry.from_raw(self._get_value(mapping, s)) for s in range(1, count + 1))
+            try:
+                fmt = payload_format(self.od, entries)
+            except Exception:  # noqa: BLE001 - an unmappable entry makes the PDO unusable, as on a drive
+                continue
+            pdos.append((cob & 0x7FF, entries, fmt, self._get_value(comm, 2)))
+        return pdos
+
+    def _on_rpdo(self, can_id: int, data: bytes, timestamp: float) -> None:
+        with self._lock:
+            if self._silent() or self.node.nmt.state != "OPERATIONAL":
+                return
+            for cob, entries, fmt, trans in self._rpdos:
+                if cob == can_id and len(data) >= struct.calcsize(fmt):
+                    if trans <= 240:
+                        self._rpdo_latched[cob] = bytes(data)  # applied at the next SYNC
+                    else:
+                        self._apply_rpdo(entries, fmt, bytes(data))
+
+    def _apply_rpdo(self, entries: tuple[MappingEntry, ...], fmt: str, data: bytes) -> None:
+        for entry, value in zip(entries, struct.unpack_from(fmt, data)):
+            self._set_value(entry.index, entry.subindex, value)
+
+    def _send_tpdos(self) -> None:
+        for cob, entries, fmt, trans in self._tpdos:
+            if 1 <= trans <= 240 and self.sync_count % trans == 0:
+                values = [self._get_value(e.index, e.subindex) for e in entries]
+                self._network.send_message(cob, struct.pack(fmt, *values))
+
+    # ------------------------------------------------------------------ the drive
+    def _statusword(self) -> int:
+        extra = 0
+        if self._state == DriveState.OPERATION_ENABLED:
+            if self._mode == sm.MODE_CSP:
+                extra |= sm.SW_OP_SPECIFIC_12
+                if self._fe_since is not None:
+                    extra |= sm.SW_OP_SPECIFIC_13
+            elif self._mode == sm.MODE_HOMING:
+                extra |= (sm.SW_OP_SPECIFIC_12 | sm.SW_TARGET_REACHED) if self._homing_attained else 0
+                extra |= sm.SW_OP_SPECIFIC_13 if self._homing_error else 0
+        if self._state == DriveState.FAULT or self._error_code:
+            extra |= sm.SW_WARNING if self._state != DriveState.FAULT else 0
+        return sm.encode_statusword(self._state, extra)
+
+    def _option(self, index: int, default: int) -> int:
+        try:
+            return self._get_value(index, 0) if index in self.od else default
+        except SdoAbortedError:
+            return default
+
+    def _apply_controlword(self) -> None:
+        before = self._state
+        self._state = sm.drive_transition(before, self._cw, self._cw_prev, self._option(0x605A, 2))
+        if self._state == DriveState.SWITCH_ON_DISABLED and before == DriveState.FAULT:
+            self._error_code = 0
+            self._error_register = 0
+            self._fe_since = None
+            self._master_lost = False
+            if not self._silent():
+                self.node.emcy.reset()
+        if self._state == DriveState.OPERATION_ENABLED and before != DriveState.OPERATION_ENABLED:
+            self._demand = self._motor.position  # no jump on enable
+            self._prev_target = self._demand
+        if (self._mode == sm.MODE_HOMING and self._state == DriveState.OPERATION_ENABLED
+                and self._cw & sm.CW_HOMING_START and not self._cw_prev & sm.CW_HOMING_START):
+            self._home()
+        self._cw_prev = self._cw
+
+    def _home(self) -> None:
+        method = self._option(0x6098, 0)
+        if method in (35, 37):  # home on the current position
+            home_offset = self._option(0x607C, 0) * self._factor()
+            self._offset = home_offset - self._motor.position
+            self._demand = self._motor.position
+            self._homing_attained, self._homing_error = True, False
+        else:  # the simulated axis has no switches or index pulse
+            self._homing_attained, self._homing_error = False, True
+
+    def _stop_deceleration(self) -> float:
+        decel = self._option(0x6085, 0) * self._factor()
+        return decel if decel > 0 else self.motor_params.max_acceleration
+
+    def _advance(self, dt: float) -> None:
+        """One control period of the drive's own loop."""
+        f = self._factor()
+        state = self._state
+        blocked = "following_error" in self._faults
+        if state == DriveState.OPERATION_ENABLED and self._mode == sm.MODE_CSP:
+            target = self._target_user * f - self._offset
+            target_velocity = (target - self._prev_target) / dt
+            self._prev_target = target
+            self._demand = target
+            self._motor = step(self._motor, target, target_velocity, dt, self.motor_params, blocked)
+            self._check_following_error(dt, f)
+        elif state == DriveState.FAULT_REACTION_ACTIVE and self._option(0x605E, 2) == 0:
+            self._state = DriveState.FAULT  # fault reaction "disable drive": no ramp
+        elif state in (DriveState.QUICK_STOP_ACTIVE, DriveState.FAULT_REACTION_ACTIVE):
+            self._motor = stop_step(self._motor, self._stop_deceleration(), dt)
+            self._demand = self._motor.position
+            if self._motor.velocity == 0.0:
+                if state == DriveState.FAULT_REACTION_ACTIVE:
+                    self._state = DriveState.FAULT
+                elif self._option(0x605A, 2) in (0, 1, 2, 3, 4):
+                    self._state = DriveState.SWITCH_ON_DISABLED
+        elif state == DriveState.OPERATION_ENABLED:  # homing or an unsupported mode: hold
+            self._motor = step(self._motor, self._demand, 0.0, dt, self.motor_params, blocked)
+        else:  # power stage off: the brake holds
+            self._motor = replace(self._motor, velocity=0.0, acceleration=0.0)
+            self._demand = self._motor.position
+            self._prev_target = self._demand
+
+    def _check_following_error(self, dt: float, f: float) -> None:
+        window = self._option(0x6065, 2000) if 0x6065 in self.od else 2000
+        timeout_s = self._option(0x6066, 0) / 1000.0 if 0x6066 in self.od else 0.0
+        if window == 0xFFFFFFFF:
+            return
+        error = abs(self._demand - self._motor.position) / f
+        if error <= window:
+            self._fe_since = None
+            return
+        self._fe_since = self._fe_since if self._fe_since is not None else self._model_time
+        if self._model_time - self._fe_since >= timeout_s:
+            self._enter_fault(EMCY_FOLLOWING_ERROR)
+
+    @property
+    def _model_time(self) -> float:
+        return self.sync_count * self._interpolation_period()
+
+    def _on_sync(self, can_id: int, data: bytes, timestamp: float) -> None:
+        with self._lock:
+            if self._silent() or self.node.nmt.state != "OPERATIONAL":
+                return
+            if self._pdo_dirty:
+                self._rebuild_pdos()
+            self.sync_count += 1
+            self._last_sync = self._last_step = time.monotonic()
+            for cob, entries, fmt, trans in self._rpdos:
+                latched = self._rpdo_latched.pop(cob, None)
+                if latched is not None:
+                    self._apply_rpdo(entries, fmt, latched)
+            self._advance(self._interpolation_period())
+            if "tpdo_frozen" not in self._faults:
+                self._send_tpdos()
+
+    def tick(self) -> None:
+        """Called every few ms by the host: the heartbeat consumer, and stopping when SYNC has gone."""
+        with self._lock:
+            now = time.monotonic()
+            lost = [n for n, limit in self._consumers.items()
+                    if n in self._heard and now - self._heard[n] > limit]
+            if "bus_off" in self._faults and self._consumers:
+                lost = list(self._consumers)
+            if lost and not self._master_lost:
+                self._master_lost = True
+                self._react_to_master_loss()
+            period = self._interpolation_period()
+            if now - self._last_sync > 3 * period and now - self._last_step >= period:
+                dt = min(now - self._last_step, 0.05)
+                self._last_step = now
+                if self._state in (DriveState.QUICK_STOP_ACTIVE, DriveState.FAULT_REACTION_ACTIVE):
+                    self._advance(dt)
+                elif self._state == DriveState.OPERATION_ENABLED:  # SYNC lost: hold the last demand
+                    self._motor = step(self._motor, self._demand, 0.0, dt, self.motor_params)
+
+    def _react_to_master_loss(self) -> None:
+        option = self._option(0x6007, 1) if 0x6007 in self.od else 1
+        if option == 1:
+            self._enter_fault(EMCY_HEARTBEAT)
+            return
+        if not self._silent():
+            self.node.emcy.send(EMCY_HEARTBEAT, self._error_register | 0x11)
+        if option == 2:
+            self._state = DriveState.SWITCH_ON_DISABLED
+        elif option == 3 and self._state == DriveState.OPERATION_ENABLED:
+            self._state = DriveState.QUICK_STOP_ACTIVE
+
+    def close(self) -> None:
+        with self._lock:
+            self.node.nmt.stop_heartbeat()
