@@ -1,0 +1,139 @@
+"""Target acquisition: segment -> recognise -> pose, as DESIGN.md §3's ``acquire`` result.
+
+    acquire(image, library, *, method="fd", pose="fft", targets=(), **options) -> Acquisition
+    Acquirer(library, method="fd", pose="fft", targets=(), **options)(image) -> Acquisition
+
+``Acquirer`` builds the recogniser once (the SVM model loads once) and is
+then called per image. ``options`` go to the recogniser's
+``make_recogniser`` (e.g. ``model_path`` for svm/fused).
+
+A region becomes an unknown obstacle (label None, no pose) when the
+recogniser rejects it or when it looks like several touching parts (a
+narrow neck splits it, or it is much larger than any library part); then
+its flags say "touching_parts" and its score is 0.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Callable, Sequence
+
+import numpy as np
+
+from controller.errors import UserError
+from controller.vision import pose_fft, pose_msm
+from controller.vision.library import Library
+from controller.vision.pose import PoseEstimate
+from controller.vision.preprocess import Region, check_image, segment
+from controller.vision.recognition import Recogniser, get_recogniser
+
+POSE_METHODS: dict[str, Callable] = {"fft": pose_fft.estimate_pose, "msm": pose_msm.estimate_pose}
+#: a region larger than this times the largest library part is taken for several touching parts
+MERGED_AREA_FACTOR = 1.35
+
+
+@dataclass(frozen=True)
+class AcquiredPart:
+    """One region's result (px, deg). Pose fields are None for an unknown region."""
+
+    label: str | None
+    score: float
+    centroid_px: tuple[float, float]
+    angle_deg: float | None
+    symmetry: int | None
+    scale: float | None
+    radius_px: float
+    area_px: float
+    flipped: bool
+    role: str  # "target" | "obstacle"
+    flags: tuple[str, ...] = ()
+    region: Region | None = field(default=None, repr=False, compare=False)
+    distances: dict[str, float] = field(default_factory=dict, repr=False, compare=False)
+
+    def to_json(self) -> dict:
+        r = lambda v, n: None if v is None else round(float(v), n)  # noqa: E731
+        return {"label": self.label, "score": r(self.score, 4),
+                "centroid_px": [r(self.centroid_px[0], 3), r(self.centroid_px[1], 3)],
+                "angle_deg": r(self.angle_deg, 3), "symmetry": self.symmetry, "scale": r(self.scale, 4),
+                "radius_px": r(self.radius_px, 2), "area_px": r(self.area_px, 1), "flipped": self.flipped,
+                "role": self.role, "flags": list(self.flags)}
+
+
+@dataclass(frozen=True)
+class Acquisition:
+    size_px: tuple[int, int]  # (width, height)
+    method: str
+    pose: str
+    elapsed_ms: float
+    parts: tuple[AcquiredPart, ...]
+
+    def to_json(self, image: str | None = None) -> dict:
+        """DESIGN.md §3's acquire object; ``image`` (the file name) comes first when given."""
+        out = {} if image is None else {"image": image}
+        out.update({"size_px": list(self.size_px), "method": self.method, "pose": self.pose,
+                    "elapsed_ms": round(self.elapsed_ms, 3), "parts": [p.to_json() for p in self.parts]})
+        return out
+
+    @property
+    def targets(self) -> tuple[AcquiredPart, ...]:
+        return tuple(p for p in self.parts if p.role == "target")
+
+
+def check_targets(targets: Sequence[str], library: Library) -> tuple[str, ...]:
+    """Target names, each a library part; UserError naming an unknown one."""
+    out = tuple(t.strip() for t in targets if t.strip())
+    for t in out:
+        if t not in library:
+            raise UserError(f"--targets {t}: not a part of the library {library.directory} "
+                            f"(known: {', '.join(library.names)})")
+    return out
+
+
+class Acquirer:
+    """Recogniser and pose method bound to a library; call it with a gray image."""
+
+    def __init__(self, library: Library, method: str = "fd", pose: str = "fft", targets: Sequence[str] = (),
+                 **options) -> None:
+        if pose not in POSE_METHODS:
+            raise UserError(f"--pose {pose}: unknown pose method (choose from {', '.join(POSE_METHODS)})")
+        self.library = library
+        self.method = method
+        self.pose = pose
+        self.targets = check_targets(targets, library)
+        self._recognise: Recogniser = get_recogniser(method, library, **options)
+        self._estimate = POSE_METHODS[pose]
+        self._max_area = max(p.area_px for p in library.parts)
+
+    def _part(self, region: Region, gray: np.ndarray) -> AcquiredPart:
+        rec = self._recognise(region, gray)
+        flags = list(region.flags)
+        if region.area_px > MERGED_AREA_FACTOR * self._max_area and "touching_parts" not in flags:
+            flags.append("touching_parts")
+        label, score = rec.label, float(rec.score)
+        if "touching_parts" in flags:
+            label, score = None, 0.0
+        common = dict(radius_px=region.radius_px, area_px=region.area_px, region=region, distances=rec.distances)
+        if label is None:
+            return AcquiredPart(None, score, region.centroid_px, None, None, None, flipped=False, role="obstacle",
+                                flags=tuple(flags), **common)
+        part = self.library[label]
+        est: PoseEstimate = self._estimate(region, part)
+        if est.ambiguous:
+            flags.append("ambiguous")
+        role = "target" if label in self.targets else "obstacle"
+        return AcquiredPart(label, score, est.centroid_px, est.angle_deg, part.symmetry, est.scale,
+                            flipped=est.flipped, role=role, flags=tuple(flags), **common)
+
+    def __call__(self, image: np.ndarray, name: str = "image") -> Acquisition:
+        t0 = time.perf_counter()
+        gray = check_image(image, name)
+        parts = tuple(self._part(region, gray) for region in segment(gray, name=name))
+        elapsed = (time.perf_counter() - t0) * 1e3
+        h, w = gray.shape
+        return Acquisition((w, h), self.method, self.pose, elapsed, parts)
+
+
+def acquire(image: np.ndarray, library: Library, *, method: str = "fd", pose: str = "fft",
+            targets: Sequence[str] = (), name: str = "image", **options) -> Acquisition:
+    """Find, recognise and measure every part in a gray image (one-shot form of ``Acquirer``)."""
+    return Acquirer(library, method, pose, targets, **options)(image, name)

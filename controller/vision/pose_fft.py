@@ -1,0 +1,94 @@
+"""FFT pose (the default): circular cross-correlation of polar area signatures.
+
+The region's signature s_t(theta) (controller.vision.signature) equals the
+reference's shifted by the rotation: s_t(theta) = scale**2 * s_r(theta + a).
+The normalised circular cross-correlation of the mean-removed signatures is
+computed by FFT in O(N log N) (MSM's shift search is O(N^2)); its integer peak
+is refined to sub-sample precision by Newton's method on the correlation's
+own Fourier series (exact interpolation of the band-limited signal). For
+parts that are not mirror symmetric the mirrored reference is matched too and
+the better match decides ``flipped``. Scale = sqrt(area ratio) of the soft
+silhouettes; location = the region's sub-pixel area centroid.
+
+Ambiguity: the pose is flagged when another, non-equivalent rotation (or the
+other side up) explains the region almost as well as the best one.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from controller.vision.library import LibraryPart, region_signature
+from controller.vision.pose import PoseEstimate, reduce_angle
+from controller.vision.preprocess import Region
+
+NEWTON_STEPS = 4
+#: a rival match is "as good" when its mismatch is below AMBIGUITY_FACTOR * best + AMBIGUITY_FLOOR
+AMBIGUITY_FACTOR = 3.0
+AMBIGUITY_FLOOR = 0.004
+_RIVAL_EXCLUSION_DEG = 12.0
+
+
+def _normalised(s: np.ndarray) -> np.ndarray:
+    d = s - s.mean()
+    n = math.sqrt(float(np.dot(d, d)))
+    return d / n if n > 0 else d
+
+
+def _refine(spec: np.ndarray, n: int, tau0: float) -> tuple[float, float]:
+    """Maximise c(tau) = irfft(spec)(tau) near tau0 by Newton steps; returns (tau, c(tau))."""
+    m = np.arange(len(spec), dtype=np.float64)
+    w = np.full(len(spec), 2.0)
+    w[0] = 1.0
+    if n % 2 == 0:
+        w[-1] = 1.0
+    omega = 2.0 * math.pi / n
+    tau = tau0
+    for _ in range(NEWTON_STEPS):
+        e = spec * np.exp(1j * omega * m * tau) * w
+        d1 = float(np.sum((1j * omega * m * e).real))
+        d2 = float(np.sum((-(omega * m) ** 2 * e).real))
+        if d2 >= 0:
+            break
+        step = -d1 / d2
+        tau += max(-1.0, min(1.0, step))
+    value = float(np.sum((spec * np.exp(1j * omega * m * tau) * w).real)) / n
+    return tau, value
+
+
+def match_signatures(target: np.ndarray, reference: np.ndarray, symmetry: int = 1) -> tuple[float, float, float]:
+    """(angle_deg CCW, mismatch of the best rotation, mismatch of the best non-equivalent rival).
+
+    Mismatch = 1 - normalised correlation (0 = identical shape).
+    """
+    n = len(target)
+    t, r = _normalised(target), _normalised(reference)
+    spec = np.conj(np.fft.rfft(t)) * np.fft.rfft(r)
+    corr = np.fft.irfft(spec, n=n)
+    k = int(np.argmax(corr))
+    tau, value = _refine(spec, n, float(k))
+    # best rival: the highest peak away from every symmetry-equivalent copy of the best
+    period = n / max(1, symmetry)
+    excl = _RIVAL_EXCLUSION_DEG / 360.0 * n
+    idx = np.arange(n)
+    off = (idx - tau) % period
+    rival = corr[np.minimum(off, period - off) > excl]
+    rival_value = float(rival.max()) if rival.size else -1.0
+    return tau * 360.0 / n, 1.0 - value, 1.0 - rival_value
+
+
+def estimate_pose(region: Region, part: LibraryPart) -> PoseEstimate:
+    """Pose of ``region`` as an instance of ``part`` (FFT signature correlation)."""
+    sig = region_signature(region)
+    k = part.symmetry
+    options = [(False, part.signature)]
+    if not part.mirror_symmetric:
+        options.append((True, part.signature_mirrored))
+    results = [(flip, *match_signatures(sig, ref, k)) for flip, ref in options]
+    results.sort(key=lambda r: r[2])
+    flipped, angle, best, rival = results[0]
+    rivals = [rival] + [r[2] for r in results[1:]]
+    ambiguous = min(rivals) < AMBIGUITY_FACTOR * best + AMBIGUITY_FLOOR
+    scale = math.sqrt(region.area_px / part.area_px)
+    return PoseEstimate(reduce_angle(angle, k), scale, flipped, region.centroid_px, best, ambiguous)
