@@ -40,20 +40,28 @@ bounded (oldest items dropped).
 from __future__ import annotations
 
 import logging
+import math
 import queue
+import re
 import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 import numpy as np
+from pydantic import ValidationError
 
+from controller import calibration
 from controller.backend import Backend
 from controller.cell_states import (BUSY_STATES, LATCHED_STATES, MOTION_STATES, CellState, Event,
                                     StateError, StateMachine, Transition, allowed_events)
-from controller.config import CellFileConfig
-from controller.errors import UserError
+from controller.config import AssemblyStep, CellFileConfig
+from controller.cycle import (CycleContext, StepError, build_scene, find_part, grip_edges, robot_parts,
+                              verify_placement)
+from controller.errors import CellFault, UserError
+from controller.motion import JOG_ACC, cartesian_jog_rows, joint_jog_rows, ramp, rows_at
+from controller.services import Motion
+from drivers.interfaces import DriverError, Frame, LifecycleState
 
 log = logging.getLogger("deltacell.cell")
 
@@ -61,6 +69,13 @@ __all__ = ["CellController", "CellState", "Event", "StateError", "POINT_NAME_RE"
 
 POINT_NAME_RE = r"^[A-Za-z0-9][A-Za-z0-9_.\-]{0,63}$"
 _SUBSCRIBER_QUEUE = 256
+METHODS = ("fd", "svm", "fused")
+_CHUNK_S = 0.05  # setpoints are queued ~2 chunks ahead: pause/stop react within ~0.1 s
+_PAUSE_RAMP_S = 0.25  # pause/resume ramp of the path rate
+_JOG_JOINT_ACC = 200.0  # deg/s^2 for joint and yaw hold-to-run jogs
+_CYCLE_STATES = frozenset({CellState.CAPTURE, CellState.ACQUIRE, CellState.PLAN, CellState.EXECUTE,
+                           CellState.GRIP, CellState.RELEASE, CellState.VERIFY})
+_HOLD_STATES = frozenset({CellState.EXECUTE, CellState.PAUSED})
 
 
 class _Aborted(Exception):
@@ -113,6 +128,7 @@ class CellController:
         self._last_acq: dict | None = None
         self._last_plan: dict | None = None
         self._jog: _JogLease | None = None
+        self._holding = threading.Event()  # the chuck holds a part (vacuum must stay up)
         self._calibration = self._initial_calibration()
         self._closed = threading.Event()
         self._monitor = threading.Thread(target=self._monitor_loop, name="cell-monitor", daemon=True)
@@ -173,12 +189,37 @@ class CellController:
 
     # ------------------------------------------------------------ power
     def power_on(self, timeout_s: float = 30.0) -> dict:
-        """DISABLED -> HOMING -> IDLE: enable every axis (CSP) and home; blocks until IDLE."""
-        raise NotImplementedError
+        """DISABLED -> HOMING -> IDLE: activate the devices, enable every axis (CSP) and home.
+
+        Blocks until IDLE; a device that fails latches FAULT and raises CellFault.
+        """
+        self._sm.fire(Event.POWER_ON)
+        try:
+            for dev in (self.backend.camera, self.backend.chuck, self.backend.bus):
+                if dev.lifecycle_state == LifecycleState.INACTIVE:
+                    dev.activate()
+            self.backend.bus.enable()
+            self.backend.bus.home()
+        except DriverError as exc:
+            self._latch_fault("homing", f"power on failed: {exc}")
+            raise CellFault(f"power on failed: {exc}") from None
+        self._read_devices()
+        with self._sm.lock:
+            if self._sm.state is not CellState.HOMING:  # e-stop or fault meanwhile
+                raise StateError(f"power on interrupted: state is {self._sm.state.value}")
+            self._homed = True
+            self._sm.fire(Event.HOMED)
+        return self.status()
 
     def power_off(self) -> dict:
         """IDLE -> DISABLED: disable every axis (brakes hold). Returns status()."""
-        raise NotImplementedError
+        self._sm.fire(Event.POWER_OFF)
+        self._homed = False
+        try:
+            self.backend.bus.disable()
+        except DriverError as exc:
+            self._latch_fault("bus", f"disable failed: {exc}")
+        return self.status()
 
     # ------------------------------------------------------------ cycles
     def start(self, cycles: int = 1, method: str | None = None, steps: list | None = None) -> dict:
@@ -186,29 +227,127 @@ class CellController:
 
         ``method``: 'fd'|'svm'|'fused' overriding every step's own; ``steps``: a list of
         {"pick": LABEL, "place": LABEL, "method"?: ...} replacing [cell].tasks.
-        Returns {"cycle_id": first cycle's id, "steps": [...], "cycles": n}.
+        Returns {"cycle_id": first cycle's id, "cycles": n, "steps": [{pick, place, method}]}.
         """
-        raise NotImplementedError
+        if isinstance(cycles, bool) or not isinstance(cycles, int) or not 1 <= cycles <= 100000:
+            raise UserError(f"cycles: must be an integer in 1..100000, got {cycles!r}")
+        if method is not None and method not in METHODS:
+            raise UserError(f"method: must be one of {', '.join(METHODS)}, got {method!r}")
+        plan_steps = self._parse_steps(steps)
+        with self._sm.lock:
+            if self._sm.state is CellState.IDLE and self._calibration is None:
+                raise StateError("start: the camera is not calibrated (run deltacell calibrate)")
+            self._sm.fire(Event.START)
+            self._clear_requests()
+            cycle_id = self.store.begin_cycle({"steps": plan_steps, "method": method})
+            self._spawn(self._run_cycles, cycles, plan_steps, method, cycle_id)
+        return {"cycle_id": cycle_id, "cycles": cycles, "steps": plan_steps}
+
+    def _parse_steps(self, steps: list | None) -> list[dict]:
+        if steps is None:
+            out = [s.model_dump() for s in self.config.cell.tasks]
+        else:
+            if not isinstance(steps, list):
+                raise UserError("steps: expected a list of {pick, place[, method]}")
+            out = []
+            for i, s in enumerate(steps):
+                try:
+                    out.append(AssemblyStep(**s).model_dump())
+                except (TypeError, ValidationError) as exc:
+                    msg = exc.errors()[0]["msg"] if isinstance(exc, ValidationError) else str(exc)
+                    raise UserError(f"steps[{i}]: {msg}") from None
+        if not out:
+            raise UserError("steps: none given and [cell].tasks is empty")
+        labels = set(self.services.part_heights)
+        for i, s in enumerate(out):
+            for key in ("pick", "place"):
+                if labels and s[key] not in labels:
+                    raise UserError(f"steps[{i}].{key}: unknown part '{s[key]}' (library: "
+                                    f"{', '.join(sorted(labels))})")
+            if s["pick"] == s["place"]:
+                raise UserError(f"steps[{i}]: pick and place are the same part '{s['pick']}'")
+        return out
 
     def stop(self) -> dict:
         """Finish the current step, then IDLE (at once when nothing moves or when PAUSED)."""
-        raise NotImplementedError
+        with self._sm.lock:
+            state = self._sm.state
+            if state not in BUSY_STATES or state is CellState.HOMING:
+                raise StateError(f"stop: nothing to stop in state {state.value}")
+            self._stop_req.set()
+        return self.status()
 
     def pause(self) -> dict:
-        """Decelerate along the path and hold (EXECUTE -> PAUSED at the next chance)."""
-        raise NotImplementedError
+        """Decelerate along the path and hold (EXECUTE -> PAUSED at the next bus chunk)."""
+        with self._sm.lock:
+            state = self._sm.state
+            if state not in _CYCLE_STATES or self._jog is not None:
+                raise StateError(f"pause: allowed while a cycle or goto runs, not in {state.value}")
+            self._resume_req.clear()
+            self._pause_req.set()
+        return self.status()
 
     def resume(self) -> dict:
         """PAUSED -> EXECUTE: continue the paused trajectory from where it stopped."""
-        raise NotImplementedError
+        with self._sm.lock:
+            if self._sm.state is not CellState.PAUSED:
+                if self._pause_req.is_set():  # not yet decelerated: cancel the request
+                    self._pause_req.clear()
+                    return self.status()
+                raise StateError(f"resume: nothing is paused (state {self._sm.state.value})")
+            self._resume_req.set()
+        return self.status()
 
     def estop(self, reason: str = "operator e-stop") -> dict:
         """Any state -> ESTOP: quick stop every axis now, drop the queued setpoints (latched)."""
-        raise NotImplementedError
+        with self._sm.lock:
+            already = self._sm.state is CellState.ESTOP
+            source = self._sm.state
+            self._sm.fire(Event.ESTOP)
+            self._abort.set()
+            self._jog = None
+            if not already:
+                self._fault = {"kind": "estop", "text": str(reason)[:200], "at": time.time(),
+                               "state": source.value, "detected_mono": time.monotonic(),
+                               "stopped_mono": None}
+        self._quick_stop()
+        if not already:
+            self.store.log_fault("estop", str(reason)[:200], source.value, self._cycle_id())
+        return self.status()
 
     def reset(self) -> dict:
-        """FAULT/ESTOP -> DISABLED: reset drive and chuck faults and clear the latch."""
-        raise NotImplementedError
+        """FAULT/ESTOP -> DISABLED: reset drive and chuck faults and clear the latch.
+
+        Refused (StateError) outside FAULT/ESTOP, and (CellFault, still latched) while
+        the cause persists.
+        """
+        if self._sm.state not in LATCHED_STATES:
+            raise StateError(f"reset: nothing to reset in state {self._sm.state.value}")
+        worker = self._worker
+        if worker is not None and worker is not threading.current_thread():
+            worker.join(10.0)
+        bus = self.backend.bus
+        try:
+            bus.fault_reset()
+            if bus.lifecycle_state == LifecycleState.ERROR:
+                bus.recover()
+            if bus.lifecycle_state == LifecycleState.ACTIVE:
+                bus.disable()
+            for dev in (self.backend.chuck, self.backend.camera):
+                if dev.lifecycle_state == LifecycleState.ERROR or dev.error():
+                    dev.recover()
+        except DriverError as exc:
+            raise CellFault(f"reset: the cause persists: {exc}") from None
+        fault = bus.read().fault
+        if fault:
+            raise CellFault(f"reset: the bus fault persists: {fault}")
+        with self._sm.lock:
+            self._sm.fire(Event.RESET)
+            self._fault = None
+            self._homed = False
+            self._clear_requests()
+            self._abort.clear()
+        return self.status()
 
     # ------------------------------------------------------------ jog / teach
     def jog(self, mode: str, axis: int | str, delta: float, speed: float | None = None,
@@ -217,31 +356,106 @@ class CellController:
         (axis 'x'|'y'|'z'|'yaw', delta mm or deg). ``speed`` mm/s at the TCP (capped at
         [robot].jog_speed_max <= 250 mm/s; joint steps are slowed to keep the TCP under
         it). A target beyond the soft limits is refused (UserError) and nothing moves.
+        Returns {"from": q0, "to": q1, "rows": n, "duration_s"}.
         """
-        raise NotImplementedError
+        self._require_state(CellState.IDLE, "jog")
+        speed = self._jog_speed(speed)
+        delta = _finite(delta, "delta")
+        period = self.backend.bus.cycle_period_s
+        self._read_devices()
+        q0 = self._joints.copy()
+        if mode == "joint":
+            ax = _joint_axis(axis)
+            q1 = q0.copy()
+            q1[ax] += delta
+            self._check_soft_limits(q1, "jog")
+            rows = joint_jog_rows(q0, q1, self.services.fk, speed, period)
+        elif mode == "cartesian":
+            ax = _cart_axis(axis)
+            p0 = np.asarray(self.services.fk(q0), float)
+            p1 = p0.copy()
+            p1[ax] += delta
+            q1 = np.asarray(self.services.ik(*p1), float)
+            if not np.all(np.isfinite(q1)):
+                raise UserError(f"jog: target {_pose_text(p1)} is outside the workspace")
+            self._check_soft_limits(q1, "jog")
+            rows = cartesian_jog_rows(p0, p1, self.services.ik, speed, period)
+            for r in rows[:: max(1, len(rows) // 50)]:
+                self._check_soft_limits(r, "jog (on the way)")
+        else:
+            raise UserError(f"mode: must be 'joint' or 'cartesian', got {mode!r}")
+        with self._sm.lock:
+            self._sm.fire(Event.JOG, expect=CellState.IDLE)
+            self._clear_requests()
+            self._spawn(self._run_jog_rows, rows)
+        if wait:
+            self.wait(60.0)
+        return {"from": q0.tolist(), "to": q1.tolist(), "rows": int(len(rows)),
+                "duration_s": len(rows) * period}
 
     def jog_velocity(self, mode: str, axis: int | str, velocity: float) -> dict:
         """Hold-to-run jog at ``velocity`` (deg/s joint, mm/s or deg/s cartesian; TCP <= 250 mm/s).
 
         Moves until ``jog_stop()`` or until ``jog_renew()`` has not been called for
-        [daemon].jog_lease_s; stops short of the soft limits.
+        [daemon].jog_lease_s; decelerates to stop short of the soft limits.
         """
-        raise NotImplementedError
+        self._require_state(CellState.IDLE, "jog")
+        velocity = _finite(velocity, "velocity")
+        if mode == "joint":
+            ax: int | str = _joint_axis(axis)
+        elif mode == "cartesian":
+            ax = _cart_axis(axis)
+            if ax < 3 and abs(velocity) > self.config.robot.jog_speed_max:
+                raise UserError(f"velocity: {abs(velocity):g} mm/s exceeds the jog limit "
+                                f"{self.config.robot.jog_speed_max:g} mm/s")
+        else:
+            raise UserError(f"mode: must be 'joint' or 'cartesian', got {mode!r}")
+        with self._sm.lock:
+            self._sm.fire(Event.JOG, expect=CellState.IDLE)
+            self._clear_requests()
+            self._jog = _JogLease(mode, axis, velocity,
+                                  time.monotonic() + self.config.daemon.jog_lease_s)
+            self._spawn(self._run_jog_velocity, mode, ax, velocity)
+        return self.status()
 
     def jog_renew(self) -> dict:
         """Extend the hold-to-run lease by [daemon].jog_lease_s (StateError when no jog runs)."""
-        raise NotImplementedError
+        with self._sm.lock:
+            if self._jog is None:
+                raise StateError(f"jog_renew: no hold-to-run jog is running (state {self.state.value})")
+            self._jog.expires = time.monotonic() + self.config.daemon.jog_lease_s
+        return {"lease_s": self.config.daemon.jog_lease_s}
 
     def jog_stop(self) -> dict:
         """End a hold-to-run jog now (decelerates, then IDLE)."""
-        raise NotImplementedError
+        with self._sm.lock:
+            if self._jog is not None:
+                self._jog.expires = 0.0
+        self.wait(10.0)
+        return self.status()
 
     def teach(self, name: str, pixel: tuple[float, float] | None = None) -> dict:
         """Store the current pose under ``name`` (durably). ``pixel`` (u_px, v_px): the image
         mark under the TCP, making the point a calibration correspondence.
         Returns {"name", "x", "y", "z", "yaw_deg", "joints_deg", "pixel", "taught_at"}.
         """
-        raise NotImplementedError
+        if not isinstance(name, str) or not re.match(POINT_NAME_RE, name):
+            raise UserError(f"name: {name!r} must be 1-64 letters, digits, '_', '.', '-' "
+                            "starting with a letter or digit")
+        if pixel is not None:
+            try:
+                u, v = (float(c) for c in pixel)
+            except (TypeError, ValueError):
+                raise UserError("pixel: expected two numbers (u_px, v_px)") from None
+            w, h = self.config.camera.width_px, self.config.camera.height_px
+            if not (math.isfinite(u) and math.isfinite(v) and -0.5 <= u <= w - 0.5 and -0.5 <= v <= h - 0.5):
+                raise UserError(f"pixel: ({u}, {v}) is outside the {w}x{h} image")
+            pixel = (u, v)
+        self._require_state(CellState.IDLE, "teach")
+        self._read_devices()
+        tcp = self._tcp
+        return self.store.put_point(name, tcp["x"], tcp["y"], tcp["z"], tcp["yaw_deg"],
+                                    [float(q) for q in self._joints], pixel=pixel)
 
     def points(self) -> list[dict]:
         """Every taught point (shape as teach() returns), by name."""
@@ -249,14 +463,42 @@ class CellController:
 
     def delete_point(self, name: str) -> None:
         """Forget a taught point (UserError when unknown)."""
-        raise NotImplementedError
+        if not self.store.delete_point(str(name)):
+            raise UserError(f"name: no taught point '{name}'")
 
     def goto(self, name: str, wait: bool = False) -> dict:
         """IDLE -> PLAN -> EXECUTE -> IDLE: move to a taught point through plan_move (avoiding
         the last acquisition's parts). Planning is synchronous (refusals raise UserError,
         nothing moves); execution runs in the worker. Returns {"name", "duration_s"}.
         """
-        raise NotImplementedError
+        point = self.store.point(str(name))
+        if point is None:
+            raise UserError(f"name: no taught point '{name}'")
+        self._require_state(CellState.IDLE, "goto")
+        goal = {k: point[k] for k in ("x", "y", "z", "yaw_deg")}
+        q_goal = np.asarray(self.services.ik(*goal.values()), float)
+        if not np.all(np.isfinite(q_goal)):
+            raise UserError(f"goto {name}: {_pose_text(list(goal.values()))} is outside the workspace")
+        self._check_soft_limits(q_goal, f"goto {name}")
+        obstacles = [p for p in (self._last_acq or {}).get("robot_parts", [])]
+        self._read_devices()
+        with self._sm.lock:
+            self._sm.fire(Event.GOTO, expect=CellState.IDLE)
+            self._clear_requests()
+        try:
+            motion = self.services.plan_move(dict(self._tcp), goal, obstacles)
+            motion = motion.resampled(self.backend.bus.cycle_period_s)
+            self._check_motion(motion, f"goto {name}")
+        except UserError as exc:
+            self._abort_step(f"goto {name}: {exc}")
+            raise UserError(f"goto {name}: {exc}") from None
+        with self._sm.lock:
+            self._set_last_plan(motion, {"goto": name, "start": dict(self._tcp), "goal": goal})
+            self._sm.fire(Event.PLANNED, expect=CellState.PLAN)
+            self._spawn(self._run_goto, motion)
+        if wait:
+            self.wait(120.0)
+        return {"name": name, "duration_s": motion.duration_s}
 
     # ------------------------------------------------------------ calibration
     def calibrate(self, correspondences: list[tuple[float, float, float, float]] | None = None) -> dict:
@@ -264,37 +506,101 @@ class CellController:
         that carry a pixel. Refuses an ill-conditioned set (UserError). Stores the result
         in the store and (when ``config_path``) in its [calibration] section.
         Returns {"homography", "yaw_offset_deg", "mirror", "rms_residual_mm",
-        "max_residual_mm", "residuals_mm", "points", "condition"}.
+        "max_residual_mm", "residuals_mm", "points", "condition", "center_px", "written_to"}.
         """
-        raise NotImplementedError
+        if self._sm.state in BUSY_STATES:
+            raise StateError(f"calibrate: not while the cell is busy ({self._sm.state.value})")
+        if correspondences is None:
+            correspondences = [(*p["pixel"], p["x"], p["y"]) for p in self.store.points()
+                               if p["pixel"] is not None]
+        cal = calibration.fit(correspondences, (self.config.camera.width_px,
+                                                self.config.camera.height_px))
+        self.store.put_calibration(cal.to_json())
+        written = None
+        if self.config_path is not None:
+            calibration.write_config(self.config_path, cal)
+            written = str(self.config_path)
+        self._calibration = cal
+        return {**cal.to_json(), "written_to": written}
 
     # ------------------------------------------------------------ views
     def last_acquisition(self) -> dict | None:
-        """The last acquisition (DESIGN acquire JSON) + per part "robot": {x, y, yaw_deg}."""
+        """The last acquisition (DESIGN acquire JSON) + "robot_parts" [{label, x, y, yaw_deg,
+        radius_mm, height_mm}] (robot frame, same order as "parts")."""
         return self._last_acq
 
     def last_plan(self) -> dict | None:
-        """The last plan: Plan.to_json() + "trajectory": {t, xyz, yaw, q, grip} lists (the rows
-        the axes receive) + "segments" [{name, t_start, t_end}] + "scene" (the scene JSON)."""
+        """The last plan: the planner's JSON + "trajectory": {t, xyz, yaw, q, grip} lists (the
+        rows the axes receive) + "segments" [{name, t_start, t_end}] + "scene"."""
         return self._last_plan
 
     def camera_png(self, overlay: bool = True) -> bytes:
         """The latest camera frame as PNG (with the last acquisition drawn when ``overlay``)."""
-        raise NotImplementedError
+        import cv2
+
+        frame = self._last_frame
+        if frame is None or self._sm.state not in BUSY_STATES:
+            try:
+                frame = self.backend.camera.capture()
+                self._last_frame = frame
+            except DriverError as exc:
+                if frame is None:
+                    raise CellFault(f"camera: {exc}") from None
+        image = frame.image
+        if overlay and self._last_acq is not None:
+            image = (self.services.overlay or draw_acquisition)(image, self._last_acq)
+        ok, buf = cv2.imencode(".png", image)
+        if not ok:
+            raise CellFault("camera: frame cannot be encoded as PNG")
+        return buf.tobytes()
+
+    def recent_cycles(self, n: int = 20) -> list[dict]:
+        """The cycle log, newest first (see Store.recent_cycles)."""
+        return self.store.recent_cycles(n)
 
     def shutdown(self) -> None:
         """Stop the worker and monitor, disable the axes, close the backend (idempotent)."""
-        raise NotImplementedError
+        if self._closed.is_set():
+            return
+        with self._sm.lock:
+            self._abort.set()
+            self._jog = None
+            if self._sm.state in BUSY_STATES:
+                self._quick_stop()
+        worker = self._worker
+        if worker is not None:
+            worker.join(10.0)
+        self._closed.set()
+        self._monitor.join(2.0)
+        try:
+            if self.backend.bus.lifecycle_state == LifecycleState.ACTIVE:
+                self.backend.bus.disable()
+        except DriverError:
+            pass
+        self.backend.close()
 
-    # ------------------------------------------------------------ internals
+    # ============================================================ internals
     def _initial_calibration(self):
-        return None
+        cam = self.config.camera
+        try:
+            cal = calibration.from_config(self.config.calibration, cam.width_px, cam.height_px)
+        except UserError:
+            raise
+        if cal is None and self.store is not None:
+            stored = self.store.latest_calibration()
+            if stored and stored.get("homography"):
+                cal = calibration.Calibration.from_homography(
+                    stored["homography"], tuple(stored.get("center_px") or (0.0, 0.0)), **stored)
+        return cal
+
+    def _cycle_id(self) -> int | None:
+        c = self._cycle
+        return c["id"] if c else None
 
     def _on_transition(self, tr: Transition) -> None:
         self._seq += 1
         log.info("%s --%s--> %s", tr.source.value, tr.event.value, tr.target.value,
-                 extra={"state": tr.target.value,
-                        "cycle_id": self._cycle["id"] if self._cycle else None})
+                 extra={"state": tr.target.value, "cycle_id": self._cycle_id()})
         self._publish({"type": "transition", "data": {"from": tr.source.value, "event": tr.event.value,
                                                       "to": tr.target.value, "at": tr.at}})
 
@@ -311,9 +617,582 @@ class CellController:
                 except (queue.Empty, queue.Full):
                     pass
 
+    def _log(self, level: int, message: str) -> None:
+        log.log(level, message, extra={"state": self._sm.state.value, "cycle_id": self._cycle_id()})
+        self._publish({"type": "log", "data": {"level": logging.getLevelName(level), "message": message,
+                                               "at": time.time(), "cycle_id": self._cycle_id(),
+                                               "state": self._sm.state.value}})
+
+    def _require_state(self, state: CellState, what: str) -> None:
+        if self._sm.state is not state:
+            raise StateError(f"{what}: allowed only in {state.value}, the cell is {self._sm.state.value}")
+
+    def _clear_requests(self) -> None:
+        self._stop_req.clear()
+        self._pause_req.clear()
+        self._resume_req.clear()
+
+    def _spawn(self, target, *args) -> None:
+        def body() -> None:
+            try:
+                target(*args)
+            except _Aborted:
+                pass
+            except Exception as exc:  # noqa: BLE001 - a bug must latch, not vanish
+                log.exception("worker failed")
+                self._latch_fault("internal", f"{type(exc).__name__}: {exc}")
+            finally:
+                with self._sm.lock:
+                    self._jog = None
+
+        self._worker = threading.Thread(target=body, name="cell-worker", daemon=True)
+        self._worker.start()
+
+    def _jog_speed(self, speed: float | None) -> float:
+        limit = self.config.robot.jog_speed_max
+        if speed is None:
+            return limit
+        speed = _finite(speed, "speed")
+        if not 0 < speed <= limit:
+            raise UserError(f"speed: {speed:g} mm/s must be in (0, {limit:g}] (ISO 10218 reduced speed)")
+        return speed
+
+    def _check_soft_limits(self, q: np.ndarray, what: str) -> None:
+        lo, hi = self.config.robot.joint_min_deg, self.config.robot.joint_max_deg
+        for i, v in enumerate(np.asarray(q, float)):
+            if not lo[i] <= v <= hi[i]:
+                raise UserError(f"{what}: joint {i} would reach {v:.2f} deg, beyond the soft limits "
+                                f"[{lo[i]:g}, {hi[i]:g}]")
+
+    def _check_motion(self, motion: Motion, what: str) -> None:
+        if len(motion.q) == 0 or motion.q.shape[1] != 4 or not np.all(np.isfinite(motion.q)):
+            raise UserError(f"{what}: the planner returned no usable joint trajectory")
+        lo = np.asarray(self.config.robot.joint_min_deg) - 1e-6
+        hi = np.asarray(self.config.robot.joint_max_deg) + 1e-6
+        bad = np.flatnonzero(np.any((motion.q < lo) | (motion.q > hi), axis=1))
+        if bad.size:
+            self._check_soft_limits(motion.q[bad[0]], what)
+
+    def _set_last_plan(self, motion: Motion, scene: dict) -> None:
+        self._last_plan = {**motion.to_json(), "scene": scene}
+        self._publish({"type": "plan", "data": {"duration_s": motion.duration_s,
+                                                "segments": list(motion.segments)}})
+
+    # ---------------------------------------------------------- faults
+    def _latch_fault(self, kind: str, text: str, quick_stop: bool = True) -> bool:
+        """Latch FAULT (unless already latched); quick-stop the axes. True when newly latched."""
+        with self._sm.lock:
+            state = self._sm.state
+            if state in LATCHED_STATES or self._closed.is_set():
+                return False
+            self._fault = {"kind": kind, "text": text[:300], "at": time.time(), "state": state.value,
+                           "detected_mono": time.monotonic(), "stopped_mono": None}
+            self._counters["faults"] += 1
+            self._sm.fire(Event.FAULT)
+            self._abort.set()
+            self._jog = None
+        if quick_stop:
+            self._quick_stop()
+        self._log(logging.ERROR, f"fault ({kind}) in {state.value}: {text}")
+        try:
+            self.store.log_fault(kind, text[:300], state.value, self._cycle_id())
+        except Exception:  # noqa: BLE001 - the fault is latched whatever the log does
+            log.exception("cannot log fault")
+        return True
+
+    def _quick_stop(self) -> None:
+        try:
+            self.backend.bus.quick_stop()
+        except Exception as exc:  # noqa: BLE001 - report, the latch already holds
+            log.error("quick stop failed: %s", exc)
+
+    def _check_abort(self) -> None:
+        if self._abort.is_set():
+            raise _Aborted()
+
+    def _abort_step(self, reason: str) -> None:
+        """A cycle/goto step that cannot go on and moved nothing: -> IDLE with the reason."""
+        with self._sm.lock:
+            self._last_error = reason
+            if self._sm.state in (CellState.CAPTURE, CellState.ACQUIRE, CellState.PLAN, CellState.VERIFY):
+                self._sm.fire(Event.ABORT)
+        self._log(logging.WARNING, f"aborted: {reason}")
+
+    # ---------------------------------------------------------- devices
     def _read_devices(self) -> None:
-        pass
+        """Poll the bus (and the chuck at a lower rate); latch faults they report."""
+        try:
+            st = self.backend.bus.read()
+        except Exception as exc:  # noqa: BLE001
+            st = None
+            if self._sm.state not in (CellState.DISABLED,) + tuple(LATCHED_STATES):
+                self._latch_fault("bus", f"bus read failed: {exc}")
+        if st is not None and st.axes:
+            q = np.array([a.position_deg for a in st.axes][:4], float)
+            if q.size == 4:
+                self._joints = q
+                try:
+                    p = self.services.fk(q)
+                    if np.all(np.isfinite(p)):
+                        self._tcp = {"x": float(p[0]), "y": float(p[1]), "z": float(p[2]),
+                                     "yaw_deg": float(p[3])}
+                except Exception:  # noqa: BLE001 - a pose the FK cannot close is shown as before
+                    pass
+            fault = self._fault
+            if fault is not None and fault.get("stopped_mono") is None and \
+                    max(abs(a.velocity_deg_s) for a in st.axes) < 0.5:
+                fault["stopped_mono"] = time.monotonic()
+            if st.fault and self._sm.state not in LATCHED_STATES and self._sm.state is not CellState.DISABLED:
+                self._latch_fault("bus", st.fault)
+
+    def _read_chuck(self) -> None:
+        try:
+            cs = self.backend.chuck.read()
+        except Exception as exc:  # noqa: BLE001
+            if self._holding.is_set():
+                self._latch_fault("chuck", f"chuck read failed: {exc}")
+            return
+        self._chuck = {"commanded": cs.commanded, "gripped": bool(cs.gripped),
+                       "vacuum_kpa": float(cs.vacuum_kpa)}
+        if self._holding.is_set() and not cs.gripped and self._sm.state in _HOLD_STATES:
+            self._latch_fault("vacuum_loss", f"vacuum lost while carrying the part "
+                                             f"({cs.vacuum_kpa:.1f} kPa)")
+        elif cs.fault and self._sm.state in BUSY_STATES:
+            self._latch_fault("chuck", cs.fault)
 
     def _monitor_loop(self) -> None:
+        tick = 0
         while not self._closed.wait(0.02):
+            tick += 1
             self._read_devices()
+            if tick % 5 == 0 or self._holding.is_set():
+                self._read_chuck()
+            if self._subs and tick % 2 == 0:
+                self._publish({"type": "status", "data": self.status()})
+
+    def _stream(self, rows: np.ndarray) -> None:
+        """The only way setpoints reach the axes: refused outside MOTION_STATES."""
+        with self._sm.lock:
+            if self._sm.state not in MOTION_STATES:
+                raise _Aborted() if self._abort.is_set() else StateError(
+                    f"motion refused in state {self._sm.state.value}")
+            try:
+                self.backend.bus.stream(np.ascontiguousarray(rows, dtype=float))
+            except DriverError as exc:
+                fault = str(exc)
+        if "fault" in locals():
+            self._latch_fault("bus", f"stream refused: {fault}")
+            raise _Aborted()
+
+    def _capture(self) -> Frame:
+        try:
+            frame = self.backend.camera.capture()
+        except DriverError as exc:
+            self._latch_fault("camera", str(exc), quick_stop=False)
+            raise _Aborted() from None
+        last = self._last_frame
+        img = frame.image
+        problem = None
+        if last is not None and frame.sequence == last.sequence:
+            problem = f"stale frame (sequence {frame.sequence} repeated)"
+        elif not isinstance(img, np.ndarray) or img.dtype != np.uint8 or img.ndim not in (2, 3) or \
+                img.shape[:2] != (self.config.camera.height_px, self.config.camera.width_px):
+            problem = f"corrupt frame (shape {getattr(img, 'shape', None)}, dtype {getattr(img, 'dtype', None)})"
+        if problem:
+            self._latch_fault("camera", problem, quick_stop=False)
+            raise _Aborted()
+        self._last_frame = frame
+        return frame
+
+    # ---------------------------------------------------------- motion playback
+    def _settle(self, target: np.ndarray, timeout_s: float = 5.0) -> None:
+        """Wait until the queue is empty and every axis is within its following tolerance."""
+        tol = 0.05
+        deadline = time.monotonic() + timeout_s
+        bus = self.backend.bus
+        while True:
+            self._check_abort()
+            st = bus.read()
+            if st.fault:
+                self._latch_fault("bus", st.fault)
+                raise _Aborted()
+            if st.queued == 0:
+                q = np.array([a.position_deg for a in st.axes][:4])
+                if q.size == 4 and np.max(np.abs(q - target)) <= tol:
+                    return
+            if time.monotonic() > deadline:
+                self._latch_fault("following_error", f"axes did not settle at the target within "
+                                                     f"{timeout_s:g} s")
+                raise _Aborted()
+            time.sleep(bus.cycle_period_s * 2)
+
+    def _play(self, q: np.ndarray, pausable: bool = True) -> None:
+        """Stream ``q`` rows in short chunks (pause decelerates along the path), then settle."""
+        bus = self.backend.bus
+        period = bus.cycle_period_s
+        chunk = max(1, int(round(_CHUNK_S / period)))
+        n = len(q)
+        i = -1.0  # fractional index of the last row streamed
+        while i < n - 1 - 1e-9:
+            self._check_abort()
+            if pausable and self._pause_req.is_set():
+                i = self._pause_here(q, i, period)
+                continue
+            st = bus.read()
+            if st.fault:
+                self._latch_fault("bus", st.fault)
+                raise _Aborted()
+            if st.queued < 2 * chunk:
+                idx = i + np.arange(1, chunk + 1)
+                idx = idx[idx <= n - 1 + 1e-9]
+                if idx.size == 0 or idx[-1] < n - 1 - 1e-9 and idx.size < chunk:
+                    idx = np.append(idx, n - 1)
+                self._stream(rows_at(q, idx))
+                i = float(idx[-1])
+            else:
+                time.sleep(period * chunk / 4)
+        self._settle(q[-1])
+
+    def _pause_here(self, q: np.ndarray, i: float, period: float) -> float:
+        """Decelerate along ``q`` from index ``i``, hold PAUSED, then resume (or stop)."""
+        rows, i = ramp(q, max(i, 0.0), 1.0, 0.0, _PAUSE_RAMP_S, period)
+        self._stream(rows)
+        self._settle(rows[-1])
+        with self._sm.lock:
+            self._pause_req.clear()
+            self._sm.fire(Event.PAUSE, expect=CellState.EXECUTE)
+        self._log(logging.INFO, "paused")
+        while not self._resume_req.wait(0.02):
+            self._check_abort()
+            if self._stop_req.is_set():
+                with self._sm.lock:
+                    self._sm.fire(Event.STOP, expect=CellState.PAUSED)
+                self._last_error = "stopped while paused"
+                raise _Stopped()
+        with self._sm.lock:
+            self._resume_req.clear()
+            self._sm.fire(Event.RESUME, expect=CellState.PAUSED)
+        self._log(logging.INFO, "resumed")
+        rows, i = ramp(q, i, 0.0, 1.0, _PAUSE_RAMP_S, period)
+        self._stream(rows)
+        return i
+
+    def _execute(self, motion: Motion) -> None:
+        """Stream the motion; grip/release at the trajectory's grip edges (GRIP/RELEASE)."""
+        q = motion.q
+        edges = grip_edges(motion.grip)
+        bounds = [0] + [i for i, _ in edges] + [len(q)]
+        actions = [a for _, a in edges] + [None]
+        for k in range(len(bounds) - 1):
+            piece = q[bounds[k]:bounds[k + 1]]
+            if len(piece):
+                self._play(piece)
+            action = actions[k]
+            if action == "grip":
+                self._chuck_act(Event.GRIP, Event.GRIPPED, True)
+            elif action == "release":
+                self._chuck_act(Event.RELEASE, Event.RELEASED, False)
+
+    def _chuck_act(self, begin: Event, end: Event, grip: bool) -> None:
+        with self._sm.lock:
+            self._check_abort()
+            self._sm.fire(begin, expect=CellState.EXECUTE)
+        cfg = self.config.cell
+        chuck = self.backend.chuck
+        try:
+            if grip:
+                st = chuck.grip(timeout_s=max(0.5, 10 * cfg.grip_time_s))
+                if not st.gripped:
+                    raise DriverError(f"grip not confirmed by vacuum ({st.vacuum_kpa:.1f} kPa)")
+                self._holding.set()
+            else:
+                self._holding.clear()
+                chuck.release(timeout_s=max(0.5, 10 * cfg.release_time_s))
+        except DriverError as exc:
+            self._holding.clear()
+            self._latch_fault("grip" if grip else "release", str(exc))
+            raise _Aborted() from None
+        self._read_chuck()
+        with self._sm.lock:
+            self._check_abort()
+            self._sm.fire(end)
+
+    # ---------------------------------------------------------- workers
+    def _run_jog_rows(self, rows: np.ndarray) -> None:
+        if len(rows):
+            self._play(rows, pausable=False)
+        with self._sm.lock:
+            self._check_abort()
+            self._sm.fire(Event.JOG_DONE, expect=CellState.JOG)
+
+    def _run_jog_velocity(self, mode: str, axis: int, velocity: float) -> None:
+        """Hold-to-run: stream small chunks while the lease is renewed; stop short of limits."""
+        bus = self.backend.bus
+        period = bus.cycle_period_s
+        chunk = max(1, int(round(_CHUNK_S / period)))
+        lo = np.asarray(self.config.robot.joint_min_deg, float)
+        hi = np.asarray(self.config.robot.joint_max_deg, float)
+        self._read_devices()
+        q = self._joints.copy()
+        pose = np.asarray(self.services.fk(q), float)
+        v = 0.0
+        acc = _JOG_JOINT_ACC if mode == "joint" or axis == 3 else JOG_ACC
+        tcp_cap = self.config.robot.jog_speed_max
+        while True:
+            self._check_abort()
+            jog = self._jog
+            held = jog is not None and time.monotonic() < jog.expires and not self._stop_req.is_set()
+            st = bus.read()
+            if st.fault:
+                self._latch_fault("bus", st.fault)
+                raise _Aborted()
+            if st.queued >= 2 * chunk:
+                time.sleep(period * chunk / 4)
+                continue
+            rows = []
+            for _ in range(chunk):
+                want = velocity if held else 0.0
+                # TCP speed of a joint jog: cap the joint rate by the local Jacobian column
+                if mode == "joint":
+                    gain = self._tcp_gain(q, axis)
+                    if gain * abs(want) > tcp_cap:
+                        want = math.copysign(tcp_cap / gain, want)
+                # decelerate in time for the soft limits
+                stop_dist = v * v / (2 * acc)
+                nxt = self._jog_step(mode, axis, q, pose, math.copysign(stop_dist + 1e-6, v) if v else 0.0)
+                if nxt is None or np.any(nxt < lo) or np.any(nxt > hi):
+                    want = 0.0
+                dv = want - v
+                v += max(-acc * period, min(acc * period, dv))
+                step = self._jog_step(mode, axis, q, pose, v * period)
+                if step is None or np.any(step < lo) or np.any(step > hi):
+                    v = 0.0
+                    break
+                if mode == "cartesian":
+                    pose[axis] += v * period
+                q = step
+                rows.append(q.copy())
+            if rows:
+                self._stream(np.array(rows))
+            if not held and v == 0.0:
+                break
+        self._settle(q)
+        with self._sm.lock:
+            self._jog = None
+            self._check_abort()
+            self._sm.fire(Event.JOG_DONE, expect=CellState.JOG)
+
+    def _tcp_gain(self, q: np.ndarray, axis: int) -> float:
+        """mm of TCP travel per degree of joint ``axis`` at q (finite difference of FK)."""
+        if axis == 3:
+            return 0.0
+        dq = np.zeros(4)
+        dq[axis] = 1e-3
+        p0, p1 = self.services.fk(q), self.services.fk(q + dq)
+        return float(np.linalg.norm(np.asarray(p1[:3]) - np.asarray(p0[:3])) / 1e-3)
+
+    def _jog_step(self, mode: str, axis: int, q: np.ndarray, pose: np.ndarray, d: float):
+        if mode == "joint":
+            out = q.copy()
+            out[axis] += d
+            return out
+        p = pose.copy()
+        p[axis] += d
+        out = np.asarray(self.services.ik(*p), float)
+        return out if np.all(np.isfinite(out)) else None
+
+    def _run_goto(self, motion: Motion) -> None:
+        try:
+            self._execute(motion)
+        except _Stopped:
+            return
+        with self._sm.lock:
+            self._check_abort()
+            self._sm.fire(Event.ARRIVED, expect=CellState.EXECUTE)
+
+    def _run_cycles(self, n: int, steps: list[dict], method: str | None, first_id: int) -> None:
+        cycle_id = first_id
+        for k in range(n):
+            if k > 0:
+                cycle_id = self.store.begin_cycle({"steps": steps, "method": method})
+            started = time.time()
+            self._cycle = {"id": cycle_id, "index": k, "of": n, "step_index": 0, "steps": len(steps),
+                           "pick": steps[0]["pick"], "place": steps[0]["place"], "started_at": started}
+            records: list[dict] = []
+            outcome = "done"
+            try:
+                if k > 0 and self.backend.prepare_cycle is not None:
+                    self.backend.prepare_cycle(k)
+                ctx = CycleContext()
+                for si, step in enumerate(steps):
+                    self._cycle.update(step_index=si, pick=step["pick"], place=step["place"])
+                    rec = self._run_step(step, method or step.get("method") or self.config.cell.method, ctx)
+                    records.append(rec)
+                    self._counters["steps_done"] += 1
+                    last = si == len(steps) - 1 and k == n - 1
+                    with self._sm.lock:
+                        self._check_abort()
+                        if last or self._stop_req.is_set():
+                            self._sm.fire(Event.DONE, expect=CellState.VERIFY)
+                            outcome = "done" if last else "stopped"
+                            if not last:
+                                break
+                        else:
+                            self._sm.fire(Event.NEXT_STEP, expect=CellState.VERIFY)
+            except _StepAborted as exc:
+                outcome = "aborted"
+                records.append({"pick": exc.step["pick"], "place": exc.step["place"], "ok": False,
+                                "reason": exc.reason})
+                self._counters["steps_failed"] += 1
+            except _Stopped:
+                outcome = "stopped"
+            except _Aborted:
+                outcome = "estop" if self._sm.state is CellState.ESTOP else "fault"
+            finally:
+                faults = [] if self._fault is None or outcome in ("done", "aborted", "stopped") else \
+                    [{k2: v for k2, v in self._fault.items() if not k2.endswith("_mono")}]
+                ok = outcome == "done" and all(r.get("ok") for r in records)
+                self.store.end_cycle(cycle_id, outcome, ok, records, faults,
+                                     {"duration_s": time.time() - started, "method": method})
+                if outcome == "done":
+                    self._counters["cycles_done"] += 1
+                self._publish({"type": "cycle", "data": {"id": cycle_id, "outcome": outcome, "ok": ok,
+                                                         "steps": records}})
+                self._log(logging.INFO, f"cycle {cycle_id} {outcome}")
+                self._cycle = None
+            if outcome != "done":
+                return
+
+    def _run_step(self, step: dict, method: str, ctx: CycleContext) -> dict:
+        """One 'pick A, place on B' step: CAPTURE ... VERIFY (state VERIFY on return)."""
+        pick_label, place_label = step["pick"], step["place"]
+        cfg = self.config.cell
+        frame = self._capture()
+        self._checkpoint(Event.CAPTURED, step)
+        t_image = frame.timestamp_s
+        try:
+            acq = self.services.acquire(frame.image, (pick_label, place_label), method)
+        except UserError as exc:
+            raise self._step_abort(step, f"acquire: {exc}")
+        parts = robot_parts(acq, self._calibration, self.services.part_heights,
+                            cfg.unknown_part_height_mm, ctx)
+        self._last_acq = {**acq, "robot_parts": [p.to_json() for p in parts]}
+        self._publish({"type": "acquisition", "data": {"parts": len(parts), "method": method}})
+        try:
+            a = find_part(parts, pick_label, "pick", ctx)
+            b = find_part(parts, place_label, "place", ctx, exclude=a)
+        except StepError as exc:
+            raise self._step_abort(step, str(exc))
+        others = [p for p in parts if p is not a and p is not b]
+        scene = build_scene(a, b, others, home=cfg.home.model_dump(), table_z=cfg.table_z,
+                            clearance_mm=cfg.clearance_mm)
+        self._checkpoint(Event.ACQUIRED, step)
+        try:
+            motion = self.services.plan_pick_place(scene)
+            motion = motion.resampled(self.backend.bus.cycle_period_s)
+            self._check_motion(motion, "plan")
+        except UserError as exc:
+            raise self._step_abort(step, f"plan: {exc}")
+        with self._sm.lock:
+            self._set_last_plan(motion, scene)
+            self._check_abort()
+            self._sm.fire(Event.PLANNED, expect=CellState.PLAN)
+            image_to_motion_ms = (time.monotonic() - t_image) * 1000.0
+        t_exec = time.monotonic()
+        self._execute(motion)
+        with self._sm.lock:
+            self._check_abort()
+            self._sm.fire(Event.EXECUTED, expect=CellState.EXECUTE)
+        executed_s = time.monotonic() - t_exec
+        frame2 = self._capture()
+        try:
+            acq2 = self.services.acquire(frame2.image, (pick_label, place_label), method)
+        except UserError as exc:
+            raise self._step_abort(step, f"verify: {exc}")
+        parts2 = robot_parts(acq2, self._calibration, self.services.part_heights,
+                             cfg.unknown_part_height_mm, ctx)
+        self._last_acq = {**acq2, "robot_parts": [p.to_json() for p in parts2]}
+        ver = verify_placement(parts2, a, b, tolerance_mm=cfg.placement_tolerance_mm,
+                               tolerance_deg=cfg.placement_tolerance_deg)
+        if not ver.ok:
+            self._latch_fault("placement", ver.reason, quick_stop=False)
+            raise _Aborted()
+        ctx.placed(a, b)
+        return {"pick": pick_label, "place": place_label, "ok": True, "method": method,
+                "verified_by_vision": ver.measured, "vision_error_mm": ver.error_mm,
+                "vision_error_deg": ver.error_deg, "image_to_motion_ms": image_to_motion_ms,
+                "plan_ms": motion.summary.get("plan_ms"), "motion_s": motion.duration_s,
+                "executed_s": executed_s, "pick_pose": a.to_json(), "place_pose": b.to_json(),
+                "acquire_ms": acq.get("elapsed_ms")}
+
+    def _checkpoint(self, event: Event, step: dict) -> None:
+        """Fire a cycle event unless aborted (raise) or a stop is pending before any motion."""
+        with self._sm.lock:
+            self._check_abort()
+            if self._stop_req.is_set():
+                self._sm.fire(Event.STOP)
+                self._last_error = "stopped"
+                raise _Stopped()
+            self._sm.fire(event)
+
+    def _step_abort(self, step: dict, reason: str) -> "_StepAborted":
+        self._check_abort()
+        self._abort_step(f"{step['pick']} -> {step['place']}: {reason}")
+        return _StepAborted(step, reason)
+
+
+def draw_acquisition(image: np.ndarray, acq: dict) -> np.ndarray:
+    """The acquisition drawn on the frame: targets green with label/angle, obstacles red, unknown grey."""
+    import cv2
+
+    out = cv2.cvtColor(image, cv2.COLOR_GRAY2BGR) if image.ndim == 2 else image.copy()
+    for p in acq.get("parts", []):
+        u, v = p["centroid_px"]
+        r = float(p.get("radius_px") or 10.0)
+        colour = (0, 200, 0) if p.get("role") == "target" else (0, 0, 220) if p.get("label") else (128, 128, 128)
+        c = (int(round(u)), int(round(v)))
+        cv2.circle(out, c, int(round(r)), colour, 1, cv2.LINE_AA)
+        a = math.radians(float(p.get("angle_deg") or 0.0))
+        cv2.line(out, c, (int(round(u + r * math.cos(a))), int(round(v - r * math.sin(a)))), colour, 1,
+                 cv2.LINE_AA)
+        text = f"{p.get('label') or '?'} {float(p.get('angle_deg') or 0):.1f}"
+        cv2.putText(out, text, (c[0] - int(r), c[1] - int(r) - 3), cv2.FONT_HERSHEY_SIMPLEX, 0.35, colour, 1,
+                    cv2.LINE_AA)
+    return out
+
+
+class _Stopped(Exception):
+    """A stop request ended the worker in IDLE (state already handled)."""
+
+
+class _StepAborted(Exception):
+    def __init__(self, step: dict, reason: str) -> None:
+        super().__init__(reason)
+        self.step, self.reason = step, reason
+
+
+def _finite(value, name: str) -> float:
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        raise UserError(f"{name}: expected a number, got {value!r}") from None
+    if not math.isfinite(v):
+        raise UserError(f"{name}: must be finite, got {value!r}")
+    return v
+
+
+def _joint_axis(axis) -> int:
+    if isinstance(axis, bool) or not isinstance(axis, (int, str)) or str(axis) not in ("0", "1", "2", "3"):
+        raise UserError(f"axis: a joint jog needs axis 0..3, got {axis!r}")
+    return int(axis)
+
+
+def _cart_axis(axis) -> int:
+    names = {"x": 0, "y": 1, "z": 2, "yaw": 3}
+    if not isinstance(axis, str) or axis not in names:
+        raise UserError(f"axis: a cartesian jog needs axis x, y, z or yaw, got {axis!r}")
+    return names[axis]
+
+
+def _pose_text(p) -> str:
+    return f"(x {p[0]:.1f}, y {p[1]:.1f}, z {p[2]:.1f}, yaw {p[3]:.1f})"

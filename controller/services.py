@@ -1,0 +1,127 @@
+"""The decision functions the cell controller calls, bound to one config.
+
+``Services`` bundles vision (acquire), planning (pick-and-place, point-to-point
+move) and kinematics (fk/ik) behind plain callables over dicts and arrays, so
+the state machine does not depend on those packages' classes and its unit tests
+can pass small fakes. ``default_services(config)`` binds the project's own.
+
+Shapes:
+- ``acquire(image, targets, method) -> dict``: DESIGN §3 acquire JSON.
+- ``plan_pick_place(scene_json) -> Motion``; ``plan_move(start, goal, obstacles) -> Motion``
+  with start/goal {x, y, z, yaw_deg} and obstacles [{x, y, radius_mm, height_mm}].
+  Both raise UserError (PlanningError) with the reason when no plan exists.
+- ``fk(q4_deg) -> (x, y, z, yaw_deg)`` (NaNs when not closing); ``ik(x, y, z, yaw_deg) -> q4_deg``
+  (NaNs when unreachable).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Callable, Mapping
+
+import numpy as np
+
+from controller.config import CellFileConfig
+
+
+@dataclass(frozen=True)
+class Motion:
+    """A trajectory sampled at ``period_s``: the rows the axes receive (units mm, deg, s)."""
+
+    t: np.ndarray  # (n,)
+    q: np.ndarray  # (n, 4) deg
+    xyz: np.ndarray  # (n, 3) mm
+    yaw: np.ndarray  # (n,) deg
+    grip: np.ndarray  # (n,) bool: the chuck holds the part
+    segments: tuple[dict, ...]  # {name, t_start, t_end}
+    period_s: float
+    summary: dict = field(default_factory=dict)  # the planner's JSON (duration_s, plan_ms, limits, ...)
+
+    @property
+    def duration_s(self) -> float:
+        return float(self.t[-1] - self.t[0]) if len(self.t) else 0.0
+
+    def resampled(self, period_s: float) -> "Motion":
+        """The same motion sampled at another period (linear interpolation; grip by nearest)."""
+        if abs(period_s - self.period_s) < 1e-12 or len(self.t) < 2:
+            return self
+        t = np.arange(self.t[0], self.t[-1] + period_s / 2, period_s)
+        interp = lambda a: np.column_stack([np.interp(t, self.t, a[:, i]) for i in range(a.shape[1])])
+        idx = np.clip(np.searchsorted(self.t, t), 0, len(self.t) - 1)
+        return Motion(t=t, q=interp(self.q), xyz=interp(self.xyz), yaw=np.interp(t, self.t, self.yaw),
+                      grip=self.grip[idx], segments=self.segments, period_s=period_s,
+                      summary=self.summary)
+
+    def to_json(self) -> dict:
+        """summary + trajectory lists (t, xyz, yaw, q, grip) + segments, for the GUI."""
+        return {**self.summary, "duration_s": self.duration_s, "period_s": self.period_s,
+                "segments": [dict(s) for s in self.segments],
+                "trajectory": {"t": self.t.round(6).tolist(), "xyz": self.xyz.round(4).tolist(),
+                               "yaw": self.yaw.round(4).tolist(), "q": self.q.round(5).tolist(),
+                               "grip": [int(g) for g in self.grip]}}
+
+
+@dataclass(frozen=True)
+class Services:
+    acquire: Callable[[np.ndarray, tuple[str, ...], str], dict]
+    plan_pick_place: Callable[[dict], Motion]
+    plan_move: Callable[[dict, dict, list[dict]], Motion]
+    fk: Callable[[np.ndarray], np.ndarray]
+    ik: Callable[[float, float, float, float], np.ndarray]
+    part_heights: Mapping[str, float]  # label -> height mm
+    overlay: Callable[[np.ndarray, dict], np.ndarray] | None = None  # draw an acquisition
+
+
+def motion_from_plan(plan: Any, period_s: float) -> Motion:
+    """A Motion from controller.planning's Plan (trajectory arrays + segments + to_json())."""
+    tr = plan.trajectory
+    get = (lambda k: tr[k]) if isinstance(tr, Mapping) else (lambda k: getattr(tr, k))
+    summary = plan.to_json() if hasattr(plan, "to_json") else {}
+    summary = {k: v for k, v in summary.items() if k not in ("trajectory", "path")} | (
+        {"path": summary["path"]} if "path" in summary else {})
+    segs = tuple({"name": s["name"] if isinstance(s, Mapping) else s.name,
+                  "t_start": float(s["t_start"] if isinstance(s, Mapping) else s.t_start),
+                  "t_end": float(s["t_end"] if isinstance(s, Mapping) else s.t_end)}
+                 for s in plan.segments)
+    t = np.asarray(get("t"), float)
+    return Motion(t=t, q=np.asarray(get("q"), float), xyz=np.asarray(get("xyz"), float),
+                  yaw=np.asarray(get("yaw"), float), grip=np.asarray(get("grip"), bool),
+                  segments=segs, period_s=float(t[1] - t[0]) if len(t) > 1 else period_s,
+                  summary=summary)
+
+
+def default_services(config: CellFileConfig) -> Services:
+    """The project's vision, planner and kinematics, bound to ``config``."""
+    from controller import planning, vision
+    from controller.kinematics import RotaryDelta
+
+    robot = config.robot
+    kin = RotaryDelta.from_config(robot)
+    library = vision.load_library(config.library_dir)
+    period = robot.control_period_s
+    interp = config.cell.interp
+    pose_method = config.cell.pose
+
+    def acquire(image: np.ndarray, targets: tuple[str, ...], method: str) -> dict:
+        return vision.acquire(image, library, method=method, pose=pose_method,
+                              targets=tuple(targets)).to_json()
+
+    def plan_pick_place(scene: dict) -> Motion:
+        plan = planning.plan_pick_place(planning.Scene.from_json(scene), robot, interp=interp)
+        return motion_from_plan(plan, period)
+
+    def plan_move(start: dict, goal: dict, obstacles: list[dict]) -> Motion:
+        plan = planning.plan_move(start, goal, obstacles, robot)
+        return motion_from_plan(plan, period)
+
+    def fk(q: np.ndarray) -> np.ndarray:
+        q = np.asarray(q, float).reshape(4)
+        xyz = kin.fk(q[None, :3])[0]
+        return np.array([xyz[0], xyz[1], xyz[2], q[3]])
+
+    def ik(x: float, y: float, z: float, yaw_deg: float) -> np.ndarray:
+        return np.asarray(kin.ik_pose(np.array([[x, y, z]]), np.array([yaw_deg]))[0], float)
+
+    heights = {p.name: float(p.height_mm) for p in library.parts}
+    overlay = getattr(vision, "draw_overlay", None)
+    return Services(acquire=acquire, plan_pick_place=plan_pick_place, plan_move=plan_move, fk=fk,
+                    ik=ik, part_heights=heights, overlay=overlay)

@@ -1,0 +1,377 @@
+"""CellController on fake devices: cycle, guards, latch, pause/stop, jog, teach, goto, calibration."""
+import math
+import time
+
+import numpy as np
+import pytest
+
+import cellfakes as cf
+from controller.cell import CellController, CellState, StateError
+from controller.config import parse_config
+from controller.errors import CellFault, UserError
+from controller.store import Store
+
+
+def _config(tasks=(("a", "b"),), **cell):
+    return parse_config({"cell": {"tasks": [{"pick": p, "place": q} for p, q in tasks], **cell},
+                         "robot": {"control_period_s": cf.PERIOD}})
+
+
+@pytest.fixture
+def cell(tmp_path):
+    made = []
+
+    def make(parts=None, tasks=(("a", "b"),), plan_error=None, calibrate=True, **cell_kw):
+        world = cf.World(parts or {"a": (-300.0, 100.0, 10.0), "b": (300.0, -100.0, 40.0),
+                                   "c": (0.0, 0.0, 0.0)})
+        backend = cf.fake_backend(world)
+        ctl = CellController(_config(tasks, **cell_kw), backend, Store(tmp_path / f"s{len(made)}.db"),
+                             services=cf.fake_services(world, plan_error))
+        made.append(ctl)
+        if calibrate:
+            ctl.calibrate(cf.identity_calibration_rows())
+        ctl.world = world
+        return ctl
+
+    yield make
+    for c in made:
+        c.shutdown()
+
+
+def _wait_state(ctl, states, timeout=20.0):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if ctl.state in states:
+            return ctl.state
+        time.sleep(0.005)
+    raise AssertionError(f"state stayed {ctl.state}, wanted {states}")
+
+
+def test_full_cycle_places_a_on_b(cell):
+    ctl = cell()
+    q = ctl.subscribe()
+    ctl.power_on()
+    assert ctl.state is CellState.IDLE
+    ctl.start(cycles=1)
+    assert ctl.wait(30) is CellState.IDLE, ctl.status()
+    a, b = ctl.world.parts["a"], ctl.world.parts["b"]
+    assert math.hypot(a["x"] - b["x"], a["y"] - b["y"]) < 0.5
+    assert a["z"] == pytest.approx(cf.HEIGHTS["b"])
+    assert (a["yaw"] - b["yaw"]) % 360 == pytest.approx(0.0, abs=0.5)
+    log = ctl.recent_cycles(1)[0]
+    assert log["outcome"] == "done" and log["ok"] is True and log["steps"][0]["pick"] == "a"
+    seen = []
+    while not q.empty():
+        item = q.get_nowait()
+        if item["type"] == "transition":
+            seen.append(item["data"]["to"])
+    for s in ("CAPTURE", "ACQUIRE", "PLAN", "EXECUTE", "GRIP", "RELEASE", "VERIFY", "IDLE"):
+        assert s in seen
+    plan = ctl.last_plan()
+    assert len(plan["trajectory"]["q"]) == len(plan["trajectory"]["t"]) > 10
+    assert ctl.status()["counters"]["cycles_done"] == 1
+
+
+def test_two_step_stack(cell):
+    ctl = cell(tasks=(("a", "b"), ("c", "a")))
+    ctl.power_on()
+    ctl.start()
+    assert ctl.wait(60) is CellState.IDLE, ctl.status()
+    a, b, c = (ctl.world.parts[k] for k in "abc")
+    assert math.hypot(c["x"] - b["x"], c["y"] - b["y"]) < 0.5
+    assert c["z"] == pytest.approx(cf.HEIGHTS["b"] + cf.HEIGHTS["a"])
+
+
+def test_wrong_state_commands_refused_with_reason(cell):
+    ctl = cell()
+    with pytest.raises(StateError, match="DISABLED"):
+        ctl.start()
+    with pytest.raises(StateError, match="jog: allowed only in IDLE"):
+        ctl.jog("joint", 0, 1.0)
+    with pytest.raises(StateError):
+        ctl.resume()
+    with pytest.raises(StateError, match="nothing to reset"):
+        ctl.reset()
+    assert ctl.backend.bus.streamed_rows == 0
+
+
+def test_start_needs_calibration(cell):
+    ctl = cell(calibrate=False)
+    ctl.power_on()
+    with pytest.raises(StateError, match="not calibrated"):
+        ctl.start()
+    assert ctl.state is CellState.IDLE
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    ({"cycles": 0}, "cycles"), ({"cycles": "3"}, "cycles"), ({"method": "magic"}, "method"),
+    ({"steps": [{"pick": "a"}]}, r"steps\[0\]"), ({"steps": [{"pick": "zz", "place": "a"}]}, "unknown part"),
+    ({"steps": [{"pick": "a", "place": "a"}]}, "same part"),
+])
+def test_bad_start_arguments(cell, kwargs, match):
+    ctl = cell()
+    ctl.power_on()
+    with pytest.raises(UserError, match=match):
+        ctl.start(**kwargs)
+    assert ctl.state is CellState.IDLE and ctl.backend.bus.streamed_rows == 0
+
+
+def test_estop_latches_until_reset(cell):
+    ctl = cell()
+    ctl.power_on()
+    ctl.start()
+    _wait_state(ctl, {CellState.EXECUTE})
+    ctl.estop("test")
+    assert ctl.state is CellState.ESTOP
+    assert ctl.backend.bus.quick_stops >= 1
+    ctl.wait(10)
+    rows = ctl.backend.bus.streamed_rows
+    for cmd in (ctl.start, ctl.power_on, lambda: ctl.jog("joint", 0, 1.0), lambda: ctl.goto("x")):
+        with pytest.raises(UserError):
+            cmd()
+    assert ctl.backend.bus.streamed_rows == rows  # nothing moved while latched
+    assert ctl.status()["fault"]["kind"] == "estop"
+    assert ctl.recent_cycles(1)[0]["outcome"] == "estop"
+    ctl.reset()
+    assert ctl.state is CellState.DISABLED and ctl.status()["fault"] is None
+    ctl.power_on()
+    assert ctl.state is CellState.IDLE
+
+
+def test_bus_fault_latches_fault(cell):
+    ctl = cell()
+    ctl.power_on()
+    ctl.start()
+    _wait_state(ctl, {CellState.EXECUTE})
+    ctl.backend.bus.inject("heartbeat lost: node 2")
+    _wait_state(ctl, {CellState.FAULT})
+    ctl.wait(10)
+    st = ctl.status()
+    assert st["fault"]["kind"] == "bus" and "heartbeat" in st["fault"]["text"]
+    with pytest.raises(StateError, match="latch"):
+        ctl.start()
+    ctl.reset()
+    assert ctl.state is CellState.DISABLED
+
+
+def test_reset_refused_while_cause_persists(cell):
+    ctl = cell()
+    ctl.power_on()
+    ctl.backend.bus.inject("bus off")
+    _wait_state(ctl, {CellState.FAULT})
+    ctl.backend.bus.fault_reset = lambda: None  # the cause does not go away
+    with pytest.raises(CellFault, match="persists"):
+        ctl.reset()
+    assert ctl.state is CellState.FAULT
+
+
+def test_grip_not_confirmed_is_fault(cell):
+    ctl = cell()
+    ctl.backend.chuck.fail_grip = True
+    ctl.power_on()
+    ctl.start()
+    _wait_state(ctl, {CellState.FAULT})
+    assert ctl.status()["fault"]["kind"] == "grip"
+    assert ctl.world.parts["a"]["x"] == -300.0
+
+
+def test_vacuum_loss_in_transfer_is_fault(cell):
+    ctl = cell()
+    ctl.power_on()
+    ctl.start()
+    deadline = time.monotonic() + 20
+    while ctl.world.held is None and time.monotonic() < deadline:
+        time.sleep(0.002)
+    time.sleep(0.05)
+    ctl.backend.chuck.lose_vacuum()
+    _wait_state(ctl, {CellState.FAULT})
+    assert ctl.status()["fault"]["kind"] == "vacuum_loss"
+
+
+def test_missing_part_aborts_without_motion(cell):
+    ctl = cell(parts={"b": (300.0, -100.0, 0.0)})
+    ctl.power_on()
+    ctl.start()
+    assert ctl.wait(10) is CellState.IDLE
+    assert ctl.backend.bus.streamed_rows == 0
+    assert "pick part 'a' is not in the image" in ctl.status()["last_error"]
+    assert ctl.recent_cycles(1)[0]["outcome"] == "aborted"
+
+
+def test_plan_failure_aborts_without_motion(cell):
+    ctl = cell(plan_error="no clearance over obstacle 0")
+    ctl.power_on()
+    ctl.start()
+    assert ctl.wait(10) is CellState.IDLE
+    assert ctl.backend.bus.streamed_rows == 0
+    assert "no clearance" in ctl.status()["last_error"]
+
+
+def test_pause_resume_completes_on_path(cell):
+    ctl = cell()
+    ctl.power_on()
+    ctl.start()
+    _wait_state(ctl, {CellState.EXECUTE})
+    ctl.pause()
+    _wait_state(ctl, {CellState.PAUSED})
+    q1 = ctl.backend.bus.read().axes
+    time.sleep(0.1)
+    q2 = ctl.backend.bus.read().axes
+    assert [a.position_deg for a in q1] == [a.position_deg for a in q2]  # held still
+    ctl.resume()
+    assert ctl.wait(30) is CellState.IDLE
+    assert ctl.recent_cycles(1)[0]["outcome"] == "done"
+
+
+def test_stop_while_paused_goes_idle(cell):
+    ctl = cell()
+    ctl.power_on()
+    ctl.start()
+    _wait_state(ctl, {CellState.EXECUTE})
+    ctl.pause()
+    _wait_state(ctl, {CellState.PAUSED})
+    ctl.stop()
+    assert ctl.wait(10) is CellState.IDLE
+    assert ctl.recent_cycles(1)[0]["outcome"] == "stopped"
+
+
+def test_stop_finishes_the_step(cell):
+    ctl = cell(tasks=(("a", "b"), ("c", "a")))
+    ctl.power_on()
+    ctl.start()
+    _wait_state(ctl, {CellState.EXECUTE})
+    ctl.stop()
+    assert ctl.wait(30) is CellState.IDLE
+    log = ctl.recent_cycles(1)[0]
+    assert log["outcome"] == "stopped" and len(log["steps"]) == 1
+    assert ctl.world.parts["a"]["z"] == pytest.approx(cf.HEIGHTS["b"])  # step 1 done
+    assert ctl.world.parts["c"]["z"] == 0.0  # step 2 not started
+
+
+def test_jog_steps_and_soft_limits(cell):
+    ctl = cell()
+    ctl.power_on()
+    res = ctl.jog("joint", 1, 5.0, speed=100.0)
+    assert ctl.state is CellState.IDLE
+    assert ctl.backend.bus.read().axes[1].position_deg == pytest.approx(5.0)
+    assert res["to"][1] == pytest.approx(5.0)
+    ctl.jog("cartesian", "x", 20.0, speed=200.0)
+    assert ctl.backend.bus.read().axes[0].position_deg == pytest.approx(2.0, abs=1e-9)
+    rows = ctl.backend.bus.streamed_rows
+    with pytest.raises(UserError, match="soft limits"):
+        ctl.jog("joint", 0, 500.0)
+    with pytest.raises(UserError, match="250"):
+        ctl.jog("joint", 0, 1.0, speed=400.0)
+    with pytest.raises(UserError, match="workspace"):
+        ctl.jog("cartesian", "z", -1000.0)
+    with pytest.raises(UserError, match="axis"):
+        ctl.jog("cartesian", "w", 1.0)
+    assert ctl.backend.bus.streamed_rows == rows
+
+
+def _tcp_speeds(rows):
+    xyz = np.array([cf.fk(r)[:3] for r in rows])
+    return np.linalg.norm(np.diff(xyz, axis=0), axis=1) / cf.PERIOD
+
+
+def test_jog_tcp_speed_stays_under_limit(cell):
+    ctl = cell()
+    ctl.power_on()
+    ctl.jog("cartesian", "y", 60.0, speed=250.0)
+    ctl.jog("joint", 0, 10.0)  # a joint jog is slowed to keep the TCP under the limit too
+    speeds = _tcp_speeds(ctl.backend.bus.history)
+    assert 200.0 < speeds.max() <= 250.0 + 1e-6
+    assert ctl.backend.bus.read().axes[0].position_deg == pytest.approx(10.0)
+
+
+def test_hold_to_run_stops_without_renewal(cell):
+    ctl = cell()
+    ctl.power_on()
+    ctl.jog_velocity("cartesian", "x", 100.0)
+    assert ctl.wait(10) is CellState.IDLE  # the lease ran out by itself
+    moved_once = ctl.backend.bus.read().axes[0].position_deg * 10
+    assert 0 < moved_once < 100.0
+    ctl.jog_velocity("cartesian", "x", 100.0)
+    for _ in range(10):
+        time.sleep(0.1)
+        ctl.jog_renew()
+    ctl.jog_stop()
+    assert ctl.state is CellState.IDLE
+    assert ctl.backend.bus.read().axes[0].position_deg * 10 - moved_once > moved_once  # renewed: further
+    assert _tcp_speeds(ctl.backend.bus.history).max() <= 100.0 + 1e-6
+    with pytest.raises(StateError, match="no hold-to-run"):
+        ctl.jog_renew()
+
+
+def test_hold_to_run_stops_short_of_soft_limit(cell):
+    ctl = cell()
+    ctl.power_on()
+    ctl.jog_velocity("joint", 0, 50.0)
+    for _ in range(60):
+        time.sleep(0.05)
+        if ctl.state is CellState.IDLE:
+            break
+        ctl.jog_renew()
+    ctl.jog_stop()
+    q0 = ctl.backend.bus.read().axes[0].position_deg
+    assert q0 <= ctl.config.robot.joint_max_deg[0] + 1e-9
+
+
+def test_teach_points_and_goto(cell):
+    ctl = cell()
+    ctl.power_on()
+    ctl.jog("cartesian", "x", 50.0)
+    p = ctl.teach("above-a", pixel=(100.0, 200.0))
+    assert p["x"] == pytest.approx(50.0) and p["pixel"] == [100.0, 200.0]
+    ctl.jog("cartesian", "y", -40.0)
+    ctl.goto("above-a", wait=True)
+    assert ctl.state is CellState.IDLE
+    assert ctl.backend.bus.read().axes[1].position_deg == pytest.approx(0.0, abs=1e-9)
+    assert [q["name"] for q in ctl.points()] == ["above-a"]
+    with pytest.raises(UserError, match="no taught point"):
+        ctl.goto("nowhere")
+    with pytest.raises(UserError, match="name"):
+        ctl.teach("bad name!")
+    with pytest.raises(UserError, match="outside"):
+        ctl.teach("p", pixel=(900, 10))
+    ctl.delete_point("above-a")
+    assert ctl.points() == []
+
+
+def test_goto_beyond_soft_limits_refused(cell):
+    ctl = cell()
+    ctl.power_on()
+    ctl.store.put_point("far", 900.0, 0.0, -1500.0, 0.0, [90, 0, 0, 0])  # x 900 -> q0 90 ok
+    ctl.store.put_point("bad", 0.0, 0.0, -1500.0, 500.0, [0, 0, 0, 500])  # yaw beyond +-360
+    rows = ctl.backend.bus.streamed_rows
+    with pytest.raises(UserError, match="soft limits"):
+        ctl.goto("bad")
+    assert ctl.state is CellState.IDLE and ctl.backend.bus.streamed_rows == rows
+
+
+def test_calibrate_from_taught_points(cell, tmp_path):
+    ctl = cell(calibrate=False)
+    ctl.power_on()
+    for i, (u, v, x, y) in enumerate(cf.identity_calibration_rows()):
+        ctl.store.put_point(f"cal-{i}", x, y, -1700.0, 0.0, [0, 0, 0, 0], pixel=(u, v))
+    res = ctl.calibrate()
+    assert res["points"] == 5 and res["rms_residual_mm"] < 1e-6 and res["mirror"] is True
+    assert ctl.status()["calibrated"] is True
+    assert ctl.store.latest_calibration()["points"] == 5
+    with pytest.raises(UserError, match="at least 4"):
+        ctl.calibrate([(0, 0, 0, 0)])
+
+
+def test_camera_png(cell):
+    ctl = cell()
+    png = ctl.camera_png(overlay=False)
+    assert png[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_status_is_json(cell):
+    import json
+
+    ctl = cell()
+    st = ctl.status()
+    json.dumps(st)
+    assert st["state"] == "DISABLED" and "power_on" in st["allowed"]
