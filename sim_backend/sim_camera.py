@@ -1,0 +1,191 @@
+"""The simulated camera: renders the world model as the cell's camera would see it.
+
+The camera's true pose is config ``[sim].camera`` (center_x, center_y,
+mm_per_px, yaw_deg, mirror): an orthographic camera looking down, the image
+centre over table (center_x, center_y), the image x axis at ``yaw_deg`` in
+the table frame, and (``mirror``, the normal case for a camera above the
+table) image y pointing opposite to the table direction 90 deg from image x.
+``camera_view`` is that table-mm <-> image-px truth in one place; the
+calibration tests compare against it.
+
+Poses: a part's table (yaw, flipped) is what it looks like seen from above:
+its reference (mirrored left-right when flipped) turned by yaw CCW. With the
+normal camera (mirror = true) the image pose is the same shape seen on
+screen: image flipped = table flipped, and the direction of the image
+reference's x axis (``Calibration.yaw_to_table(angle_deg)``) is the yaw.
+With a mirrored view (mirror = false) the image shows every part mirrored:
+flipped toggles and the yaw is that direction + 180 deg (``image_to_pose``).
+
+Faults (``inject``) for the reliability work: ``camera_fail`` (capture
+raises DriverError and latches), ``corrupt_frame`` (a torn frame: the lower
+rows zero-filled, which ``CameraBase`` refuses as CorruptFrame) and
+``stale_frame`` (the previous frame again, same sequence number).
+"""
+from __future__ import annotations
+
+import enum
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from drivers.camera_base import CameraBase
+from drivers.interfaces import DriverConfigError, DriverError, Frame, LifecycleState
+from sim_backend.scene_render import Placement, RenderedScene, render_scene
+from sim_backend.world import World, part_to_table
+
+
+@dataclass(frozen=True)
+class CameraView:
+    """Table mm -> image px of the simulated camera (an affine map: orthographic, looking down)."""
+
+    affine: np.ndarray  # 2x3: (u, v) = affine @ (x, y, 1)
+    mm_per_px: float
+    size_px: tuple[int, int]  # (width, height)
+
+    def to_px(self, xy) -> np.ndarray:
+        """Image (u, v) px of table points (..., 2) mm."""
+        return np.asarray(xy, float) @ self.affine[:, :2].T + self.affine[:, 2]
+
+    def to_table(self, uv) -> np.ndarray:
+        """Table (x, y) mm of image points (..., 2) px."""
+        h = self.homography()
+        return np.asarray(uv, float) @ h[:2, :2].T + h[:2, 2]
+
+    def homography(self) -> np.ndarray:
+        """The true image px -> table mm homography (3x3), what `deltacell calibrate` should find."""
+        full = np.vstack([self.affine, [0.0, 0.0, 1.0]])
+        return np.linalg.inv(full)
+
+    def pose_to_image(self, x: float, y: float, yaw_deg: float, flipped: bool
+                      ) -> tuple[tuple[float, float], float, bool]:
+        """A part's table pose as DESIGN's image pose: centroid px, angle_deg (CCW on screen, [0, 360)), flipped."""
+        m = self.affine[:, :2] @ part_to_table(yaw_deg, flipped)  # part mm -> image px
+        image_flipped = bool(np.linalg.det(m) < 0)
+        angle = math.degrees(math.atan2(m[0, 1], -m[0, 0] if image_flipped else m[0, 0])) % 360.0
+        u, v = self.to_px((x, y))
+        return (float(u), float(v)), angle, image_flipped
+
+
+    def image_to_pose(self, centroid_px: tuple[float, float], angle_deg: float, flipped: bool
+                      ) -> tuple[float, float, float, bool]:
+        """Inverse of ``pose_to_image``: table (x, y) mm, yaw deg in [0, 360), physically flipped."""
+        x, y = self.to_table(centroid_px)
+        mirror = np.linalg.det(self.affine[:, :2]) < 0
+        table_flipped = bool(flipped) == bool(mirror)
+        # direction of the image reference's x axis, in the table frame
+        a = math.radians(angle_deg)
+        d = np.linalg.inv(self.affine[:, :2]) @ np.array([math.cos(a), -math.sin(a)])
+        yaw = math.degrees(math.atan2(d[1], d[0])) + (0.0 if mirror else 180.0)
+        return float(x), float(y), yaw % 360.0, table_flipped
+
+
+def camera_view(camera, size_px: tuple[int, int]) -> CameraView:
+    """The truth mapping of a ``[sim].camera`` (SimCameraTruth) for an image of ``size_px`` (width, height)."""
+    c, s = math.cos(math.radians(camera.yaw_deg)), math.sin(math.radians(camera.yaw_deg))
+    ex = (c, s)  # image x axis in the table frame
+    ey = (s, -c) if camera.mirror else (-s, c)
+    lin = np.array([ex, ey]) / camera.mm_per_px
+    centre = np.array([(size_px[0] - 1) / 2.0, (size_px[1] - 1) / 2.0])
+    offset = centre - lin @ np.array([camera.center_x, camera.center_y])
+    return CameraView(np.hstack([lin, offset[:, None]]), float(camera.mm_per_px), (int(size_px[0]), int(size_px[1])))
+
+
+def world_placements(world: World, view: CameraView) -> tuple[list[Placement], list[int]]:
+    """Placements of the world's parts, drawn bottom-up (the held part last), and their world indices."""
+    parts = world.parts()
+    order = sorted(range(len(parts)), key=lambda i: (parts[i].held, parts[i].z))
+    placements = []
+    for i in order:
+        p = parts[i]
+        centroid, angle, flipped = view.pose_to_image(p.x, p.y, p.yaw_deg, p.flipped)
+        placements.append(Placement(p.label, centroid, angle, flipped))
+    return placements, order
+
+
+class SimCameraFault(enum.Enum):
+    CAMERA_FAIL = "camera_fail"
+    CORRUPT_FRAME = "corrupt_frame"
+    STALE_FRAME = "stale_frame"
+
+
+class SimCamera(CameraBase):
+    """``drivers.interfaces.Camera`` rendering the world through ``scene_render.render_scene``."""
+
+    def __init__(self, world: World, view: CameraView, *, noise_sigma: float = 2.0, light_gradient: float = 0.1,
+                 seed: int = 0, background: str = "light") -> None:
+        super().__init__()
+        self.world = world
+        self.view = view
+        self.size_px = view.size_px
+        self.name = "sim camera"
+        self.noise_sigma = noise_sigma
+        self.light_gradient = light_gradient
+        self.seed = seed
+        self.background = background
+        self._faults: dict[SimCameraFault, int | None] = {}
+        self._last_frame: Frame | None = None
+        #: the last rendered scene (image + truth in image px) and the world index of each drawn part
+        self.last_scene: RenderedScene | None = None
+        self.last_indices: list[int] = []
+
+    @classmethod
+    def from_config(cls, world: World, config) -> "SimCamera":
+        """From a CellFileConfig with a [sim] section: its camera pose, noise and light; [camera] size."""
+        sim = config.sim
+        view = camera_view(sim.camera, (config.camera.width_px, config.camera.height_px))
+        return cls(world, view, noise_sigma=sim.noise_sigma, light_gradient=sim.light_gradient, seed=sim.seed)
+
+    def inject(self, fault: SimCameraFault | str, count: int | None = 1) -> None:
+        """Switch a fault on for the next ``count`` captures (None: until cleared)."""
+        with self._lock:
+            self._faults[SimCameraFault(fault)] = count
+
+    def clear(self, fault: SimCameraFault | str | None = None) -> None:
+        with self._lock:
+            if fault is None:
+                self._faults.clear()
+            else:
+                self._faults.pop(SimCameraFault(fault), None)
+
+    def _take(self, fault: SimCameraFault) -> bool:
+        if fault not in self._faults:
+            return False
+        n = self._faults[fault]
+        if n is not None:
+            if n <= 1:
+                del self._faults[fault]
+            else:
+                self._faults[fault] = n - 1
+        return True
+
+    def _open(self) -> None:
+        from sim_backend.part_models import part_models
+
+        known = {m.name for m in part_models()}
+        unknown = sorted({p.label for p in self.world.parts()} - known)
+        if unknown:
+            raise DriverConfigError(f"sim camera: no model to render part(s) {', '.join(unknown)}")
+
+    def _grab(self) -> np.ndarray:
+        if self._take(SimCameraFault.CAMERA_FAIL):
+            raise DriverError("sim camera: camera failure (injected)")
+        placements, order = world_placements(self.world, self.view)
+        scene = render_scene(placements, self.view.size_px, mm_per_px=self.view.mm_per_px,
+                             background=self.background, light_gradient=self.light_gradient,
+                             noise_sigma=self.noise_sigma, seed=self.seed + self._sequence)
+        self.last_scene, self.last_indices = scene, order
+        image = scene.image
+        if self._take(SimCameraFault.CORRUPT_FRAME):
+            image = image.copy()
+            image[int(0.6 * image.shape[0]):] = 0  # the transfer stopped: rest of the buffer zero-filled
+        return image
+
+    def capture(self) -> Frame:
+        with self._lock:
+            if (self._fault is None and self._state is LifecycleState.ACTIVE and self._last_frame is not None
+                    and self._take(SimCameraFault.STALE_FRAME)):
+                return self._last_frame  # the same frame again: same sequence number and timestamp
+        frame = super().capture()
+        self._last_frame = frame
+        return frame
