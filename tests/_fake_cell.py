@@ -114,7 +114,13 @@ class FakeCell:
             raise UserError(f"jog {axis} by {delta}: beyond the soft limits")
         self._sm.fire(Event.JOG)
         self.calls.append(("jog", mode, axis, delta, speed))
+        threading.Timer(0.2, self._step_done).start()  # a short step ends by itself
         return {"mode": mode, "axis": axis, "delta": delta}
+
+    def _step_done(self) -> None:
+        with self._sm.lock:
+            if self._sm.state == CellState.JOG and self._jog is None:
+                self._sm.fire(Event.JOG_DONE)
 
     def jog_velocity(self, mode, axis, velocity) -> dict:
         self._sm.fire(Event.JOG)
@@ -179,3 +185,50 @@ class FakeCell:
 
     def shutdown(self) -> None:
         self.calls.append(("shutdown",))
+
+
+class ServedFake:
+    """The real API and uvicorn server on a Unix socket in ``state_dir``, over a FakeCell, in a thread."""
+
+    def __init__(self, state_dir, tcp_port: int | None = None, jog_lease_s: float = 0.3):
+        from controller.api.app import ApiSettings, build_api
+        from controller.api.auth import TokenStore
+        from controller.api.paths import state_paths
+        from controller.api.server import bind_loopback, bind_unix
+
+        self.cell = FakeCell()
+        self.paths = state_paths(state_dir)
+        self.paths.root.mkdir(parents=True, exist_ok=True)
+        self.tokens = TokenStore.load_or_create(self.paths.tokens)
+        self.sockets = [bind_unix(self.paths.socket)]
+        if tcp_port is not None:
+            self.sockets.append(bind_loopback("127.0.0.1", tcp_port))
+        port = self.sockets[1].getsockname()[1] if tcp_port is not None else None
+        self.tcp_port = port
+        self.app = build_api(self.cell, self.tokens,
+                             ApiSettings(jog_lease_s=jog_lease_s, tcp_host="127.0.0.1" if port else None,
+                                         tcp_port=port))
+        self._stop = threading.Event()
+        self._started = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+
+    def _run(self) -> None:
+        from controller.api.server import serve
+
+        serve(self.app, self.sockets, on_started=self._started.set, stop=self._stop)
+
+    def __enter__(self) -> "ServedFake":
+        self._thread.start()
+        if not self._started.wait(10):
+            raise RuntimeError("the API server did not start")
+        return self
+
+    def __exit__(self, *exc) -> None:
+        from controller.api.app import close_api
+
+        self._stop.set()
+        self._thread.join(10)
+        close_api(self.app)
+        for s in self.sockets:
+            s.close()
+        self.paths.socket.unlink(missing_ok=True)

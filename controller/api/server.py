@@ -14,6 +14,7 @@ import logging
 import os
 import signal
 import socket
+import threading
 from pathlib import Path
 from typing import Callable, Iterator
 
@@ -96,10 +97,14 @@ def make_server(app: ASGIApp, log_level: str = "warning") -> uvicorn.Server:
     return _Server(config)
 
 
-def serve(app: ASGIApp, sockets: list[socket.socket],
-          on_started: Callable[[], None] | None = None) -> None:
-    """Serve ``app`` on ``sockets`` until SIGINT or SIGTERM; return after a graceful shutdown."""
+def serve(app: ASGIApp, sockets: list[socket.socket], on_started: Callable[[], None] | None = None,
+          stop: threading.Event | None = None) -> None:
+    """Serve ``app`` on ``sockets`` until SIGINT/SIGTERM (main thread) or ``stop`` is set.
+
+    Returns after a graceful shutdown. ``on_started`` runs once the server accepts requests.
+    """
     server = make_server(app)
+    signals = (signal.SIGINT, signal.SIGTERM) if threading.current_thread() is threading.main_thread() else ()
 
     async def main() -> None:
         loop = asyncio.get_running_loop()
@@ -108,21 +113,26 @@ def serve(app: ASGIApp, sockets: list[socket.socket],
             log.info("signal %s: shutting down", sig.name)
             server.should_exit = True
 
-        for sig in (signal.SIGINT, signal.SIGTERM):
+        for sig in signals:
             loop.add_signal_handler(sig, request_exit, sig)
 
-        async def announce() -> None:
-            while not server.started and not server.should_exit:
-                await asyncio.sleep(0.01)
-            if server.started and on_started is not None:
-                on_started()
+        async def watch() -> None:
+            announced = False
+            while not server.should_exit:
+                if server.started and not announced:
+                    announced = True
+                    if on_started is not None:
+                        on_started()
+                if stop is not None and stop.is_set():
+                    server.should_exit = True
+                await asyncio.sleep(0.02)
 
-        watcher = asyncio.create_task(announce())
+        watcher = asyncio.create_task(watch())
         try:
             await server.serve(sockets=sockets)
         finally:
             watcher.cancel()
-            for sig in (signal.SIGINT, signal.SIGTERM):
+            for sig in signals:
                 loop.remove_signal_handler(sig)
 
     asyncio.run(main())

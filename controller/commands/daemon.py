@@ -1,0 +1,91 @@
+"""`deltacell daemon`: the long-running cell controller with its HTTP/JSON API and GUI.
+
+Serves on the state dir's Unix socket (mode 0660) and, with ``--tcp-port`` or
+[daemon].tcp_port, on 127.0.0.1 / ::1 only. Comes up DISABLED (never resumes
+motion by itself); SIGTERM/SIGINT shut it down cleanly: drives disabled, the
+chuck keeps its commanded state, socket removed.
+"""
+from __future__ import annotations
+
+import argparse
+import logging
+from pathlib import Path
+
+from controller.api.paths import add_state_dir_option
+from controller.commands._common import add_config_option
+
+log = logging.getLogger("deltacell.daemon")
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser("daemon", help="run the cell controller with its API (Unix socket / loopback)",
+                              description=__doc__.split("\n\n", 1)[1])
+    p.add_argument("--sim", action="store_true", help="drive the in-process simulated cell")
+    add_config_option(p)
+    add_state_dir_option(p)
+    p.add_argument("--tcp-port", type=int, default=None, metavar="N",
+                   help="also serve on [daemon].tcp_host (127.0.0.1 or ::1) port N; 0 picks a free port")
+    p.add_argument("--log-json", action="store_true", help="log JSON Lines (one object per line) to stderr")
+    p.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from controller.api.app import ApiSettings, build_api, close_api
+    from controller.api.auth import TokenStore
+    from controller.api.logs import configure_logging
+    from controller.api.paths import state_paths
+    from controller.api.server import bind_loopback, bind_unix, serve
+    from controller.backend import build_backend
+    from controller.cell import CellController
+    from controller.config import default_config_path, load_config
+    from controller.errors import UserError
+    from controller.store import Store, resolve_state_dir
+
+    configure_logging(json_lines=args.log_json, level=args.log_level)
+    config_path = Path(args.config) if args.config is not None else default_config_path(args.sim)
+    config = load_config(config_path)
+    tcp_port = args.tcp_port if args.tcp_port is not None else config.daemon.tcp_port
+    if tcp_port is not None and not 0 <= tcp_port <= 65535:
+        raise UserError(f"--tcp-port {tcp_port}: not a port number (0..65535)")
+    paths = state_paths(resolve_state_dir(args.state_dir))
+    tokens = TokenStore.load_or_create(paths.tokens)
+
+    sockets = [bind_unix(paths.socket)]
+    controller = store = served = backend = None
+    try:
+        if tcp_port is not None:
+            sockets.append(bind_loopback(config.daemon.tcp_host, tcp_port))
+        bound_port = sockets[1].getsockname()[1] if len(sockets) > 1 else None
+        store = Store(paths.database)
+        backend = build_backend(config, sim=args.sim)
+        controller = CellController(config, backend, store, config_path=config_path.resolve())
+        settings = ApiSettings(lock_lease_s=config.daemon.lock_lease_s, jog_lease_s=config.daemon.jog_lease_s,
+                               session_ttl_s=config.daemon.session_ttl_s,
+                               jog_speed_max=config.robot.jog_speed_max,
+                               tcp_host=config.daemon.tcp_host if bound_port else None,
+                               tcp_port=bound_port, sim=args.sim)
+        served = build_api(controller, tokens, settings)
+        where = str(paths.socket) + (f" and http://{config.daemon.tcp_host}:{bound_port}" if bound_port else "")
+
+        def started() -> None:
+            log.info("listening on %s; state %s", where, controller.state.value,
+                     extra={"state": controller.state.value, "socket": str(paths.socket),
+                            "tcp_port": bound_port, "sim": args.sim})
+
+        serve(served, sockets, on_started=started)
+    finally:
+        if served is not None:
+            close_api(served)
+        if controller is not None:
+            log.info("shutting down: drives disabled, chuck keeps its state")
+            controller.shutdown()
+        elif backend is not None:
+            backend.close()
+        if store is not None:
+            store.close()
+        for sock in sockets:
+            sock.close()
+        paths.socket.unlink(missing_ok=True)
+    log.info("stopped")
+    return 0

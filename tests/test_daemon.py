@@ -1,0 +1,203 @@
+"""The daemon's serving side: token file, socket modes, loopback-only TCP, uvicorn serving, logs."""
+import io
+import json
+import logging
+import os
+import socket
+import stat
+
+import httpx
+import pytest
+
+from _fake_cell import ServedFake
+from controller.api.auth import TokenStore, read_token
+from controller.api.logs import configure_logging
+from controller.api.server import bind_loopback, bind_unix
+from controller.cell_states import CellState
+from controller.cli import main
+from controller.client import DaemonClient, DaemonUnavailable
+from controller.errors import UserError
+
+
+@pytest.fixture
+def short_dir(tmp_path_factory):
+    return tmp_path_factory.mktemp("d")  # Unix socket paths must stay under 108 bytes
+
+
+def mode(path):
+    return stat.S_IMODE(os.stat(path).st_mode)
+
+
+def test_token_file_created_private_and_reused(short_dir):
+    path = short_dir / "tokens.json"
+    store = TokenStore.load_or_create(path)
+    assert mode(path) == 0o600
+    roles = json.loads(path.read_text())["tokens"]
+    assert sorted(roles.values()) == ["operator", "viewer"]
+    operator = read_token(path, "operator")
+    assert store.role_of(operator) == "operator"
+    assert store.role_of(read_token(path, "viewer")) == "viewer"
+    assert store.role_of(operator[:-1]) is None
+    assert TokenStore.load_or_create(path).role_of(operator) == "operator"  # not regenerated
+
+
+def test_token_file_readable_by_others_is_refused(short_dir):
+    path = short_dir / "tokens.json"
+    TokenStore.load_or_create(path)
+    os.chmod(path, 0o644)
+    with pytest.raises(UserError, match="too open"):
+        TokenStore.load_or_create(path)
+    with pytest.raises(UserError, match="too open"):
+        read_token(path)
+
+
+def test_token_file_with_unknown_role_is_refused(short_dir):
+    path = short_dir / "tokens.json"
+    path.write_text(json.dumps({"tokens": {"a" * 32: "admin"}}))
+    os.chmod(path, 0o600)
+    with pytest.raises(UserError, match="role 'admin'"):
+        TokenStore.load_or_create(path)
+
+
+def test_unix_socket_is_0660_and_a_second_daemon_is_refused(short_dir):
+    path = short_dir / "daemon.sock"
+    sock = bind_unix(path)
+    try:
+        assert stat.S_ISSOCK(os.stat(path).st_mode)
+        assert mode(path) == 0o660
+        with pytest.raises(UserError, match="already running"):
+            bind_unix(path)
+    finally:
+        sock.close()
+
+
+def test_stale_socket_is_replaced(short_dir):
+    path = short_dir / "daemon.sock"
+    bind_unix(path).close()  # the file stays, nobody listens: a daemon that died
+    sock = bind_unix(path)
+    sock.close()
+
+
+def test_too_long_socket_path_is_refused(short_dir):
+    with pytest.raises(UserError, match="shorter --state-dir"):
+        bind_unix(short_dir / ("x" * 120) / "daemon.sock")
+
+
+@pytest.mark.parametrize("host", ["0.0.0.0", "::", "192.168.1.10", "localhost"])
+def test_only_loopback_may_be_bound(host):
+    with pytest.raises(UserError, match="loopback|not an IP"):
+        bind_loopback(host, 0)
+
+
+def _listeners(port):
+    """Local addresses (hex, as in /proc/net/tcp*) of LISTEN sockets on ``port``."""
+    found = []
+    for table in ("/proc/net/tcp", "/proc/net/tcp6"):
+        try:
+            lines = open(table).read().splitlines()[1:]
+        except OSError:
+            continue
+        for line in lines:
+            fields = line.split()
+            addr, hexport = fields[1].split(":")
+            if int(hexport, 16) == port and fields[3] == "0A":
+                found.append(addr)
+    return found
+
+
+def test_served_on_unix_socket_and_loopback_only(short_dir):
+    with ServedFake(short_dir, tcp_port=0) as served:
+        assert mode(served.paths.socket) == 0o660
+        with DaemonClient(short_dir) as client:
+            assert client.status()["state"] == "DISABLED"
+            with client.control_lock("test") as lock_id:
+                assert client.get("/api/lock")["held"]
+                client.post("/api/power-on", lock_id=lock_id)
+            assert not client.get("/api/lock")["held"]  # released on leaving the block
+            assert client.post("/api/estop")["state"] == "ESTOP"
+        assert served.cell.state == CellState.ESTOP
+        assert _listeners(served.tcp_port) == ["0100007F"]  # 127.0.0.1, not 0.0.0.0
+        url = f"http://127.0.0.1:{served.tcp_port}/api/status"
+        token = read_token(served.paths.tokens, "viewer")
+        ok = httpx.get(url, headers={"Authorization": f"Bearer {token}"})
+        assert ok.status_code == 200 and ok.json()["state"] == "ESTOP"
+        rebinding = httpx.get(url, headers={"Authorization": f"Bearer {token}",
+                                            "Host": f"attacker.example:{served.tcp_port}"})
+        assert rebinding.status_code == 403
+        assert httpx.get(url).status_code == 401
+
+
+def test_events_stream_over_the_socket(short_dir):
+    with ServedFake(short_dir) as served, DaemonClient(short_dir, role="viewer") as client:
+        got = list(client.events(limit=3))
+        assert [name for name, _ in got] == ["status"] * 3
+        assert all(d["state"] == "DISABLED" for _, d in got)
+
+
+def test_client_without_daemon_is_unavailable(short_dir):
+    with pytest.raises(DaemonUnavailable, match="no daemon running"):
+        DaemonClient(short_dir)
+    bind_unix(short_dir / "daemon.sock").close()  # stale socket, nobody answers
+    TokenStore.load_or_create(short_dir / "tokens.json")
+    with pytest.raises(DaemonUnavailable, match="no daemon answers"):
+        DaemonClient(short_dir).status()
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["daemon", "--sim", "--tcp-port", "70000"], "--tcp-port 70000"),
+    (["daemon", "--sim", "--config", "/nonexistent/cell.toml"], "no such config file"),
+])
+def test_daemon_bad_arguments_exit_2_one_line(argv, message, short_dir, capsys):
+    logger_state = _save_loggers()
+    try:
+        assert main(argv + ["--state-dir", str(short_dir)]) == 2
+    finally:
+        _restore_loggers(logger_state)
+    err = capsys.readouterr().err.strip()
+    assert message in err and len(err.splitlines()) == 1
+    assert not (short_dir / "daemon.sock").exists()
+
+
+def test_daemon_refuses_all_interfaces_in_config(short_dir, tmp_path, capsys):
+    cfg = tmp_path / "cell.toml"
+    cfg.write_text('[sim]\nseed = 1\n[daemon]\ntcp_host = "0.0.0.0"\n')
+    logger_state = _save_loggers()
+    try:
+        assert main(["daemon", "--sim", "--config", str(cfg), "--state-dir", str(short_dir)]) == 2
+    finally:
+        _restore_loggers(logger_state)
+    assert "daemon.tcp_host" in capsys.readouterr().err
+
+
+_LOGGERS = ("deltacell", "controller", "drivers", "sim_backend", "uvicorn.error")
+
+
+def _save_loggers():
+    return {n: (list(logging.getLogger(n).handlers), logging.getLogger(n).propagate, logging.getLogger(n).level)
+            for n in _LOGGERS}
+
+
+def _restore_loggers(saved):
+    for name, (handlers, propagate, level) in saved.items():
+        logger = logging.getLogger(name)
+        logger.handlers[:] = handlers
+        logger.propagate = propagate
+        logger.setLevel(level)
+
+
+def test_json_lines_logs_carry_cycle_and_state():
+    saved = _save_loggers()
+    out = io.StringIO()
+    try:
+        configure_logging(json_lines=True, stream=out)
+        logging.getLogger("deltacell.cell").info("CAPTURE --captured--> ACQUIRE",
+                                                 extra={"cycle_id": 7, "state": "ACQUIRE"})
+        configure_logging(json_lines=False, stream=out)
+        logging.getLogger("deltacell.cell").warning("slow", extra={"cycle_id": 8})
+    finally:
+        _restore_loggers(saved)
+    first, second = out.getvalue().splitlines()
+    record = json.loads(first)
+    assert record["message"] == "CAPTURE --captured--> ACQUIRE"
+    assert record["cycle_id"] == 7 and record["state"] == "ACQUIRE" and record["level"] == "INFO"
+    assert "WARNING deltacell.cell: slow cycle_id=8" in second
