@@ -68,8 +68,8 @@ class CameraBase(Camera):
         """Open and check the source; DriverConfigError when it cannot be used."""
 
     @abc.abstractmethod
-    def _grab(self) -> np.ndarray:
-        """One image; DriverError when the source fails."""
+    def _grab(self) -> np.ndarray | Frame:
+        """One image; DriverError when the source fails. A Frame keeps its own sequence and timestamp."""
 
     def _close(self) -> None:
         """Release the source (default: nothing to release)."""
@@ -133,8 +133,12 @@ class CameraBase(Camera):
                 self._state = LifecycleState.ERROR
                 raise
             stamp = time.monotonic()
-            problem = frame_problem(image, self.size_px)
+            given = image if isinstance(image, Frame) else None
+            problem = frame_problem(given.image if given else image, self.size_px)
             if problem is not None:
                 raise CorruptFrame(f"{self.name}: corrupt frame: {problem}")
+            if given is not None:  # numbered at its source (e.g. another process)
+                self._sequence = given.sequence
+                return given
             self._sequence += 1
             return Frame(image, stamp, self._sequence)

@@ -24,12 +24,18 @@ rows zero-filled, which ``CameraBase`` refuses as CorruptFrame) and
 from __future__ import annotations
 
 import enum
+import json
 import math
+import os
+import socket
+import socketserver
+import threading
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 
-from drivers.camera_base import CameraBase
+from drivers.camera_base import CameraBase, CorruptFrame
 from drivers.interfaces import DriverConfigError, DriverError, Frame, LifecycleState
 from sim_backend.scene_render import Placement, RenderedScene, render_scene
 from sim_backend.world import World, part_to_table
@@ -189,3 +195,171 @@ class SimCamera(CameraBase):
         frame = super().capture()
         self._last_frame = frame
         return frame
+
+
+# ---------------------------------------------------------------- across processes
+# `deltacell sim-cell` holds the world in its own process; it serves rendered
+# frames on a Unix socket (FrameServer) and the controller's SimCameraClient
+# fetches them. One request per line; each reply is one JSON line, a CAPTURE
+# reply followed by ``png_bytes`` bytes of PNG:
+#   CAPTURE            -> {"ok": true, "sequence": n, "timestamp_s": t, "png_bytes": N} + PNG
+#   WORLD              -> {"ok": true, "world": {...World.to_json()}}
+#   INJECT NAME [N]    -> {"ok": true}      (NAME: camera_fail | corrupt_frame | stale_frame)
+#   CLEAR | RECOVER    -> {"ok": true}
+# Errors: {"ok": false, "kind": "corrupt" | "fault" | "request", "error": "..."}.
+# time.monotonic() is CLOCK_MONOTONIC, shared by the processes of one host, so
+# timestamps stay comparable.
+
+MAX_REQUEST_BYTES = 256
+
+
+class _FrameRequestHandler(socketserver.StreamRequestHandler):
+    server: "FrameServer"
+
+    def handle(self) -> None:
+        while True:
+            line = self.rfile.readline(MAX_REQUEST_BYTES)
+            if not line:
+                return
+            try:
+                header, payload = self.server.answer(line.decode("ascii", "replace").split())
+            except Exception as exc:  # noqa: BLE001 - a bad request must not kill the server thread
+                header, payload = {"ok": False, "kind": "request", "error": str(exc)}, b""
+            try:
+                self.wfile.write(json.dumps(header).encode() + b"\n" + payload)
+                self.wfile.flush()
+            except OSError:
+                return
+
+
+class FrameServer(socketserver.ThreadingUnixStreamServer):
+    """Serves a camera's frames (and the world's truth) on a Unix socket, in a thread."""
+
+    daemon_threads = True
+
+    def __init__(self, camera: SimCamera, socket_path: str | os.PathLike) -> None:
+        self.camera = camera
+        self.socket_path = str(socket_path)
+        if os.path.exists(self.socket_path):
+            os.unlink(self.socket_path)  # a stale socket of a process that died
+        super().__init__(self.socket_path, _FrameRequestHandler)
+        self._thread: threading.Thread | None = None
+
+    def start(self) -> "FrameServer":
+        self._thread = threading.Thread(target=self.serve_forever, name="frame-server", daemon=True)
+        self._thread.start()
+        return self
+
+    def close(self) -> None:
+        """Stop serving and remove the socket. Safe to call twice."""
+        if self._thread is not None:
+            self.shutdown()
+            self._thread.join(timeout=2.0)
+            self._thread = None
+        self.server_close()
+        if os.path.exists(self.socket_path):
+            os.unlink(self.socket_path)
+
+    def answer(self, words: list[str]) -> tuple[dict, bytes]:
+        """The reply header and payload for one request line."""
+        cam = self.camera
+        verb = words[0].upper() if words else ""
+        if verb == "CAPTURE":
+            try:
+                frame = cam.capture()
+            except CorruptFrame as exc:
+                return {"ok": False, "kind": "corrupt", "error": str(exc)}, b""
+            except DriverError as exc:
+                return {"ok": False, "kind": "fault", "error": str(exc)}, b""
+            ok, png = cv2.imencode(".png", frame.image)
+            if not ok:
+                return {"ok": False, "kind": "fault", "error": "sim camera: PNG encoding failed"}, b""
+            data = png.tobytes()
+            return {"ok": True, "sequence": frame.sequence, "timestamp_s": frame.timestamp_s,
+                    "png_bytes": len(data)}, data
+        if verb == "WORLD":
+            return {"ok": True, "world": cam.world.to_json()}, b""
+        if verb == "INJECT" and len(words) in (2, 3):
+            cam.inject(words[1], int(words[2]) if len(words) == 3 else 1)
+            return {"ok": True}, b""
+        if verb == "CLEAR":
+            cam.clear()
+            return {"ok": True}, b""
+        if verb == "RECOVER":
+            if cam.lifecycle_state is not LifecycleState.UNCONFIGURED:
+                cam.recover()
+            cam.configure()
+            cam.activate()
+            return {"ok": True}, b""
+        return {"ok": False, "kind": "request", "error": f"unknown request {' '.join(words)[:40]!r}"}, b""
+
+
+class SimCameraClient(CameraBase):
+    """``drivers.interfaces.Camera`` fetching the sim camera's frames from the process that holds the world."""
+
+    def __init__(self, config, socket_path: str | None = None) -> None:
+        """From ``[camera]`` (a CameraConfig): ``socket`` (or ``socket_path``), size and read timeout."""
+        super().__init__()
+        self.socket_path = socket_path or config.socket
+        self.size_px = (config.width_px, config.height_px)
+        self.timeout_s = config.read_timeout_s
+        self.name = f"camera.socket '{self.socket_path}'"
+        self._sock: socket.socket | None = None
+        self._rfile = None
+
+    def _open(self) -> None:
+        if not self.socket_path:
+            raise DriverConfigError("camera.socket: not set (the sim-cell's frame socket)")
+        sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+        sock.settimeout(self.timeout_s)
+        try:
+            sock.connect(self.socket_path)
+        except OSError as exc:
+            sock.close()
+            raise DriverConfigError(f"{self.name}: no sim-cell serving frames there ({exc.strerror or exc})") from None
+        self._sock, self._rfile = sock, sock.makefile("rb")
+        self._request("RECOVER")  # the remote camera configured, active and clear of faults
+
+    def _close(self) -> None:
+        if self._sock is not None:
+            for closable in (self._rfile, self._sock):
+                try:
+                    closable.close()
+                except OSError:
+                    pass
+            self._sock = self._rfile = None
+
+    def _request(self, line: str) -> tuple[dict, bytes]:
+        if self._sock is None:
+            raise DriverError(f"{self.name}: not connected")
+        try:
+            self._sock.sendall(line.encode("ascii") + b"\n")
+            header = json.loads(self._rfile.readline(1 << 16) or b"null")
+            if not isinstance(header, dict):
+                raise DriverError(f"{self.name}: the sim-cell closed the connection")
+            payload = self._rfile.read(int(header.get("png_bytes", 0))) if header.get("ok") else b""
+        except (OSError, ValueError) as exc:
+            raise DriverError(f"{self.name}: connection to the sim-cell lost ({exc})") from None
+        if not header.get("ok"):
+            kind, error = header.get("kind"), header.get("error", "?")
+            raise CorruptFrame(error) if kind == "corrupt" else DriverError(error)
+        return header, payload
+
+    def _grab(self) -> Frame:
+        header, png = self._request("CAPTURE")
+        if len(png) != header["png_bytes"]:
+            raise DriverError(f"{self.name}: frame cut short ({len(png)} of {header['png_bytes']} bytes)")
+        image = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_UNCHANGED)
+        if image is None:
+            raise CorruptFrame(f"{self.name}: corrupt frame: PNG does not decode")
+        return Frame(image, float(header["timestamp_s"]), int(header["sequence"]))
+
+    def world_json(self) -> dict:
+        """The world's truth as the sim-cell knows it (for run reports)."""
+        with self._lock:
+            return self._request("WORLD")[0]["world"]
+
+    def inject(self, fault: str, count: int = 1) -> None:
+        """Inject a sim camera fault in the sim-cell (camera_fail | corrupt_frame | stale_frame)."""
+        with self._lock:
+            self._request(f"INJECT {SimCameraFault(fault).value} {int(count)}")

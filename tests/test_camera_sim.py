@@ -143,3 +143,114 @@ def test_from_config_uses_the_sim_camera_pose(geometry):
     cam.configure()
     cam.activate()
     assert cam.capture().image.shape == (cfg.camera.height_px, cfg.camera.width_px)
+
+
+# ------------------------------------------------------------------ across processes
+SERVER_SCRIPT = r"""
+import sys
+from controller.config import SimCameraTruth, load_config
+from sim_backend.sim_camera import FrameServer, SimCamera, camera_view
+from sim_backend.world import PartPose, World, load_part_geometry
+geo = load_part_geometry(load_config(sim=True).library_dir)
+world = World([PartPose("gear6", 0.0, 0.0, -1800.0, 7.0)], geo, -1800.0)
+server = FrameServer(SimCamera(world, camera_view(SimCameraTruth(), (500, 400))), sys.argv[1]).start()
+print("ready", flush=True)
+sys.stdin.readline()
+server.close()
+"""
+
+
+@pytest.fixture
+def socket_dir():
+    import shutil
+    import tempfile
+
+    d = tempfile.mkdtemp(prefix="dc-cam-")  # short: Unix socket paths are limited to 107 bytes
+    yield d
+    shutil.rmtree(d, ignore_errors=True)
+
+
+def client_config(**kw):
+    from controller.config import CameraConfig
+
+    return CameraConfig(**{"width_px": SIZE[0], "height_px": SIZE[1], "read_timeout_s": 10.0, **kw})
+
+
+def test_frames_from_another_process(socket_dir):
+    import subprocess
+    import sys
+
+    from sim_backend.sim_camera import SimCameraClient
+
+    path = f"{socket_dir}/frames.sock"
+    proc = subprocess.Popen([sys.executable, "-c", SERVER_SCRIPT, path], stdin=subprocess.PIPE,
+                            stdout=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout.readline().strip() == "ready"
+        cam = SimCameraClient(client_config(socket=path))
+        cam.configure()
+        cam.activate()
+        a, b = cam.capture(), cam.capture()
+        assert (a.sequence, b.sequence) == (1, 2) and a.image.shape == (400, 500) and a.image.dtype == np.uint8
+        assert b.timestamp_s >= a.timestamp_s
+        world = cam.world_json()
+        assert world["parts"][0]["label"] == "gear6" and world["parts"][0]["yaw_deg"] == 7.0
+        cam.inject("stale_frame")
+        assert cam.capture().sequence == 2
+        cam.inject("corrupt_frame")
+        with pytest.raises(CorruptFrame):
+            cam.capture()
+        cam.inject("camera_fail")
+        with pytest.raises(DriverError, match="camera failure"):
+            cam.capture()
+        assert cam.lifecycle_state is LifecycleState.ERROR
+        cam.recover()  # reconnects and recovers the remote camera too
+        cam.activate()
+        assert cam.capture().sequence == 3
+        proc.stdin.write("\n")
+        proc.stdin.flush()
+        proc.wait(timeout=10)
+        with pytest.raises(DriverError, match="connection to the sim-cell lost|closed the connection"):
+            cam.capture()
+        cam.shutdown()
+    finally:
+        proc.kill()
+        proc.wait()
+
+
+def test_client_without_server_is_a_config_error(socket_dir):
+    from drivers.interfaces import DriverConfigError
+    from sim_backend.sim_camera import SimCameraClient
+
+    cam = SimCameraClient(client_config(socket=f"{socket_dir}/none.sock"))
+    with pytest.raises(DriverConfigError, match="no sim-cell serving frames there"):
+        cam.configure()
+    with pytest.raises(DriverConfigError, match="camera.socket: not set"):
+        SimCameraClient(client_config()).configure()
+
+
+def test_server_refuses_bad_requests_and_survives(geometry, socket_dir):
+    import socket as so
+
+    from sim_backend.sim_camera import FrameServer
+
+    world = World([PartPose("gear6", 0.0, 0.0, TABLE_Z)], geometry, TABLE_Z)
+    cam = SimCamera(world, camera_view(SimCameraTruth(), SIZE))
+    cam.configure()
+    cam.activate()
+    server = FrameServer(cam, f"{socket_dir}/f.sock").start()
+    try:
+        with so.socket(so.AF_UNIX, so.SOCK_STREAM) as s:
+            s.settimeout(10)
+            s.connect(f"{socket_dir}/f.sock")
+            f = s.makefile("rb")
+            for bad in (b"EXPLODE\n", b"INJECT nonsense\n", b"\xff\xfe\n"):
+                s.sendall(bad)
+                reply = __import__("json").loads(f.readline())
+                assert reply["ok"] is False and reply["kind"] == "request"
+            s.sendall(b"CAPTURE\n")
+            header = __import__("json").loads(f.readline())
+            png = f.read(header["png_bytes"])
+            assert cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_UNCHANGED).shape == (400, 500)
+    finally:
+        server.close()
