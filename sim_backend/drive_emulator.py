@@ -401,9 +401,9 @@ class DriveEmulator:
         if state == DriveState.OPERATION_ENABLED and self._mode == sm.MODE_CSP:
             target = self._target_user * f - self._offset
             target_velocity = (target - self._prev_target) / dt
+            self._motor = step(self._motor, self._prev_target, target_velocity, dt, self.motor_params, blocked)
             self._prev_target = target
             self._demand = target
-            self._motor = step(self._motor, target, target_velocity, dt, self.motor_params, blocked)
             self._check_following_error(dt, f)
         elif state == DriveState.FAULT_REACTION_ACTIVE and self._option(0x605E, 2) == 0:
             self._state = DriveState.FAULT  # fault reaction "disable drive": no ramp

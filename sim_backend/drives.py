@@ -93,6 +93,7 @@ def start_sim_drives(config, eds_override: str | Path | None = None, start: bool
     c = config.can
     bus = open_can_bus(c.interface, c.channel, c.bitrate, c.udp_port)
     network = canopen.Network(bus)
+    network.NOTIFIER_CYCLE = 0.1  # the notifier's recv timeout: how long closing waits
     network.connect()
     emulators: dict[str, DriveEmulator] = {}
     try:

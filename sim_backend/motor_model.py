@@ -18,7 +18,7 @@ class MotorParams:
     bandwidth_hz: float = 60.0  # position loop bandwidth
     damping: float = 0.9  # closed-loop damping ratio
     friction_per_s: float = 2.0  # viscous friction / inertia, 1/s
-    substeps: int = 4  # integration steps per call of ``step``
+    max_substep_s: float = 0.0005  # integration step (semi-implicit Euler stays stable: wn * h << 2)
 
 
 @dataclass(frozen=True)
@@ -30,7 +30,8 @@ class MotorState:
 
 def step(state: MotorState, target: float, target_velocity: float, dt: float, params: MotorParams,
          blocked: bool = False) -> MotorState:
-    """Advance the axis by ``dt`` seconds towards ``target`` (counts) with velocity feed-forward.
+    """Advance the axis by ``dt`` seconds while the setpoint moves from ``target`` (counts) at
+    ``target_velocity`` (counts/s), as a drive interpolates between two CSP setpoints.
 
     A blocked axis does not move (the loop saturates against the block).
     """
@@ -38,14 +39,15 @@ def step(state: MotorState, target: float, target_velocity: float, dt: float, pa
         return replace(state, velocity=0.0, acceleration=0.0)
     wn = 2.0 * math.pi * params.bandwidth_hz
     kp, kd = wn * wn, 2.0 * params.damping * wn
-    h = dt / params.substeps
+    substeps = max(1, math.ceil(dt / params.max_substep_s))
+    h = dt / substeps
     x, v, a = state.position, state.velocity, state.acceleration
-    for _ in range(params.substeps):
+    for _ in range(substeps):
         a = kp * (target - x) + kd * (target_velocity - v) - params.friction_per_s * v
         a = max(-params.max_acceleration, min(params.max_acceleration, a))
         v = max(-params.max_velocity, min(params.max_velocity, v + a * h))
         x += v * h
-        target += target_velocity * h  # the setpoint moves on between SYNCs (linear interpolation)
+        target += target_velocity * h  # linear interpolation between the previous and the new setpoint
     return MotorState(x, v, a)
 
 

@@ -151,6 +151,7 @@ class CiA402MotionBus(MotionBus):
             b = self.bus_spec
             can_bus = open_can_bus(b.interface, b.channel, b.bitrate, b.udp_port)
             self._network = canopen.Network(can_bus)
+            self._network.NOTIFIER_CYCLE = 0.1  # the notifier's recv timeout: how long closing waits
             self._network.connect()
             try:
                 for drive in self._drives:
@@ -229,6 +230,7 @@ class CiA402MotionBus(MotionBus):
             self._state = LifecycleState.ACTIVE
             try:
                 for drive in self._drives:
+                    drive.monitor.state = None  # wait for a heartbeat sent after the start command
                     self._network.send_message(0, bytes([NMT_START, drive.spec.node_id]))
                 self._wait_all(lambda d: d.channel.rx_cycle >= 0 and d.monitor.state == 5,
                                self.transition_timeout_s + 3 * b.heartbeat_period_ms / 1000.0,

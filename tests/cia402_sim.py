@@ -1,0 +1,47 @@
+"""Helpers for the CANopen tests: a config on a private virtual CAN channel, emulators + driver."""
+from __future__ import annotations
+
+import contextlib
+import time
+import uuid
+from pathlib import Path
+
+from controller.config import CellFileConfig, parse_config
+from drivers.cia402 import open_motion_bus
+from sim_backend.drives import start_sim_drives
+
+VENDOR_EDS = Path(__file__).resolve().parents[2] / "shared" / "eds"
+TECHNOSOFT = VENDOR_EDS / "technosoft_ipos.eds"
+ZEROERR = VENDOR_EDS / "ZeroErr_Driver_V1.5.eds"
+
+
+def sim_config(n_axes: int = 2, eds: Path | str | None = None, axis: dict | None = None, **can) -> CellFileConfig:
+    """Axes a0..a{n-1} on nodes 1..n, on a virtual channel no other test shares; short heartbeats."""
+    axes = [{"name": f"a{i}", "node_id": i + 1, **({"eds": str(eds)} if eds else {}), **(axis or {})}
+            for i in range(n_axes)]
+    can_section = {"interface": "virtual", "channel": f"test-{uuid.uuid4().hex[:10]}",
+                   "heartbeat_period_ms": 50, "boot_timeout_s": 0.6, **can}
+    return parse_config({"axes": axes, "can": can_section})
+
+
+@contextlib.contextmanager
+def sim_cell(config: CellFileConfig, activate: bool = True):
+    """Emulated drives + the real driver on them; everything closed afterwards."""
+    sim = start_sim_drives(config)
+    bus = None
+    try:
+        bus = open_motion_bus(config, activate=activate)
+        yield sim, bus
+    finally:
+        if bus is not None:
+            bus.shutdown()
+        sim.close()
+
+
+def wait_for(predicate, timeout_s: float = 2.0, step_s: float = 0.005) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        time.sleep(step_s)
+    return predicate()
