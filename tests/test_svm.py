@@ -126,3 +126,16 @@ def test_foreign_skops_file_is_refused(tmp_path):
     sio.dump({"something": 1}, path)
     with pytest.raises(svm.ModelError, match="not a deltacell SVM model"):
         svm.load_model(path)
+
+
+def test_fast_path_gives_the_pipeline_probabilities(model):
+    assert model.fast is not None
+    x, _ = blobs(n_per_class=5, seed=7)
+    x = np.vstack([x, x + np.random.default_rng(0).normal(0, 3, x.shape)])  # also between the clusters
+    assert np.allclose(model.fast.predict_proba(x), model.pipeline.predict_proba(x), atol=1e-12)
+
+
+def test_fast_path_declines_a_pipeline_it_does_not_know():
+    x, y = blobs()
+    plain = svm.make_pipeline(10.0, 0.1, calibrated=False).fit(x, y)
+    assert svm.FastRbf.from_pipeline(plain) is None

@@ -27,9 +27,9 @@ import numpy as np
 from skimage.feature import graycomatrix, graycoprops, hog
 
 #: Bump when anything below changes the feature vector (model files record it).
-FEATURE_VERSION = "hog-glcm-2"
+FEATURE_VERSION = "hog-glcm-3"
 
-HOG_CROP_PX = 48  # the radius-sized square is resampled to this side
+HOG_CROP_PX = 32  # the radius-sized square is resampled to this side (3x3 HOG blocks)
 HOG_CELL_PX = 8
 HOG_BLOCK_CELLS = 2
 HOG_ORIENTATIONS = 9
@@ -55,6 +55,12 @@ class PartView:
     contour_px: np.ndarray
     mask: np.ndarray
     mask_origin_px: tuple[int, int] = (0, 0)
+
+
+def view_of(region) -> PartView:
+    """The PartView of a segmented region (controller.vision.preprocess.Region: bbox-relative mask)."""
+    return PartView(tuple(region.centroid_px), float(region.radius_px), region.contour_px, region.mask,
+                    (int(region.bbox[0]), int(region.bbox[1])))
 
 
 def moment_orientation(contour_px: np.ndarray) -> tuple[float, bool]:

@@ -75,10 +75,9 @@ def fused_proba(fd_dist: np.ndarray, svm_proba: np.ndarray, weights: FusionWeigh
     return 1.0 / (1.0 + np.exp(-z))
 
 
-def fuse(fd_dist: np.ndarray, svm_proba: np.ndarray, weights: FusionWeights,
-         fd_rejected: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """(class index per region, -1 when rejected; fused score in [0, 1] per region)."""
-    q = fused_proba(fd_dist, svm_proba, weights)
+def decide(q: np.ndarray, weights: FusionWeights, fd_rejected: np.ndarray | None = None
+           ) -> tuple[np.ndarray, np.ndarray]:
+    """From (n, K) q: (class index per region, -1 when rejected; fused score in [0, 1] per region)."""
     if len(q) == 0:
         return np.zeros(0, dtype=int), np.zeros(0)
     best = q.argmax(axis=1)
@@ -87,3 +86,56 @@ def fuse(fd_dist: np.ndarray, svm_proba: np.ndarray, weights: FusionWeights,
     if fd_rejected is not None:
         rejected |= np.asarray(fd_rejected, dtype=bool)
     return np.where(rejected, -1, best), score
+
+
+def fuse(fd_dist: np.ndarray, svm_proba: np.ndarray, weights: FusionWeights,
+         fd_rejected: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """(class index per region, -1 when rejected; fused score in [0, 1] per region)."""
+    return decide(fused_proba(fd_dist, svm_proba, weights), weights, fd_rejected)
+
+
+def fd_distance_row(region, library) -> np.ndarray:
+    """FD least-squares distance of a region's contour to every library part, in ``library.names`` order."""
+    from controller.vision.fd import fd_distances, fourier_descriptor
+
+    dist = fd_distances(fourier_descriptor(region.contour_px), library)
+    return np.array([dist[n] for n in library.names])
+
+
+#: FD vetoes a fused label when the best contour distance exceeds this many FD rejection distances
+FD_VETO_FACTOR = 4.0
+
+
+def make_recogniser(library, *, model=None, **_options):
+    """Fused recognition for ``acquire --method fused`` (controller.vision.recognition registry).
+
+    Uses the SVM model (``model`` path, else the library's cached one) and its fusion weights;
+    ``distances`` of the answer are 1 - q(c). A region flagged touching_parts gets no label.
+    """
+    from controller.errors import UserError
+    from controller.vision.fd import FD_REJECT_DISTANCE
+    from controller.vision.features import part_features, view_of
+    from controller.vision.recognition import Recognition
+    from controller.vision.svm import _notify_stderr, model_for_library
+
+    svm_model = model_for_library(library, model, notify=_notify_stderr)
+    if svm_model.info.fusion is None:
+        raise UserError(f"{model or 'the cached SVM model'}: has no fusion weights (trained without FD "
+                        f"distances); retrain it with `deltacell train`")
+    weights = FusionWeights.from_dict(svm_model.info.fusion)
+    names = library.names
+    columns = np.array([names.index(c) for c in svm_model.classes])
+    orient = svm_model.info.orient
+    veto = FD_VETO_FACTOR * FD_REJECT_DISTANCE
+
+    def recognise(region, gray: np.ndarray) -> Recognition:
+        d = fd_distance_row(region, library)
+        p = np.zeros(len(names))
+        p[columns] = svm_model.proba(part_features(gray, view_of(region), orient=orient))[0]
+        rejected = np.array([d.min() > veto or "touching_parts" in region.flags])
+        q = fused_proba(d[None], p[None], weights)
+        idx, score = decide(q, weights, fd_rejected=rejected)
+        label = names[int(idx[0])] if idx[0] >= 0 else None
+        return Recognition(label, float(score[0]), {n: float(1.0 - v) for n, v in zip(names, q[0])})
+
+    return recognise

@@ -82,11 +82,87 @@ class ModelInfo:
 
 
 @dataclass(frozen=True)
+class FastRbf:
+    """The fitted pipeline's predict_proba as plain array algebra (same numbers, no per-call overhead).
+
+    scikit-learn spends ~2-6 ms per single-sample call on validation and its
+    Python one-vs-one -> one-vs-rest loop; a recogniser is called once per
+    region, so the same computation is precomputed here: standardise, RBF kernel
+    to the support vectors, libsvm's one-vs-one decisions, sklearn's ovr
+    transform (votes + scaled confidences), softmax(beta * ovr) of the
+    temperature calibration. ``from_pipeline`` checks it against the pipeline.
+    """
+
+    mean: np.ndarray
+    scale: np.ndarray
+    support: np.ndarray  # (n_sv, d) standardised support vectors
+    support_sq: np.ndarray  # (n_sv,)
+    gamma: float
+    pair_weights: np.ndarray  # (n_sv, n_pairs) dual coefficients laid out per class pair
+    intercept: np.ndarray  # (n_pairs,)
+    first: np.ndarray  # (n_pairs, k) incidence of the pair's first class
+    second: np.ndarray  # (n_pairs, k) incidence of its second class
+    beta: float
+
+    @classmethod
+    def from_pipeline(cls, pipeline: Any) -> "FastRbf | None":
+        """Build from StandardScaler -> CalibratedClassifierCV(SVC, temperature, ensemble=False); None when
+        the pipeline has another shape or the check against its predict_proba fails."""
+        try:
+            scaler, head = pipeline[0], pipeline[-1]
+            (calibrated,) = head.calibrated_classifiers_
+            svc, (temperature,) = calibrated.estimator, calibrated.calibrators
+            k = len(svc.classes_)
+            if head.method != "temperature" or svc.kernel != "rbf" or k < 3:
+                return None
+            start = np.concatenate([[0], np.cumsum(svc.n_support_)])
+            pairs = [(i, j) for i in range(k) for j in range(i + 1, k)]
+            weights = np.zeros((len(svc.support_vectors_), len(pairs)))
+            for q, (i, j) in enumerate(pairs):  # libsvm's layout of dual_coef_ for pair (i, j)
+                weights[start[i]:start[i + 1], q] = svc.dual_coef_[j - 1, start[i]:start[i + 1]]
+                weights[start[j]:start[j + 1], q] = svc.dual_coef_[i, start[j]:start[j + 1]]
+            rows = np.arange(len(pairs))
+            first, second = np.zeros((len(pairs), k)), np.zeros((len(pairs), k))
+            first[rows, [i for i, _ in pairs]] = 1.0
+            second[rows, [j for _, j in pairs]] = 1.0
+            sv = np.asarray(svc.support_vectors_, dtype=np.float64)
+            fast = cls(np.asarray(scaler.mean_), np.asarray(scaler.scale_), sv, (sv**2).sum(axis=1),
+                       float(svc._gamma), weights, np.asarray(svc.intercept_), first, second,
+                       float(np.ravel(temperature.beta_)[0]))
+            probe = sv[:: max(1, len(sv) // 16)] * fast.scale + fast.mean  # real samples, all classes
+            if not np.allclose(fast.predict_proba(probe), pipeline.predict_proba(probe), atol=1e-9):
+                return None
+            return fast
+        except (AttributeError, TypeError, ValueError, IndexError, KeyError):
+            return None
+
+    def predict_proba(self, x: np.ndarray) -> np.ndarray:
+        """(n, k) probabilities in the pipeline's ``classes_`` order."""
+        from scipy.special import softmax
+
+        z = (x - self.mean) / self.scale
+        d2 = (z**2).sum(axis=1)[:, None] + self.support_sq[None, :] - 2.0 * z @ self.support.T
+        decision = np.exp(-self.gamma * np.maximum(d2, 0.0)) @ self.pair_weights + self.intercept
+        first_wins = decision > 0
+        votes = first_wins @ self.first + (~first_wins) @ self.second
+        confidence = decision @ self.first - decision @ self.second
+        ovr = votes + confidence / (3.0 * (np.abs(confidence) + 1.0))
+        return softmax(self.beta * ovr, axis=1)
+
+
+@dataclass(frozen=True)
 class SvmModel:
-    """A trained pipeline and its header. ``classes`` order is the column order of log_proba."""
+    """A trained pipeline and its header. ``classes`` order is the column order of proba."""
 
     pipeline: Any
     info: ModelInfo
+    fast: FastRbf | None = field(default=None, compare=False, repr=False)
+
+    def __post_init__(self) -> None:
+        if self.fast is None:
+            object.__setattr__(self, "fast", FastRbf.from_pipeline(self.pipeline))
+        order = [list(map(str, self.pipeline.classes_)).index(c) for c in self.classes]
+        object.__setattr__(self, "_order", np.array(order))
 
     @property
     def classes(self) -> tuple[str, ...]:
@@ -97,9 +173,8 @@ class SvmModel:
         x = np.atleast_2d(np.asarray(features, dtype=np.float64))
         if len(x) == 0:
             return np.zeros((0, len(self.classes)))
-        p = self.pipeline.predict_proba(x)
-        order = [list(self.pipeline.classes_).index(c) for c in self.classes]
-        return p[:, order]
+        p = self.fast.predict_proba(x) if self.fast is not None else self.pipeline.predict_proba(x)
+        return p[:, self._order]
 
     def predict(self, features: np.ndarray) -> tuple[list[str], np.ndarray]:
         """(labels, calibrated probability of each label)."""
@@ -260,3 +335,265 @@ def load_model(path: Path, *, library_hash: str | None = None) -> SvmModel:
 def cached_model_path(library_dir: Path) -> Path:
     """Where a library keeps its own trained model: ``<library>/.svm-model.skops``."""
     return Path(library_dir) / CACHE_NAME
+
+
+# ------------------------------------------------------------------ training samples
+@dataclass(frozen=True)
+class Augmentation:
+    """Ranges of the random variations of a synthesised sample (uniform draws)."""
+
+    angle_deg: tuple[float, float] = (0.0, 360.0)
+    scale: tuple[float, float] = (0.95, 1.05)
+    gain: tuple[float, float] = (0.85, 1.15)  # overall illumination
+    gradient: tuple[float, float] = (0.0, 0.15)  # +- across the sample
+    noise_sigma: tuple[float, float] = (1.0, 3.0)  # gray levels
+    blur_sigma: tuple[float, float] = (0.4, 1.0)  # px
+    flip_probability: float = 0.5  # the part lies upside down (mirrored)
+    shift_px: float = 2.0
+
+
+def _light(image: np.ndarray, rng: np.random.Generator, aug: Augmentation) -> np.ndarray:
+    """Gain and a linear light gradient on a float image."""
+    h, w = image.shape
+    direction = rng.uniform(0, 2 * np.pi)
+    amount = rng.uniform(*aug.gradient)
+    ramp = (np.cos(direction) * (np.arange(w) - (w - 1) / 2)[None, :]
+            + np.sin(direction) * (np.arange(h) - (h - 1) / 2)[:, None]) / (0.5 * max(w, h))
+    return image * rng.uniform(*aug.gain) * (1.0 + amount * ramp)
+
+
+def warp_sample(reference: np.ndarray, centroid_px: tuple[float, float], rng: np.random.Generator,
+                aug: Augmentation = Augmentation()) -> np.ndarray:
+    """A reference image turned, mirrored, scaled about the part's centroid, relit, blurred, noisy (uint8)."""
+    import cv2
+
+    h, w = reference.shape
+    border = np.concatenate([reference[0], reference[-1], reference[:, 0], reference[:, -1]])
+    flip = rng.random() < aug.flip_probability
+    m = cv2.getRotationMatrix2D(tuple(map(float, centroid_px)), rng.uniform(*aug.angle_deg), rng.uniform(*aug.scale))
+    if flip:  # mirror left-right about the centroid first (cv2.flip(ref, 1) about the centroid)
+        m = m @ np.array([[-1.0, 0.0, 2.0 * centroid_px[0]], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])
+    m[:, 2] += rng.uniform(-aug.shift_px, aug.shift_px, 2)
+    out = cv2.warpAffine(reference.astype(np.float32), m, (w, h), flags=cv2.INTER_LINEAR,
+                         borderMode=cv2.BORDER_CONSTANT, borderValue=float(np.median(border)))
+    out = cv2.GaussianBlur(_light(out, rng, aug), (0, 0), rng.uniform(*aug.blur_sigma))
+    out += rng.normal(0.0, rng.uniform(*aug.noise_sigma), out.shape)
+    return np.clip(np.rint(out), 0, 255).astype(np.uint8)
+
+
+def render_sample(label: str, side_px: int, rng: np.random.Generator, mm_per_px: float = 2.0,
+                  aug: Augmentation = Augmentation()) -> np.ndarray:
+    """One part drawn by the simulated cell's renderer from its geometry at a random pose (uint8)."""
+    from sim_backend.scene_render import Placement, render_scene
+
+    centre = (side_px - 1) / 2.0 + rng.uniform(-aug.shift_px, aug.shift_px, 2)
+    placement = Placement(label, (float(centre[0]), float(centre[1])), rng.uniform(*aug.angle_deg),
+                          bool(rng.random() < aug.flip_probability), rng.uniform(*aug.scale))
+    scene = render_scene([placement], (side_px, side_px), mm_per_px=mm_per_px, light_gradient=0.0,
+                         noise_sigma=0.0, blur_sigma=rng.uniform(*aug.blur_sigma),
+                         seed=int(rng.integers(1 << 31)))
+    out = _light(scene.image.astype(np.float32), rng, aug)
+    out += rng.normal(0.0, rng.uniform(*aug.noise_sigma), out.shape)
+    return np.clip(np.rint(out), 0, 255).astype(np.uint8)
+
+
+# ------------------------------------------------------------------ training sets
+DEFAULT_PER_PART = 80
+RENDER_AREA_TOLERANCE = 0.02  # a library part matches the renderer's model within 2 % of area
+
+
+@dataclass(frozen=True)
+class TrainingSet:
+    """Features, labels and FD distances (columns in ``library.names`` order) of training samples."""
+
+    features: np.ndarray  # (n, d)
+    labels: np.ndarray  # (n,) str
+    fd_distances: np.ndarray  # (n, n_parts)
+    source: str  # "render", "warp" or the dataset folder
+
+
+def sample_evidence(gray: np.ndarray, region: Any, library: Any, orient: bool = True
+                    ) -> tuple[np.ndarray, np.ndarray]:
+    """(feature vector, FD distances to every library part) of one segmented region."""
+    from controller.vision.features import part_features, view_of
+    from controller.vision.fused import fd_distance_row
+
+    return part_features(gray, view_of(region), orient=orient), fd_distance_row(region, library)
+
+
+def renderer_draws(library: Any) -> bool:
+    """True when every library part is a renderer model drawn at the library's scale (its references came
+    from ``sim_backend.make_library``), so training samples can be rendered from geometry."""
+    try:
+        from sim_backend.part_models import part_models
+    except ImportError:
+        return False
+    models = {m.name: m for m in part_models()}
+    if library.mm_per_px is None:
+        return False
+    for part in library.parts:
+        model = models.get(part.name)
+        if model is None:
+            return False
+        expected = model.area_mm2 / library.mm_per_px**2
+        if abs(part.area_px - expected) > RENDER_AREA_TOLERANCE * expected:
+            return False
+    return True
+
+
+def _progress(iterable: Any, total: int, desc: str, show: bool | None) -> Any:
+    from tqdm import tqdm
+
+    return tqdm(iterable, total=total, desc=desc, unit="img", leave=False, disable=None if show else True)
+
+
+def synthesised_set(library: Any, *, per_part: int = DEFAULT_PER_PART, seed: int = 0, source: str = "auto",
+                    aug: Augmentation = Augmentation(), show_progress: bool | None = True) -> TrainingSet:
+    """Training samples made from the library: rendered from part geometry ("render", when the
+    renderer draws this library) or by warping the reference images ("warp"); deterministic for a seed."""
+    from controller.errors import CellFault
+    from controller.vision.preprocess import segment
+
+    if source == "auto":
+        source = "render" if renderer_draws(library) else "warp"
+    if source not in ("render", "warp"):
+        raise UserError(f"sample source {source!r}: choose render, warp or auto")
+    if source == "render" and not renderer_draws(library):
+        raise UserError(f"{library.directory}: the renderer does not draw this library's parts; use warp")
+    rngs = [np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(len(library.parts))]
+    jobs = [(part, rng) for part, rng in zip(library.parts, rngs) for _ in range(per_part)]
+    feats, dists, labels = [], [], []
+    for part, rng in _progress(jobs, len(jobs), f"synthesising ({source})", show_progress):
+        if source == "render":
+            side = max(part.image.shape) + 8
+            gray = render_sample(part.name, side, rng, library.mm_per_px, aug)
+        else:
+            gray = warp_sample(part.image, part.centroid_px, rng, aug)
+        regions = segment(gray)
+        if not regions:
+            raise CellFault(f"{part.image_path}: a synthesised sample shows no part (augmentation too strong)")
+        f, d = sample_evidence(gray, regions[0], library)
+        feats.append(f)
+        dists.append(d)
+        labels.append(part.name)
+    return TrainingSet(np.array(feats), np.array(labels), np.array(dists), source)
+
+
+def dataset_set(dataset: Path, library: Any, *, show_progress: bool | None = True) -> TrainingSet:
+    """Training samples from an image-folder dataset ``DATASET/LABEL/*.png`` (one part per image;
+    the largest region is taken). Labels must be library parts."""
+    from controller.vision.library import read_gray
+    from controller.vision.preprocess import segment
+
+    dataset = Path(dataset)
+    if not dataset.is_dir():
+        raise UserError(f"{dataset}: dataset folder does not exist")
+    folders = sorted(p for p in dataset.iterdir() if p.is_dir() and not p.name.startswith("."))
+    if not folders:
+        raise UserError(f"{dataset}: dataset has no class folders (expected DATASET/LABEL/*.png)")
+    files: list[tuple[str, Path]] = []
+    for folder in folders:
+        if folder.name not in library:
+            raise UserError(f"{folder}: class {folder.name!r} is not a part of the library {library.directory}")
+        pngs = sorted(p for p in folder.iterdir() if p.suffix.lower() == ".png" and p.is_file())
+        if not pngs:
+            raise UserError(f"{folder}: empty class folder (no .png images)")
+        files += [(folder.name, p) for p in pngs]
+    if len(folders) < 2:
+        raise UserError(f"{dataset}: dataset has a single class ({folders[0].name}); at least 2 are needed")
+    feats, dists, labels = [], [], []
+    for label, path in _progress(files, len(files), "features", show_progress):
+        gray = read_gray(path)
+        regions = segment(gray, name=str(path))
+        if not regions:
+            raise UserError(f"{path}: no part found in the image")
+        f, d = sample_evidence(gray, regions[0], library)
+        feats.append(f)
+        dists.append(d)
+        labels.append(label)
+    return TrainingSet(np.array(feats), np.array(labels), np.array(dists), str(dataset))
+
+
+def _fit_fusion_oof(ts: TrainingSet, names: Sequence[str], model: SvmModel, train: np.ndarray, seed: int
+                    ) -> dict[str, float]:
+    """Fusion weights fitted on out-of-fold SVM probabilities of the training part."""
+    from sklearn.base import clone
+    from sklearn.model_selection import StratifiedKFold, cross_val_predict
+
+    from controller.vision.fused import fit_fusion
+
+    x, y = ts.features[train], ts.labels[train]
+    folds = StratifiedKFold(3, shuffle=True, random_state=seed)
+    oof = cross_val_predict(clone(model.pipeline), x, y, cv=folds, method="predict_proba")
+    fitted = sorted(set(y))
+    proba = np.zeros((len(x), len(names)))
+    for j, name in enumerate(fitted):
+        proba[:, list(names).index(name)] = oof[:, j]
+    truth = np.array([list(names).index(lab) for lab in y])
+    return fit_fusion(ts.fd_distances[train], proba, truth).to_dict()
+
+
+def train_library_model(library: Any, ts: TrainingSet, *, seed: int = 0, C: float | None = None,
+                        gamma: float | None = None, n_jobs: int = 1, fusion: bool = True,
+                        progress: Callable[[str], None] | None = None) -> SvmModel:
+    """Train the SVM (and the fusion weights) for a library on a training set."""
+    names = library.names
+    return train_model(ts.features, ts.labels, library_hash=library.content_hash, seed=seed, source=ts.source,
+                       C=C, gamma=gamma, classes=[n for n in names if n in set(ts.labels)], n_jobs=n_jobs,
+                       progress=progress,
+                       fusion=(lambda tr, _te, m: _fit_fusion_oof(ts, names, m, tr, seed)) if fusion else None)
+
+
+def model_for_library(library: Any, model_path: "Path | str | SvmModel | None" = None, *,
+                      notify: Callable[[str], None] | None = None) -> SvmModel:
+    """The SVM for a library: ``model_path`` (a file, or a model in memory; refused when it does not
+    match), else the library's cached model, (re)trained and cached when missing, stale or damaged."""
+    if isinstance(model_path, SvmModel):
+        if model_path.info.library_hash != library.content_hash:
+            raise StaleModelError("model in memory was trained for another part library")
+        return model_path
+    if model_path is not None:
+        return load_model(Path(model_path), library_hash=library.content_hash)
+    cache = cached_model_path(library.directory)
+    say = notify or (lambda _msg: None)
+    if cache.exists():
+        try:
+            return load_model(cache, library_hash=library.content_hash)
+        except ModelError as exc:
+            say(f"cached SVM model is unusable ({exc}); retraining")
+    else:
+        say(f"no SVM model for {library.directory} yet; training it (once)")
+    model = train_library_model(library, synthesised_set(library), seed=0)
+    try:
+        save_model(model, cache)
+    except OSError as exc:
+        say(f"cannot cache the SVM model at {cache}: {exc.strerror or exc}")
+    return model
+
+
+# ------------------------------------------------------------------ recogniser (method "svm")
+def make_recogniser(library: Any, *, model: "Path | str | SvmModel | None" = None, **_options: Any):
+    """SVM-MSM recognition: the SVM label and its calibrated probability; ``distances`` are 1 - p.
+
+    A region flagged touching_parts is never given a label (it is several parts).
+    """
+    from controller.vision.features import part_features, view_of
+    from controller.vision.recognition import Recognition
+
+    svm_model = model_for_library(library, model, notify=_notify_stderr)
+    classes = svm_model.classes
+    orient = svm_model.info.orient
+
+    def recognise(region: Any, gray: np.ndarray) -> Recognition:
+        p = svm_model.proba(part_features(gray, view_of(region), orient=orient))[0]
+        best = int(p.argmax())
+        label = None if "touching_parts" in region.flags else classes[best]
+        return Recognition(label, float(p[best]), {c: float(1.0 - v) for c, v in zip(classes, p)})
+
+    return recognise
+
+
+def _notify_stderr(message: str) -> None:
+    import sys
+
+    print(f"deltacell: {message}", file=sys.stderr)
