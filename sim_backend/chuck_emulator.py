@@ -40,7 +40,8 @@ class ChuckFault(enum.Enum):
     BAD_CHECKSUM = "bad_checksum"  # replies go out with a corrupted CRC
     PARTIAL_LINE = "partial_line"  # a reply is cut short before its newline
     DUPLICATE_REPLY = "duplicate_reply"  # each reply is sent twice
-    VACUUM_LOSS = "vacuum_loss"  # the seal breaks (part knocked off / hose leak)
+    VACUUM_LOSS = "vacuum_loss"  # one shot: the seal breaks now, or mid-transfer of the next grip
+    LEAK = "leak"  # until cleared: the cup never seals (torn cup, hose off)
     SUPPLY_LOST = "supply_lost"  # no supply air: GRIP refused with NAK 4
 
 
@@ -72,8 +73,9 @@ class ChuckEmulator:
     def __init__(self, has_part_under_tool: Callable[[], bool] | None = None,
                  on_event: Callable[[str], None] | None = None,
                  model: VacuumModel = VacuumModel(), seed: int = 0,
-                 link_dir: str | os.PathLike | None = None) -> None:
+                 link_dir: str | os.PathLike | None = None, vacuum_loss_after_s: float = 0.15) -> None:
         self._has_part = has_part_under_tool or (lambda: False)
+        self.vacuum_loss_after_s = vacuum_loss_after_s
         self._on_event = on_event or (lambda name: None)
         self._model = model
         self._rng = random.Random(seed)
@@ -90,6 +92,7 @@ class ChuckEmulator:
         # device state (guarded by _lock)
         self._valve = "NONE"
         self._sealed = False
+        self._break_at: float | None = None  # an armed VACUUM_LOSS breaks the seal at this time
         self._v0 = 0.0
         self._t0 = time.monotonic()
         self._target = 0.0
@@ -145,17 +148,18 @@ class ChuckEmulator:
 
     # ------------------------------------------------------------ faults and state
     def inject(self, fault: ChuckFault, count: int | None = None) -> None:
-        """Switch a fault on; reply faults affect the next ``count`` replies (None: until cleared)."""
+        """Switch a fault on; reply faults affect the next ``count`` replies (None: until cleared).
+
+        VACUUM_LOSS is one shot: a held part's seal breaks now; with nothing held,
+        the next sealed grip breaks ``vacuum_loss_after_s`` after it (mid-transfer).
+        """
+        if fault is ChuckFault.VACUUM_LOSS:
+            with self._lock:
+                self._break_at = time.monotonic()
+            self._tick()
+            return
         with self._lock:
             self._faults[fault] = count
-            if fault is ChuckFault.VACUUM_LOSS and self._valve == "GRIP" and self._sealed:
-                self._sealed = False
-                self._retarget(self._model.open_kpa, self._model.rise_tau_s)
-                lost = True
-            else:
-                lost = False
-        if lost:
-            self._on_event("vacuum_lost")
 
     def clear(self, fault: ChuckFault | None = None) -> None:
         """Switch one fault (or all) off."""
@@ -212,6 +216,18 @@ class ChuckEmulator:
                 continue
             for line in self._rx.feed(data):
                 self._handle(line)
+            self._tick()
+
+    def _tick(self) -> None:
+        """Break the seal when an armed vacuum loss is due."""
+        with self._lock:
+            due = self._break_at is not None and time.monotonic() >= self._break_at
+            if not due or not (self._valve == "GRIP" and self._sealed):
+                return
+            self._break_at = None
+            self._sealed = False
+            self._retarget(self._model.open_kpa, self._model.rise_tau_s)
+        self._on_event("vacuum_lost")
 
     def _take(self, fault: ChuckFault) -> bool:
         """True when ``fault`` applies to this reply (consumes one count)."""
@@ -292,7 +308,9 @@ class ChuckEmulator:
                 return proto.Message(msg.seq, proto.NAK, (str(int(proto.NakCode.DEVICE_FAULT)),))
             if self._valve != "GRIP":
                 self._valve = "GRIP"
-                self._sealed = bool(self._has_part()) and ChuckFault.VACUUM_LOSS not in self._faults
+                self._sealed = bool(self._has_part()) and ChuckFault.LEAK not in self._faults
+                if self._sealed and self._break_at is not None:
+                    self._break_at = time.monotonic() + self.vacuum_loss_after_s
                 m = self._model
                 self._retarget(m.sealed_kpa if self._sealed else m.open_kpa, m.rise_tau_s)
                 events.append("grip")

@@ -161,6 +161,33 @@ def test_vacuum_lost_mid_transfer_latches(bench, chuck):
     assert chuck.lifecycle_state is LifecycleState.ERROR
 
 
+def test_vacuum_loss_armed_before_the_grip_breaks_mid_transfer(bench, chuck):
+    bench.emu.inject(ChuckFault.VACUUM_LOSS)
+    assert chuck.grip().gripped  # the seal holds at first
+    assert bench.events == ["grip"]
+    deadline = time.monotonic() + 5.0
+    state = chuck.read()
+    while state.fault is None and time.monotonic() < deadline:
+        time.sleep(0.01)
+        state = chuck.read()
+    assert "vacuum lost" in state.fault
+    assert bench.events == ["grip", "vacuum_lost"]
+    bench.emu.clear()
+    chuck.recover()
+    chuck.activate()
+    chuck.release()
+    assert chuck.grip().gripped  # one shot: the next grip holds
+    time.sleep(3 * bench.emu.vacuum_loss_after_s)
+    assert chuck.read().gripped
+
+
+def test_leak_never_seals(bench, chuck):
+    bench.emu.inject(ChuckFault.LEAK)
+    with pytest.raises(DriverError, match="grip not confirmed"):
+        chuck.grip(timeout_s=0.1)
+    assert bench.events == ["grip"]
+
+
 def test_supply_lost_is_a_nak(bench, chuck):
     bench.emu.inject(ChuckFault.SUPPLY_LOST)
     with pytest.raises(ChuckNak, match=r"NAK 4 \(DEVICE_FAULT\)") as exc:
