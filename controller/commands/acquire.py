@@ -54,7 +54,7 @@ def run(args: argparse.Namespace) -> int:
 
         library_dir = load_config(args.config).library_dir
     library = load_library(library_dir)
-    options = {"model_path": args.model} if args.model is not None else {}
+    options = {"model": args.model} if args.model is not None else {}
     acquirer = Acquirer(library, args.method, args.pose, args.targets.split(","), **options)
     several = len(args.images) > 1
     for path in args.images:

@@ -32,16 +32,17 @@ if TYPE_CHECKING:
 
 FD_POINTS = 256
 FD_HARMONICS = 16
-#: least-squares FD distance at which score = 0.5 and beyond which a region is unknown
-FD_REJECT_DISTANCE = 0.004
+#: least-squares FD distance at which score = 0.5 and beyond which a region is unknown: renders of
+#: the library's own parts stay below 0.0007, distinct parts are more than 0.006 apart (bench/vision.py)
+FD_REJECT_DISTANCE = 0.002
 
 
 def resample_closed(contour: np.ndarray, n: int) -> np.ndarray:
     """``n`` points equally spaced by arc length along a closed polyline (N, 2)."""
     p = np.asarray(contour, float)
-    seg = np.hypot(*(np.roll(p, -1, axis=0) - p).T)
-    s = np.concatenate([[0.0], np.cumsum(seg)])
     closed = np.vstack([p, p[:1]])
+    d = np.diff(closed, axis=0)
+    s = np.concatenate([[0.0], np.cumsum(np.sqrt((d * d).sum(axis=1)))])
     t = np.linspace(0.0, s[-1], n, endpoint=False)
     return np.stack([np.interp(t, s, closed[:, 0]), np.interp(t, s, closed[:, 1])], axis=1)
 

@@ -5,7 +5,7 @@
 
 ``Acquirer`` builds the recogniser once (the SVM model loads once) and is
 then called per image. ``options`` go to the recogniser's
-``make_recogniser`` (e.g. ``model_path`` for svm/fused).
+``make_recogniser`` (e.g. ``model`` = an SVM model path for svm/fused).
 
 A region becomes an unknown obstacle (label None, no pose) when the
 recogniser rejects it or when it looks like several touching parts (a

@@ -14,10 +14,11 @@ Each region also carries a soft silhouette ``coverage`` (the fraction of
 each pixel covered by the part, from the raw gray levels between the local
 part and background levels, holes filled), from which the area centroid and
 area are measured to sub-pixel accuracy, and a sub-pixel outer contour (the
-0.5 iso-line of the coverage).
+0.5 iso-line of the coverage, traced at 1/4 px).
 """
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, field
 
 import cv2
@@ -29,6 +30,7 @@ MEDIAN_KSIZE = 3
 MIN_CONTRAST = 14.0  # gray levels between part and background, at least
 UNIFORM_SPREAD = 8.0  # an image whose 0.5..99.5 % gray spread is below this is blank
 SPLIT_RADIUS_PX = 3  # erosion radius of the touching-parts neck test
+CONTOUR_UPSAMPLE = 4
 _K3 = np.ones((3, 3), np.uint8)
 
 
@@ -48,8 +50,14 @@ class Region:
     area_px: float  # area of the soft silhouette
     radius_px: float  # max distance of the outer contour from the centroid
     pixel_centroid_px: tuple[float, float]  # centroid of the binary mask's pixels (paper Eq. 5)
-    edge_px: np.ndarray  # (M, 2) int: Canny edge pixels of the filled silhouette (x, y)
     flags: tuple[str, ...] = field(default=())  # "touches_border", "touching_parts"
+
+    @functools.cached_property
+    def edge_px(self) -> np.ndarray:
+        """(M, 2) int image px (x, y): Canny edge pixels of the filled silhouette (paper §2.1)."""
+        edges = cv2.Canny(self.mask.astype(np.uint8) * 255, 50, 150)
+        ey, ex = np.nonzero(edges)
+        return np.stack([ex + self.bbox[0], ey + self.bbox[1]], axis=1)
 
     @property
     def offset(self) -> tuple[int, int]:
@@ -84,49 +92,79 @@ def check_image(gray: np.ndarray, name: str = "image") -> np.ndarray:
     return gray
 
 
-def estimate_background(med: np.ndarray) -> tuple[Background, np.ndarray]:
-    """Polarity from the border, plane fit of the background; returns it and |image - background|."""
+def otsu_threshold(hist: np.ndarray) -> int:
+    """Otsu's threshold of a histogram: the bin t maximising the between-class variance of [0, t] vs (t, end]."""
+    h = hist.astype(np.float64)
+    bins = np.arange(len(h), dtype=np.float64)
+    w0 = np.cumsum(h)
+    total = w0[-1]
+    if total <= 0:
+        return 0
+    m0 = np.cumsum(h * bins)
+    w1 = total - w0
+    with np.errstate(divide="ignore", invalid="ignore"):
+        between = (m0[-1] * w0 - total * m0) ** 2 / (w0 * w1)
+    between[~np.isfinite(between)] = -1.0
+    return int(np.argmax(between))
+
+
+def _hist(img: np.ndarray) -> np.ndarray:
+    return cv2.calcHist([img], [0], None, [256], [0, 256]).ravel()
+
+
+def plane_image(plane: tuple[float, float, float], w: int, h: int, step: int = 8) -> np.ndarray:
+    """The plane a + b*x + c*y as a (h, w) uint8 image (bilinear upsampling of a coarse grid: exact
+    for a plane to 1 gray level except within step/2 px of the border, where it is held constant)."""
+    gw, gh = -(-w // step), -(-h // step)
+    xs = (np.arange(gw, dtype=np.float32) + 0.5) * (w / gw) - 0.5
+    ys = (np.arange(gh, dtype=np.float32) + 0.5) * (h / gh) - 0.5
+    coarse = plane[0] + plane[1] * xs[None, :] + plane[2] * ys[:, None]
+    coarse = np.rint(coarse).clip(0, 255).astype(np.uint8)
+    return cv2.resize(coarse, (w, h), interpolation=cv2.INTER_LINEAR)
+
+
+def estimate_background(med: np.ndarray, otsu: int) -> tuple[Background, np.ndarray]:
+    """Polarity from the border, plane fit of the background; returns it and the contrast image (uint8).
+
+    The contrast is (background - image) on a light background, (image - background) on a dark one.
+    """
     h, w = med.shape
     border = np.concatenate([med[0], med[-1], med[:, 0], med[:, -1]])
-    otsu, _ = cv2.threshold(med, 0, 255, cv2.THRESH_BINARY + cv2.THRESH_OTSU)
     light = float(np.median(border)) > otsu
     # fit the plane on a coarse grid of pixels on the background side, away from parts
     step = max(1, min(h, w) // 64)
-    small = med[::step, ::step].astype(np.float32)
+    small = med[::step, ::step]
     bg = small > otsu if light else small <= otsu
     bg = cv2.erode(bg.astype(np.uint8), _K3).astype(bool)
     ys, xs = np.nonzero(bg)
     if len(xs) < 3:
-        level = float(np.median(border))
-        plane = (level, 0.0, 0.0)
+        plane = (float(np.median(border)), 0.0, 0.0)
     else:
         a = np.stack([np.ones_like(xs), xs * step, ys * step], axis=1).astype(np.float64)
         plane = tuple(float(v) for v in np.linalg.lstsq(a, small[ys, xs].astype(np.float64), rcond=None)[0])
     background = Background(light, plane)
-    gx = np.arange(w, dtype=np.float32)
-    gy = np.arange(h, dtype=np.float32)
-    level = (plane[0] + plane[1] * gx)[None, :] + (plane[2] * gy)[:, None]
-    diff = (level - med) if light else (med - level)
+    level = plane_image(plane, w, h)
+    diff = cv2.subtract(level, med) if light else cv2.subtract(med, level)
     return background, diff
 
 
-def foreground_mask(gray: np.ndarray, name: str = "image") -> tuple[np.ndarray, Background, np.ndarray]:
-    """Binary foreground (uint8 0/1, before hole filling), the background model and the median image."""
+def foreground_mask(gray: np.ndarray, name: str = "image") -> tuple[np.ndarray, Background]:
+    """Binary foreground (uint8 0/1, before morphology and hole filling) and the background model."""
     med = cv2.medianBlur(gray, MEDIAN_KSIZE)
-    lo, hi = np.percentile(med, (0.5, 99.5))
+    hist = _hist(med[::2, ::2] if med.size > 1 << 18 else med)
+    cdf = np.cumsum(hist) / hist.sum()
+    lo, hi = int(np.searchsorted(cdf, 0.005)), int(np.searchsorted(cdf, 0.995))
     if hi - lo < UNIFORM_SPREAD:
-        raise ImageError(f"{name}: image is uniform (gray {lo:.0f}..{hi:.0f}): all black, all white or no contrast")
-    background, diff = estimate_background(med)
+        raise ImageError(f"{name}: image is uniform (gray {lo}..{hi}): all black, all white or no contrast")
+    background, diff = estimate_background(med, otsu_threshold(hist))
     # Otsu on log contrast: a dark part on a dark table is split from the background as
     # well as a bright one (on linear contrast the bright parts would pull the threshold up)
-    scale = 255.0 / np.log1p(255.0)
-    d8 = (np.log1p(np.clip(diff, 0, 255)) * scale).astype(np.uint8)
-    t, _ = cv2.threshold(d8, 0, 255, cv2.THRESH_BINARY + cv2.THRESH_OTSU)
-    t_gray = float(np.expm1(t / scale))
-    fg = (diff > max(t_gray, MIN_CONTRAST)).astype(np.uint8)
-    fg = cv2.morphologyEx(fg, cv2.MORPH_OPEN, _K3)
-    fg = cv2.morphologyEx(fg, cv2.MORPH_CLOSE, _K3)
-    return fg, background, med
+    dh = _hist(diff[::2, ::2])
+    log_bin = np.rint(np.log1p(np.arange(256.0)) * (255.0 / np.log1p(255.0))).astype(int)
+    t_log = otsu_threshold(np.bincount(log_bin, weights=dh, minlength=256))
+    t_gray = float(np.expm1(t_log * np.log1p(255.0) / 255.0))
+    _, fg = cv2.threshold(diff, max(t_gray, MIN_CONTRAST), 1, cv2.THRESH_BINARY)
+    return fg, background
 
 
 def _soft_coverage(gray: np.ndarray, fg: np.ndarray, filled: np.ndarray, bg_level: np.ndarray,
@@ -148,16 +186,19 @@ def _soft_coverage(gray: np.ndarray, fg: np.ndarray, filled: np.ndarray, bg_leve
 
 
 def _subpixel_contour(coverage: np.ndarray, fallback: np.ndarray) -> np.ndarray:
-    """Outer 0.5 iso-line of the coverage (marching squares), counter-clockwise on screen, crop px (x, y)."""
-    from skimage.measure import find_contours
+    """Outer 0.5 iso-line of the coverage at 1/CONTOUR_UPSAMPLE px, counter-clockwise on screen, crop px (x, y).
 
-    padded = np.pad(coverage, 1)
-    lines = find_contours(padded, 0.5)
-    if not lines:
+    The iso-line of the bilinearly interpolated coverage is traced on a
+    CONTOUR_UPSAMPLE x grid (cv2.resize INTER_LINEAR + cv2.findContours).
+    """
+    u = CONTOUR_UPSAMPLE
+    h, w = coverage.shape
+    up = cv2.resize(coverage, (w * u, h * u), interpolation=cv2.INTER_LINEAR)
+    contours, _ = cv2.findContours((up >= 0.5).astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    if not contours:
         return fallback
-    line = max(lines, key=len)[:, ::-1] - 1.0  # (row, col) -> (x, y), undo the pad
-    if len(line) > 1 and np.allclose(line[0], line[-1]):
-        line = line[:-1]
+    line = max(contours, key=len).reshape(-1, 2).astype(np.float64)
+    line = (line + 0.5) / u - 0.5  # fine pixel centres -> crop px
     x, y = line[:, 0], line[:, 1]
     signed = 0.5 * float(np.dot(x, np.roll(y, -1)) - np.dot(np.roll(x, -1), y))
     # with y down, a positive shoelace sum runs clockwise on screen
@@ -173,45 +214,68 @@ def _looks_merged(mask_u8: np.ndarray, area: float) -> bool:
     return len(big) >= 2
 
 
+def _silhouettes(component: np.ndarray, min_area_px: float) -> list[np.ndarray]:
+    """Opening then closing (3x3) of one filled component's crop; its filled parts of at least min_area."""
+    clean = cv2.morphologyEx(cv2.morphologyEx(component, cv2.MORPH_OPEN, _K3), cv2.MORPH_CLOSE, _K3)
+    contours, _ = cv2.findContours(clean, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+    out = []
+    for c in contours:
+        if cv2.contourArea(c) >= min_area_px:
+            filled = np.zeros_like(component)
+            cv2.drawContours(filled, [c], -1, 1, thickness=cv2.FILLED)
+            out.append(filled)
+    return out
+
+
+def _measure(gray: np.ndarray, fg: np.ndarray, filled: np.ndarray, x0: int, y0: int, background: Background,
+             image_shape: tuple[int, int], min_area_px: float) -> Region | None:
+    """A Region from one filled silhouette (crop at x0, y0), or None when its soft area is too small."""
+    h, w = image_shape
+    ch, cw = filled.shape
+    ys, xs = np.mgrid[y0:y0 + ch, x0:x0 + cw].astype(np.float32)
+    level = background.level(xs, ys)
+    cov = _soft_coverage(gray, fg & filled, filled, level, background.light)
+    area = float(cov.sum())
+    if area < min_area_px:
+        return None
+    cx = float((cov * xs).sum() / area)
+    cy = float((cov * ys).sum() / area)
+    npx = float(filled.sum())
+    pcx = float((filled * xs).sum() / npx)
+    pcy = float((filled * ys).sum() / npx)
+    pix = np.argwhere(filled)[:, ::-1].astype(np.float64)
+    contour = _subpixel_contour(cov, pix) + (x0, y0)
+    radius = float(np.hypot(contour[:, 0] - cx, contour[:, 1] - cy).max())
+    flags = []
+    rows, cols = np.nonzero(filled.any(axis=1))[0], np.nonzero(filled.any(axis=0))[0]
+    if y0 + rows[0] == 0 or x0 + cols[0] == 0 or y0 + rows[-1] == h - 1 or x0 + cols[-1] == w - 1:
+        flags.append("touches_border")
+    if _looks_merged(filled, area):
+        flags.append("touching_parts")
+    return Region((x0, y0, cw, ch), filled.astype(bool), cov, contour, (cx, cy), area, radius, (pcx, pcy),
+                  tuple(flags))
+
+
 def segment(gray: np.ndarray, *, min_area_px: float = 60.0, name: str = "image") -> list[Region]:
     """Regions of the image, largest first. Raises ImageError for a non-image or a uniform image."""
     gray = check_image(gray, name)
     h, w = gray.shape
-    fg, background, _ = foreground_mask(gray, name)
-    contours, _ = cv2.findContours(fg, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    fg, background = foreground_mask(gray, name)
+    contours, _ = cv2.findContours(fg, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
     regions = []
     pad = 4
     for c in contours:
-        if cv2.contourArea(c) < min_area_px:
+        if len(c) < 4 or cv2.contourArea(c) < min_area_px:
             continue
         bx, by, bw, bh = cv2.boundingRect(c)
         x0, y0 = max(bx - pad, 0), max(by - pad, 0)
         x1, y1 = min(bx + bw + pad, w), min(by + bh + pad, h)
-        cw, ch = x1 - x0, y1 - y0
-        filled = np.zeros((ch, cw), np.uint8)
-        cv2.drawContours(filled, [c - (x0, y0)], -1, 1, thickness=cv2.FILLED)
-        ys, xs = np.mgrid[y0:y1, x0:x1].astype(np.float32)
-        level = background.level(xs, ys)
-        cov = _soft_coverage(gray[y0:y1, x0:x1], fg[y0:y1, x0:x1] & filled, filled, level, background.light)
-        area = float(cov.sum())
-        if area < min_area_px:
-            continue
-        cx = float((cov * xs).sum() / area)
-        cy = float((cov * ys).sum() / area)
-        npx = float(filled.sum())
-        pcx = float((filled * xs).sum() / npx)
-        pcy = float((filled * ys).sum() / npx)
-        pix = c.reshape(-1, 2).astype(np.float64) - (x0, y0)
-        contour = _subpixel_contour(cov, pix) + (x0, y0)
-        radius = float(np.hypot(contour[:, 0] - cx, contour[:, 1] - cy).max())
-        edges = cv2.Canny(filled * 255, 50, 150)
-        ey, ex = np.nonzero(edges)
-        flags = []
-        if bx == 0 or by == 0 or bx + bw >= w or by + bh >= h:
-            flags.append("touches_border")
-        if _looks_merged(filled, area):
-            flags.append("touching_parts")
-        regions.append(Region((x0, y0, cw, ch), filled.astype(bool), cov, contour, (cx, cy), area, radius,
-                              (pcx, pcy), np.stack([ex + x0, ey + y0], axis=1), tuple(flags)))
+        # morphology per filled component crop: cheaper than on the whole image, same use
+        component = np.zeros((y1 - y0, x1 - x0), np.uint8)
+        cv2.drawContours(component, [c - (x0, y0)], -1, 1, thickness=cv2.FILLED)
+        for filled in _silhouettes(component, min_area_px):
+            region = _measure(gray[y0:y1, x0:x1], fg[y0:y1, x0:x1], filled, x0, y0, background, (h, w), min_area_px)
+            if region is not None:
+                regions.append(region)
     regions.sort(key=lambda r: -r.area_px)
     return regions

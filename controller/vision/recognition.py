@@ -53,4 +53,7 @@ def get_recogniser(method: str, library: "Library", **options) -> Recogniser:
         if exc.name != name:
             raise
         raise UserError(f"--method {method}: not available in this build (no module {name})") from None
-    return module.make_recogniser(library, **options)
+    make = getattr(module, "make_recogniser", None)
+    if make is None:
+        raise UserError(f"--method {method}: not available yet ({name} has no make_recogniser)")
+    return make(library, **options)

@@ -10,6 +10,8 @@ soft coverage makes it sub-pixel.
 """
 from __future__ import annotations
 
+import functools
+
 import cv2
 import numpy as np
 
@@ -21,16 +23,25 @@ SYMMETRY_TOLERANCE = 0.025  # energy fraction of the harmonics a k-fold symmetry
 MIRROR_TOLERANCE = 0.015
 
 
+@functools.lru_cache(maxsize=256)
+def _polar_grid(n_theta: int, n_rho: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Offsets rho*cos(theta), rho*sin(theta) (n_theta, n_rho) float32 and the area weights rho*d_rho."""
+    theta = np.arange(n_theta) * (2 * np.pi / n_theta)
+    rho = np.arange(n_rho) * D_RHO_PX
+    dx = (np.cos(theta)[:, None] * rho[None, :]).astype(np.float32)
+    dy = (np.sin(theta)[:, None] * rho[None, :]).astype(np.float32)
+    return dx, dy, (rho * D_RHO_PX).astype(np.float32)
+
+
 def radial_signature(coverage: np.ndarray, centre_xy: tuple[float, float], radius_px: float,
                      n_theta: int = N_THETA) -> np.ndarray:
     """Area per radian s(theta_i), theta_i = 2*pi*i/n_theta, about ``centre_xy`` (coverage px)."""
-    max_r = float(radius_px) + 2.0
-    n_rho = max(8, int(np.ceil(max_r / D_RHO_PX)))
-    polar = cv2.warpPolar(coverage.astype(np.float32, copy=False), (n_rho, n_theta), centre_xy, max_r,
-                          cv2.INTER_LINEAR | cv2.WARP_POLAR_LINEAR | cv2.WARP_FILL_OUTLIERS)
-    d_rho = max_r / n_rho
-    rho = (np.arange(n_rho, dtype=np.float32) + 0.0) * d_rho
-    return (polar @ rho).astype(np.float64) * d_rho
+    n_rho = max(8, int(np.ceil((float(radius_px) + 2.0) / D_RHO_PX)))
+    dx, dy, weight = _polar_grid(n_theta, n_rho)
+    cx, cy = float(centre_xy[0]), float(centre_xy[1])
+    polar = cv2.remap(coverage.astype(np.float32, copy=False), dx + cx, dy + cy, cv2.INTER_LINEAR,
+                      borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)
+    return (polar @ weight).astype(np.float64)
 
 
 def mirrored(signature: np.ndarray) -> np.ndarray:
