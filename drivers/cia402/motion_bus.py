@@ -221,7 +221,8 @@ class CiA402MotionBus(MotionBus):
             b = self.bus_spec
             channels = [self._channel(d) for d in self._drives]
             self._loop = CyclicLoop(self._network.bus, self._network.send_lock, channels, b.sync_period_s,
-                                    b.master_node_id, b.heartbeat_period_ms / 1000.0, self.consumer_timeout_s)
+                                    b.master_node_id, b.heartbeat_period_ms / 1000.0, self.consumer_timeout_s,
+                                    feedback_timeout_cycles=max(10, int(self.consumer_timeout_s / b.sync_period_s)))
             for drive in self._drives:
                 rpdo, tpdo1, tpdo2 = drive.layouts
                 self._network.subscribe(tpdo1.cob_id, lambda cid, data, ts, c=drive.channel: self._loop.on_tpdo1(c, data))
