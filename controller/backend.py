@@ -32,7 +32,11 @@ class Backend:
 
     def configure(self) -> None:
         """Configure every device (opens ports, checks identities; nothing moves)."""
+        from drivers.interfaces import LifecycleState
+
         for dev in (self.camera, self.chuck, self.bus):
+            if dev.lifecycle_state != LifecycleState.UNCONFIGURED:
+                continue
             try:
                 dev.configure()
             except DriverConfigError as exc:
@@ -79,12 +83,20 @@ def _real_backend(config: CellFileConfig) -> Backend:
         raise UserError("chuck.port: 'sim' needs --sim (or a tty path for a real chuck)")
     if config.camera.driver == "sim":
         raise UserError("camera.driver: 'sim' needs --sim (use 'opencv' or 'folder')")
-    from drivers.canopen import open_motion_bus  # type: ignore[attr-defined]
-    from drivers.chuck_serial import SerialChuck  # type: ignore[attr-defined]
+    from drivers.chuck_serial import SerialChuck
+    from drivers.cia402 import open_motion_bus
 
-    if config.camera.driver == "opencv":
-        from drivers.camera_opencv import OpenCVCamera as CameraClass  # type: ignore
-    else:
-        from drivers.camera_folder import FolderCamera as CameraClass  # type: ignore
-    return Backend(camera=CameraClass(config.camera), bus=open_motion_bus(config),
-                   chuck=SerialChuck(config.chuck))
+    try:
+        if config.camera.driver == "opencv":
+            from drivers.camera_opencv import OpenCVCamera
+
+            camera: Camera = OpenCVCamera(config.camera)
+        else:
+            from drivers.camera_folder import FolderCamera
+
+            camera = FolderCamera(config.camera, folder=config.resolve(config.camera.folder))
+        chuck = SerialChuck(config.chuck)
+        bus = open_motion_bus(config)
+    except DriverConfigError as exc:
+        raise UserError(str(exc)) from None
+    return Backend(camera=camera, bus=bus, chuck=chuck)

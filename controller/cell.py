@@ -70,8 +70,10 @@ __all__ = ["CellController", "CellState", "Event", "StateError", "POINT_NAME_RE"
 POINT_NAME_RE = r"^[A-Za-z0-9][A-Za-z0-9_.\-]{0,63}$"
 _SUBSCRIBER_QUEUE = 256
 METHODS = ("fd", "svm", "fused")
-_CHUNK_S = 0.05  # setpoints are queued ~2 chunks ahead: pause/stop react within ~0.1 s
+_CHUNK_S = 0.05  # setpoints are streamed in chunks of this many seconds ...
+_LOOKAHEAD_S = 0.2  # ... keeping this much queued: a stall of the process shorter than it starves nothing
 _PAUSE_RAMP_S = 0.25  # pause/resume ramp of the path rate
+_AT_START_DEG = 0.05  # closer than this to a motion's first row: no approach move needed
 _JOG_JOINT_ACC = 200.0  # deg/s^2 for joint and yaw hold-to-run jogs
 _CYCLE_STATES = frozenset({CellState.CAPTURE, CellState.ACQUIRE, CellState.PLAN, CellState.EXECUTE,
                            CellState.GRIP, CellState.RELEASE, CellState.VERIFY})
@@ -129,6 +131,8 @@ class CellController:
         self._last_plan: dict | None = None
         self._jog: _JogLease | None = None
         self._holding = threading.Event()  # the chuck holds a part (vacuum must stay up)
+        #: called with (Motion, scene dict) for every plan made (run --plots, benches)
+        self.plan_listeners: list = []
         self._calibration = self._initial_calibration()
         self._closed = threading.Event()
         self._monitor = threading.Thread(target=self._monitor_loop, name="cell-monitor", daemon=True)
@@ -148,7 +152,8 @@ class CellController:
             jog = self._jog
             return {
                 "state": state.value,
-                "fault": dict(self._fault) if self._fault else None,
+                "fault": {k: v for k, v in self._fault.items() if not k.endswith("_mono")}
+                if self._fault else None,
                 "homed": self._homed,
                 "calibrated": self._calibration is not None,
                 "cycle": dict(self._cycle) if self._cycle else None,
@@ -164,6 +169,11 @@ class CellController:
                 "seq": self._seq,
                 "time": time.time(),
             }
+
+    def fault_record(self) -> dict | None:
+        """The latched fault with its monotonic times (detected_mono, stopped_mono: when the
+        axes came to rest), for reports; None when nothing is latched."""
+        return dict(self._fault) if self._fault else None
 
     def subscribe(self) -> queue.Queue:
         """A queue receiving status/transition/log/acquisition/plan/cycle events (see module doc)."""
@@ -308,8 +318,8 @@ class CellController:
             self._jog = None
             if not already:
                 self._fault = {"kind": "estop", "text": str(reason)[:200], "at": time.time(),
-                               "state": source.value, "detected_mono": time.monotonic(),
-                               "stopped_mono": None}
+                               "state": source.value, "reaction": "quick_stop",
+                               "detected_mono": time.monotonic(), "stopped_mono": None}
         self._quick_stop()
         if not already:
             self.store.log_fault("estop", str(reason)[:200], source.value, self._cycle_id())
@@ -589,8 +599,10 @@ class CellController:
         if cal is None and self.store is not None:
             stored = self.store.latest_calibration()
             if stored and stored.get("homography"):
+                quality = {k: stored.get(k) for k in ("rms_residual_mm", "max_residual_mm",
+                                                      "residuals_mm", "points", "condition")}
                 cal = calibration.Calibration.from_homography(
-                    stored["homography"], tuple(stored.get("center_px") or (0.0, 0.0)), **stored)
+                    stored["homography"], tuple(stored.get("center_px") or (0.0, 0.0)), **quality)
         return cal
 
     def _cycle_id(self) -> int | None:
@@ -675,6 +687,8 @@ class CellController:
 
     def _set_last_plan(self, motion: Motion, scene: dict) -> None:
         self._last_plan = {**motion.to_json(), "scene": scene}
+        for listener in list(self.plan_listeners):
+            listener(motion, scene)
         self._publish({"type": "plan", "data": {"duration_s": motion.duration_s,
                                                 "segments": list(motion.segments)}})
 
@@ -686,6 +700,7 @@ class CellController:
             if state in LATCHED_STATES or self._closed.is_set():
                 return False
             self._fault = {"kind": kind, "text": text[:300], "at": time.time(), "state": state.value,
+                           "reaction": "quick_stop" if quick_stop else "hold",
                            "detected_mono": time.monotonic(), "stopped_mono": None}
             self._counters["faults"] += 1
             self._sm.fire(Event.FAULT)
@@ -831,6 +846,7 @@ class CellController:
         bus = self.backend.bus
         period = bus.cycle_period_s
         chunk = max(1, int(round(_CHUNK_S / period)))
+        lookahead = max(2 * chunk, int(round(_LOOKAHEAD_S / period)))
         n = len(q)
         i = -1.0  # fractional index of the last row streamed
         while i < n - 1 - 1e-9:
@@ -842,7 +858,7 @@ class CellController:
             if st.fault:
                 self._latch_fault("bus", st.fault)
                 raise _Aborted()
-            if st.queued < 2 * chunk:
+            if st.queued < lookahead:
                 idx = i + np.arange(1, chunk + 1)
                 idx = idx[idx <= n - 1 + 1e-9]
                 if idx.size == 0 or idx[-1] < n - 1 - 1e-9 and idx.size < chunk:
@@ -1048,6 +1064,10 @@ class CellController:
                 outcome = "stopped"
             except _Aborted:
                 outcome = "estop" if self._sm.state is CellState.ESTOP else "fault"
+                if self._cycle is not None and len(records) < len(steps):
+                    f = self._fault or {}
+                    records.append({"pick": self._cycle["pick"], "place": self._cycle["place"], "ok": False,
+                                    "reason": f"{f.get('kind')}: {f.get('text')}"})
             finally:
                 faults = [] if self._fault is None or outcome in ("done", "aborted", "stopped") else \
                     [{k2: v for k2, v in self._fault.items() if not k2.endswith("_mono")}]
@@ -1075,7 +1095,7 @@ class CellController:
         except UserError as exc:
             raise self._step_abort(step, f"acquire: {exc}")
         parts = robot_parts(acq, self._calibration, self.services.part_heights,
-                            cfg.unknown_part_height_mm, ctx)
+                            cfg.unknown_part_height_mm, ctx, self.services.grip_offsets)
         self._last_acq = {**acq, "robot_parts": [p.to_json() for p in parts]}
         self._publish({"type": "acquisition", "data": {"parts": len(parts), "method": method}})
         try:
@@ -1091,6 +1111,7 @@ class CellController:
             motion = self.services.plan_pick_place(scene)
             motion = motion.resampled(self.backend.bus.cycle_period_s)
             self._check_motion(motion, "plan")
+            approach = self._approach_motion(motion, [p.to_json() for p in parts])
         except UserError as exc:
             raise self._step_abort(step, f"plan: {exc}")
         with self._sm.lock:
@@ -1099,6 +1120,8 @@ class CellController:
             self._sm.fire(Event.PLANNED, expect=CellState.PLAN)
             image_to_motion_ms = (time.monotonic() - t_image) * 1000.0
         t_exec = time.monotonic()
+        if approach is not None:
+            self._play(approach.q)
         self._execute(motion)
         with self._sm.lock:
             self._check_abort()
@@ -1110,7 +1133,7 @@ class CellController:
         except UserError as exc:
             raise self._step_abort(step, f"verify: {exc}")
         parts2 = robot_parts(acq2, self._calibration, self.services.part_heights,
-                             cfg.unknown_part_height_mm, ctx)
+                             cfg.unknown_part_height_mm, ctx, self.services.grip_offsets)
         self._last_acq = {**acq2, "robot_parts": [p.to_json() for p in parts2]}
         ver = verify_placement(parts2, a, b, tolerance_mm=cfg.placement_tolerance_mm,
                                tolerance_deg=cfg.placement_tolerance_deg)
@@ -1124,6 +1147,18 @@ class CellController:
                 "plan_ms": motion.summary.get("plan_ms"), "motion_s": motion.duration_s,
                 "executed_s": executed_s, "pick_pose": a.to_json(), "place_pose": b.to_json(),
                 "acquire_ms": acq.get("elapsed_ms")}
+
+    def _approach_motion(self, motion: Motion, obstacles: list[dict]) -> Motion | None:
+        """A plan_move to the motion's first row when the robot is not there (None if it is)."""
+        self._read_devices()
+        q_now = self._joints.copy()
+        if float(np.max(np.abs(q_now - motion.q[0]))) <= _AT_START_DEG:
+            return None
+        to_pose = lambda q: dict(zip(("x", "y", "z", "yaw_deg"), (float(v) for v in self.services.fk(q))))
+        approach = self.services.plan_move(to_pose(q_now), to_pose(motion.q[0]), obstacles)
+        approach = approach.resampled(self.backend.bus.cycle_period_s)
+        self._check_motion(approach, "approach")
+        return approach
 
     def _checkpoint(self, event: Event, step: dict) -> None:
         """Fire a cycle event unless aborted (raise) or a stop is pending before any motion."""

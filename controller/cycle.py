@@ -38,6 +38,15 @@ class RobotPart:
     flipped: bool = False
     score: float = 0.0
     index: int = -1  # position in the acquisition's parts list
+    grip_offset_mm: tuple[float, float] = (0.0, 0.0)  # reference frame: x right, y down
+
+    def grip_point(self, yaw_deg: float | None = None, at: tuple[float, float] | None = None) -> tuple[float, float]:
+        """Table (x, y) where the chuck grips this part, lying at ``at`` (default: here) and
+        ``yaw_deg`` (default: its yaw)."""
+        off = part_to_table(self.yaw_deg if yaw_deg is None else yaw_deg, self.flipped) @ \
+            np.asarray(self.grip_offset_mm, float)
+        x, y = (self.x, self.y) if at is None else at
+        return (x + float(off[0]), y + float(off[1]))
 
     def to_json(self) -> dict:
         return {"label": self.label, "x": round(self.x, 3), "y": round(self.y, 3),
@@ -78,8 +87,17 @@ class CycleContext:
                                  base_labels + (pick.label or "?",), onto.height_mm + pick.height_mm))
 
 
+def part_to_table(yaw_deg: float, flipped: bool) -> np.ndarray:
+    """2x2 map from a part's reference frame (x right, y down in its image) to table mm:
+    mirrored left-right when flipped, then turned by yaw CCW seen from above."""
+    c, s = math.cos(math.radians(yaw_deg)), math.sin(math.radians(yaw_deg))
+    m = np.array([[c, -s], [s, c]]) @ np.diag([1.0, -1.0])
+    return m @ np.diag([-1.0, 1.0]) if flipped else m
+
+
 def robot_parts(acq: dict, cal: Calibration, heights: Mapping[str, float],
-                unknown_height_mm: float, ctx: CycleContext | None = None) -> list[RobotPart]:
+                unknown_height_mm: float, ctx: CycleContext | None = None,
+                grip_offsets: Mapping[str, tuple[float, float]] | None = None) -> list[RobotPart]:
     """Every region of ``acq`` as a RobotPart (heights: library, stack top, or unknown)."""
     out = []
     for i, p in enumerate(acq.get("parts", [])):
@@ -95,7 +113,8 @@ def robot_parts(acq: dict, cal: Calibration, heights: Mapping[str, float],
         out.append(RobotPart(label=label, x=x, y=y, yaw_deg=cal.yaw_to_table(angle, u, v),
                              radius_mm=float(p.get("radius_px", 0.0)) * j_scale, height_mm=height,
                              symmetry=int(p.get("symmetry") or 1), flipped=bool(p.get("flipped")),
-                             score=float(p.get("score") or 0.0), index=i))
+                             score=float(p.get("score") or 0.0), index=i,
+                             grip_offset_mm=tuple((grip_offsets or {}).get(label, (0.0, 0.0)))))
     return out
 
 
@@ -138,13 +157,20 @@ def place_yaw(pick: RobotPart, onto: RobotPart) -> float:
 
 def build_scene(pick: RobotPart, onto: RobotPart, others: Sequence[RobotPart], *, home: dict,
                 table_z: float, clearance_mm: float) -> dict:
-    """DESIGN's scene JSON for ``plan`` (pick A, place on B, every other region an obstacle)."""
+    """DESIGN's scene JSON for ``plan`` (pick A, place on B, every other region an obstacle).
+
+    pick/place x, y are where the TCP goes: A's grip point now, and A's grip point once A
+    lies centred on B at its place yaw.
+    """
+    yaw = place_yaw(pick, onto)
+    gx, gy = pick.grip_point()
+    px, py = pick.grip_point(yaw, at=(onto.x, onto.y))
+    off = math.hypot(*pick.grip_offset_mm)  # the TCP is off the centroid: widen the envelope
     return {
         "home": dict(home),
-        "pick": {"x": pick.x, "y": pick.y, "yaw_deg": pick.yaw_deg, "height_mm": pick.height_mm,
-                 "radius_mm": pick.radius_mm},
-        "place": {"x": onto.x, "y": onto.y, "yaw_deg": place_yaw(pick, onto),
-                  "height_mm": onto.height_mm},
+        "pick": {"x": gx, "y": gy, "yaw_deg": pick.yaw_deg, "height_mm": pick.height_mm,
+                 "radius_mm": pick.radius_mm + off},
+        "place": {"x": px, "y": py, "yaw_deg": yaw, "height_mm": onto.height_mm},
         "obstacles": [{"x": o.x, "y": o.y, "radius_mm": o.radius_mm, "height_mm": o.height_mm}
                       for o in others],
         "table_z": table_z,

@@ -35,6 +35,7 @@ class Motion:
     segments: tuple[dict, ...]  # {name, t_start, t_end}
     period_s: float
     summary: dict = field(default_factory=dict)  # the planner's JSON (duration_s, plan_ms, limits, ...)
+    source: Any = field(default=None, repr=False, compare=False)  # the planner's Plan, for plotting
 
     @property
     def duration_s(self) -> float:
@@ -49,7 +50,7 @@ class Motion:
         idx = np.clip(np.searchsorted(self.t, t), 0, len(self.t) - 1)
         return Motion(t=t, q=interp(self.q), xyz=interp(self.xyz), yaw=np.interp(t, self.t, self.yaw),
                       grip=self.grip[idx], segments=self.segments, period_s=period_s,
-                      summary=self.summary)
+                      summary=self.summary, source=self.source)
 
     def to_json(self) -> dict:
         """summary + trajectory lists (t, xyz, yaw, q, grip) + segments, for the GUI."""
@@ -69,6 +70,8 @@ class Services:
     ik: Callable[[float, float, float, float], np.ndarray]
     part_heights: Mapping[str, float]  # label -> height mm
     overlay: Callable[[np.ndarray, dict], np.ndarray] | None = None  # draw an acquisition
+    #: label -> where the chuck grips, in the part's reference frame (mm; x right, y down)
+    grip_offsets: Mapping[str, tuple[float, float]] = field(default_factory=dict)
 
 
 def motion_from_plan(plan: Any, period_s: float) -> Motion:
@@ -76,8 +79,7 @@ def motion_from_plan(plan: Any, period_s: float) -> Motion:
     tr = plan.trajectory
     get = (lambda k: tr[k]) if isinstance(tr, Mapping) else (lambda k: getattr(tr, k))
     summary = plan.to_json() if hasattr(plan, "to_json") else {}
-    summary = {k: v for k, v in summary.items() if k not in ("trajectory", "path")} | (
-        {"path": summary["path"]} if "path" in summary else {})
+    summary.pop("trajectory", None)
     segs = tuple({"name": s["name"] if isinstance(s, Mapping) else s.name,
                   "t_start": float(s["t_start"] if isinstance(s, Mapping) else s.t_start),
                   "t_end": float(s["t_end"] if isinstance(s, Mapping) else s.t_end)}
@@ -86,31 +88,50 @@ def motion_from_plan(plan: Any, period_s: float) -> Motion:
     return Motion(t=t, q=np.asarray(get("q"), float), xyz=np.asarray(get("xyz"), float),
                   yaw=np.asarray(get("yaw"), float), grip=np.asarray(get("grip"), bool),
                   segments=segs, period_s=float(t[1] - t[0]) if len(t) > 1 else period_s,
-                  summary=summary)
+                  summary=summary, source=plan)
 
 
 def default_services(config: CellFileConfig) -> Services:
-    """The project's vision, planner and kinematics, bound to ``config``."""
-    from controller import planning, vision
+    """The project's vision, planner and kinematics, bound to ``config``.
+
+    Acquirers are built once per (method, targets) and reused; the overlay draws the
+    last acquisition made (with its contours).
+    """
+    import threading
+
+    from controller import planning
     from controller.kinematics import RotaryDelta
+    from controller.vision.library import load_library
+    from controller.vision.overlay import draw_overlay
+    from controller.vision.pipeline import Acquirer
 
     robot = config.robot
+    cell = config.cell
     kin = RotaryDelta.from_config(robot)
-    library = vision.load_library(config.library_dir)
+    library = load_library(config.library_dir)
     period = robot.control_period_s
-    interp = config.cell.interp
-    pose_method = config.cell.pose
+    acquirers: dict[tuple, Acquirer] = {}
+    last: dict[str, Any] = {}
+    lock = threading.Lock()
 
     def acquire(image: np.ndarray, targets: tuple[str, ...], method: str) -> dict:
-        return vision.acquire(image, library, method=method, pose=pose_method,
-                              targets=tuple(targets)).to_json()
+        key = (method, tuple(targets))
+        with lock:
+            if key not in acquirers:
+                acquirers[key] = Acquirer(library, method, cell.pose, tuple(targets))
+            acq = acquirers[key](image[..., 1] if image.ndim == 3 else image, "frame")
+        last["acq"] = acq
+        return acq.to_json("frame")
 
     def plan_pick_place(scene: dict) -> Motion:
-        plan = planning.plan_pick_place(planning.Scene.from_json(scene), robot, interp=interp)
+        plan = planning.plan_pick_place(planning.Scene.from_json(scene), robot, interp=cell.interp,
+                                        grip_s=cell.grip_time_s, release_s=cell.release_time_s)
         return motion_from_plan(plan, period)
 
     def plan_move(start: dict, goal: dict, obstacles: list[dict]) -> Motion:
-        plan = planning.plan_move(start, goal, obstacles, robot)
+        obstacles = [{k: o[k] for k in ("x", "y", "radius_mm", "height_mm")} for o in obstacles]
+        plan = planning.plan_move(start, goal, obstacles, robot, interp=cell.interp, table_z=cell.table_z,
+                                  clearance_mm=cell.clearance_mm)
         return motion_from_plan(plan, period)
 
     def fk(q: np.ndarray) -> np.ndarray:
@@ -121,7 +142,12 @@ def default_services(config: CellFileConfig) -> Services:
     def ik(x: float, y: float, z: float, yaw_deg: float) -> np.ndarray:
         return np.asarray(kin.ik_pose(np.array([[x, y, z]]), np.array([yaw_deg]))[0], float)
 
+    def overlay(image: np.ndarray, acq: dict) -> np.ndarray:
+        obj = last.get("acq")
+        gray = image[..., 1] if image.ndim == 3 else image
+        return draw_overlay(gray, obj) if obj is not None else image
+
     heights = {p.name: float(p.height_mm) for p in library.parts}
-    overlay = getattr(vision, "draw_overlay", None)
+    grips = {p.name: (float(p.grip_offset_mm[0]), float(p.grip_offset_mm[1])) for p in library.parts}
     return Services(acquire=acquire, plan_pick_place=plan_pick_place, plan_move=plan_move, fk=fk,
-                    ik=ik, part_heights=heights, overlay=overlay)
+                    ik=ik, part_heights=heights, overlay=overlay, grip_offsets=grips)

@@ -362,6 +362,21 @@ def test_calibrate_from_taught_points(cell, tmp_path):
         ctl.calibrate([(0, 0, 0, 0)])
 
 
+def test_calibration_restored_from_store(tmp_path):
+    world = cf.World({"a": (0.0, 0.0, 0.0)})
+    store = Store(tmp_path / "s.db")
+    first = CellController(_config(), cf.fake_backend(world), store, services=cf.fake_services(world))
+    first.calibrate(cf.identity_calibration_rows())
+    first.shutdown()
+    again = CellController(_config(), cf.fake_backend(world), Store(tmp_path / "s.db"),
+                           services=cf.fake_services(world))
+    try:
+        assert again.status()["calibrated"] is True
+        assert again._calibration.points == 5
+    finally:
+        again.shutdown()
+
+
 def test_camera_png(cell):
     ctl = cell()
     png = ctl.camera_png(overlay=False)
