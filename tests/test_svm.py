@@ -70,7 +70,7 @@ def test_single_class_or_tiny_class_is_refused():
     with pytest.raises(UserError, match="1 class"):
         svm.train_model(x, ["a"] * len(x), library_hash="h", C=1.0, gamma=0.1)
     y = np.array(["a"] * (len(x) - 2) + ["b", "b"])
-    with pytest.raises(UserError, match="fewer than 3"):
+    with pytest.raises(UserError, match="fewer than 5"):
         svm.train_model(x, y, library_hash="h", C=1.0, gamma=0.1)
 
 

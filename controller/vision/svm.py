@@ -42,6 +42,7 @@ TRUSTED_TYPES = [
 ]
 
 C_GRID = (1.0, 10.0, 100.0)
+MIN_PER_CLASS = 5  # 9:1 split, then 3-fold searches and calibration need this many per class
 GAMMA_FACTORS = (0.25, 1.0, 4.0)  # times 1 / n_features (sklearn's "scale" on standardised data)
 
 
@@ -223,9 +224,9 @@ def check_training_set(y: Sequence[str]) -> None:
     if len(labels) < 2:
         raise UserError(f"training set has {len(labels)} class(es) "
                         f"({', '.join(map(str, labels)) or 'none'}); at least 2 are needed")
-    few = [str(lab) for lab, n in zip(labels, counts) if n < 3]
+    few = [str(lab) for lab, n in zip(labels, counts) if n < MIN_PER_CLASS]
     if few:
-        raise UserError(f"training set: class(es) {', '.join(few)} have fewer than 3 samples")
+        raise UserError(f"training set: class(es) {', '.join(few)} have fewer than {MIN_PER_CLASS} samples")
 
 
 def split_9_1(y: np.ndarray, seed: int) -> tuple[np.ndarray, np.ndarray]:
