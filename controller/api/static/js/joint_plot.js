@@ -1,0 +1,130 @@
+// The joint curves of the plan (paper Fig. 18) on a <canvas>: q0, q1, q2 (deg) against
+// time (s), the three steps tinted in their colours, the grip and release dwells hatched,
+// and a cursor that follows the animation. The curves are drawn once into an offscreen
+// bitmap; each animation frame only copies it and draws the cursor.
+import { STEP_COLOURS, stepOfSamples } from "./trajectory.js";
+
+export const JOINT_COLOURS = Object.freeze(["#d81b60", "#1e88e5", "#43a047", "#757575"]);
+
+/** "Nice" tick values covering [lo, hi] (about n of them). */
+export function ticks(lo, hi, n = 5) {
+  const span = hi - lo || 1;
+  const raw = span / n;
+  const mag = 10 ** Math.floor(Math.log10(raw));
+  const step = [1, 2, 5, 10].map((m) => m * mag).find((s) => s >= raw) || 10 * mag;
+  const out = [];
+  for (let v = Math.ceil(lo / step) * step; v <= hi + 1e-9; v += step) out.push(Math.round(v / step) * step);
+  return out;
+}
+
+export class JointPlot {
+  constructor(canvas) {
+    this.canvas = canvas;
+    this.tr = null;
+    this.cursorT = null;
+    this.margin = { l: 46, r: 10, t: 10, b: 28 };
+    this.ratio = window.devicePixelRatio || 1;
+    new ResizeObserver(() => this.layout()).observe(canvas);
+  }
+
+  layout() {
+    const ratio = window.devicePixelRatio || 1;
+    const w = Math.max(200, Math.round(this.canvas.clientWidth * ratio));
+    const h = Math.max(120, Math.round(this.canvas.clientHeight * ratio));
+    if (this.canvas.width === w && this.canvas.height === h && this.bitmap) return;
+    this.canvas.width = w;
+    this.canvas.height = h;
+    this.ratio = ratio;
+    this.drawBitmap();
+    this.drawCursor(this.cursorT);
+  }
+
+  setTrajectory(tr) {
+    this.tr = tr;
+    this.drawBitmap();
+    this.drawCursor(null);
+  }
+
+  xOf(t) { return this.margin.l * this.ratio + ((t - this.t0) / (this.t1 - this.t0 || 1)) * this.plotW; }
+  yOf(q) { return this.margin.t * this.ratio + (1 - (q - this.qLo) / (this.qHi - this.qLo || 1)) * this.plotH; }
+
+  drawBitmap() {
+    const { width: w, height: h } = this.canvas;
+    const r = this.ratio || 1;
+    this.bitmap = document.createElement("canvas");
+    this.bitmap.width = w;
+    this.bitmap.height = h;
+    const ctx = this.bitmap.getContext("2d");
+    ctx.fillStyle = "#fff";
+    ctx.fillRect(0, 0, w, h);
+    this.plotW = w - (this.margin.l + this.margin.r) * r;
+    this.plotH = h - (this.margin.t + this.margin.b) * r;
+    const tr = this.tr;
+    ctx.font = `${11 * r}px system-ui, sans-serif`;
+    if (!tr) {
+      ctx.fillStyle = "#888";
+      ctx.fillText("no plan yet", w / 2 - 30 * r, h / 2);
+      return;
+    }
+    this.t0 = tr.t[0];
+    this.t1 = tr.t[tr.n - 1];
+    let lo = Infinity;
+    let hi = -Infinity;
+    for (const row of tr.q) for (let j = 0; j < 3; j++) { lo = Math.min(lo, row[j]); hi = Math.max(hi, row[j]); }
+    const pad = Math.max(1, (hi - lo) * 0.08);
+    this.qLo = lo - pad;
+    this.qHi = hi + pad;
+    // step tints and dwell hatching (grip held still = intermission)
+    const steps = stepOfSamples(tr.grip);
+    let start = 0;
+    for (let i = 1; i <= tr.n; i++) {
+      if (i === tr.n || steps[i] !== steps[start]) {
+        ctx.fillStyle = STEP_COLOURS[steps[start]] + "1f";
+        ctx.fillRect(this.xOf(tr.t[start]), this.margin.t * r, this.xOf(tr.t[i - 1]) - this.xOf(tr.t[start]), this.plotH);
+        start = i;
+      }
+    }
+    // axes and ticks
+    ctx.strokeStyle = "#ccc";
+    ctx.fillStyle = "#555";
+    ctx.lineWidth = 1;
+    for (const v of ticks(this.qLo, this.qHi)) {
+      const y = this.yOf(v);
+      ctx.beginPath(); ctx.moveTo(this.margin.l * r, y); ctx.lineTo(w - this.margin.r * r, y); ctx.stroke();
+      ctx.fillText(`${v}°`, 4 * r, y + 4 * r);
+    }
+    for (const v of ticks(this.t0, this.t1, 8)) {
+      const x = this.xOf(v);
+      ctx.fillText(`${v.toFixed(v % 1 ? 1 : 0)}`, x - 6 * r, h - 12 * r);
+    }
+    ctx.fillText("t (s)", w - 34 * r, h - 2 * r);
+    // the curves
+    const stride = Math.max(1, Math.floor(tr.n / (this.plotW * 2)));
+    ctx.lineWidth = 1.8 * r;
+    for (let j = 0; j < 3; j++) {
+      ctx.strokeStyle = JOINT_COLOURS[j];
+      ctx.beginPath();
+      for (let i = 0; i < tr.n; i += stride) {
+        const x = this.xOf(tr.t[i]);
+        const y = this.yOf(tr.q[i][j]);
+        if (i === 0) ctx.moveTo(x, y); else ctx.lineTo(x, y);
+      }
+      ctx.stroke();
+      ctx.fillStyle = JOINT_COLOURS[j];
+      ctx.fillText(`q${j}`, this.margin.l * r + 8 * r + j * 34 * r, (this.margin.t + 14) * r);
+    }
+  }
+
+  /** Draw the bitmap plus a vertical cursor at time t (null: no cursor). */
+  drawCursor(t) {
+    this.cursorT = t;
+    if (!this.bitmap) return;
+    const ctx = this.canvas.getContext("2d");
+    ctx.drawImage(this.bitmap, 0, 0);
+    if (t === null || !this.tr) return;
+    const x = this.xOf(t);
+    ctx.strokeStyle = "#111";
+    ctx.lineWidth = 1.5 * (this.ratio || 1);
+    ctx.beginPath(); ctx.moveTo(x, this.margin.t * this.ratio); ctx.lineTo(x, this.margin.t * this.ratio + this.plotH); ctx.stroke();
+  }
+}

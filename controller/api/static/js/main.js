@@ -1,0 +1,337 @@
+// The operator page: wires the daemon's API and live events to the panels.
+import { Api } from "./api.js";
+import { CameraView } from "./camera_view.js";
+import { availability } from "./controls.js";
+import { CycleLog } from "./cycle_log.js";
+import { $, el, setUsable } from "./dom.js";
+import { JogPanel } from "./jog_panel.js";
+import { JointPlot } from "./joint_plot.js";
+import { forward, geometryFrom } from "./kinematics.js";
+import { LibraryPanel } from "./library_panel.js";
+import { LINK, LiveLink } from "./live.js";
+import { renderPartsTable } from "./parts_table.js";
+import { Playback } from "./playback.js";
+import { PointsPanel } from "./points_panel.js";
+import { StatusPanel } from "./status_panel.js";
+import { planScene, samples } from "./trajectory.js";
+
+const api = new Api("");
+const gui = { status: null, role: null, info: null, acquisition: null, plan: null, tr: null, errors: [] };
+window.__gui = gui; // read by the browser tests and bench/gui.py
+
+const BUTTONS = { power_on: "#btn-power", start: "#btn-start", pause: "#btn-pause", resume: "#btn-resume",
+  stop: "#btn-stop", reset: "#btn-reset", take_lock: "#btn-lock", teach: "#btn-teach" };
+const LABELS = { power_on: "Power on", start: "Start", pause: "Pause", resume: "Resume", stop: "Stop",
+  reset: "Reset", take_lock: "Take control", teach: "Teach", jog: "Jog", goto: "Go to" };
+
+// ------------------------------------------------------------------ messages
+function banner(text, kind = "error") {
+  const b = $("#banner");
+  b.hidden = !text;
+  b.textContent = text || "";
+  b.dataset.kind = kind;
+}
+
+let toastTimer = null;
+function toast(text, kind = "info") {
+  const t = $("#toast");
+  t.textContent = text;
+  t.dataset.kind = kind;
+  t.hidden = false;
+  clearTimeout(toastTimer);
+  toastTimer = setTimeout(() => { t.hidden = true; }, kind === "error" ? 6000 : 2500);
+}
+
+function showError(err) {
+  const text = err && err.message ? err.message : String(err);
+  gui.errors.push(text);
+  toast(text, "error");
+  log.add(text, "error");
+}
+
+// ------------------------------------------------------------------ panels
+const statusPanel = new StatusPanel();
+const camera = new CameraView($("#camera-img"), $("#camera-overlay"), $("#camera-caption"));
+const log = new CycleLog($("#cycle-log"));
+const library = new LibraryPanel($("#library"), api);
+const points = new PointsPanel($("#points-body"), {
+  goto: (name) => act(() => api.goto(name), `go to ${name}`),
+  remove: (name) => act(() => api.deletePoint(name).then(loadPoints), `delete ${name}`),
+});
+const jog = new JogPanel($("#jog-panel"), { api, log: (t) => log.add(t), error: showError });
+const plot = new JointPlot($("#joint-plot"));
+let scene = null;
+let geom = geometryFrom(null);
+
+/** The 3D view, or a plain note when this browser has no WebGL (the rest works without it). */
+async function initScene() {
+  const box = $("#view3d");
+  box.replaceChildren();
+  try {
+    const mod = await import("./scene3d.js");
+    if (!mod.webglAvailable()) throw new Error("WebGL is not available in this browser");
+    scene = new mod.Scene3D(box, geom);
+    gui.scene = scene;
+    if (gui.tr) scene.setPlan(gui.tr, planScene(gui.plan));
+  } catch (err) {
+    scene = null;
+    box.replaceChildren(Object.assign(document.createElement("p"), { className: "nogl",
+      textContent: `3D view unavailable: ${err.message}. The joint curves below still show the plan.` }));
+  }
+}
+
+const playback = new Playback((i, t) => {
+  const tr = gui.tr;
+  if (!tr) return;
+  if (scene) scene.setJoints(tr.q[i], tr.grip[i]);
+  plot.drawCursor(t);
+  $("#play-time").textContent = `${(t - tr.t[0]).toFixed(2)} / ${playback.duration.toFixed(2)} s`;
+  $("#scrub").value = String(Math.round(((t - tr.t[0]) / (playback.duration || 1)) * 1000));
+});
+gui.playback = playback;
+
+// ------------------------------------------------------------------ data
+async function loadAcquisition() {
+  gui.acquisition = await optional(api.acquisition());
+  camera.setAcquisition(gui.acquisition);
+  renderPartsTable($("#parts-body"), $("#parts-unit"), gui.acquisition);
+  camera.showFrame(api.cameraUrl(Date.now()));
+}
+
+async function loadPlan() {
+  gui.plan = await optional(api.plan());
+  gui.tr = samples(gui.plan);
+  plot.setTrajectory(gui.tr);
+  playback.setTrajectory(gui.tr);
+  if (scene) scene.setPlan(gui.tr, planScene(gui.plan));
+  const p = gui.plan;
+  $("#plan-caption").textContent = !gui.tr ? "no plan yet"
+    : `${gui.tr.n} samples, ${(p.duration_s ?? playback.duration).toFixed(2)} s, planned in ${p.plan_ms?.toFixed?.(1) ?? "?"} ms`
+      + (p.collision_free === false ? " — NOT collision-free" : p.collision_free ? ", collision-free" : "");
+  gui.planLoadedAt = performance.now();
+}
+
+/** A document the daemon may not serve (404: null, shown as "not available"). */
+async function optional(promise) {
+  try {
+    return await promise;
+  } catch (err) {
+    if (err.status === 404) return null;
+    throw err;
+  }
+}
+
+async function loadPoints() { points.render(await api.points()); }
+async function loadCycles() {
+  const doc = await optional(api.cycles(20));
+  if (doc) log.setCycles(doc);
+}
+async function loadLibrary() {
+  const doc = await optional(api.library());
+  const task = doc && Array.isArray(doc.tasks) && doc.tasks[0];
+  const defaults = task ? { pick: task.pick, place: task.place, method: task.method || doc.default_method } : null;
+  library.setLibrary(doc, defaults, doc ? null : "this daemon does not serve the part library (GET /api/library): "
+    + "Start runs the configured assembly tasks");
+}
+
+/** Everything that is not pushed live; on start, after a restart and after a lost connection. */
+async function loadAll() {
+  const tasks = [
+    api.whoami().then((w) => { gui.role = w.role; }),
+    api.info().then((info) => {
+      gui.info = info;
+      if (info.jog_speed_max) jog.setLimit(info.jog_speed_max);
+      if (info.robot) geom = geometryFrom(info.robot);
+    }),
+    loadLibrary(), loadPoints(), loadCycles(), loadAcquisition(), loadPlan(),
+  ];
+  const results = await Promise.allSettled(tasks);
+  for (const r of results) if (r.status === "rejected" && !r.reason?.sessionExpired && r.reason?.status !== 0) showError(r.reason);
+  refreshControls();
+}
+
+// ------------------------------------------------------------------ controls
+function haveLock() { return !!api.lockId; }
+
+let shownControls = "";
+function refreshControls() {
+  const live = link.link === LINK.LIVE;
+  const reasons = availability(gui.status, { live, role: gui.role, haveLock: haveLock() });
+  const step = library.step();
+  const partial = (library.pick || library.place) && step.error;
+  if (!reasons.start && partial) reasons.start = step.error;
+  const lk = gui.status && gui.status.lock;
+  const key = JSON.stringify([reasons, live, haveLock(), lk && lk.held, lk && lk.holder]);
+  if (key === shownControls) return; // status arrives 20-50 times a second; the DOM changes rarely
+  shownControls = key;
+  for (const [control, sel] of Object.entries(BUTTONS)) setUsable($(sel), reasons[control]);
+  jog.applyReason(reasons.jog);
+  points.applyReasons({ goto: reasons.goto, teach: reasons.teach });
+  $("#teach-reason").textContent = reasons.teach ? `Teach: ${reasons.teach}` : "";
+  const list = $("#reasons");
+  list.replaceChildren(...["power_on", "start", "pause", "resume", "stop", "reset"].filter((c) => reasons[c])
+    .map((c) => el("li", { dataset: { control: c } }, `${LABELS[c]}: ${reasons[c]}`)));
+  $("#btn-unlock").hidden = !haveLock();
+  $("#btn-lock").hidden = haveLock();
+  $("#lock-text").textContent = haveLock() ? "you have control" : lk && lk.held ? `control: ${lk.holder}` : "control: free";
+  $("#btn-estop").title = live ? "Emergency stop: quick-stops every axis now (always available)"
+    : "No connection to the daemon: this button may not reach the cell — use the hardware e-stop";
+  gui.reasons = reasons;
+}
+
+/** Run a command; show the daemon's reason when it refuses. */
+async function act(fn, what) {
+  try {
+    await fn();
+    log.add(what);
+  } catch (err) {
+    showError(err.status ? new Error(`${what}: ${err.message}`) : err);
+  }
+}
+
+let lockTimer = null;
+async function takeLock() {
+  const lease = await api.takeLock("gui");
+  clearInterval(lockTimer);
+  lockTimer = setInterval(async () => {
+    try {
+      await api.renewLock();
+    } catch (err) {
+      clearInterval(lockTimer);
+      api.lockId = null;
+      if (!err.unreachable) showError(new Error(`lost the control lock: ${err.message}`));
+      refreshControls();
+    }
+  }, Math.max(200, (lease.lease_s || 5) * 1000 / 3));
+  refreshControls();
+}
+
+async function releaseLock() {
+  clearInterval(lockTimer);
+  await api.releaseLock();
+  refreshControls();
+}
+
+function startBody() {
+  const step = library.step();
+  if (step.error) return { cycles: 1, method: library.method }; // the configured tasks
+  return { cycles: 1, method: step.method, steps: [{ pick: step.pick, place: step.place }] };
+}
+
+$("#btn-estop").addEventListener("click", () => act(() => api.estop(), "E-STOP"));
+$("#btn-lock").addEventListener("click", () => act(takeLock, "took control"));
+$("#btn-unlock").addEventListener("click", () => act(releaseLock, "released control"));
+$("#btn-power").addEventListener("click", () => act(() => api.powerOn(), "power on"));
+$("#btn-start").addEventListener("click", () => act(() => api.start(startBody()), "start"));
+$("#btn-pause").addEventListener("click", () => act(() => api.pause(), "pause"));
+$("#btn-resume").addEventListener("click", () => act(() => api.resume(), "resume"));
+$("#btn-stop").addEventListener("click", () => act(() => api.stop(), "stop"));
+$("#btn-reset").addEventListener("click", () => act(() => api.reset(), "reset"));
+$("#btn-teach").addEventListener("click", () => {
+  const input = $("#teach-name");
+  const name = input.value.trim();
+  if (!input.checkValidity() || !name) { showError(new Error("teach: a point name is letters, digits, _ . - (up to 64)")); return; }
+  act(() => api.teach(name).then(loadPoints), `teach ${name}`);
+});
+library.onChange = refreshControls;
+
+// animation controls
+$("#btn-play").addEventListener("click", () => {
+  if (playback.playing) playback.pause(); else playback.play();
+  $("#btn-play").textContent = playback.playing ? "❚❚ Pause animation" : "▶ Animate";
+});
+$("#scrub").addEventListener("input", (ev) => {
+  if (!gui.tr) return;
+  playback.seek(gui.tr.t[0] + (Number(ev.target.value) / 1000) * playback.duration);
+});
+$("#play-speed").addEventListener("change", (ev) => { playback.speed = Number(ev.target.value); });
+
+// ------------------------------------------------------------------ live link
+const link = new LiveLink(api, {
+  onStatus(status) {
+    const before = gui.status;
+    gui.status = status;
+    if (before && before.state !== status.state) log.add(`${before.state} → ${status.state}`);
+    if (api.lockId && status.lock && !status.lock.held) { api.lockId = null; clearInterval(lockTimer); }
+    statusPanel.render(status, link.rateHz());
+    if (scene && !playback.playing && $("#follow-live").checked && status.joints_deg) {
+      const pose = JSON.stringify([status.joints_deg, status.chuck && status.chuck.gripped]);
+      if (pose !== gui.shownPose) {
+        gui.shownPose = pose;
+        scene.setJoints(status.joints_deg, status.chuck && status.chuck.gripped);
+      }
+    }
+    refreshControls();
+  },
+  onEvent(kind, data) {
+    if (kind === "acquisition") loadAcquisition().catch(showError);
+    else if (kind === "plan") loadPlan().catch(showError);
+    else if (kind === "cycle") loadCycles().catch(showError);
+    else if (kind === "points") loadPoints().catch(showError);
+    else if (kind === "log" && data) log.add(data.message, data.level);
+    else if (kind === "fault" && data) log.add(`fault ${data.kind}: ${data.text}`, "error");
+  },
+  onLink(state, text) {
+    $("#link").dataset.link = state;
+    $("#link").textContent = state === LINK.LIVE ? "live" : state;
+    if (state === LINK.LIVE) {
+      gui.loginProblem = null;
+      if (gui.linkWasDown) recovered();
+    } else if (state !== LINK.CONNECTING) {
+      gui.linkWasDown = true;
+      banner(state === LINK.EXPIRED && gui.loginProblem ? gui.loginProblem : text);
+    }
+    refreshControls();
+  },
+  onRestart() {
+    gui.restarted = true;
+    api.lockId = null; // a new daemon run knows no old lock
+    clearInterval(lockTimer);
+    if (link.link === LINK.LIVE) recovered(); // noticed without a broken stream
+  },
+});
+gui.link = link;
+
+/** Back in touch with the daemon: say so, reload what is not pushed live. */
+function recovered() {
+  banner(gui.restarted ? "The daemon restarted; its state has been reloaded." : "Connection to the daemon restored.", "info");
+  setTimeout(() => { if (link.link === LINK.LIVE) banner(null); }, 4000);
+  gui.restarted = false;
+  gui.linkWasDown = false;
+  gui.recoveries = (gui.recoveries || 0) + 1;
+  loadAll();
+}
+
+gui.link = link;
+
+// ------------------------------------------------------------------ frames
+function frame(now) {
+  if (playback.frame(now) && scene) gui.lastFrameAt = now;
+  if (scene) scene.renderIfNeeded();
+  requestAnimationFrame(frame);
+}
+
+gui.fk = (q) => forward(geom, q);
+gui.geometry = () => geom;
+
+async function boot() {
+  const params = new URLSearchParams(location.search);
+  const code = params.get("code");
+  if (code) {
+    history.replaceState(null, "", location.pathname); // the code works once; keep it out of the history
+    try {
+      await api.login(code);
+    } catch (err) {
+      gui.loginProblem = err.unreachable ? null
+        : `This login link is not valid (${err.message}): it works once and expires; run \`deltacell gui\` for a new one.`;
+      if (gui.loginProblem) banner(gui.loginProblem);
+    }
+  }
+  await initScene();
+  link.start();
+  await loadAll();
+  requestAnimationFrame(frame);
+  gui.ready = true;
+}
+
+boot();

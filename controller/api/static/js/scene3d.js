@@ -1,0 +1,249 @@
+// The planned path in 3D (paper Figs. 17 and 19) with three.js: the base and its motors, the
+// arms computed from the joint angles by kinematics.js, the table, the obstacle cylinders,
+// the pick and place parts, and the path in the three steps' colours. The operator turns
+// and zooms it with the mouse (OrbitControls). Robot frame: z up, mm.
+import * as THREE from "three";
+import { OrbitControls } from "three/addons/controls/OrbitControls.js";
+import { forward, motorDirection, shoulder } from "./kinematics.js";
+import { STEP_COLOURS, stepOfSamples } from "./trajectory.js";
+
+const Y_AXIS = new THREE.Vector3(0, 1, 0);
+
+/** True when this browser can make a WebGL context. */
+export function webglAvailable() {
+  try {
+    const c = document.createElement("canvas");
+    return !!(c.getContext("webgl2") || c.getContext("webgl"));
+  } catch {
+    return false;
+  }
+}
+
+/** A unit cylinder mesh (height 1 along y) to be stretched between two points. */
+function rod(radius, colour) {
+  const mesh = new THREE.Mesh(new THREE.CylinderGeometry(radius, radius, 1, 12),
+    new THREE.MeshStandardMaterial({ color: colour, metalness: 0.3, roughness: 0.6 }));
+  mesh.matrixAutoUpdate = true;
+  return mesh;
+}
+
+const _a = new THREE.Vector3();
+const _b = new THREE.Vector3();
+const _d = new THREE.Vector3();
+
+/** Place a unit rod so it runs from a to b (arrays, mm). */
+function stretch(mesh, a, b) {
+  _a.set(a[0], a[1], a[2]);
+  _b.set(b[0], b[1], b[2]);
+  _d.subVectors(_b, _a);
+  const len = _d.length();
+  mesh.position.addVectors(_a, _b).multiplyScalar(0.5);
+  mesh.quaternion.setFromUnitVectors(Y_AXIS, _d.divideScalar(len || 1));
+  mesh.scale.set(1, len, 1);
+}
+
+/** A vertical cylinder standing on z0 (a part or an obstacle envelope). */
+function standing(x, y, z0, radius, height, colour, opacity) {
+  const mesh = new THREE.Mesh(new THREE.CylinderGeometry(radius, radius, height, 40),
+    new THREE.MeshStandardMaterial({ color: colour, transparent: opacity < 1, opacity, roughness: 0.8 }));
+  mesh.rotation.x = Math.PI / 2; // cylinder axis y -> robot z
+  mesh.position.set(x, y, z0 + height / 2);
+  return mesh;
+}
+
+export class Scene3D {
+  constructor(container, geom) {
+    this.container = container;
+    this.geom = geom;
+    this.renderer = new THREE.WebGLRenderer({ antialias: true, preserveDrawingBuffer: true });
+    this.renderer.setPixelRatio(Math.min(window.devicePixelRatio || 1, 2));
+    container.append(this.renderer.domElement);
+    this.scene = new THREE.Scene();
+    this.scene.background = new THREE.Color(0xf4f6f8);
+    this.camera = new THREE.PerspectiveCamera(40, 1, 10, 50000);
+    this.camera.up.set(0, 0, 1);
+    this.camera.position.set(3200, -3600, 600);
+    this.controls = new OrbitControls(this.camera, this.renderer.domElement);
+    this.controls.target.set(0, 0, -1200);
+    this.controls.enableDamping = false;
+    this.controls.addEventListener("change", () => this.requestRender());
+    this.controls.update();
+    this.scene.add(new THREE.AmbientLight(0xffffff, 0.55));
+    const sun = new THREE.DirectionalLight(0xffffff, 1.6);
+    sun.position.set(2000, -1500, 3000);
+    this.scene.add(sun);
+    this.world = new THREE.Group(); // table, cylinders, path: rebuilt per plan
+    this.scene.add(this.world);
+    this.buildRobot();
+    this.setTable(-1800);
+    this.needsRender = true;
+    new ResizeObserver(() => this.resize()).observe(container);
+    this.resize();
+  }
+
+  requestRender() { this.needsRender = true; }
+
+  resize() {
+    const w = this.container.clientWidth || 400;
+    const h = this.container.clientHeight || 300;
+    this.renderer.setSize(w, h, false);
+    this.camera.aspect = w / h;
+    this.camera.updateProjectionMatrix();
+    this.requestRender();
+  }
+
+  /** Render if anything changed; returns true when a frame was drawn. */
+  renderIfNeeded() {
+    if (!this.needsRender) return false;
+    this.needsRender = false;
+    this.renderer.render(this.scene, this.camera);
+    return true;
+  }
+
+  buildRobot() {
+    const g = this.geom;
+    const robot = new THREE.Group();
+    const base = new THREE.Mesh(new THREE.CylinderGeometry(g.base_radius + 90, g.base_radius + 90, 40, 6),
+      new THREE.MeshStandardMaterial({ color: 0x8a939c, metalness: 0.4, roughness: 0.5 }));
+    base.rotation.x = Math.PI / 2;
+    base.position.z = 60;
+    robot.add(base);
+    this.upper = [];
+    this.fore = [];
+    for (let i = 0; i < 3; i++) {
+      const s = shoulder(g, i);
+      const u = motorDirection(i);
+      const motor = new THREE.Mesh(new THREE.BoxGeometry(120, 200, 120),
+        new THREE.MeshStandardMaterial({ color: 0x37474f }));
+      motor.position.set(s[0], s[1], s[2]);
+      motor.rotation.z = Math.atan2(u[1], u[0]);
+      robot.add(motor);
+      const up = rod(28, 0xf57c00);
+      this.upper.push(up);
+      robot.add(up);
+      const pair = [rod(10, 0x607d8b), rod(10, 0x607d8b)]; // the forearm parallelogram
+      this.fore.push(pair);
+      robot.add(...pair);
+    }
+    this.platform = new THREE.Mesh(new THREE.CylinderGeometry(g.platform_radius + 25, g.platform_radius + 25, 30, 6),
+      new THREE.MeshStandardMaterial({ color: 0x455a64 }));
+    this.platform.rotation.x = Math.PI / 2;
+    robot.add(this.platform);
+    this.tool = new THREE.Group(); // the chuck, with a pointer showing the tool yaw
+    const chuck = new THREE.Mesh(new THREE.CylinderGeometry(22, 22, 1, 16), new THREE.MeshStandardMaterial({ color: 0x263238 }));
+    chuck.rotation.x = Math.PI / 2;
+    this.chuck = chuck;
+    const pointer = new THREE.Mesh(new THREE.BoxGeometry(90, 12, 12), new THREE.MeshStandardMaterial({ color: 0xfdd835 }));
+    pointer.position.x = 45;
+    this.tool.add(chuck, pointer);
+    robot.add(this.tool);
+    this.carried = standing(0, 0, 0, 30, 30, 0x1e6fff, 0.9);
+    this.carried.visible = false;
+    robot.add(this.carried);
+    this.scene.add(robot);
+    this.setJoints([0, 0, 0, 0], false);
+  }
+
+  /** Pose the robot from joint angles [q0..q3] deg (grip: whether the chuck holds the part). */
+  setJoints(q, gripped) {
+    const g = this.geom;
+    const fk = forward(g, q);
+    if (!fk) return false;
+    const spread = 45; // mm half-width of the forearm parallelogram
+    for (let i = 0; i < 3; i++) {
+      const u = motorDirection(i);
+      const v = [-u[1], u[0], 0];
+      const s = shoulder(g, i);
+      const e = fk.elbows[i];
+      stretch(this.upper[i], s, e);
+      const pj = [fk.platform[0] + g.platform_radius * u[0], fk.platform[1] + g.platform_radius * u[1], fk.platform[2]];
+      for (const [k, side] of [[0, -1], [1, 1]]) {
+        stretch(this.fore[i][k],
+          [e[0] + side * spread * v[0], e[1] + side * spread * v[1], e[2]],
+          [pj[0] + side * spread * v[0], pj[1] + side * spread * v[1], pj[2]]);
+      }
+    }
+    this.platform.position.set(...fk.platform);
+    // the chuck runs from the platform down to the TCP and turns with the tool yaw q3
+    const toolLen = Math.max(g.tool_length, 1);
+    this.tool.position.set(fk.platform[0], fk.platform[1], fk.platform[2] - toolLen / 2);
+    this.chuck.scale.set(1, toolLen, 1);
+    this.tool.rotation.z = (q[3] * Math.PI) / 180;
+    this.carried.visible = !!gripped && this.carriedHeight > 0;
+    if (this.carried.visible) this.carried.position.set(fk.x, fk.y, fk.z - this.carriedHeight / 2); // hangs below the TCP
+    this.tcp = fk;
+    this.requestRender();
+    return true;
+  }
+
+  clearWorld() {
+    for (const child of [...this.world.children]) {
+      this.world.remove(child);
+      child.traverse((o) => { o.geometry?.dispose(); o.material?.dispose?.(); });
+    }
+  }
+
+  setTable(tableZ) {
+    this.tableZ = tableZ;
+    const table = new THREE.Mesh(new THREE.BoxGeometry(2400, 2400, 40),
+      new THREE.MeshStandardMaterial({ color: 0xd7ccc8, roughness: 0.9 }));
+    table.position.set(0, 0, tableZ - 20);
+    const grid = new THREE.GridHelper(2400, 24, 0x9e9e9e, 0xbdbdbd);
+    grid.rotation.x = Math.PI / 2;
+    grid.position.z = tableZ + 0.5;
+    this.world.add(table, grid);
+  }
+
+  /**
+   * Show a plan: its scene (table, obstacle cylinders, pick and place parts) and the path
+   * (trajectory xyz) coloured by step. `scene` may be null (then only the path is drawn).
+   */
+  setPlan(tr, scene) {
+    this.clearWorld();
+    this.setTable(scene?.table_z ?? this.tableZ ?? -1800);
+    const tz = this.tableZ;
+    this.carriedHeight = 0;
+    if (scene) {
+      for (const ob of scene.obstacles || []) {
+        this.world.add(standing(ob.x, ob.y, tz, ob.radius_mm, ob.height_mm, 0xff9800, 0.45));
+      }
+      if (scene.pick) {
+        const h = scene.pick.height_mm || 30;
+        this.carriedHeight = h;
+        this.carried.geometry.dispose();
+        this.carried.geometry = new THREE.CylinderGeometry(scene.pick.radius_mm || 30, scene.pick.radius_mm || 30, h, 32);
+        this.world.add(standing(scene.pick.x, scene.pick.y, tz, scene.pick.radius_mm || 30, h, 0x1db954, 0.35));
+      }
+      if (scene.place && scene.place.height_mm > 0) {
+        this.world.add(standing(scene.place.x, scene.place.y, tz, scene.place.radius_mm || 40, scene.place.height_mm, 0x1e6fff, 0.35));
+      }
+    }
+    if (tr) this.world.add(this.pathLine(tr));
+    this.requestRender();
+  }
+
+  pathLine(tr) {
+    const steps = stepOfSamples(tr.grip);
+    const stride = Math.max(1, Math.floor(tr.n / 4000)); // enough points for a smooth line
+    const pos = [];
+    const col = [];
+    const colours = STEP_COLOURS.map((c) => new THREE.Color(c));
+    for (let i = 0; i < tr.n; i += stride) {
+      pos.push(...tr.xyz[i]);
+      const c = colours[steps[i]];
+      col.push(c.r, c.g, c.b);
+    }
+    const geom = new THREE.BufferGeometry();
+    geom.setAttribute("position", new THREE.Float32BufferAttribute(pos, 3));
+    geom.setAttribute("color", new THREE.Float32BufferAttribute(col, 3));
+    const line = new THREE.Line(geom, new THREE.LineBasicMaterial({ vertexColors: true }));
+    line.name = "path";
+    return line;
+  }
+
+  /** Number of path vertices drawn per step (for tests and the legend). */
+  pathStats() {
+    const line = this.world.getObjectByName("path");
+    return line ? { vertices: line.geometry.getAttribute("position").count } : { vertices: 0 };
+  }
+}

@@ -1,0 +1,435 @@
+"""A stand-in CellController for the browser tests of the operator page (no test here).
+
+It runs the real transition table (controller.cell_states) and the real daemon API
+(controller.api.app.build_api) in front of it, and performs a cycle the way the real cell
+publishes one: CAPTURE -> ACQUIRE (an acquisition JSON per DESIGN.md §3 over a rendered
+frame) -> PLAN (a lift-over pick-and-place trajectory whose joint angles come from the
+real controller.kinematics IK, sampled at the control period) -> EXECUTE (the joints
+follow the trajectory in real time, status at 50 Hz) -> VERIFY -> IDLE.
+
+``serve_gui(cell)`` runs the API on 127.0.0.1 with uvicorn in a thread and returns the
+page URL with a one-time login code.
+"""
+from __future__ import annotations
+
+import queue
+import socket
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from controller.cell_states import CellState, Event, StateError, StateMachine, allowed_events
+from controller.config import RobotConfig
+from controller.errors import UserError
+from controller.kinematics import RotaryDelta
+
+REPO = Path(__file__).resolve().parent.parent
+LIBRARY_DIR = REPO / "config" / "parts"
+TABLE_Z = -1800.0
+HOME = (0.0, 0.0, -1500.0)
+MM_PER_PX = 2.0
+
+#: the scene the fake acquires: (label, role, u_px, v_px, angle_deg, radius_px, height_mm)
+SCENE_PARTS = [
+    ("bracket", "target", 100.0, 200.0, 30.0, 36.0, 12.0),
+    ("plate2", "target", 425.0, 275.0, 0.0, 40.0, 8.0),
+    ("gear6", "obstacle", 260.0, 230.0, 0.0, 26.0, 20.0),
+    (None, "obstacle", 330.0, 380.0, 0.0, 22.0, 30.0),
+]
+
+
+def px_to_table(u: float, v: float) -> tuple[float, float]:
+    """The fake's calibration: image centre over the robot axis, 2 mm/px, image y mirrored."""
+    return (u - 250.0) * MM_PER_PX, (250.0 - v) * MM_PER_PX
+
+
+def make_acquisition() -> dict:
+    parts = []
+    for label, role, u, v, a, r, _h in SCENE_PARTS:
+        x, y = px_to_table(u, v)
+        parts.append({"label": label, "score": 0.97 if label else 0.31, "centroid_px": [u, v],
+                      "angle_deg": a, "symmetry": 1, "scale": 1.0, "radius_px": r,
+                      "area_px": int(np.pi * r * r * 0.7), "flipped": False, "role": role,
+                      "flags": [] if label else ["unknown"], "robot": {"x": x, "y": y, "yaw_deg": -a}})
+    return {"image": "frame-0001.png", "size_px": [500, 500], "method": "fd", "pose": "fft",
+            "elapsed_ms": 3.2, "parts": parts}
+
+
+def render_frame() -> bytes:
+    img = np.full((500, 500, 3), 205, np.uint8)
+    for label, _role, u, v, a, r, _h in SCENE_PARTS:
+        colour = (90, 90, 90) if label else (60, 40, 140)
+        box = cv2.boxPoints(((u, v), (1.6 * r, 0.9 * r), -a))
+        cv2.fillPoly(img, [box.astype(np.int32)], colour)
+    ok, buf = cv2.imencode(".png", img)
+    assert ok
+    return buf.tobytes()
+
+
+def _ease(n: int) -> np.ndarray:
+    s = np.linspace(0.0, 1.0, n)
+    return 0.5 - 0.5 * np.cos(np.pi * s)
+
+
+@dataclass(frozen=True)
+class FakePlan:
+    json: dict
+    q: np.ndarray  # (n, 4) deg
+    grip: np.ndarray  # (n,) 0/1
+    dt: float
+
+
+def make_plan(robot: RobotConfig, clearance: float = 10.0) -> FakePlan:
+    """A lift-over pick-and-place (home -> pick -> place -> home) with real IK joint angles."""
+    kin = RotaryDelta.from_config(robot)
+    acq = make_acquisition()
+    pick, place = acq["parts"][0], acq["parts"][1]
+    obstacles = [{"x": p["robot"]["x"], "y": p["robot"]["y"], "radius_mm": p["radius_px"] * MM_PER_PX,
+                  "height_mm": h} for p, (*_, h) in zip(acq["parts"][2:], SCENE_PARTS[2:])]
+    pick_h, place_h = SCENE_PARTS[0][6], SCENE_PARTS[1][6]
+    lift = TABLE_Z + max(o["height_mm"] for o in obstacles) + pick_h + 4 * clearance + 60
+    p_pick = (pick["robot"]["x"], pick["robot"]["y"], TABLE_Z + pick_h)
+    p_place = (place["robot"]["x"], place["robot"]["y"], TABLE_Z + place_h + pick_h)
+    waypoints = [HOME, (p_pick[0], p_pick[1], lift), p_pick, p_pick, (p_pick[0], p_pick[1], lift),
+                 (p_place[0], p_place[1], lift), p_place, p_place, (p_place[0], p_place[1], lift), HOME]
+    yaws = [0.0, 30.0, 30.0, 30.0, 30.0, 0.0, 0.0, 0.0, 0.0, 0.0]
+    durations = [0.35, 0.12, 0.035, 0.12, 0.35, 0.12, 0.035, 0.12, 0.35]
+    grips = [0, 0, 1, 1, 1, 1, 0, 0, 0]  # chuck state during each piece (grip once at the pick)
+    dt = robot.control_period_s * 2  # 4 ms: keeps the JSON small for the browser tests
+    xyz, yaw, grip, t = [], [], [], []
+    t0 = 0.0
+    for k, dur in enumerate(durations):
+        n = max(2, int(round(dur / dt)))
+        s = _ease(n)[:-1] if k < len(durations) - 1 else _ease(n)
+        a, b = np.array(waypoints[k]), np.array(waypoints[k + 1])
+        xyz.append(a + s[:, None] * (b - a))
+        yaw.append(yaws[k] + s * (yaws[k + 1] - yaws[k]))
+        grip.append(np.full(len(s), grips[k]))
+        t.append(t0 + np.arange(len(s)) * dt)
+        t0 += (n - 1) * dt
+    xyz_a, yaw_a, grip_a, t_a = (np.concatenate(v) for v in (xyz, yaw, grip, t))
+    q = kin.ik_pose(xyz_a, yaw_a)
+    assert np.isfinite(q).all(), "the fake's path left the workspace"
+    bounds = np.cumsum([0.0] + [max(2, int(round(d / dt))) - 1 for d in durations]) * dt
+    names = ["home->pick", "descend", "grip", "lift", "pick->place", "descend", "release", "lift", "place->home"]
+    segments = [{"name": nm, "t_start": float(bounds[i]), "t_end": float(bounds[i + 1])} for i, nm in enumerate(names)]
+    scene = {"home": {"x": HOME[0], "y": HOME[1], "z": HOME[2], "yaw_deg": 0.0},
+             "pick": {"x": p_pick[0], "y": p_pick[1], "yaw_deg": 30.0, "height_mm": pick_h, "radius_mm": 72.0},
+             "place": {"x": p_place[0], "y": p_place[1], "yaw_deg": 0.0, "height_mm": place_h, "radius_mm": 80.0},
+             "obstacles": obstacles, "table_z": TABLE_Z, "clearance_mm": clearance}
+    doc = {"duration_s": float(t_a[-1]), "plan_ms": 4.2, "collision_free": True, "segments": segments,
+           "limits": {"tcp_speed_max": robot.tcp_speed_max}, "scene": scene,
+           "trajectory": {"t": t_a.round(4).tolist(), "xyz": xyz_a.round(3).tolist(), "yaw": yaw_a.round(3).tolist(),
+                          "q": q.round(4).tolist(), "grip": grip_a.astype(int).tolist()}}
+    return FakePlan(doc, q, grip_a, dt)
+
+
+class FakeGuiCell:
+    """The CellController API (controller/cell.py) over the real transition table, moving nothing real."""
+
+    def __init__(self, robot: RobotConfig | None = None, status_hz: float = 50.0) -> None:
+        self.robot = robot or RobotConfig()
+        self.kin = RotaryDelta.from_config(self.robot)
+        self.calls: list[tuple] = []
+        self._subs: list[queue.Queue] = []
+        self._subs_lock = threading.Lock()
+        self._sm = StateMachine(CellState.DISABLED, listener=self._on_transition)
+        self._points: dict[str, dict] = {}
+        self._seq = 0
+        self._joints = np.append(self.kin.ik(np.array([HOME]))[0], 0.0)
+        self._gripped = False
+        self._fault: dict | None = None
+        self._cycle: dict | None = None
+        self._acq: dict | None = None
+        self._plan: FakePlan | None = None
+        self._cycle_id = 0
+        self._abort = threading.Event()
+        self._closed = threading.Event()
+        self._status_period = 1.0 / status_hz
+        threading.Thread(target=self._monitor, daemon=True).start()
+
+    # -------------------------------------------------------------- helpers for tests
+    @property
+    def state(self) -> CellState:
+        return self._sm.state
+
+    def moved(self) -> bool:
+        return any(c[0] in ("power_on", "start", "jog", "jog_velocity", "goto") for c in self.calls)
+
+    def inject_fault(self, kind: str, text: str) -> None:
+        self._fault = {"kind": kind, "text": text, "at": time.time()}
+        self._abort.set()
+        self._sm.fire(Event.FAULT)
+
+    def _on_transition(self, tr) -> None:
+        self._seq += 1
+        self._publish({"type": "transition", "data": {"from": tr.source.value, "event": tr.event.value,
+                                                      "to": tr.target.value, "at": tr.at}})
+
+    def _publish(self, item: dict) -> None:
+        with self._subs_lock:
+            subs = list(self._subs)
+        for q in subs:
+            try:
+                q.put_nowait(item)
+            except queue.Full:
+                pass
+
+    def _monitor(self) -> None:
+        while not self._closed.wait(self._status_period):
+            self._seq += 1
+            self._publish({"type": "status", "data": self.status()})
+
+    # -------------------------------------------------------------- the CellController API
+    def status(self) -> dict:
+        state = self._sm.state
+        xyz = self.kin.fk(self._joints[None, :3])[0]
+        return {"state": state.value, "fault": dict(self._fault) if self._fault else None,
+                "homed": state != CellState.DISABLED, "calibrated": True,
+                "cycle": dict(self._cycle) if self._cycle else None,
+                "tcp": {"x": float(xyz[0]), "y": float(xyz[1]), "z": float(xyz[2]), "yaw_deg": float(self._joints[3])},
+                "joints_deg": [float(v) for v in self._joints],
+                "chuck": {"commanded": "grip" if self._gripped else "release", "gripped": self._gripped,
+                          "vacuum_kpa": 62.0 if self._gripped else 0.0},
+                "jog": None, "allowed": [e.value for e in allowed_events(state)],
+                "counters": {"cycles_done": self._cycle_id, "steps_done": 0, "steps_failed": 0, "faults": 0},
+                "last_error": None, "seq": self._seq, "time": time.time()}
+
+    def subscribe(self) -> queue.Queue:
+        q: queue.Queue = queue.Queue(maxsize=512)
+        with self._subs_lock:
+            self._subs.append(q)
+        q.put_nowait({"type": "status", "data": self.status()})
+        return q
+
+    def unsubscribe(self, q: queue.Queue) -> None:
+        with self._subs_lock:
+            if q in self._subs:
+                self._subs.remove(q)
+
+    def power_on(self) -> dict:
+        self.calls.append(("power_on",))
+        self._sm.fire(Event.POWER_ON)
+        self._sm.fire(Event.HOMED)
+        return self.status()
+
+    def power_off(self) -> dict:
+        self._sm.fire(Event.POWER_OFF)
+        return self.status()
+
+    def start(self, cycles: int = 1, method: str | None = None, steps: list | None = None) -> dict:
+        self._sm.fire(Event.START)
+        self.calls.append(("start", cycles, method, steps))
+        self._cycle_id += 1
+        steps = steps or [{"pick": "bracket", "place": "plate2"}]
+        self._cycle = {"id": self._cycle_id, "index": 0, "of": cycles, "step_index": 0, "steps": len(steps),
+                       "pick": steps[0]["pick"], "place": steps[0]["place"], "started_at": time.time()}
+        self._abort.clear()
+        threading.Thread(target=self._run_cycle, args=(method or "fd",), daemon=True).start()
+        return {"cycle_id": self._cycle_id, "steps": steps, "cycles": cycles}
+
+    def _run_cycle(self, method: str) -> None:
+        try:
+            time.sleep(0.1)
+            self._sm.fire(Event.CAPTURED, expect=CellState.CAPTURE)
+            self._acq = make_acquisition() | {"method": method}
+            self._publish({"type": "acquisition", "data": self._acq})
+            self._sm.fire(Event.ACQUIRED, expect=CellState.ACQUIRE)
+            self._plan = make_plan(self.robot)
+            self._publish({"type": "plan", "data": {"duration_s": self._plan.json["duration_s"]}})
+            self._sm.fire(Event.PLANNED, expect=CellState.PLAN)
+            t_start = time.monotonic()
+            n = len(self._plan.q)
+            i = 0
+            while i < n:
+                if self._abort.is_set():
+                    return
+                if self._sm.state == CellState.PAUSED:
+                    time.sleep(0.01)
+                    t_start += 0.01
+                    continue
+                i = min(n - 1, int((time.monotonic() - t_start) / self._plan.dt))
+                self._joints = self._plan.q[i].copy()
+                self._gripped = bool(self._plan.grip[i])
+                if i == n - 1:
+                    break
+                time.sleep(0.005)
+            self._sm.fire(Event.EXECUTED, expect=CellState.EXECUTE)
+            self._sm.fire(Event.DONE, expect=CellState.VERIFY)
+            self._publish({"type": "cycle", "data": {"id": self._cycle_id, "ok": True}})
+            self._publish({"type": "log", "data": {"level": "info", "message": f"cycle {self._cycle_id} done",
+                                                   "at": time.time(), "cycle_id": self._cycle_id, "state": "IDLE"}})
+            self._cycle = None
+        except StateError:
+            pass  # e-stop or fault meanwhile: the state is already latched
+
+    def stop(self) -> dict:
+        self._sm.fire(Event.STOP)
+        return self.status()
+
+    def pause(self) -> dict:
+        self._sm.fire(Event.PAUSE)
+        return self.status()
+
+    def resume(self) -> dict:
+        self._sm.fire(Event.RESUME)
+        return self.status()
+
+    def estop(self, reason: str = "operator e-stop") -> dict:
+        self.calls.append(("estop", reason))
+        self._abort.set()
+        self._sm.fire(Event.ESTOP)
+        return self.status()
+
+    def reset(self) -> dict:
+        self.calls.append(("reset",))
+        self._sm.fire(Event.RESET)
+        self._fault = None
+        return self.status()
+
+    def jog(self, mode, axis, delta, speed=None, wait=True) -> dict:
+        self._sm.fire(Event.JOG)
+        self.calls.append(("jog", mode, axis, delta, speed))
+        if mode == "joint":
+            self._joints[int(axis)] += delta
+        else:
+            xyz = self.kin.fk(self._joints[None, :3])[0]
+            k = "xyz".find(str(axis))
+            if k >= 0:
+                xyz[k] += delta
+                self._joints[:3] = self.kin.ik(xyz[None])[0]
+            else:
+                self._joints[3] += delta
+        self._sm.fire(Event.JOG_DONE)
+        return {"mode": mode, "axis": axis, "delta": delta}
+
+    def jog_velocity(self, mode, axis, velocity) -> dict:
+        raise UserError("hold-to-run is not simulated by this fake")
+
+    def jog_renew(self) -> dict:
+        raise StateError("no hold-to-run jog is running")
+
+    def jog_stop(self) -> dict:
+        return self.status()
+
+    def teach(self, name: str, pixel=None) -> dict:
+        if self._sm.state != CellState.IDLE:
+            raise StateError(f"teach needs state IDLE; the cell is in {self._sm.state.value}")
+        st = self.status()
+        point = {"name": name, **{k: st["tcp"][k] for k in ("x", "y", "z", "yaw_deg")},
+                 "joints_deg": st["joints_deg"], "pixel": list(pixel) if pixel else None, "taught_at": time.time()}
+        self._points[name] = point
+        return point
+
+    def points(self) -> list[dict]:
+        return [self._points[k] for k in sorted(self._points)]
+
+    def delete_point(self, name: str) -> None:
+        if self._points.pop(name, None) is None:
+            raise UserError(f"no taught point named {name!r}")
+
+    def goto(self, name: str, wait: bool = False) -> dict:
+        if name not in self._points:
+            raise UserError(f"goto {name!r}: no taught point of that name")
+        self._sm.fire(Event.GOTO)
+        self._sm.fire(Event.PLANNED)
+        self._joints = np.array(self._points[name]["joints_deg"])
+        self._sm.fire(Event.ARRIVED)
+        return {"name": name, "duration_s": 0.1}
+
+    def calibrate(self, correspondences=None) -> dict:
+        raise UserError("calibrate is not simulated by this fake")
+
+    def last_acquisition(self):
+        return self._acq
+
+    def last_plan(self):
+        return self._plan.json if self._plan else None
+
+    def camera_png(self, overlay: bool = True) -> bytes:
+        return render_frame()
+
+    def shutdown(self) -> None:
+        self._closed.set()
+        self._abort.set()
+
+
+@dataclass
+class ServedGui:
+    url: str  # the page with a one-time login code
+    base: str  # http://127.0.0.1:PORT
+    cell: FakeGuiCell
+    sessions: object
+    server: object
+    thread: threading.Thread
+
+    def new_login_url(self, role: str = "operator") -> str:
+        return f"{self.base}/?code={self.sessions.issue_code(role)}"
+
+    def close(self) -> None:
+        self.server.should_exit = True
+        self.thread.join(timeout=5)
+        self.cell.shutdown()
+
+
+def serve_gui(cell: FakeGuiCell, port: int = 0, session_ttl_s: float = 3600.0) -> ServedGui:
+    """The real daemon API over ``cell`` on 127.0.0.1 (uvicorn in a thread)."""
+    import uvicorn
+
+    from controller.api.app import ApiSettings, build_api
+    from controller.api.auth import SessionStore, TokenStore
+
+    sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    sock.bind(("127.0.0.1", port))
+    port = sock.getsockname()[1]
+    sessions = SessionStore(session_ttl_s)
+    tokens = TokenStore({"t" * 32: "operator", "v" * 32: "viewer"})
+    settings = ApiSettings(tcp_host="127.0.0.1", tcp_port=port, sim=True, lock_lease_s=5.0,
+                           jog_speed_max=cell.robot.jog_speed_max, min_status_hz=20.0)
+    app = build_api(cell, tokens, settings, sessions=sessions)
+    server = uvicorn.Server(uvicorn.Config(app, log_level="warning", lifespan="off", timeout_graceful_shutdown=1))
+    thread = threading.Thread(target=server.run, kwargs={"sockets": [sock]}, daemon=True)
+    thread.start()
+    deadline = time.monotonic() + 10
+    while not server.started:
+        if time.monotonic() > deadline:
+            raise RuntimeError("the fake daemon did not start")
+        time.sleep(0.02)
+    base = f"http://127.0.0.1:{port}"
+    return ServedGui(f"{base}/?code={sessions.issue_code('operator')}", base, cell, sessions, server, thread)
+
+
+def add_pending_routes(served_app, cell: FakeGuiCell) -> None:
+    """GET /api/library, /api/library/NAME.png and /api/log in the shape docs/gui.md asks the
+    daemon for (not yet served by controller/api/app.py; no auth here: test fixture only)."""
+    from fastapi import HTTPException
+    from fastapi.responses import Response
+
+    import tomllib
+
+    app = served_app.fastapi
+    meta = tomllib.loads((LIBRARY_DIR / "parts.toml").read_text())["parts"]
+
+    @app.get("/api/library")
+    def library() -> dict:
+        parts = [{"name": name, "thumbnail": f"/api/library/{name}.png", **{k: v for k, v in meta[name].items()
+                  if k in ("height_mm", "radius_mm", "symmetry", "material")}} for name in sorted(meta)]
+        return {"parts": parts, "methods": ["fd", "svm", "fused"], "default_method": "fd",
+                "tasks": [{"pick": "bracket", "place": "plate2", "method": None}]}
+
+    @app.get("/api/library/{name}.png")
+    def thumbnail(name: str) -> Response:
+        if name not in meta:
+            raise HTTPException(404, f"no part {name!r} in the library")
+        return Response((LIBRARY_DIR / f"{name}.png").read_bytes(), media_type="image/png")
+
+    @app.get("/api/log")
+    def cycle_log(n: int = 20) -> dict:
+        return {"cycles": [{"id": i, "started_at": time.time() - 5 * (cell._cycle_id - i), "ok": True, "duration_s": 1.9,
+                            "steps": [{"pick": "bracket", "place": "plate2", "ok": True, "placement_error_mm": 0.31,
+                                       "placement_error_deg": 0.12}]} for i in range(cell._cycle_id, 0, -1)][:n]}
