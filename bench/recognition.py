@@ -8,7 +8,8 @@ a random half of them upside down) in 65 rendered 500x500 workspaces: 910
 recognitions per method. Printed: successful recognitions per part, the
 confusion matrix, time per part (recogniser call) and per workspace
 (segmentation + recognition + fft pose of every region), the fft pose error
-of the correctly recognised parts (flipped ones included). Written to --out:
+of the correctly recognised parts (flipped ones included). Times are wall
+and thread-CPU milliseconds (the machine is shared; CPU time shows the cost). Written to --out:
 recognition_counts.png (successes per part, like Figs. 8 and 10) and
 confusion_<method>.png.
 
@@ -27,10 +28,10 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from controller import CONFIG_DIR  # noqa: E402
-from controller.vision import fused, svm  # noqa: E402
+from controller.vision import svm  # noqa: E402
 from controller.vision.library import load_library  # noqa: E402
+from controller.vision.pipeline import Acquirer  # noqa: E402
 from controller.vision.pose import angle_error  # noqa: E402
-from controller.vision.pose_fft import estimate_pose  # noqa: E402
 from controller.vision.preprocess import segment  # noqa: E402
 from controller.vision.recognition import get_recogniser  # noqa: E402
 from sim_backend.scene_render import random_placements, render_scene  # noqa: E402
@@ -44,52 +45,65 @@ def figures(values_ms: list[float]) -> str:
     return f"median {np.median(v):.3f}  p95 {np.percentile(v, 95):.3f}  max {v.max():.3f} ms"
 
 
-def match_truth(regions, truth) -> list[int | None]:
-    """For each true part, the index of the region whose centroid lies within half its radius."""
+def match_truth(centroids, truth) -> list[int | None]:
+    """For each true part, the index of the found centroid within half its radius (None: not found)."""
     out: list[int | None] = []
     for t in truth:
-        d = [np.hypot(r.centroid_px[0] - t.centroid_px[0], r.centroid_px[1] - t.centroid_px[1]) for r in regions]
+        d = [np.hypot(c[0] - t.centroid_px[0], c[1] - t.centroid_px[1]) for c in centroids]
         i = int(np.argmin(d)) if d else -1
         out.append(i if i >= 0 and d[i] < 0.5 * t.radius_px else None)
     return out
 
 
+class Clock:
+    """Wall and thread-CPU milliseconds of a block (CPU time is what the shared machine's load hides)."""
+
+    def __enter__(self):
+        self.wall, self.cpu = time.perf_counter(), time.thread_time()
+        return self
+
+    def __exit__(self, *exc):
+        self.wall_ms = (time.perf_counter() - self.wall) * 1e3
+        self.cpu_ms = (time.thread_time() - self.cpu) * 1e3
+
+
 def run_study(library, model, n_workspaces: int, seed: int, flip: float):
-    """Per method: list of (truth, predicted) and timings; pose errors of fused hits."""
+    """Per method: (truth, predicted) pairs, timings (wall, cpu) per part and per workspace; fused pose errors."""
     from tqdm import tqdm
 
-    recognisers = {"fd": get_recogniser("fd", library),
-                   "svm": svm.make_recogniser(library, model=model),
-                   "fused": fused.make_recogniser(library, model=model)}
+    options = {"fd": {}, "svm": {"model": model}, "fused": {"model": model}}
+    recognisers = {m: get_recogniser(m, library, **options[m]) for m in METHODS}
+    acquirers = {m: Acquirer(library, m, "fft", **options[m]) for m in METHODS}
     names = library.names
     rng = np.random.default_rng(seed)
     pairs = {m: [] for m in METHODS}
-    part_ms = {m: [] for m in METHODS}
-    workspace_ms = {m: [] for m in METHODS}
+    part_ms = {m: ([], []) for m in METHODS}
+    workspace_ms = {m: ([], []) for m in METHODS}
     pose = {"angle": [], "flip_ok": [], "flipped_angle": []}
     for w in tqdm(range(n_workspaces), desc="workspaces", unit="ws"):
         placements = random_placements(rng, len(names), (500, 500), labels=names, flip_probability=flip,
                                        gap_px=6.0)
         scene = render_scene(placements, (500, 500), seed=seed * 1000 + w)
-        for method, recognise in recognisers.items():
-            t0 = time.perf_counter()
-            regions = segment(scene.image)
-            answers = []
-            for region in regions:
-                t = time.perf_counter()
-                answers.append(recognise(region, scene.image))
-                part_ms[method].append((time.perf_counter() - t) * 1e3)
-                if answers[-1].label is not None:
-                    estimate_pose(region, library[answers[-1].label])
-            workspace_ms[method].append((time.perf_counter() - t0) * 1e3)
-            for truth, idx in zip(scene.truth, match_truth(regions, scene.truth)):
-                label = answers[idx].label if idx is not None else None
+        regions = segment(scene.image)
+        for method in METHODS:
+            for region in regions:  # the recogniser alone, per part
+                with Clock() as c:
+                    recognisers[method](region, scene.image)
+                part_ms[method][0].append(c.wall_ms)
+                part_ms[method][1].append(c.cpu_ms)
+            with Clock() as c:  # the whole acquisition: segment, recognise, fft pose
+                acq = acquirers[method](scene.image)
+            workspace_ms[method][0].append(c.wall_ms)
+            workspace_ms[method][1].append(c.cpu_ms)
+            found = match_truth([p.centroid_px for p in acq.parts], scene.truth)
+            for truth, idx in zip(scene.truth, found):
+                part = acq.parts[idx] if idx is not None else None
+                label = part.label if part is not None else None
                 pairs[method].append((truth.label, label or NONE))
                 if method == "fused" and label == truth.label:
-                    est = estimate_pose(regions[idx], library[label])
-                    err = angle_error(est.angle_deg, truth.angle_deg, truth.symmetry)
+                    err = angle_error(part.angle_deg, truth.angle_deg, truth.symmetry)
                     pose["angle"].append(err)
-                    pose["flip_ok"].append(est.flipped == truth.flipped)
+                    pose["flip_ok"].append(part.flipped == truth.flipped)
                     if truth.flipped:
                         pose["flipped_angle"].append(err)
     return pairs, part_ms, workspace_ms, pose
@@ -124,12 +138,12 @@ def print_report(library, model, pairs, part_ms, workspace_ms, pose, n_ws):
         off = [(names[i], (names + [NONE])[j], mat[i, j]) for i in range(len(names))
                for j in range(len(names) + 1) if i != j and mat[i, j]]
         print("  " + ("; ".join(f"{a} -> {b}: {c}" for a, b, c in sorted(off, key=lambda x: -x[2])) or "none"))
-    print("\ntime per part (recogniser call):")
-    for m in METHODS:
-        print(f"  {m:6s} {figures(part_ms[m])}")
-    print("time per 500x500 workspace (segment + recognise + fft pose, 14 parts):")
-    for m in METHODS:
-        print(f"  {m:6s} {figures(workspace_ms[m])}")
+    for title, data in (("time per part (recogniser call)", part_ms),
+                        ("time per 500x500 workspace (acquire: segment + recognise + fft pose, 14 parts)",
+                         workspace_ms)):
+        print(f"\n{title}:")
+        for m in METHODS:
+            print(f"  {m:6s} wall {figures(data[m][0])} | thread CPU {figures(data[m][1])}")
     a = np.asarray(pose["angle"])
     fa = np.asarray(pose["flipped_angle"])
     print(f"\nfft pose of fused hits: angle error median {np.median(a):.3f} p95 {np.percentile(a, 95):.3f} "

@@ -110,3 +110,12 @@ def test_a_part_at_the_image_border_still_gives_finite_features():
                          view.contour_px - [90, 0], np.roll(view.mask, -90, axis=1))
     v = F.part_features(np.roll(img, -90, axis=1), shifted)
     assert np.all(np.isfinite(v))
+
+
+def test_glcm_props_match_skimage_graycoprops():
+    from skimage.feature import graycomatrix, graycoprops
+
+    img = np.random.default_rng(0).integers(0, 8, (30, 30)).astype(np.uint8)
+    p = graycomatrix(img, [1, 2], [0, np.pi / 4, np.pi / 2, 3 * np.pi / 4], levels=8, symmetric=True, normed=True)
+    expected = np.concatenate([graycoprops(p, prop).ravel() for prop in F.GLCM_PROPS])
+    assert np.allclose(F.glcm_props(p), expected, atol=1e-12)

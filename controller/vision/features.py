@@ -4,7 +4,7 @@ For each region: the square crop around its centroid sized by its maximum
 radius, turned to the region's own orientation (second-order moments of the
 silhouette, sign fixed by the third-order moments, so a rotated or mirrored
 part gives nearly the same crop), pixels outside the silhouette filled with
-the local background; then
+the local background level; then
 
 - HOG of the crop (``skimage.feature.hog``),
 - GLCM at distance 1 and the paper's offsets [0,1], [-1,1], [-1,0], [-1,-1]
@@ -24,7 +24,7 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
-from skimage.feature import graycomatrix, graycoprops, hog
+from skimage.feature import graycomatrix, hog
 
 #: Bump when anything below changes the feature vector (model files record it).
 FEATURE_VERSION = "hog-glcm-3"
@@ -38,6 +38,7 @@ GLCM_LEVELS = 16
 GLCM_DISTANCES = (1, 2)
 GLCM_ANGLES_DEG = (0.0, 45.0, 90.0, 135.0)  # paper offsets [0,1], [-1,1], [-1,0], [-1,-1]
 GLCM_PROPS = ("contrast", "correlation", "energy", "homogeneity")
+_GLCM_ANGLES_RAD = [math.radians(a) for a in GLCM_ANGLES_DEG]
 _CROSS_3X3 = cv2.getStructuringElement(cv2.MORPH_CROSS, (3, 3))
 
 
@@ -140,16 +141,37 @@ def hog_vector(crop: np.ndarray) -> np.ndarray:
                feature_vector=True)
 
 
+def glcm_props(p: np.ndarray) -> np.ndarray:
+    """GLCM_PROPS of normalised co-occurrence matrices p (L, L, n_dist, n_angle), props-major.
+
+    The same formulas as ``skimage.feature.graycoprops`` (tests check it) in one
+    vectorised pass: its per-property calls cost 4x its work on 48 px crops.
+    """
+    levels = np.arange(p.shape[0], dtype=np.float64)
+    i, j = levels[:, None, None, None], levels[None, :, None, None]
+    diff2 = (i - j) ** 2
+    contrast = (p * diff2).sum(axis=(0, 1))
+    homogeneity = (p / (1.0 + diff2)).sum(axis=(0, 1))
+    energy = np.sqrt((p**2).sum(axis=(0, 1)))
+    mu_i, mu_j = (p * i).sum(axis=(0, 1)), (p * j).sum(axis=(0, 1))
+    sd_i = np.sqrt((p * (i - mu_i) ** 2).sum(axis=(0, 1)))
+    sd_j = np.sqrt((p * (j - mu_j) ** 2).sum(axis=(0, 1)))
+    cov = (p * (i - mu_i) * (j - mu_j)).sum(axis=(0, 1))
+    flat = (sd_i < 1e-15) | (sd_j < 1e-15)  # a uniform patch: skimage defines correlation 1
+    correlation = np.where(flat, 1.0, cov / np.where(flat, 1.0, sd_i * sd_j))
+    by_name = {"contrast": contrast, "correlation": correlation, "energy": energy, "homogeneity": homogeneity}
+    return np.concatenate([by_name[name].ravel() for name in GLCM_PROPS])
+
+
 def glcm_vector(crop: np.ndarray, inside: np.ndarray) -> np.ndarray:
     """GLCM props (GLCM_PROPS x distances x angles) over pixel pairs both inside the part."""
     levels = (crop.astype(np.uint16) * GLCM_LEVELS // 256).astype(np.uint8) + 1
     levels[~inside] = 0  # level 0 = not part of the silhouette; its pairs are dropped below
-    p = graycomatrix(levels, distances=list(GLCM_DISTANCES),
-                     angles=[math.radians(a) for a in GLCM_ANGLES_DEG],
+    p = graycomatrix(levels, distances=list(GLCM_DISTANCES), angles=_GLCM_ANGLES_RAD,
                      levels=GLCM_LEVELS + 1, symmetric=True, normed=False)[1:, 1:].astype(np.float64)
     totals = p.sum(axis=(0, 1), keepdims=True)
     p /= np.where(totals > 0, totals, 1.0)
-    return np.concatenate([np.nan_to_num(graycoprops(p, prop).ravel()) for prop in GLCM_PROPS])
+    return glcm_props(p)
 
 
 def extras_vector(view: PartView, crop: np.ndarray, inside: np.ndarray) -> np.ndarray:
