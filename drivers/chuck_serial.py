@@ -227,7 +227,11 @@ class SerialChuck(Chuck):
             if attempt:
                 self.retries_sent += 1
             try:
-                self._serial.reset_input_buffer()
+                if not attempt:
+                    # drop what earlier transactions left; on a retry keep it: a late reply to this
+                    # seq (slow line, busy host) is as good as the one to the retry
+                    self._serial.reset_input_buffer()
+                    self._rx.clear()
                 self._serial.write(frame)
                 reply = self._await(self._seq, time.monotonic() + self.timeout_s)
             except _PORT_ERRORS as exc:

@@ -33,6 +33,7 @@ from canopen.sdo import SdoAbortedError
 
 from drivers.cia402 import state_machine as sm
 from drivers.cia402.object_dictionary import load_eds
+from drivers.cia402.realtime import EMULATOR_PRIORITY, PromoteOnce
 from drivers.cia402.pdo_mapping import PDO_INVALID, MappingEntry, payload_format
 from drivers.interfaces import DriveState
 from sim_backend.motor_model import MotorParams, MotorState, step, stop_step
@@ -67,7 +68,12 @@ class DriveEmulator:
         self._sync_cob = self._get_value(0x1005, 0) & 0x7FF if 0x1005 in self.od else 0x80
         network.subscribe(self._sync_cob, self._on_sync)
         self.node.add_read_callback(self._on_read)
+        # the heartbeat is produced by tick() (one high-priority thread for every emulator), not by
+        # python-can periodic threads that a loaded machine starves
+        self.node._write_callbacks.remove(self.node.nmt.on_write)
         self.node.add_write_callback(self._on_write)
+        self._next_heartbeat: float | None = None
+        self._promote = PromoteOnce(EMULATOR_PRIORITY)
         self._consumers: dict[int, float] = {}  # watched node id -> consumer time (s)
         self._heard: dict[int, float] = {}  # watched node id -> last heartbeat (monotonic)
         self._reset_application()
@@ -124,8 +130,6 @@ class DriveEmulator:
                 self._enter_fault(int(params.get("code", 0x5000)))
                 return
             self._faults[kind] = params
-            if kind in ("heartbeat_loss", "bus_off", "never_boots"):
-                self.node.nmt.stop_heartbeat()
 
     def clear(self, kind: str | None = None) -> None:
         """Switch a fault off (all when ``kind`` is None); a drive FAULT still needs a fault reset."""
@@ -133,8 +137,6 @@ class DriveEmulator:
             kinds = list(self._faults) if kind is None else [kind]
             for k in kinds:
                 self._faults.pop(k, None)
-            if not self._silent() and "heartbeat_loss" not in self._faults and self.booted:
-                self._start_heartbeat()
             if "bus_off" in kinds:
                 self._heard = {n: time.monotonic() for n in self._heard}
 
@@ -169,17 +171,24 @@ class DriveEmulator:
             self._boot()
 
     def _boot(self) -> None:
-        self.node.nmt.stop_heartbeat()
-        self.node.nmt.send_command(0x81)  # INITIALISING: sends the boot-up message
-        self.node.nmt.send_command(0x80)  # PRE-OPERATIONAL: starts the heartbeat producer
+        self.node.nmt._state = 0  # INITIALISING
+        self._network.send_message(0x700 + self.node_id, b"\x00")  # boot-up message
+        self.node.nmt._state = 127  # PRE-OPERATIONAL
+        self._next_heartbeat = time.monotonic()
         self.booted = True
-        if "heartbeat_loss" in self._faults:
-            self.node.nmt.stop_heartbeat()
 
-    def _start_heartbeat(self) -> None:
-        period = self._get_value(0x1017, 0)
-        if period:
-            self.node.nmt.start_heartbeat(period)
+    def _produce_heartbeat(self, now: float) -> None:
+        """Send the heartbeat when due (0x1017 ms; none while 0 or faulted off)."""
+        if not self.booted or self._silent() or "heartbeat_loss" in self._faults:
+            return
+        period = self._get_value(0x1017, 0) / 1000.0
+        if period <= 0:
+            return
+        if self._next_heartbeat is None or now - self._next_heartbeat > period:
+            self._next_heartbeat = now  # first one, or far behind: restart the schedule
+        if now >= self._next_heartbeat:
+            self._network.send_message(0x700 + self.node_id, bytes([self.node.nmt._state]))
+            self._next_heartbeat += period
 
     def _on_nmt(self, can_id: int, data: bytes, timestamp: float) -> None:
         with self._lock:
@@ -199,8 +208,6 @@ class DriveEmulator:
                 self._boot()
                 return
             self.node.nmt.on_command(can_id, data, timestamp)
-            if "heartbeat_loss" in self._faults:
-                self.node.nmt.stop_heartbeat()
             if self.node.nmt.state == "OPERATIONAL":
                 self._rebuild_pdos()
 
@@ -289,8 +296,8 @@ class DriveEmulator:
                 self._consumers.pop(watched, None)
         elif 0x1400 <= index <= 0x1BFF:
             self._pdo_dirty = True
-        elif index == 0x1017 and ("heartbeat_loss" in self._faults or self._silent()):
-            self.node.nmt.stop_heartbeat()  # nmt.on_write (registered first) has just restarted it
+        elif index == 0x1017:
+            self._next_heartbeat = None  # the new period starts now
 
     # ------------------------------------------------------------------ PDOs
     def _rebuild_pdos(self) -> None:
@@ -440,6 +447,7 @@ class DriveEmulator:
         return self.sync_count * self._interpolation_period()
 
     def _on_sync(self, can_id: int, data: bytes, timestamp: float) -> None:
+        self._promote()
         with self._lock:
             if self._silent() or self.node.nmt.state != "OPERATIONAL":
                 return
@@ -459,6 +467,7 @@ class DriveEmulator:
         """Called every few ms by the host: the heartbeat consumer, and stopping when SYNC has gone."""
         with self._lock:
             now = time.monotonic()
+            self._produce_heartbeat(now)
             lost = [n for n, limit in self._consumers.items()
                     if n in self._heard and now - self._heard[n] > limit]
             if "bus_off" in self._faults and self._consumers:
@@ -489,4 +498,4 @@ class DriveEmulator:
 
     def close(self) -> None:
         with self._lock:
-            self.node.nmt.stop_heartbeat()
+            self.booted = False

@@ -14,6 +14,7 @@ from pathlib import Path
 import canopen
 
 from drivers.cia402.can_bus import open_can_bus
+from drivers.cia402.realtime import EMULATOR_PRIORITY, promote_current_thread
 from sim_backend.drive_emulator import DriveEmulator
 from sim_backend.motor_model import MotorParams
 
@@ -46,6 +47,7 @@ class SimDrives:
             emulator.clear(kind)
 
     def _run(self) -> None:
+        promote_current_thread(EMULATOR_PRIORITY)
         while not self._stop.wait(TICK_S):
             for emulator in self.emulators.values():
                 emulator.tick()

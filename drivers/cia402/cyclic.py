@@ -14,7 +14,6 @@ Timing: sleep until shortly before the deadline, then spin on
 from __future__ import annotations
 
 import collections
-import os
 import struct
 import threading
 import time
@@ -25,6 +24,7 @@ import numpy as np
 
 from drivers.cia402 import state_machine as sm
 from drivers.cia402.boot import HeartbeatMonitor
+from drivers.cia402.realtime import BUS_LOOP_PRIORITY, CAN_RECEIVE_PRIORITY, PromoteOnce, promote_current_thread
 from drivers.cia402.sdo_config import PositionScale
 from drivers.interfaces import DriveState
 
@@ -81,7 +81,7 @@ class CyclicLoop:
     def __init__(self, bus: can.BusABC, send_lock: threading.Lock, axes: list[AxisChannel], period_s: float,
                  master_node_id: int, heartbeat_period_s: float, consumer_timeout_s: float,
                  feedback_timeout_cycles: int = 25, spin_s: float = 0.0004,
-                 history: int = 65536, realtime_priority: int | None = 50) -> None:
+                 history: int = 65536, realtime_priority: int | None = BUS_LOOP_PRIORITY) -> None:
         self.bus, self.send_lock, self.axes = bus, send_lock, axes
         self.period_s = period_s
         self.consumer_timeout_s = consumer_timeout_s
@@ -110,6 +110,7 @@ class CyclicLoop:
         #: optional hook ``trace(cycle, t_sync, setpoints)`` for bench/bus.py; None in production
         self.trace = None
         self.bus_errors = 0
+        self._promote_receiver = PromoteOnce(CAN_RECEIVE_PRIORITY)
 
     # ------------------------------------------------------------------ thread
     def start(self) -> None:
@@ -131,13 +132,6 @@ class CyclicLoop:
         n = min(self.cycle, len(self._lateness))
         return LoopStats(self.cycle, self.missed, self._lateness[:n].copy())
 
-    def _set_priority(self) -> None:
-        if self.realtime_priority is None:
-            return
-        try:  # pid 0 is the calling thread on Linux; needs CAP_SYS_NICE, harmless without
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(self.realtime_priority))
-        except (AttributeError, PermissionError, OSError):
-            pass
 
     def _send(self, msg: can.Message) -> None:
         try:
@@ -149,7 +143,8 @@ class CyclicLoop:
                 self.latch(f"CAN bus error: {exc}")
 
     def _run(self) -> None:
-        self._set_priority()
+        if self.realtime_priority is not None:
+            promote_current_thread(self.realtime_priority)
         period, spin = self.period_s, self.spin_s
         clock, sleep = time.perf_counter, time.sleep
         deadline = clock()
@@ -256,6 +251,7 @@ class CyclicLoop:
 
     # ------------------------------------------------------------------ feedback (CAN thread)
     def on_tpdo1(self, axis: AxisChannel, data: bytes) -> None:
+        self._promote_receiver()
         values = struct.unpack_from(axis.tpdo1_fmt, data)
         position = values[1]
         if axis.rx_cycle >= 0:

@@ -59,6 +59,7 @@ class AxisSpec:
     homing: str  # "mode6" | "absolute"
     homing_method: int
     following_error_max_deg: float
+    quick_stop_decel_deg_s2: float = 10000.0
     invert: bool = False
 
 
@@ -188,6 +189,7 @@ class CiA402MotionBus(MotionBus):
                 heartbeat_period_ms=b.heartbeat_period_ms, master_node_id=b.master_node_id,
                 consumer_time_ms=int(round(self.consumer_timeout_s * 1000)),
                 following_error_window_deg=2.0 * spec.following_error_max_deg,
+                quick_stop_decel_deg_s2=spec.quick_stop_decel_deg_s2,
                 homing_method=spec.homing_method if spec.homing == "mode6" else None)
             drive.scale, notes = configure_drive(sdo, drive.features, settings, spec.invert)
             drive.notes = tuple(notes)

@@ -33,6 +33,7 @@ class DriveSettings:
     master_node_id: int
     consumer_time_ms: int  # the drive's watch on the master's heartbeat
     following_error_window_deg: float  # the drive's own backstop
+    quick_stop_decel_deg_s2: float  # 0x6085 (position units/s^2 once 0x6093 is set)
     homing_method: int | None  # None: no homing on this axis
 
 
@@ -125,6 +126,14 @@ def configure_drive(sdo: canopen.sdo.SdoClient, features: OdFeatures, settings: 
     if features.following_error_window:
         window = scale.units_per_deg * settings.following_error_window_deg
         write_verified(sdo, 0x6065, 0, min(int(math.ceil(window)), 0xFFFFFFFE), "following error window")
+    if 0x6085 in sdo.od and sdo.od[0x6085].writable:
+        decel = min(int(round(settings.quick_stop_decel_deg_s2 * scale.units_per_deg)), 0xFFFFFFFF)
+        high = sdo.od[0x6085].max
+        if high is not None and decel > high:
+            notes.append(f"0x6085 quick stop deceleration limited to the EDS maximum {high} "
+                         f"({high / scale.units_per_deg:g} deg/s^2)")
+            decel = int(high)
+        write_verified(sdo, 0x6085, 0, decel, "quick stop deceleration")
     if settings.homing_method is not None:
         write_verified(sdo, 0x6098, 0, settings.homing_method, "homing method")
     return scale, notes
