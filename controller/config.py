@@ -89,6 +89,7 @@ class AxisConfig(Section):
     homing: Literal["mode6", "absolute"] = "absolute"
     homing_method: int = 35  # CiA 402 homing method (35/37: current position)
     following_error_max_deg: float = Field(1.0, gt=0)
+    quick_stop_decel_deg_s2: float = Field(10000.0, gt=0)  # 0x6085, joint side
     invert: bool = False
 
 
