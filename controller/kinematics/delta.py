@@ -22,7 +22,7 @@ from controller.config import RobotConfig
 _AZIMUTH = np.deg2rad([0.0, 120.0, 240.0])
 _U = np.stack([np.cos(_AZIMUTH), np.sin(_AZIMUTH), np.zeros(3)], axis=1)  # radial unit vectors (3,3)
 _V = np.stack([-np.sin(_AZIMUTH), np.cos(_AZIMUTH), np.zeros(3)], axis=1)  # tangential unit vectors
-_Z = np.array([0.0, 0.0, 1.0])
+_COS, _SIN = np.cos(_AZIMUTH), np.sin(_AZIMUTH)
 
 
 def _as_rows(a: np.ndarray | list, width: int, name: str) -> np.ndarray:
@@ -94,61 +94,71 @@ class RotaryDelta:
         e[:, :, 2] = -self.upper_arm * np.sin(q)
         return e
 
+    def _centres(self, q_deg: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Forearm sphere centres (elbows shifted inward by r) as components (3 arms, n) and q in rad."""
+        q = np.deg2rad(_as_rows(q_deg, 3, "q")[:, :3].T)
+        rho = (self.base_radius - self.platform_radius) + self.upper_arm * np.cos(q)
+        return rho * _COS[:, None], rho * _SIN[:, None], -self.upper_arm * np.sin(q), q
+
     def fk(self, q_deg: np.ndarray) -> np.ndarray:
         """TCP positions (n,3) mm for joint angles (n,3) deg (three-sphere intersection); NaN rows where
         the forearms cannot close. The lower of the two intersections (platform below the base)."""
-        q = _as_rows(q_deg, 3, "q")[:, :3]
-        # spheres of radius l around the elbows shifted inward by the platform radius
-        c = self.elbows(q) - self.platform_radius * _U[None, :, :]
-        c1, c2, c3 = c[:, 0], c[:, 1], c[:, 2]
-        a = c1 - c3
-        b = c2 - c3
-        axb = np.cross(a, b)
-        axb2 = np.einsum("ij,ij->i", axb, axb)
-        aa = np.einsum("ij,ij->i", a, a)
-        bb = np.einsum("ij,ij->i", b, b)
+        cx, cy, cz, _ = self._centres(q_deg)
+        ax, ay, az = cx[0] - cx[2], cy[0] - cy[2], cz[0] - cz[2]
+        bx, by, bz = cx[1] - cx[2], cy[1] - cy[2], cz[1] - cz[2]
+        nx, ny, nz = ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx  # normal of the centres' plane
+        n2 = nx * nx + ny * ny + nz * nz
+        aa = ax * ax + ay * ay + az * az
+        bb = bx * bx + by * by + bz * bz
+        wx, wy, wz = aa * bx - bb * ax, aa * by - bb * ay, aa * bz - bb * az
         with np.errstate(invalid="ignore", divide="ignore"):
-            centre = c3 + np.cross(aa[:, None] * b - bb[:, None] * a, axb) / (2.0 * axb2[:, None])
-            normal = axb / np.sqrt(axb2)[:, None]
-            d = c1 - centre
-            h = np.sqrt(self.forearm ** 2 - np.einsum("ij,ij->i", d, d))
-        normal = normal * np.where(normal[:, 2] > 0, -1.0, 1.0)[:, None]  # point downward
-        p = centre + h[:, None] * normal
-        p[:, 2] -= self.tool_length
-        return p
+            f = 0.5 / n2  # circumcentre = c3 + (w x n) / (2 |n|^2)
+            ox = cx[2] + (wy * nz - wz * ny) * f
+            oy = cy[2] + (wz * nx - wx * nz) * f
+            oz = cz[2] + (wx * ny - wy * nx) * f
+            dx, dy, dz = cx[0] - ox, cy[0] - oy, cz[0] - oz
+            h = np.sqrt(self.forearm ** 2 - (dx * dx + dy * dy + dz * dz)) / np.sqrt(n2)
+        h = np.where(nz > 0, -h, h)  # along the downward normal
+        return np.column_stack([ox + h * nx, oy + h * ny, oz + h * nz - self.tool_length])
 
     # ------------------------------------------------------------------ Jacobian
+    def _jacobian_parts(self, xyz: np.ndarray, q_deg: np.ndarray):
+        """Adjugate columns (3 arms, 3 comps, n), column scales b (3, n) and det (n,): J = adj * b / det.
+
+        From |X - c_i(q_i)| = l: s_i . dX = (s_i . dc_i/dq_i) dq_i with s_i = X - c_i (X the platform centre).
+        """
+        p = _as_rows(xyz, 3, "xyz")
+        cx, cy, cz, q = self._centres(q_deg)
+        sx, sy, sz = p[:, 0][None] - cx, p[:, 1][None] - cy, (p[:, 2] + self.tool_length)[None] - cz
+        sq, cq = np.sin(q), np.cos(q)
+        b = -self.upper_arm * (sx * sq * _COS[:, None] + sy * sq * _SIN[:, None] + sz * cq) * (np.pi / 180.0)
+        i1, i2 = [1, 2, 0], [2, 0, 1]
+        adj = np.stack([sy[i1] * sz[i2] - sz[i1] * sy[i2], sz[i1] * sx[i2] - sx[i1] * sz[i2],
+                        sx[i1] * sy[i2] - sy[i1] * sx[i2]], axis=1)  # (arm, comp, n): s_{i+1} x s_{i+2}
+        det = sx[0] * adj[0, 0] + sy[0] * adj[0, 1] + sz[0] * adj[0, 2]
+        return adj, b, det
+
     def jacobian(self, q_deg: np.ndarray) -> np.ndarray:
         """dTCP/dq (n,3,3) in mm/deg for joint angles (n,3) deg (NaN where the pose does not close)."""
         q = _as_rows(q_deg, 3, "q")[:, :3]
-        p = self.fk(q)
-        return self._jacobian_at(p, q)
-
-    def _jacobian_at(self, p: np.ndarray, q: np.ndarray) -> np.ndarray:
-        qr = np.deg2rad(q)
-        plat = p + np.array([0.0, 0.0, self.tool_length])
-        s = plat[:, None, :] + self.platform_radius * _U[None] - self.elbows(q)  # elbow -> platform joint (n,3,3)
-        d_elbow = -self.upper_arm * (np.sin(qr)[:, :, None] * _U[None] + np.cos(qr)[:, :, None] * _Z[None])
-        # s_i . dX = (s_i . dB_i/dq_i) dq_i   =>   J = S^-1 diag(s_i . dB_i/dq_i), S^-1 by the adjugate
-        bdiag = np.einsum("nij,nij->ni", s, d_elbow) * (np.pi / 180.0)
-        c0 = np.cross(s[:, 1], s[:, 2])
-        c1 = np.cross(s[:, 2], s[:, 0])
-        c2 = np.cross(s[:, 0], s[:, 1])
-        det = np.einsum("ij,ij->i", s[:, 0], c0)
+        adj, b, det = self._jacobian_parts(self.fk(q), q)
         with np.errstate(invalid="ignore", divide="ignore"):
-            inv = np.stack([c0, c1, c2], axis=2) / det[:, None, None]  # columns are the adjugate's
-            j = inv * bdiag[:, None, :]
+            j = np.transpose(adj * b[:, None, :], (2, 1, 0)) / det[:, None, None]  # (n, comp, arm)
         j[~(np.abs(det) > 1e-9)] = np.nan
         return j
 
     def condition_number(self, q_deg: np.ndarray) -> np.ndarray:
         """2-norm condition number (n,) of the Jacobian (inf where singular or not closing)."""
-        j = self.jacobian(q_deg)
-        return _cond(j)
+        q = _as_rows(q_deg, 3, "q")[:, :3]
+        return self.condition_number_at(self.fk(q), q)
 
     def condition_number_at(self, xyz: np.ndarray, q_deg: np.ndarray) -> np.ndarray:
         """As ``condition_number`` when the TCP positions (n,3) belonging to q (n,3) are known already."""
-        return _cond(self._jacobian_at(_as_rows(xyz, 3, "xyz"), _as_rows(q_deg, 3, "q")[:, :3]))
+        adj, b, det = self._jacobian_parts(xyz, q_deg)
+        # J^T J up to the factor 1/det^2 (the condition number does not depend on scale)
+        g = lambda i, j: b[i] * b[j] * (adj[i, 0] * adj[j, 0] + adj[i, 1] * adj[j, 1] + adj[i, 2] * adj[j, 2])
+        cond = _sym3_cond(g(0, 0), g(1, 1), g(2, 2), g(0, 1), g(0, 2), g(1, 2))
+        return np.where(np.abs(det) > 1e-9, cond, np.inf)
 
     # ------------------------------------------------------------------ workspace
     def within_joint_limits(self, q_deg: np.ndarray) -> np.ndarray:
@@ -186,21 +196,18 @@ class RotaryDelta:
         return None
 
 
-def _cond(j: np.ndarray) -> np.ndarray:
-    """2-norm condition numbers (n,) of 3x3 matrices (n,3,3): closed-form eigenvalues of J^T J."""
-    m = np.einsum("nki,nkj->nij", j, j)
-    a11, a22, a33 = m[:, 0, 0], m[:, 1, 1], m[:, 2, 2]
-    a12, a13, a23 = m[:, 0, 1], m[:, 0, 2], m[:, 1, 2]
+def _sym3_cond(a11, a22, a33, a12, a13, a23) -> np.ndarray:
+    """sqrt(lambda_max / lambda_min) of symmetric positive semi-definite 3x3 matrices given by their
+    six entries (n,) each: closed-form (trigonometric) eigenvalues."""
     mean = (a11 + a22 + a33) / 3.0
     d11, d22, d33 = a11 - mean, a22 - mean, a33 - mean
-    off = a12 * a12 + a13 * a13 + a23 * a23
     with np.errstate(invalid="ignore", divide="ignore"):
-        spread = np.sqrt((d11 * d11 + d22 * d22 + d33 * d33 + 2.0 * off) / 6.0)
+        spread = np.sqrt((d11 * d11 + d22 * d22 + d33 * d33 + 2.0 * (a12 * a12 + a13 * a13 + a23 * a23)) / 6.0)
         det_b = (d11 * (d22 * d33 - a23 * a23) - a12 * (a12 * d33 - a23 * a13)
                  + a13 * (a12 * a23 - d22 * a13)) / spread ** 3
-        phi = np.arccos(np.clip(det_b / 2.0, -1.0, 1.0)) / 3.0
+        phi = np.arccos(np.minimum(np.maximum(det_b / 2.0, -1.0), 1.0)) / 3.0
         lam_max = mean + 2.0 * spread * np.cos(phi)
         lam_min = mean + 2.0 * spread * np.cos(phi + 2.0 * np.pi / 3.0)
         cond = np.sqrt(lam_max / lam_min)
-    cond = np.where(spread <= 1e-12 * np.abs(mean), 1.0, cond)  # isotropic: J^T J = c I
+    cond = np.where(spread <= 1e-12 * np.abs(mean), 1.0, cond)  # isotropic
     return np.where(np.isfinite(cond) & (lam_min > 0), cond, np.inf)

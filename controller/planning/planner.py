@@ -1,0 +1,349 @@
+"""Collision-free pick-and-place (three steps + grip / release dwells) and point-to-point moves.
+
+See controller/planning/__init__.py for the API. Units mm, deg, s.
+"""
+from __future__ import annotations
+
+import csv
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Iterable, Mapping
+
+import numpy as np
+from pydantic import ValidationError
+
+from controller.config import RobotConfig
+from controller.errors import UserError
+from controller.kinematics import RotaryDelta
+from controller.planning.bspline import BSplineTimer
+from controller.planning.collision import Movers, Solids, first_collision, robot_movers
+from controller.planning.path import StepGeometry, step_geometry
+from controller.planning.scene import (EndEffector, Pose, Scene, SceneError, cylinder_from, pose_from)
+from controller.planning.timing import ArchTimer, Limits, Sampled, TimingError, sample_within_limits
+from controller.planning.validate import Trajectory, World, check_trajectory, obstacle_rows, scene_world
+
+INTERPS = ("ruckig", "bspline")
+STRATEGIES = ("smart", "liftover")
+#: limit keys a scene may override (``limits`` in the scene JSON)
+LIMIT_KEYS = ("joint_min_deg", "joint_max_deg", "joint_vel_max_deg_s", "joint_acc_max_deg_s2",
+              "joint_jerk_max_deg_s3", "tcp_speed_max", "tcp_acc_max", "tcp_jerk_max", "max_condition_number")
+#: path reachability is checked this densely along each step before timing, mm
+REACH_STEP_MM = 20.0
+
+
+class PlanningError(UserError):
+    """No valid plan exists (or the one found failed validation); the reason on one line."""
+
+
+@dataclass(frozen=True)
+class Segment:
+    name: str
+    t_start: float
+    t_end: float
+
+
+@dataclass(frozen=True)
+class StepInfo:
+    """What the planner chose for one step: via points P0..P3 [x, y, z, yaw], cruise height, slow-down."""
+
+    name: str
+    via: np.ndarray
+    cruise_z: float
+    time_scale: float
+
+
+@dataclass(frozen=True)
+class Plan:
+    trajectory: Trajectory
+    segments: tuple[Segment, ...]
+    duration_s: float
+    plan_ms: float
+    limits: dict
+    collision_free: bool
+    interp: str
+    strategy: str
+    blend: bool
+    steps: tuple[StepInfo, ...] = field(default=())
+
+    def to_json(self, trajectory: bool = False) -> dict:
+        """DESIGN §3 plan JSON; ``trajectory=True`` adds the sampled rows as lists."""
+        out: dict[str, Any] = {
+            "interp": self.interp, "strategy": self.strategy, "blend": self.blend,
+            "duration_s": round(self.duration_s, 6), "plan_ms": round(self.plan_ms, 3),
+            "limits": self.limits, "collision_free": self.collision_free,
+            "segments": [{"name": s.name, "t_start": round(s.t_start, 6), "t_end": round(s.t_end, 6)}
+                         for s in self.segments],
+            "path": [{"name": s.name, "via": np.round(s.via, 4).tolist(), "cruise_z": round(s.cruise_z, 4),
+                      "time_scale": round(s.time_scale, 4)} for s in self.steps],
+            "samples": len(self.trajectory),
+        }
+        if trajectory:
+            tr = self.trajectory
+            out["trajectory"] = {"t": tr.t.round(6).tolist(), "xyz": tr.xyz.round(4).tolist(),
+                                 "yaw": tr.yaw.round(4).tolist(), "q": tr.q.round(6).tolist(),
+                                 "grip": tr.grip.astype(int).tolist()}
+        return out
+
+    def to_csv(self, path: Path | str) -> None:
+        """Rows at the control period: t,x,y,z,yaw,q0,q1,q2,q3,grip (grip 1 while the chuck holds the part)."""
+        tr = self.trajectory
+        with open(path, "w", newline="") as fh:
+            w = csv.writer(fh)
+            w.writerow(["t", "x", "y", "z", "yaw", "q0", "q1", "q2", "q3", "grip"])
+            for i in range(len(tr)):
+                w.writerow([f"{tr.t[i]:.6f}", *(f"{v:.6f}" for v in tr.xyz[i]), f"{tr.yaw[i]:.6f}",
+                            *(f"{v:.6f}" for v in tr.q[i]), int(tr.grip[i])])
+
+
+# ---------------------------------------------------------------- helpers
+def robot_with_limits(robot: RobotConfig, limits: Mapping[str, Any]) -> RobotConfig:
+    """``robot`` with a scene's limit overrides applied (validated; SceneError names the key)."""
+    if not limits:
+        return robot
+    for k in limits:
+        if k not in LIMIT_KEYS:
+            raise SceneError(f"limits.{k}: unknown limit (one of {', '.join(LIMIT_KEYS)})")
+    try:
+        return RobotConfig(**{**robot.model_dump(), **dict(limits)})
+    except ValidationError as exc:
+        err = exc.errors()[0]
+        key = ".".join(str(p) for p in err["loc"]) or next(iter(limits))
+        raise SceneError(f"limits.{key}: {err['msg']}") from None
+
+
+def nearest_yaw(target: float, current: float, lo: float, hi: float) -> float:
+    """The equivalent of ``target`` (mod 360) nearest ``current`` inside [lo, hi] (deg)."""
+    base = target + 360.0 * round((current - target) / 360.0)
+    options = [base + 360.0 * k for k in (-1, 0, 1) if lo <= base + 360.0 * k <= hi]
+    if not options:
+        return target
+    return min(options, key=lambda v: abs(v - current))
+
+
+def _check_pose(kin: RotaryDelta, lim: Limits, pose: Pose, what: str) -> None:
+    why = kin.why_unreachable([pose.x, pose.y, pose.z])
+    if why is None and not lim.q_min[3] <= pose.yaw_deg <= lim.q_max[3]:
+        why = f"yaw {pose.yaw_deg:g} deg beyond the joint limits [{lim.q_min[3]:g}, {lim.q_max[3]:g}]"
+    if why is not None:
+        raise PlanningError(f"{what} ({pose.x:g}, {pose.y:g}, {pose.z:g}) mm unreachable: {why}")
+
+
+def _check_clear(pose: Pose, solids: Solids, movers: Movers, clearance: float, what: str) -> None:
+    hit = first_collision(np.array([pose.xyz]), solids, movers, clearance)
+    if hit is not None:
+        raise PlanningError(f"{what} ({pose.x:g}, {pose.y:g}, {pose.z:g}) mm is not clear: {hit[1]} "
+                            f"(clearance {clearance:g} mm)")
+
+
+def _check_path_reachable(kin: RotaryDelta, geom: StepGeometry, solids: Solids, movers: Movers) -> None:
+    """Refuse a step whose cruise height leaves the workspace, naming what forced the height."""
+    via = geom.via_points()[:, :3]
+    pts = [via[0]]
+    for a, b in zip(via[:-1], via[1:]):
+        n = max(1, int(math.ceil(np.linalg.norm(b - a) / REACH_STEP_MM)))
+        pts.append(a + np.linspace(0.0, 1.0, n + 1)[1:, None] * (b - a))
+    pts = np.vstack(pts)
+    ok = kin.reachable(pts)
+    if ok.all():
+        return
+    p = pts[int(np.argmin(ok))]
+    cause = ""
+    if len(geom.z_min) and geom.z_top <= float(geom.z_min.max()) + 1.0 + 1e-6:
+        every = (solids.z_hi + solids.margin_z)[:, None] - movers.dz_lo[None, :]
+        k, m = np.unravel_index(int(np.argmin(np.abs(every - float(geom.z_min.max())))), every.shape)
+        cause = f" to clear {solids.labels[k]} with the {movers.labels[m]}"
+    raise PlanningError(f"{geom.name}: the lift to z={geom.z_top:.1f} mm{cause} leaves the workspace near "
+                        f"({p[0]:.0f}, {p[1]:.0f}, {p[2]:.0f}) mm: {kin.why_unreachable(p)}")
+
+
+class _StepPlanner:
+    """Times one step with the chosen interpolation and validates it, retrying gentler variants."""
+
+    def __init__(self, robot: RobotConfig, interp: str, blend: bool) -> None:
+        self.robot = robot
+        self.kin = RotaryDelta.from_config(robot)
+        self.lim = Limits.of(robot)
+        self.interp = interp
+        self.blend = blend
+        self.arch = ArchTimer(self.lim)
+        self.bspline = BSplineTimer(self.kin, self.lim)
+
+    def _ruckig(self, geom: StepGeometry, blend: bool) -> Sampled:
+        evaluate_xyz, duration, k0 = self.arch.best_schedule(geom, blend)
+        kin = self.kin
+
+        def evaluate(t: np.ndarray):
+            xyz, yaw = evaluate_xyz(t)
+            return xyz, yaw, kin.ik_pose(xyz, yaw)
+
+        return sample_within_limits(evaluate, duration, self.lim, geom.name, k0)
+
+    def _variants(self, geom: StepGeometry):
+        if self.interp == "ruckig":
+            yield lambda: self._ruckig(geom, self.blend)
+            if self.blend:
+                yield lambda: self._ruckig(geom, False)
+        else:
+            for spacing in (30.0, 10.0):
+                self.bspline.spacing = spacing
+                yield lambda: self.bspline.time(geom, self.blend, geom.name)
+            if self.blend:
+                yield lambda: self.bspline.time(geom, False, geom.name)
+
+    def first(self, geom: StepGeometry) -> Sampled:
+        """The preferred variant, not yet validated."""
+        return next(self._variants(geom))()
+
+    def plan(self, geom: StepGeometry, world: World, grip: bool) -> Sampled:
+        """The first variant that passes validation on its own (PlanningError with the last problem)."""
+        problem = "no variant tried"
+        for make in self._variants(geom):
+            try:
+                s = make()
+            except TimingError as exc:
+                problem = str(exc)
+                continue
+            tr = Trajectory(np.arange(len(s.q)) * self.lim.period_s, s.xyz, s.yaw, s.q,
+                            np.full(len(s.q), grip))
+            problems = check_trajectory(tr, world, self.robot)
+            if not problems:
+                return s
+            problem = problems[0]
+        raise PlanningError(f"{geom.name}: no valid {self.interp} trajectory: {problem}")
+
+
+def _time_steps(planner: _StepPlanner, steps: list[StepGeometry], world: World, grips: tuple[bool, ...],
+                build) -> tuple[list[Sampled], Trajectory, tuple[Segment, ...]]:
+    """Time every step with its preferred variant and validate the whole; if that fails, replan
+    step by step (each validated on its own, falling back to gentler variants)."""
+    try:
+        timed = [planner.first(g) for g in steps]
+        trajectory, segments = build(timed)
+        if not check_trajectory(trajectory, world, planner.robot):
+            return timed, trajectory, segments
+    except TimingError:
+        pass
+    for geom, (solids, movers) in zip(steps, world.phases):  # one phase per step
+        _check_path_reachable(planner.kin, geom, solids, movers)
+    timed = [planner.plan(g, World((phase,), world.table_z, world.clearance), grip)
+             for g, phase, grip in zip(steps, world.phases, grips)]
+    trajectory, segments = build(timed)
+    problems = check_trajectory(trajectory, world, planner.robot)
+    if problems:
+        raise PlanningError(f"the plan failed validation: {problems[0]}")
+    return timed, trajectory, segments
+
+
+def _assemble(pieces: list[tuple[str, np.ndarray, np.ndarray, np.ndarray, bool]], dt: float
+              ) -> tuple[Trajectory, tuple[Segment, ...]]:
+    """Concatenate (name, xyz, yaw, q, grip) pieces that join end to start into one sampled trajectory."""
+    xyz, yaw, q, grip, segs = [], [], [], [], []
+    end = 0
+    for i, (name, x, y, qq, g) in enumerate(pieces):
+        skip = 1 if i else 0  # a piece's first sample repeats the previous piece's last
+        first = end if i else 0
+        end = first + len(x) - 1
+        segs.append(Segment(name, first * dt, end * dt))
+        xyz.append(x[skip:])
+        yaw.append(y[skip:])
+        q.append(qq[skip:])
+        grip.append(np.full(len(x) - skip, g))
+    return Trajectory(np.arange(end + 1) * dt, np.vstack(xyz), np.concatenate(yaw), np.vstack(q),
+                      np.concatenate(grip)), tuple(segs)
+
+
+def _dwell(pose: Pose, q: np.ndarray, seconds: float, dt: float):
+    n = max(1, int(math.ceil(seconds / dt - 1e-9))) + 1
+    return np.repeat(np.array([pose.xyz]), n, axis=0), np.full(n, q[3]), np.repeat(q[None], n, axis=0)
+
+
+# ---------------------------------------------------------------- public
+def plan_pick_place(scene: Scene, robot: RobotConfig, *, interp: str = "ruckig", strategy: str = "smart",
+                    blend: bool = True, grip_s: float = 0.035, release_s: float = 0.035) -> Plan:
+    """A validated collision-free pick-and-place: home -> pick, grip, pick -> place, release, place -> home.
+
+    Raises PlanningError (a UserError) with the reason when no valid plan exists.
+    """
+    t0 = time.perf_counter()
+    if interp not in INTERPS:
+        raise PlanningError(f"interp: must be one of {', '.join(INTERPS)}, got {interp!r}")
+    if strategy not in STRATEGIES:
+        raise PlanningError(f"strategy: must be one of {', '.join(STRATEGIES)}, got {strategy!r}")
+    robot = robot_with_limits(robot, scene.limits)
+    planner = _StepPlanner(robot, interp, blend)
+    kin, lim = planner.kin, planner.lim
+    world = scene_world(scene, robot)
+    home = scene.home
+    pick, place = scene.pick_pose, scene.place_pose
+    pick = Pose(pick.x, pick.y, pick.z, nearest_yaw(pick.yaw_deg, home.yaw_deg, lim.q_min[3], lim.q_max[3]))
+    place = Pose(place.x, place.y, place.z, nearest_yaw(place.yaw_deg, pick.yaw_deg, lim.q_min[3], lim.q_max[3]))
+    poses = ((home, "home"), (pick, "pick"), (place, "place"))
+    if not kin.reachable(np.array([p.xyz for p, _ in poses])).all():
+        for pose, what in poses:
+            _check_pose(kin, lim, pose, what)
+    for pose, what in poses:
+        if not lim.q_min[3] <= pose.yaw_deg <= lim.q_max[3]:
+            _check_pose(kin, lim, pose, what)
+    (s0, m0), (s1, m1), (s2, m2) = world.phases
+    pick_part = s0.labels.index("pick part")
+    for i, label in enumerate(s0.labels):
+        if label.startswith("obstacle") and math.hypot(s0.x[i] - s0.x[pick_part], s0.y[i] - s0.y[pick_part]) \
+                < s0.radius[i] + s0.radius[pick_part]:
+            raise PlanningError(f"pick ({scene.pick.x:g}, {scene.pick.y:g}) mm lies inside {label}")
+    _check_clear(home, s0, m0, world.clearance, "home")
+    _check_clear(pick, s0, m0, world.clearance, "pick")
+    _check_clear(place, s1, m1, world.clearance, "place")
+    common = dict(clearance=world.clearance, table_z=world.table_z, strategy=strategy)
+    steps = [step_geometry("home->pick", home, pick, s0, m0, lift_start=0.0, lift_goal=scene.lift_mm, **common),
+             step_geometry("pick->place", pick, place, s1, m1, lift_start=scene.lift_mm, lift_goal=scene.lift_mm,
+                           **common),
+             step_geometry("place->home", place, home, s2, m2, lift_start=scene.lift_mm, lift_goal=0.0, **common)]
+    dt = lim.period_s
+
+    def build(timed: list[Sampled]):
+        return _assemble([("home->pick", timed[0].xyz, timed[0].yaw, timed[0].q, False),
+                          ("grip", *_dwell(pick, timed[0].q[-1], grip_s, dt), True),
+                          ("pick->place", timed[1].xyz, timed[1].yaw, timed[1].q, True),
+                          ("release", *_dwell(place, timed[1].q[-1], release_s, dt), False),
+                          ("place->home", timed[2].xyz, timed[2].yaw, timed[2].q, False)], dt)
+
+    timed, trajectory, segments = _time_steps(planner, steps, world, (False, True, False), build)
+    infos = tuple(StepInfo(g.name, g.via_points(), g.z_top, float(s.time_scale)) for g, s in zip(steps, timed))
+    return Plan(trajectory, segments, float(trajectory.t[-1]), (time.perf_counter() - t0) * 1e3,
+                lim.to_json(), True, interp, strategy, blend, infos)
+
+
+def plan_move(start: Any, goal: Any, obstacles: Iterable[Any], robot: RobotConfig, *, interp: str = "ruckig",
+              strategy: str = "smart", blend: bool = True, table_z: float = -1800.0, clearance_mm: float = 10.0,
+              end_effector: EndEffector | None = None) -> Plan:
+    """A validated collision-free point-to-point move (no grip) between two TCP poses.
+
+    ``start`` / ``goal``: Pose or {x, y, z, yaw_deg}; ``obstacles``: Cylinder or {x, y, radius_mm,
+    height_mm} standing on the table at ``table_z``. The goal yaw is reached exactly (no mod 360).
+    """
+    t0 = time.perf_counter()
+    if interp not in INTERPS:
+        raise PlanningError(f"interp: must be one of {', '.join(INTERPS)}, got {interp!r}")
+    if strategy not in STRATEGIES:
+        raise PlanningError(f"strategy: must be one of {', '.join(STRATEGIES)}, got {strategy!r}")
+    start, goal = pose_from(start, "start"), pose_from(goal, "goal")
+    cyl = tuple(cylinder_from(o, f"obstacles[{i}]") for i, o in enumerate(obstacles))
+    ee = end_effector or EndEffector(length_mm=robot.tool_length)
+    planner = _StepPlanner(robot, interp, blend)
+    solids = Solids.of(obstacle_rows(cyl, table_z, clearance_mm))
+    movers = robot_movers(ee.radius_mm, ee.length_mm, robot.platform_radius, robot.tool_length)
+    world = World(((solids, movers),), table_z, clearance_mm)
+    for pose, what in ((start, "start"), (goal, "goal")):
+        _check_pose(planner.kin, planner.lim, pose, what)
+        _check_clear(pose, solids, movers, clearance_mm, what)
+        if pose.z < table_z:
+            raise PlanningError(f"{what} ({pose.x:g}, {pose.y:g}, {pose.z:g}) mm lies below the table z={table_z:g}")
+    geom = step_geometry("move", start, goal, solids, movers, clearance=clearance_mm, table_z=table_z,
+                         lift_start=0.0, lift_goal=0.0, strategy=strategy)
+    build = lambda timed: _assemble([("move", timed[0].xyz, timed[0].yaw, timed[0].q, False)], planner.lim.period_s)
+    (s,), trajectory, segments = _time_steps(planner, [geom], world, (False,), build)
+    return Plan(trajectory, segments, float(trajectory.t[-1]), (time.perf_counter() - t0) * 1e3,
+                planner.lim.to_json(), True, interp, strategy, blend,
+                (StepInfo("move", geom.via_points(), geom.z_top, float(s.time_scale)),))

@@ -1,0 +1,77 @@
+"""Jerk-limited 1-DOF profiles from the ruckig library (community build, offline), evaluated vectorised.
+
+Ruckig returns each profile as seven constant-jerk phases; ``Profile1D`` keeps
+those phases so that thousands of samples are evaluated with numpy instead of
+one ``at_time`` call each. Units follow the caller (mm or deg, seconds).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from ruckig import InputParameter, Result, Ruckig, Trajectory
+
+from controller.errors import UserError
+
+
+class ProfileError(UserError):
+    """Ruckig could not compute a profile (limits or targets out of range)."""
+
+
+@dataclass(frozen=True)
+class Profile1D:
+    """Seven constant-jerk phases: start times (7,), boundary states p/v/a (8,), jerks (7,)."""
+
+    t0: np.ndarray
+    p: np.ndarray
+    v: np.ndarray
+    a: np.ndarray
+    j: np.ndarray
+    duration: float
+
+    def position(self, t: np.ndarray) -> np.ndarray:
+        """Position at times t (clamped to [0, duration])."""
+        t = np.minimum(np.maximum(t, 0.0), self.duration)
+        k = np.maximum(self.t0.searchsorted(t, side="right") - 1, 0)
+        tau = t - self.t0[k]
+        return self.p[k] + tau * (self.v[k] + tau * (self.a[k] / 2.0 + tau * self.j[k] / 6.0))
+
+    @property
+    def end(self) -> float:
+        return float(self.p[-1])
+
+
+class ProfileMaker:
+    """One Ruckig instance reused for many rest-to-rest 1-DOF profiles."""
+
+    def __init__(self) -> None:
+        self._otg = Ruckig(1)
+        self._inp = InputParameter(1)
+        self._traj = Trajectory(1)
+
+    def rest_to_rest(self, start: float, goal: float, v_max: float, a_max: float, j_max: float,
+                     min_duration: float | None = None) -> Profile1D:
+        """Time-optimal (or stretched to ``min_duration``) jerk-limited move from rest to rest."""
+        if abs(goal - start) < 1e-12 and not min_duration:
+            z = np.zeros(8)
+            return Profile1D(np.zeros(7), np.full(8, float(goal)), z, z, np.zeros(7), 0.0)
+        inp = self._inp
+        inp.current_position = [float(start)]
+        inp.current_velocity = [0.0]
+        inp.current_acceleration = [0.0]
+        inp.target_position = [float(goal)]
+        inp.target_velocity = [0.0]
+        inp.target_acceleration = [0.0]
+        inp.max_velocity = [float(v_max)]
+        inp.max_acceleration = [float(a_max)]
+        inp.max_jerk = [float(j_max)]
+        inp.minimum_duration = float(min_duration) if min_duration else None
+        result = self._otg.calculate(inp, self._traj)
+        if result not in (Result.Working, Result.Finished):
+            raise ProfileError(f"ruckig could not time a move from {start:g} to {goal:g}: {result.name}")
+        prof = self._traj.profiles[0][0]
+        t = np.asarray(prof.t, dtype=float)
+        t0 = np.concatenate([[0.0], np.cumsum(t)[:-1]])
+        return Profile1D(t0, np.asarray(prof.p, dtype=float), np.asarray(prof.v, dtype=float),
+                         np.asarray(prof.a, dtype=float), np.asarray(prof.j, dtype=float),
+                         float(self._traj.duration))

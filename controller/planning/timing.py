@@ -1,0 +1,216 @@
+"""Timing of a step: jerk-limited Ruckig arch, shared limit checks and uniform time scaling.
+
+Ruckig (``--interp ruckig``): the step is three chained rest-to-rest 1-DOF
+profiles in Cartesian space -- z up to the cruise height, s along the
+horizontal line, z down -- plus the yaw, stretched over the whole step.
+Without blending they run one after the other (the robot stops at P1 and P2).
+With blending the horizontal profile starts as early, and the descent as
+early, as the height constraints of ``StepGeometry.required_z`` allow (an
+Adept-style arch: the TCP does not stop at the via points). The start times
+follow in closed form from the inverse of the monotone z profiles.
+
+Every sampled step is then checked against the joint limits (velocity,
+acceleration, jerk per joint, by finite differences of IK at the control
+period) and the TCP limits (speed and acceleration norms); if any is exceeded
+the step is slowed by a uniform time scale k (velocity / k, acceleration / k^2,
+jerk / k^3) until all hold. Units mm, deg, s.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+
+from controller.config import RobotConfig
+from controller.errors import UserError
+from controller.planning.path import StepGeometry
+from controller.planning.profiles import Profile1D, ProfileMaker
+
+#: blend variants tried (share of the TCP limits for the vertical profiles, delay of the overlap 0..1)
+BLEND_VARIANTS = ((1.0, 0.0), (0.5, 0.0))
+#: refinement of the time grid used to schedule the blend, relative to the control period
+SCHEDULE_OVERSAMPLING = 4
+
+
+class TimingError(UserError):
+    """A step cannot be timed within the limits."""
+
+
+@dataclass(frozen=True)
+class Limits:
+    """Joint (4,) and TCP limits used for timing and validation (mm, deg, s)."""
+
+    q_min: np.ndarray
+    q_max: np.ndarray
+    q_vel: np.ndarray
+    q_acc: np.ndarray
+    q_jerk: np.ndarray
+    tcp_speed: float
+    tcp_acc: float
+    tcp_jerk: float
+    max_condition: float
+    period_s: float
+
+    @classmethod
+    def of(cls, robot: RobotConfig) -> "Limits":
+        a = lambda v: np.asarray(v, dtype=float)
+        return cls(a(robot.joint_min_deg), a(robot.joint_max_deg), a(robot.joint_vel_max_deg_s),
+                   a(robot.joint_acc_max_deg_s2), a(robot.joint_jerk_max_deg_s3), robot.tcp_speed_max,
+                   robot.tcp_acc_max, robot.tcp_jerk_max, robot.max_condition_number, robot.control_period_s)
+
+    def to_json(self) -> dict:
+        return {"joint_min_deg": self.q_min.tolist(), "joint_max_deg": self.q_max.tolist(),
+                "joint_vel_max_deg_s": self.q_vel.tolist(), "joint_acc_max_deg_s2": self.q_acc.tolist(),
+                "joint_jerk_max_deg_s3": self.q_jerk.tolist(), "tcp_speed_max": self.tcp_speed,
+                "tcp_acc_max": self.tcp_acc, "tcp_jerk_max": self.tcp_jerk,
+                "max_condition_number": self.max_condition, "control_period_s": self.period_s}
+
+
+def derivative_peaks(xyz: np.ndarray, q: np.ndarray, dt: float) -> dict[str, np.ndarray | float]:
+    """Peak |joint velocity|, |acceleration|, |jerk| (4,) and TCP speed / acceleration norms by
+    finite differences of samples spaced dt."""
+    out: dict[str, np.ndarray | float] = {}
+    n = len(q)
+    dq = np.diff(q, axis=0) if n > 1 else np.zeros((0, q.shape[1]))
+    out["q_vel"] = np.abs(dq).max(axis=0) / dt if len(dq) else np.zeros(q.shape[1])
+    ddq = np.diff(dq, axis=0) if len(dq) > 1 else np.zeros((0, q.shape[1]))
+    out["q_acc"] = np.abs(ddq).max(axis=0) / dt ** 2 if len(ddq) else np.zeros(q.shape[1])
+    dddq = np.diff(ddq, axis=0) if len(ddq) > 1 else np.zeros((0, q.shape[1]))
+    out["q_jerk"] = np.abs(dddq).max(axis=0) / dt ** 3 if len(dddq) else np.zeros(q.shape[1])
+    dx = np.diff(xyz, axis=0)
+    out["tcp_speed"] = float(np.sqrt((dx * dx).sum(axis=1)).max()) / dt if len(dx) else 0.0
+    ddx = np.diff(dx, axis=0)
+    out["tcp_acc"] = float(np.sqrt((ddx * ddx).sum(axis=1)).max()) / dt ** 2 if len(ddx) else 0.0
+    return out
+
+
+def limit_ratio(xyz: np.ndarray, q: np.ndarray, lim: Limits) -> float:
+    """The time scale factor (>= 0) that would bring every derivative limit to exactly 1."""
+    p = derivative_peaks(xyz, q, lim.period_s)
+    return max(float((p["q_vel"] / lim.q_vel).max()),
+               math.sqrt(float((p["q_acc"] / lim.q_acc).max())),
+               float((p["q_jerk"] / lim.q_jerk).max()) ** (1.0 / 3.0),
+               p["tcp_speed"] / lim.tcp_speed,
+               math.sqrt(p["tcp_acc"] / lim.tcp_acc))
+
+
+@dataclass(frozen=True)
+class Sampled:
+    """One timed step sampled at the control period from t = 0 (both ends at rest)."""
+
+    xyz: np.ndarray  # (n,3) mm
+    yaw: np.ndarray  # (n,) deg
+    q: np.ndarray  # (n,4) deg
+    time_scale: float  # k >= 1 applied to meet the limits
+
+
+Evaluator = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray, np.ndarray]]
+
+
+def sample_within_limits(evaluate: Evaluator, duration: float, lim: Limits, what: str,
+                         k0: float = 1.0) -> Sampled:
+    """Sample ``evaluate`` (unit-time t -> xyz, yaw, q) at the control period, slowed uniformly
+    (from the time scale ``k0`` on) until every joint and TCP limit holds."""
+    dt = lim.period_s
+    k = max(1.0, k0 * 1.001)  # a hair over the estimate, so that one pass usually suffices
+    for _ in range(6):
+        n = max(1, math.ceil(duration * k / dt - 1e-9))
+        t_unit = np.minimum(np.arange(n + 1) * dt / k, duration)
+        xyz, yaw, q = evaluate(t_unit)
+        if not (np.isfinite(q).all() and np.isfinite(xyz).all()):
+            bad = int(np.argwhere(~np.isfinite(q).all(axis=1) | ~np.isfinite(xyz).all(axis=1))[0, 0])
+            p = xyz[bad]
+            raise TimingError(f"{what}: passes through an unreachable pose near "
+                              f"({p[0]:.0f}, {p[1]:.0f}, {p[2]:.0f}) mm")
+        ratio = limit_ratio(xyz, q, lim)
+        if ratio <= 1.0:
+            return Sampled(xyz, yaw, q, k)
+        k *= ratio * 1.0005
+    raise TimingError(f"{what}: cannot be timed within the joint and TCP limits")
+
+
+class ArchTimer:
+    """Ruckig timing of StepGeometry (see the module docstring)."""
+
+    def __init__(self, lim: Limits) -> None:
+        self.lim = lim
+        self.maker = ProfileMaker()
+
+    def _cart(self, start: float, goal: float, share: float) -> Profile1D:
+        lim = self.lim
+        return self.maker.rest_to_rest(start, goal, lim.tcp_speed * share, lim.tcp_acc * share,
+                                       lim.tcp_jerk * share)
+
+    def schedule(self, geom: StepGeometry, blend: bool, z_share: float = 1.0, delay: float = 0.0
+                 ) -> tuple[Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]], float]:
+        """Unit-time evaluator t -> (xyz (n,3), yaw (n,)) and the duration of one step.
+
+        ``z_share``: fraction of the TCP limits for the vertical profiles; ``delay`` in [0, 1] moves
+        the blended starts from the earliest feasible (0) to no overlap (1).
+        """
+        up = self._cart(geom.start.z, geom.z_top, z_share)
+        down = self._cart(geom.z_top, geom.goal.z, z_share)
+        across = self._cart(0.0, geom.length, 1.0)
+        t_across = up.duration
+        t_down = up.duration + across.duration
+        if blend and across.duration > 0:
+            t_across, t_down = self._blend_starts(geom, up, down, across)
+            t_across += delay * (up.duration - t_across)
+            t_down += delay * (t_across + across.duration - t_down)
+        total = max(t_down + down.duration, t_across + across.duration)
+        lim = self.lim
+        yaw = self.maker.rest_to_rest(geom.start.yaw_deg, geom.goal.yaw_deg, lim.q_vel[3], lim.q_acc[3],
+                                      lim.q_jerk[3], min_duration=total if total > 0 else None)
+        total = max(total, yaw.duration)
+        a = np.array([geom.start.x, geom.start.y])
+        u = geom.direction
+
+        def evaluate(t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            z = np.where(t < t_down, up.position(t), down.position(t - t_down))
+            s = across.position(t - t_across)
+            xyz = np.column_stack([a[0] + s * u[0], a[1] + s * u[1], z])
+            return xyz, yaw.position(t)
+
+        return evaluate, total
+
+    def best_schedule(self, geom: StepGeometry, blend: bool
+                      ) -> tuple[Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]], float, float]:
+        """The blend variant that is fastest once slowed to the TCP speed and acceleration norms:
+        (evaluator, unit duration, the time scale those norms need)."""
+        if not blend:
+            return (*self.schedule(geom, False), 1.0)
+        dt = self.lim.period_s
+        best = None
+        for z_share, delay in BLEND_VARIANTS:
+            evaluate, total = self.schedule(geom, True, z_share, delay)
+            xyz, _ = evaluate(np.arange(0.0, total + dt, dt))
+            d1 = np.diff(xyz, axis=0)
+            d2 = np.diff(d1, axis=0)
+            k = max(1.0, np.sqrt((d1 * d1).sum(axis=1)).max() / dt / self.lim.tcp_speed if len(d1) else 1.0,
+                    np.sqrt(np.sqrt((d2 * d2).sum(axis=1)).max() / dt ** 2 / self.lim.tcp_acc) if len(d2) else 1.0)
+            if best is None or total * k < best[0]:
+                best = (total * k, evaluate, total, k)
+        return best[1], best[2], best[3]
+
+    def _blend_starts(self, geom: StepGeometry, up: Profile1D, down: Profile1D,
+                      across: Profile1D) -> tuple[float, float]:
+        """Earliest start of the horizontal profile and of the descent that keep z >= required_z(s)."""
+        fine = self.lim.period_s / SCHEDULE_OVERSAMPLING
+        tau = np.arange(0.0, across.duration + fine, fine)
+        need = geom.required_z(across.position(tau))
+        # rising: first time the up profile reaches each needed height (grid-conservative: later)
+        t_up = np.arange(0.0, up.duration + fine, fine)
+        z_up = np.maximum.accumulate(up.position(t_up))
+        i = np.searchsorted(z_up, need - 1e-9, side="left")
+        if (i >= len(t_up)).any():  # needs more than the cruise height: cannot blend this step
+            return up.duration, up.duration + across.duration
+        t_across = max(0.0, float((t_up[i] - tau).max()))
+        # falling: last time the down profile is still above each needed height (conservative: earlier)
+        t_dn = np.arange(0.0, down.duration + fine, fine)
+        z_dn = np.minimum.accumulate(down.position(t_dn))
+        j = np.searchsorted(-z_dn, -need + 1e-9, side="right") - 1  # last index with z_dn >= need
+        j = np.clip(j, 0, len(t_dn) - 1)
+        t_down = max(up.duration, float((t_across + tau - t_dn[j]).max()))
+        return t_across, t_down

@@ -1,0 +1,149 @@
+"""Validation of a sampled trajectory before it is returned or executed.
+
+Every sample (at the control period) is put through FK and checked against
+every cylinder of its phase (before the grip, while carrying, after the
+release), the table, the joint position limits, the conditioning of the
+Jacobian, and -- by finite differences -- the joint velocity / acceleration /
+jerk limits and the TCP speed and acceleration norms. Each problem is one line
+naming the time and the place. Units mm, deg, s.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from controller.config import RobotConfig
+from controller.kinematics import RotaryDelta
+from controller.planning.collision import Movers, Solids, below_table, first_collision, robot_movers
+from controller.planning.scene import Cylinder, Scene
+from controller.planning.timing import Limits, derivative_peaks
+
+#: relative slack on derivative limits (finite differences of float samples)
+LIMIT_SLACK = 1e-6
+#: how far the stored xyz may differ from FK(q), mm
+FK_TOLERANCE_MM = 1e-3
+
+
+@dataclass(frozen=True)
+class Trajectory:
+    """Samples at the control period: t (n,) s, xyz (n,3) mm, yaw (n,) deg, q (n,4) deg, grip (n,) bool."""
+
+    t: np.ndarray
+    xyz: np.ndarray
+    yaw: np.ndarray
+    q: np.ndarray
+    grip: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.t)
+
+
+@dataclass(frozen=True)
+class World:
+    """What may be hit in each phase: (solids, movers) before the grip, while carrying, after the release."""
+
+    phases: tuple[tuple[Solids, Movers], ...]
+    table_z: float
+    clearance: float
+
+    def phase_index(self, grip: np.ndarray) -> np.ndarray:
+        """(n,) 0 before the first grip, 1 while gripping, 2 after the release (for a 3-phase world)."""
+        if len(self.phases) == 1:
+            return np.zeros(len(grip), dtype=int)
+        g = np.asarray(grip, dtype=bool)
+        gripped_before = np.maximum.accumulate(g) if len(g) else g
+        return np.where(g, 1, np.where(gripped_before, 2, 0))
+
+
+def obstacle_rows(obstacles: tuple[Cylinder, ...], table_z: float, clearance: float) -> list[tuple]:
+    return [(f"obstacle {i}", o.x, o.y, o.radius_mm, table_z, table_z + o.height_mm, clearance)
+            for i, o in enumerate(obstacles)]
+
+
+def scene_world(scene: Scene, robot: RobotConfig) -> World:
+    """The three phases of a pick-and-place scene."""
+    c = scene.clearance_mm
+    tz = scene.table_z
+    obstacles = obstacle_rows(scene.obstacles, tz, c)
+    pk, pl = scene.pick, scene.place
+    support = [("place support", pl.x, pl.y, pl.radius_mm, tz, tz + pl.height_mm, 0.0)] if pl.radius_mm > 0 else []
+    pick_part = [("pick part", pk.x, pk.y, pk.radius_mm, tz, tz + pk.height_mm, 0.0)]
+    placed = [("placed part", pl.x, pl.y, pk.radius_mm, tz + pl.height_mm, tz + pl.height_mm + pk.height_mm, 0.0)]
+    ee = scene.end_effector
+    free = robot_movers(ee.radius_mm, ee.length_mm, robot.platform_radius, robot.tool_length)
+    carrying = robot_movers(ee.radius_mm, ee.length_mm, robot.platform_radius, robot.tool_length,
+                            carried=(pk.radius_mm, pk.height_mm))
+    return World(((Solids.of(obstacles + pick_part + support), free),
+                  (Solids.of(obstacles + support), carrying),
+                  (Solids.of(obstacles + support + placed), free)), tz, c)
+
+
+def validate(trajectory: Trajectory, scene: Scene, robot: RobotConfig) -> list[str]:
+    """Problems of a pick-and-place trajectory in ``scene`` (empty when it is valid)."""
+    return check_trajectory(trajectory, scene_world(scene, robot), robot)
+
+
+def check_trajectory(tr: Trajectory, world: World, robot: RobotConfig) -> list[str]:
+    """Problems of a trajectory against a World and the robot's limits (empty when valid)."""
+    kin = RotaryDelta.from_config(robot)
+    lim = Limits.of(robot)
+    problems: list[str] = []
+    n = len(tr.t)
+    if n == 0:
+        return ["the trajectory is empty"]
+    if tr.xyz.shape != (n, 3) or tr.q.shape != (n, 4) or tr.yaw.shape != (n,) or tr.grip.shape != (n,):
+        return ["the trajectory's arrays do not have matching shapes"]
+    if not (np.isfinite(tr.q).all() and np.isfinite(tr.xyz).all() and np.isfinite(tr.t).all()):
+        return ["the trajectory holds non-finite values"]
+    at = lambda i: f"at t={tr.t[i]:.3f} s near ({tr.xyz[i, 0]:.0f}, {tr.xyz[i, 1]:.0f}, {tr.xyz[i, 2]:.0f}) mm"
+    if n > 1 and np.abs(np.diff(tr.t) - lim.period_s).max() > 1e-9:
+        problems.append(f"samples are not spaced at the control period {lim.period_s:g} s")
+    # joint position limits
+    out = (tr.q < lim.q_min) | (tr.q > lim.q_max)
+    if out.any():
+        i, j = np.argwhere(out)[0]
+        problems.append(f"q{j} = {tr.q[i, j]:.2f} deg beyond the joint limits "
+                        f"[{lim.q_min[j]:g}, {lim.q_max[j]:g}] {at(i)}")
+    # forward kinematics of what the axes receive
+    xyz = kin.fk(tr.q[:, :3])
+    bad = ~np.isfinite(xyz).all(axis=1)
+    if bad.any():
+        problems.append(f"the forearms cannot close {at(int(np.argwhere(bad)[0, 0]))}")
+        return problems
+    err = np.abs(xyz - tr.xyz).max(axis=1)
+    if err.max() > FK_TOLERANCE_MM:
+        i = int(err.argmax())
+        problems.append(f"xyz differs from FK(q) by {err[i]:.3g} mm {at(i)}")
+    if np.abs(tr.yaw - tr.q[:, 3]).max() > 1e-9:
+        problems.append("yaw differs from q3")
+    cond = kin.condition_number_at(xyz, tr.q[:, :3])
+    if cond.max() > lim.max_condition:
+        i = int(cond.argmax())
+        problems.append(f"poorly conditioned (condition number {cond[i]:.1f} > {lim.max_condition:g}) {at(i)}")
+    # derivative limits
+    peaks = derivative_peaks(xyz, tr.q, lim.period_s)
+    for key, limit, unit in (("q_vel", lim.q_vel, "deg/s"), ("q_acc", lim.q_acc, "deg/s^2"),
+                             ("q_jerk", lim.q_jerk, "deg/s^3")):
+        over = peaks[key] > limit * (1 + LIMIT_SLACK)
+        if over.any():
+            j = int(np.argmax(peaks[key] / limit))
+            problems.append(f"q{j} {key[2:]} {peaks[key][j]:.4g} {unit} exceeds {limit[j]:g}")
+    if peaks["tcp_speed"] > lim.tcp_speed * (1 + LIMIT_SLACK):
+        problems.append(f"TCP speed {peaks['tcp_speed']:.4g} mm/s exceeds {lim.tcp_speed:g}")
+    if peaks["tcp_acc"] > lim.tcp_acc * (1 + LIMIT_SLACK):
+        problems.append(f"TCP acceleration {peaks['tcp_acc']:.4g} mm/s^2 exceeds {lim.tcp_acc:g}")
+    # collisions, phase by phase
+    phase = world.phase_index(tr.grip)
+    for p, (solids, movers) in enumerate(world.phases):
+        idx = np.flatnonzero(phase == p)
+        if len(idx) == 0:
+            continue
+        hit = first_collision(xyz[idx], solids, movers, world.clearance)
+        if hit is not None:
+            problems.append(f"{hit[1]} {at(int(idx[hit[0]]))}")
+        low = below_table(xyz[idx], movers, world.table_z)
+        if low.any():
+            problems.append(f"{'carried part' if p == 1 else 'end effector'} goes below the table "
+                            f"{at(int(idx[np.argmax(low)]))}")
+    return problems
