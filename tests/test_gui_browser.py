@@ -157,7 +157,7 @@ def test_one_cycle_from_the_page_shows_overlay_path_and_estop_latches(browser, s
 
     # the path in 3D and the joint curves
     n = browser.execute_script("return window.__gui.tr.n")
-    assert browser.execute_script("return window.__gui.scene.pathStats().vertices") == n
+    assert browser.execute_script("return window.__gui.scene.pathStats()") == {"samples": n, "steps": ["step0", "step1", "step2"]}
     assert "collision-free" in text(browser, "#plan-caption")
     white = canvas_pixel(browser, "#joint-plot", 2, 2)
     assert white[:3] == [255, 255, 255]

@@ -24,13 +24,16 @@ function circle(ctx, u, v, r) {
   ctx.stroke();
 }
 
+/** A label on a dark box, kept inside the image (moved left/down near the edges). */
 function tag(ctx, text, u, v, colour) {
   ctx.font = "bold 13px system-ui, sans-serif";
   const w = ctx.measureText(text).width + 8;
+  const x = Math.max(0, Math.min(u, ctx.canvas.width - w));
+  const y = Math.max(16, v);
   ctx.fillStyle = "rgba(0,0,0,0.65)";
-  ctx.fillRect(u, v - 15, w, 18);
+  ctx.fillRect(x, y - 15, w, 18);
   ctx.fillStyle = colour;
-  ctx.fillText(text, u + 4, v - 2);
+  ctx.fillText(text, x + 4, y - 2);
 }
 
 /** Draw one acquisition region onto a 2D context in image pixels. */

@@ -1,8 +1,8 @@
 // The joint curves of the plan (paper Fig. 18) on a <canvas>: q0, q1, q2 (deg) against
-// time (s), the three steps tinted in their colours, the grip and release dwells hatched,
+// time (s), the three steps tinted in their colours, the grip and release dwells as grey bands,
 // and a cursor that follows the animation. The curves are drawn once into an offscreen
 // bitmap; each animation frame only copies it and draws the cursor.
-import { STEP_COLOURS, stepOfSamples } from "./trajectory.js";
+import { STEP_COLOURS, dwells, stepOfSamples } from "./trajectory.js";
 
 export const JOINT_COLOURS = Object.freeze(["#d81b60", "#1e88e5", "#43a047", "#757575"]);
 
@@ -39,8 +39,10 @@ export class JointPlot {
     this.drawCursor(this.cursorT);
   }
 
-  setTrajectory(tr) {
+  /** @param tr samples(plan); @param plan the plan (its grip/release segments are hatched) */
+  setTrajectory(tr, plan = null) {
     this.tr = tr;
+    this.dwells = dwells(plan);
     this.drawBitmap();
     this.drawCursor(null);
   }
@@ -83,6 +85,11 @@ export class JointPlot {
         ctx.fillRect(this.xOf(tr.t[start]), this.margin.t * r, this.xOf(tr.t[i - 1]) - this.xOf(tr.t[start]), this.plotH);
         start = i;
       }
+    }
+    // the grip and release intermissions (Fig. 18): grey bands
+    ctx.fillStyle = "rgba(60,60,60,0.16)";
+    for (const d of this.dwells || []) {
+      ctx.fillRect(this.xOf(d.t0), this.margin.t * r, Math.max(2 * r, this.xOf(d.t1) - this.xOf(d.t0)), this.plotH);
     }
     // axes and ticks
     ctx.strokeStyle = "#ccc";

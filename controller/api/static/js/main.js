@@ -101,7 +101,7 @@ async function loadAcquisition() {
 async function loadPlan() {
   gui.plan = await optional(api.plan());
   gui.tr = samples(gui.plan);
-  plot.setTrajectory(gui.tr);
+  plot.setTrajectory(gui.tr, gui.plan);
   playback.setTrajectory(gui.tr);
   if (scene) scene.setPlan(gui.tr, planScene(gui.plan));
   const p = gui.plan;
@@ -244,6 +244,7 @@ $("#scrub").addEventListener("input", (ev) => {
   if (!gui.tr) return;
   playback.seek(gui.tr.t[0] + (Number(ev.target.value) / 1000) * playback.duration);
 });
+for (const b of document.querySelectorAll("[data-view]")) b.addEventListener("click", () => scene && scene.setView(b.dataset.view));
 $("#play-speed").addEventListener("change", (ev) => { playback.speed = Number(ev.target.value); });
 
 // ------------------------------------------------------------------ live link

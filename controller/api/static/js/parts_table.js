@@ -32,7 +32,7 @@ export function renderPartsTable(tbody, unitCell, acquisition) {
       el("td", { class: "num" }, fmt(pose.x, 1)),
       el("td", { class: "num" }, fmt(pose.y, 1)),
       el("td", { class: "num" }, fmt(pose.yaw, 1)),
-      el("td", {}, kind === "unknown" ? "obstacle (unknown)" : part.role, flags)));
+      el("td", {}, part.role || "obstacle", flags)));
   }
   if (unitCell) unitCell.textContent = unit === "mm" ? "x, y in mm (robot frame), yaw in deg" : "x, y in px (image), yaw in deg";
   return unit;

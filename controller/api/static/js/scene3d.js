@@ -62,12 +62,10 @@ export class Scene3D {
     this.scene.background = new THREE.Color(0xf4f6f8);
     this.camera = new THREE.PerspectiveCamera(40, 1, 10, 50000);
     this.camera.up.set(0, 0, 1);
-    this.camera.position.set(3200, -3600, 600);
     this.controls = new OrbitControls(this.camera, this.renderer.domElement);
-    this.controls.target.set(0, 0, -1200);
     this.controls.enableDamping = false;
     this.controls.addEventListener("change", () => this.requestRender());
-    this.controls.update();
+    this.setView("oblique");
     this.scene.add(new THREE.AmbientLight(0xffffff, 0.55));
     const sun = new THREE.DirectionalLight(0xffffff, 1.6);
     sun.position.set(2000, -1500, 3000);
@@ -82,6 +80,16 @@ export class Scene3D {
   }
 
   requestRender() { this.needsRender = true; }
+
+  /** A preset viewpoint on the work area: "oblique", "top" (down the z axis) or "side" (along +y). */
+  setView(name) {
+    const target = [0, 0, (this.tableZ ?? -1800) + 150];
+    const eye = { oblique: [1300, -2000, 700], top: [0, -1, 2600], side: [0, -3000, 0] }[name] || [1300, -2000, 700];
+    this.controls.target.set(...target);
+    this.camera.position.set(target[0] + eye[0], target[1] + eye[1], target[2] + eye[2]);
+    this.controls.update();
+    this.requestRender();
+  }
 
   resize() {
     const w = this.container.clientWidth || 400;
@@ -222,28 +230,40 @@ export class Scene3D {
     this.requestRender();
   }
 
+  /** The TCP path as one tube per step (WebGL lines are one pixel wide), in the step's colour. */
   pathLine(tr) {
     const steps = stepOfSamples(tr.grip);
-    const stride = Math.max(1, Math.floor(tr.n / 4000)); // enough points for a smooth line
-    const pos = [];
-    const col = [];
-    const colours = STEP_COLOURS.map((c) => new THREE.Color(c));
-    for (let i = 0; i < tr.n; i += stride) {
-      pos.push(...tr.xyz[i]);
-      const c = colours[steps[i]];
-      col.push(c.r, c.g, c.b);
+    const group = new THREE.Group();
+    group.name = "path";
+    group.userData.samples = 0;
+    for (let k = 0; k < 3; k++) {
+      const idx = [];
+      for (let i = 0; i < tr.n; i++) if (steps[i] === k) idx.push(i);
+      if (k < 2 && idx.length) idx.push(Math.min(tr.n - 1, idx[idx.length - 1] + 1)); // join the next step
+      group.userData.samples += k < 2 && idx.length ? idx.length - 1 : idx.length;
+      // about 400 points per step; repeated points (the grip and release dwells) would give
+      // the tube no direction, so keep only points at least 1 mm apart
+      const stride = Math.max(1, Math.floor(idx.length / 400));
+      const pts = [];
+      const keep = (i) => {
+        const v = new THREE.Vector3(...tr.xyz[i]);
+        if (!pts.length || pts[pts.length - 1].distanceTo(v) >= 1) pts.push(v);
+      };
+      for (let j = 0; j < idx.length; j += stride) keep(idx[j]);
+      if (idx.length) keep(idx[idx.length - 1]);
+      if (pts.length < 2) continue;
+      const curve = new THREE.CatmullRomCurve3(pts, false, "centripetal");
+      const tube = new THREE.Mesh(new THREE.TubeGeometry(curve, Math.min(1200, pts.length * 2), 5, 6, false),
+        new THREE.MeshBasicMaterial({ color: STEP_COLOURS[k] }));
+      tube.name = `step${k}`;
+      group.add(tube);
     }
-    const geom = new THREE.BufferGeometry();
-    geom.setAttribute("position", new THREE.Float32BufferAttribute(pos, 3));
-    geom.setAttribute("color", new THREE.Float32BufferAttribute(col, 3));
-    const line = new THREE.Line(geom, new THREE.LineBasicMaterial({ vertexColors: true }));
-    line.name = "path";
-    return line;
+    return group;
   }
 
-  /** Number of path vertices drawn per step (for tests and the legend). */
+  /** What the path shows: trajectory samples covered and the steps drawn (for tests). */
   pathStats() {
-    const line = this.world.getObjectByName("path");
-    return line ? { vertices: line.geometry.getAttribute("position").count } : { vertices: 0 };
+    const path = this.world.getObjectByName("path");
+    return path ? { samples: path.userData.samples, steps: path.children.map((c) => c.name) } : { samples: 0, steps: [] };
   }
 }
