@@ -31,6 +31,7 @@ from pathlib import Path
 from typing import Callable
 
 from drivers import chuck_protocol as proto
+from sim_backend.fault_switches import FaultSwitches
 
 
 class ChuckFault(enum.Enum):
@@ -43,10 +44,6 @@ class ChuckFault(enum.Enum):
     VACUUM_LOSS = "vacuum_loss"  # one shot: the seal breaks now, or mid-transfer of the next grip
     LEAK = "leak"  # until cleared: the cup never seals (torn cup, hose off)
     SUPPLY_LOST = "supply_lost"  # no supply air: GRIP refused with NAK 4
-
-
-_REPLY_FAULTS = (ChuckFault.NO_REPLY, ChuckFault.DROP_REPLY, ChuckFault.GARBAGE, ChuckFault.BAD_CHECKSUM,
-                 ChuckFault.PARTIAL_LINE, ChuckFault.DUPLICATE_REPLY)
 
 
 @dataclass(frozen=True)
@@ -88,7 +85,7 @@ class ChuckEmulator:
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
         self._rx = proto.LineBuffer()
-        self._faults: dict[ChuckFault, int | None] = {}
+        self._faults: FaultSwitches[ChuckFault] = FaultSwitches()
         # device state (guarded by _lock)
         self._valve = "NONE"
         self._sealed = False
@@ -159,15 +156,12 @@ class ChuckEmulator:
             self._tick()
             return
         with self._lock:
-            self._faults[fault] = count
+            self._faults.switch_on(fault, count)
 
     def clear(self, fault: ChuckFault | None = None) -> None:
         """Switch one fault (or all) off."""
         with self._lock:
-            if fault is None:
-                self._faults.clear()
-            else:
-                self._faults.pop(fault, None)
+            self._faults.clear(fault)
 
     def vacuum_kpa(self) -> float:
         """The true vacuum now (no sensor noise)."""
@@ -229,25 +223,13 @@ class ChuckEmulator:
             self._retarget(self._model.open_kpa, self._model.rise_tau_s)
         self._on_event("vacuum_lost")
 
-    def _take(self, fault: ChuckFault) -> bool:
-        """True when ``fault`` applies to this reply (consumes one count)."""
-        if fault not in self._faults:
-            return False
-        n = self._faults[fault]
-        if n is not None:
-            if n <= 1:
-                del self._faults[fault]
-            else:
-                self._faults[fault] = n - 1
-        return True
-
     def _handle(self, line: bytes) -> None:
         msg = proto.decode_line(line)
         if msg is None:
             return
         events: list[str] = []
         with self._lock:
-            if self._take(ChuckFault.NO_REPLY):
+            if self._faults.take(ChuckFault.NO_REPLY):
                 return
             if isinstance(msg, proto.BadFrame):
                 self.rejected += 1
@@ -261,7 +243,7 @@ class ChuckEmulator:
                 else:
                     replies = [proto.encode(self._execute(msg, events))]
                     self._last = (body, replies)
-            if self._take(ChuckFault.DROP_REPLY):
+            if self._faults.take(ChuckFault.DROP_REPLY):
                 out = b""
             else:
                 out = b"".join(self._corrupt(r) for r in replies)
@@ -277,16 +259,16 @@ class ChuckEmulator:
     def _corrupt(self, frame: bytes) -> bytes:
         """Apply the reply faults that are switched on to one outgoing frame."""
         out = frame
-        if self._take(ChuckFault.BAD_CHECKSUM):
+        if self._faults.take(ChuckFault.BAD_CHECKSUM):
             star = out.rfind(b"*")
             crc = int(out[star + 1:star + 5], 16) ^ 0x5A5A
             out = out[:star + 1] + f"{crc:04X}".encode() + b"\n"
-        if self._take(ChuckFault.PARTIAL_LINE):
+        if self._faults.take(ChuckFault.PARTIAL_LINE):
             out = out[: max(2, len(out) // 2)]  # no newline: the host must resync on the next frame
-        if self._take(ChuckFault.GARBAGE):
+        if self._faults.take(ChuckFault.GARBAGE):
             noise = bytes(self._rng.randrange(256) for _ in range(self._rng.randrange(4, 40)))
             out = noise.replace(b"\n", b"") + (b"\n" if self._rng.random() < 0.5 else b"") + out
-        if self._take(ChuckFault.DUPLICATE_REPLY):
+        if self._faults.take(ChuckFault.DUPLICATE_REPLY):
             out = out + out
         return out
 

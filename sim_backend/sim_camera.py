@@ -37,6 +37,7 @@ import numpy as np
 
 from drivers.camera_base import CameraBase, CorruptFrame
 from drivers.interfaces import DriverConfigError, DriverError, Frame, LifecycleState
+from sim_backend.fault_switches import FaultSwitches
 from sim_backend.scene_render import Placement, RenderedScene, render_scene
 from sim_backend.world import World, part_to_table
 
@@ -129,7 +130,7 @@ class SimCamera(CameraBase):
         self.light_gradient = light_gradient
         self.seed = seed
         self.background = background
-        self._faults: dict[SimCameraFault, int | None] = {}
+        self._faults: FaultSwitches[SimCameraFault] = FaultSwitches()
         self._last_frame: Frame | None = None
         #: the last rendered scene (image + truth in image px) and the world index of each drawn part
         self.last_scene: RenderedScene | None = None
@@ -145,25 +146,11 @@ class SimCamera(CameraBase):
     def inject(self, fault: SimCameraFault | str, count: int | None = 1) -> None:
         """Switch a fault on for the next ``count`` captures (None: until cleared)."""
         with self._lock:
-            self._faults[SimCameraFault(fault)] = count
+            self._faults.switch_on(SimCameraFault(fault), count)
 
     def clear(self, fault: SimCameraFault | str | None = None) -> None:
         with self._lock:
-            if fault is None:
-                self._faults.clear()
-            else:
-                self._faults.pop(SimCameraFault(fault), None)
-
-    def _take(self, fault: SimCameraFault) -> bool:
-        if fault not in self._faults:
-            return False
-        n = self._faults[fault]
-        if n is not None:
-            if n <= 1:
-                del self._faults[fault]
-            else:
-                self._faults[fault] = n - 1
-        return True
+            self._faults.clear(None if fault is None else SimCameraFault(fault))
 
     def _open(self) -> None:
         from sim_backend.part_models import part_models
@@ -174,7 +161,7 @@ class SimCamera(CameraBase):
             raise DriverConfigError(f"sim camera: no model to render part(s) {', '.join(unknown)}")
 
     def _grab(self) -> np.ndarray:
-        if self._take(SimCameraFault.CAMERA_FAIL):
+        if self._faults.take(SimCameraFault.CAMERA_FAIL):
             raise DriverError("sim camera: camera failure (injected)")
         placements, order = world_placements(self.world, self.view)
         scene = render_scene(placements, self.view.size_px, mm_per_px=self.view.mm_per_px,
@@ -182,7 +169,7 @@ class SimCamera(CameraBase):
                              noise_sigma=self.noise_sigma, seed=self.seed + self._sequence)
         self.last_scene, self.last_indices = scene, order
         image = scene.image
-        if self._take(SimCameraFault.CORRUPT_FRAME):
+        if self._faults.take(SimCameraFault.CORRUPT_FRAME):
             image = image.copy()
             image[int(0.6 * image.shape[0]):] = 0  # the transfer stopped: rest of the buffer zero-filled
         return image
@@ -190,7 +177,7 @@ class SimCamera(CameraBase):
     def capture(self) -> Frame:
         with self._lock:
             if (self._fault is None and self._state is LifecycleState.ACTIVE and self._last_frame is not None
-                    and self._take(SimCameraFault.STALE_FRAME)):
+                    and self._faults.take(SimCameraFault.STALE_FRAME)):
                 return self._last_frame  # the same frame again: same sequence number and timestamp
         frame = super().capture()
         self._last_frame = frame
