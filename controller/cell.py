@@ -780,7 +780,7 @@ class CellController:
         while not self._closed.wait(0.02):
             tick += 1
             self._read_devices()
-            if tick % 5 == 0 or self._holding.is_set():
+            if tick % (5 if self._holding.is_set() else 10) == 0:  # 10 Hz holding, 5 Hz else
                 self._read_chuck()
             if self._subs and tick % 2 == 0:
                 self._publish({"type": "status", "data": self.status()})

@@ -104,7 +104,7 @@ def run_sim(opts: RunOptions, progress: Callable[[str], None] = print) -> dict:
     backend.prepare_cycle = prepare
     ctl = CellController(config, backend, store, services=services)
     plans: list[tuple] = []
-    ctl.plan_listeners.append(lambda motion, scene: plans.append((motion, scene)))
+    ctl.plan_listeners.append(lambda motion, scene: plans.append((motion, scene, ctl.status()["cycle"])))
     ctl.plan_listeners.extend(opts.extra_listeners)
     try:
         cal_info = None
@@ -258,22 +258,19 @@ def _plots(plans: list[tuple], folder: Path, progress) -> None:
     from controller.planning import Scene
     from controller.planning.plot import plot_plan
 
-    for i, (motion, scene) in enumerate(plans):
+    for i, (motion, scene, cyc) in enumerate(plans):
         if motion.source is None:
             continue
-        name = "goto" if "goto" in scene else f"{i + 1:02d}_{_label(scene)}"
-        out = folder / f"plan_{name}.png"
+        if "goto" in scene or cyc is None:
+            name = f"{i + 1:02d}_move"
+        else:
+            name = f"{i + 1:02d}_cycle{cyc['id']}_step{cyc['step_index'] + 1}_{cyc['pick']}_on_{cyc['place']}"
         try:
             sc = Scene.from_json(scene) if "pick" in scene else None
         except UserError:
             sc = None
-        plot_plan(motion.source, sc, out)
+        plot_plan(motion.source, sc, folder / f"plan_{name}.png")
     progress(f"plots: {len(plans)} PNG(s) in {folder}")
-
-
-def _label(scene: dict) -> str:
-    p = scene["pick"]
-    return f"pick_{p['x']:.0f}_{p['y']:.0f}"
 
 
 def _r(v, n: int = 4):

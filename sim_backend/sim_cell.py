@@ -28,7 +28,7 @@ import numpy as np
 from controller.errors import UserError
 
 #: glue thread period: TCP -> world (s)
-GLUE_PERIOD_S = 0.002
+GLUE_PERIOD_S = 0.004
 
 #: --inject kinds: target device and the parameters each takes
 FAULT_KINDS: dict[str, tuple[str, frozenset[str]]] = {
