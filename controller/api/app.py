@@ -136,9 +136,15 @@ def create_app(controller: Any, tokens: TokenStore, settings: ApiSettings,
 
     def stop_unrenewed_jog() -> None:
         try:
-            if controller.status()["state"] == "JOG":
-                log.warning("hold-to-run lease expired: stopping the jog")
-                controller.jog_stop()
+            status = controller.status()
+            if status["state"] != "JOG":
+                return
+            if status.get("jog") is None:
+                # a step jog: the controller plays a step to its end (it is short and slow)
+                log.warning("hold-to-run lease of a jog step expired; the step completes")
+                return
+            log.warning("hold-to-run lease expired: stopping the jog")
+            controller.jog_stop()
         except Exception:  # noqa: BLE001 - the watchdog must keep running
             log.exception("hold-to-run: stopping the jog failed")
 
@@ -160,7 +166,7 @@ def create_app(controller: Any, tokens: TokenStore, settings: ApiSettings,
     cookie = APIKeyCookie(name=SESSION_COOKIE, auto_error=False,
                           description="browser session from POST /api/session")
 
-    def principal(request: Request,
+    async def principal(request: Request,
                   cred: Annotated[HTTPAuthorizationCredentials | None, Depends(bearer)],
                   session: Annotated[str | None, Depends(cookie)]) -> Principal:
         if CREDENTIAL_QUERY_KEYS & {k.lower() for k in request.query_params}:
@@ -182,8 +188,10 @@ def create_app(controller: Any, tokens: TokenStore, settings: ApiSettings,
         raise HTTPException(401, "no credential: send Authorization: Bearer TOKEN",
                             {"WWW-Authenticate": "Bearer"})
 
-    def requires(role: Role) -> Callable[..., Principal]:
-        def check(who: Annotated[Principal, Depends(principal)]) -> Principal:
+    # dependencies are coroutines: FastAPI would run plain functions in the thread pool, a hop
+    # (and a GIL hand-over) per dependency per request; these only compare strings and read a dict
+    def requires(role: Role) -> Callable[..., Any]:
+        async def check(who: Annotated[Principal, Depends(principal)]) -> Principal:
             if not role_allows(who.role, role):
                 raise HTTPException(403, f"this needs the {role} role (this credential is {who.role})")
             return who
@@ -192,7 +200,7 @@ def create_app(controller: Any, tokens: TokenStore, settings: ApiSettings,
     Viewer = Annotated[Principal, Depends(requires("viewer"))]
     Operator = Annotated[Principal, Depends(requires("operator"))]
 
-    def lock_holder(who: Operator,
+    async def lock_holder(who: Operator,
                     lock_id: Annotated[str | None, Header(alias=LOCK_HEADER,
                                                           description="id from POST /api/lock")] = None) -> str:
         return lock.check(lock_id).lock_id
@@ -216,8 +224,10 @@ def create_app(controller: Any, tokens: TokenStore, settings: ApiSettings,
 
     # ---------------------------------------------------------------- reading
     @app.get("/api/status", response_model=m.StatusOut, responses=viewer_errors, tags=["state"])
-    def get_status(who: Viewer) -> dict:
+    async def get_status(who: Viewer) -> dict:
         """The cell's state, pose, chuck, cycle, fault and the control lock."""
+        # on the event loop, not the thread pool: status() only copies fields under a short lock,
+        # and each thread hop costs a GIL hand-over while the cell's threads are busy
         return api_status()
 
     @app.get("/api/events", response_class=EventSourceResponse, responses=viewer_errors, tags=["state"])

@@ -135,4 +135,5 @@ def serve(app: ASGIApp, sockets: list[socket.socket], on_started: Callable[[], N
             for sig in signals:
                 loop.remove_signal_handler(sig)
 
-    asyncio.run(main())
+    with asyncio.Runner(loop_factory=server.config.get_loop_factory()) as runner:  # uvloop when installed
+        runner.run(main())

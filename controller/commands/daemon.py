@@ -39,7 +39,7 @@ def run(args: argparse.Namespace) -> int:
     from controller.backend import build_backend
     from controller.cell import CellController
     from controller.config import default_config_path, load_config
-    from controller.errors import UserError
+    from controller.errors import CellFault, UserError
     from controller.store import Store, resolve_state_dir
 
     configure_logging(json_lines=args.log_json, level=args.log_level)
@@ -58,8 +58,14 @@ def run(args: argparse.Namespace) -> int:
             sockets.append(bind_loopback(config.daemon.tcp_host, tcp_port))
         bound_port = sockets[1].getsockname()[1] if len(sockets) > 1 else None
         store = Store(paths.database)
-        backend = build_backend(config, sim=args.sim)
-        controller = CellController(config, backend, store, config_path=config_path.resolve())
+        try:
+            backend = build_backend(config, sim=args.sim)
+            controller = CellController(config, backend, store, config_path=config_path.resolve())
+        except UserError:
+            raise
+        except Exception as exc:  # a device that fails to come up: a runtime fault, one line
+            log.debug("cell start failed", exc_info=True)
+            raise CellFault(f"cannot bring the cell up: {type(exc).__name__}: {exc}") from None
         settings = ApiSettings(lock_lease_s=config.daemon.lock_lease_s, jog_lease_s=config.daemon.jog_lease_s,
                                session_ttl_s=config.daemon.session_ttl_s,
                                jog_speed_max=config.robot.jog_speed_max,

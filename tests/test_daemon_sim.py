@@ -1,0 +1,90 @@
+"""Integration: the real `deltacell daemon --sim` in a subprocess, driven by the operator commands."""
+import json
+import os
+import signal
+import stat
+
+import pytest
+
+from controller.api.spawn import DaemonProcess, portable_config
+from controller.cli import main
+from controller.client import DaemonClient
+
+pytestmark = pytest.mark.slow
+
+
+def _listening_addresses(port):
+    found = []
+    for table in ("/proc/net/tcp", "/proc/net/tcp6"):
+        try:
+            rows = open(table).read().splitlines()[1:]
+        except OSError:
+            continue
+        for row in rows:
+            f = row.split()
+            addr, hexport = f[1].split(":")
+            if int(hexport, 16) == port and f[3] == "0A":
+                found.append(addr)
+    return found
+
+
+@pytest.fixture(scope="module")
+def daemon(tmp_path_factory):
+    state = tmp_path_factory.mktemp("s")
+    # the shared test machine can starve the simulated drives' heartbeats: allow 2 s
+    config = portable_config(state / "sim.toml",
+                             overrides={"can": {"heartbeat_period_ms": 200, "heartbeat_timeout_factor": 10.0}})
+    log = open(state / "daemon.log", "w+")
+    proc = DaemonProcess(state, config=config, tcp_port=0, log=log, extra=["--log-json"]).start()
+    yield proc.proc, state, log
+    proc.kill()
+
+
+def cli(state, *argv):
+    try:
+        return main([argv[0], "--state-dir", str(state), *argv[1:]])
+    except SystemExit as exc:
+        return exc.code
+
+
+def test_comes_up_disabled_private_files_loopback_only(daemon, capsys):
+    proc, state, _ = daemon
+    assert stat.S_IMODE(os.stat(state / "daemon.sock").st_mode) == 0o660
+    assert stat.S_IMODE(os.stat(state / "tokens.json").st_mode) == 0o600
+    assert cli(state, "status", "--json") == 0
+    assert json.loads(capsys.readouterr().out)["state"] == "DISABLED"
+    with DaemonClient(state) as c:
+        info = c.get("/api/info")
+    assert info["sim"] is True
+    assert _listening_addresses(info["tcp_port"]) == ["0100007F"]
+
+
+def test_operator_session_power_teach_points_estop_reset(daemon, capsys):
+    proc, state, _ = daemon
+    assert cli(state, "teach", "p1") == 2  # DISABLED: refused with the reason
+    assert "DISABLED" in capsys.readouterr().err
+    assert cli(state, "power", "on") == 0, capsys.readouterr().err
+    assert "state IDLE" in capsys.readouterr().out
+    assert cli(state, "teach", "p1") == 0
+    assert "taught p1" in capsys.readouterr().out
+    assert cli(state, "points", "--json") == 0
+    points = json.loads(capsys.readouterr().out)
+    assert [p["name"] for p in points] == ["p1"]
+    assert cli(state, "jog", "--joint", "0", "--step", "500") == 2  # beyond the soft limits
+    assert "soft limit" in capsys.readouterr().err
+    assert cli(state, "estop") == 0
+    assert "state ESTOP" in capsys.readouterr().out
+    assert cli(state, "jog", "--joint", "0", "--step", "1") == 2  # latched
+    assert cli(state, "reset") == 0
+    assert "state DISABLED" in capsys.readouterr().out
+
+
+def test_sigterm_shuts_down_cleanly(daemon):
+    proc, state, log = daemon
+    proc.send_signal(signal.SIGTERM)
+    assert proc.wait(30) == 0
+    assert not (state / "daemon.sock").exists()
+    log.seek(0)
+    records = [json.loads(line) for line in log.read().splitlines() if line.startswith("{")]
+    assert any(r.get("state") == "ESTOP" for r in records)  # transitions logged with their state
+    assert any("shutting down" in r["message"] for r in records)
