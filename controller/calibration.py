@@ -67,6 +67,19 @@ class Calibration:
         d = j @ np.array([math.cos(a), -math.sin(a)])
         return math.degrees(math.atan2(d[1], d[0]))
 
+    def pose_to_table(self, angle_deg: float, flipped: bool, u_px: float, v_px: float) -> tuple[float, bool]:
+        """(table yaw deg in [0, 360), physically flipped) of a part seen at image angle/flipped.
+
+        With the usual camera (``mirror``, det < 0) the image shows parts as seen from
+        above. A camera seeing the table mirrored shows every part mirrored: the vision
+        reports the mirrored reference, so flipped toggles and the reference's x axis
+        points the other way (yaw + 180).
+        """
+        yaw = self.yaw_to_table(angle_deg, u_px, v_px)
+        if self.mirror:
+            return yaw % 360.0, bool(flipped)
+        return (yaw + 180.0) % 360.0, not flipped
+
     def to_config(self) -> dict:
         """The [calibration] section's keys."""
         return {"homography": [[float(v) for v in row] for row in self.homography],

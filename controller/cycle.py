@@ -109,10 +109,10 @@ def robot_parts(acq: dict, cal: Calibration, heights: Mapping[str, float],
         stack = ctx.stack_at(x, y) if ctx else None
         if stack is not None:
             height = max(height, stack.height_mm)
-        angle = float(p.get("angle_deg") or 0.0)
-        out.append(RobotPart(label=label, x=x, y=y, yaw_deg=cal.yaw_to_table(angle, u, v),
+        yaw, flipped = cal.pose_to_table(float(p.get("angle_deg") or 0.0), bool(p.get("flipped")), u, v)
+        out.append(RobotPart(label=label, x=x, y=y, yaw_deg=yaw,
                              radius_mm=float(p.get("radius_px", 0.0)) * j_scale, height_mm=height,
-                             symmetry=int(p.get("symmetry") or 1), flipped=bool(p.get("flipped")),
+                             symmetry=int(p.get("symmetry") or 1), flipped=flipped,
                              score=float(p.get("score") or 0.0), index=i,
                              grip_offset_mm=tuple((grip_offsets or {}).get(label, (0.0, 0.0)))))
     return out
