@@ -21,8 +21,9 @@ centroid (it lies upside down). ``scale`` multiplies the nominal size at
 
 The silhouette is drawn sub-pixel exactly: a scanline rasteriser computes
 the fraction of each pixel inside the part's polygons (exact along x,
-``sub_rows`` samples along y), so the drawn silhouette's area centroid is
-the placement's centroid to ~0.001 px. Then a material texture (in part
+``sub_rows`` = 16 scanlines per pixel along y, so an edge is placed within
+1/32 px), and the drawn silhouette's area centroid is the placement's
+centroid to ~0.01 px (typically 0.001 px). Then a material texture (in part
 coordinates), a linear illumination gradient (+-light_gradient across the
 image, direction drawn from ``seed``), Gaussian optical blur and approximately
 Gaussian sensor noise are applied.

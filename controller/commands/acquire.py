@@ -63,8 +63,12 @@ def run(args: argparse.Namespace) -> int:
         if args.overlay is not None:
             out = overlay_path(args.overlay, path, several)
             out.parent.mkdir(parents=True, exist_ok=True)
-            if not cv2.imwrite(str(out), draw_overlay(gray, acq)):
-                raise UserError(f"--overlay {out}: cannot write the PNG")
+            try:
+                written = cv2.imwrite(str(out), draw_overlay(gray, acq))
+            except cv2.error:
+                written = False
+            if not written:
+                raise UserError(f"--overlay {out}: cannot write the PNG (use a .png name in a writable folder)")
         if args.json:
             print_json(acq.to_json(str(path)))
         else:

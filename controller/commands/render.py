@@ -63,7 +63,11 @@ def run(args: argparse.Namespace) -> int:
         raise UserError(f"--parts {args.parts}: {exc}") from None
     scene = render_scene(placements, size, background=args.background, seed=args.seed)
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    if not cv2.imwrite(str(args.out), scene.image):
+    try:
+        written = cv2.imwrite(str(args.out), scene.image)
+    except cv2.error:
+        written = False
+    if not written:
         raise UserError(f"--out {args.out}: cannot write the image (use a .png name in a writable folder)")
     truth = {"image": str(args.out), "seed": args.seed, **scene.truth_json()}
     if args.truth is not None:

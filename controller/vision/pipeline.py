@@ -9,8 +9,9 @@ then called per image. ``options`` go to the recogniser's
 
 A region becomes an unknown obstacle (label None, no pose) when the
 recogniser rejects it or when it looks like several touching parts (a
-narrow neck splits it, or it is much larger than any library part); then
-its flags say "touching_parts" and its score is 0.
+narrow neck splits it, it is much larger than any library part, or it is
+rejected and much larger than the part it resembles most or two blobs joined
+by a neck); then its flags say "touching_parts" and its score is 0.
 """
 from __future__ import annotations
 
@@ -24,12 +25,14 @@ from controller.errors import UserError
 from controller.vision import pose_fft, pose_msm
 from controller.vision.library import Library
 from controller.vision.pose import PoseEstimate
-from controller.vision.preprocess import Region, check_image, segment
+from controller.vision.preprocess import Region, check_image, neck_ratio, segment
 from controller.vision.recognition import Recogniser, get_recogniser
 
 POSE_METHODS: dict[str, Callable] = {"fft": pose_fft.estimate_pose, "msm": pose_msm.estimate_pose}
 #: a region larger than this times the largest library part is taken for several touching parts
 MERGED_AREA_FACTOR = 1.35
+#: a rejected region whose two blobs meet at a neck narrower than this fraction of the smaller blob
+NECK_RATIO = 0.6
 
 
 @dataclass(frozen=True)
@@ -104,10 +107,23 @@ class Acquirer:
         self._estimate = POSE_METHODS[pose]
         self._max_area = max(p.area_px for p in library.parts)
 
+    def _looks_like_several(self, region: Region, rec) -> bool:
+        """Much larger than any part; or rejected and either much larger than the part it resembles
+        most or made of two blobs joined by a narrow neck."""
+        if region.area_px > MERGED_AREA_FACTOR * self._max_area:
+            return True
+        if rec.label is None:
+            if rec.distances:
+                nearest = min(rec.distances, key=rec.distances.get)
+                if region.area_px > MERGED_AREA_FACTOR * self.library[nearest].area_px:
+                    return True
+            return neck_ratio(region) < NECK_RATIO
+        return False
+
     def _part(self, region: Region, gray: np.ndarray) -> AcquiredPart:
         rec = self._recognise(region, gray)
         flags = list(region.flags)
-        if region.area_px > MERGED_AREA_FACTOR * self._max_area and "touching_parts" not in flags:
+        if "touching_parts" not in flags and self._looks_like_several(region, rec):
             flags.append("touching_parts")
         label, score = rec.label, float(rec.score)
         if "touching_parts" in flags:

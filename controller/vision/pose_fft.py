@@ -24,9 +24,11 @@ from controller.vision.pose import PoseEstimate, reduce_angle
 from controller.vision.preprocess import Region
 
 NEWTON_STEPS = 4
-#: a rival match is "as good" when its mismatch is below AMBIGUITY_FACTOR * best + AMBIGUITY_FLOOR
+#: a rival match is "as good" when its mismatch is below max(AMBIGUITY_FACTOR * best, AMBIGUITY_MARGIN);
+#: renders of the library's parts match at <= 0.009 with rivals >= 0.04 (a part whose 180-deg rival
+#: is below 0.05 is measured 2-fold symmetric, so the flag marks the nearly symmetric band)
 AMBIGUITY_FACTOR = 3.0
-AMBIGUITY_FLOOR = 0.004
+AMBIGUITY_MARGIN = 0.03
 _RIVAL_EXCLUSION_DEG = 12.0
 
 
@@ -78,6 +80,11 @@ def match_signatures(target: np.ndarray, reference: np.ndarray, symmetry: int = 
     return tau * 360.0 / n, 1.0 - value, 1.0 - rival_value
 
 
+def is_ambiguous(best: float, rivals: list[float]) -> bool:
+    """True when a rival (another rotation, or the other side up) matches nearly as well as the best."""
+    return bool(rivals) and min(rivals) < max(AMBIGUITY_FACTOR * best, AMBIGUITY_MARGIN)
+
+
 def estimate_pose(region: Region, part: LibraryPart) -> PoseEstimate:
     """Pose of ``region`` as an instance of ``part`` (FFT signature correlation)."""
     sig = region_signature(region)
@@ -88,7 +95,6 @@ def estimate_pose(region: Region, part: LibraryPart) -> PoseEstimate:
     results = [(flip, *match_signatures(sig, ref, k)) for flip, ref in options]
     results.sort(key=lambda r: r[2])
     flipped, angle, best, rival = results[0]
-    rivals = [rival] + [r[2] for r in results[1:]]
-    ambiguous = min(rivals) < AMBIGUITY_FACTOR * best + AMBIGUITY_FLOOR
+    ambiguous = is_ambiguous(best, [rival] + [r[2] for r in results[1:]])
     scale = math.sqrt(region.area_px / part.area_px)
     return PoseEstimate(reduce_angle(angle, k), scale, flipped, region.centroid_px, best, ambiguous)

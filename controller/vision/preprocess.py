@@ -173,8 +173,16 @@ def _soft_coverage(gray: np.ndarray, fg: np.ndarray, filled: np.ndarray, bg_leve
     g = gray.astype(np.float32)
     inner = cv2.erode(filled, _K3, iterations=2)
     outer = cv2.dilate(filled, _K3, iterations=2)
-    solid = (inner & fg).astype(np.float32)  # part material (holes excluded) well inside the edge
-    num = cv2.GaussianBlur(g * solid, (0, 0), 2.5)
+    solid_mask = (inner & fg) > 0  # part material (holes excluded) well inside the edge
+    solid = solid_mask.astype(np.float32)
+    if solid_mask.any():
+        # clip the texture to its interquartile range first: a skewed texture (bright speckles on
+        # dark rubber) would otherwise pull the local part level away from the typical edge pixel
+        lo, hi = np.percentile(g[solid_mask], (25, 75))
+        g_level = np.clip(g, lo, hi)
+    else:
+        g_level = g
+    num = cv2.GaussianBlur(g_level * solid, (0, 0), 2.5)
     den = cv2.GaussianBlur(solid, (0, 0), 2.5)
     part_level = np.where(den > 1e-3, num / np.maximum(den, 1e-3), bg_level - 60.0 if light else bg_level + 60.0)
     span = part_level - bg_level
@@ -254,6 +262,27 @@ def _measure(gray: np.ndarray, fg: np.ndarray, filled: np.ndarray, x0: int, y0: 
         flags.append("touching_parts")
     return Region((x0, y0, cw, ch), filled.astype(bool), cov, contour, (cx, cy), area, radius, (pcx, pcy),
                   tuple(flags))
+
+
+def neck_ratio(region: Region) -> float:
+    """Narrowest width between the region's two widest blobs / the smaller blob's width (1.0: one blob).
+
+    From the distance transform of the filled mask: its two strongest well-separated maxima are the
+    blob centres; the smallest distance value on the segment joining them is the neck's half width.
+    Two touching parts give a small ratio; one compact part gives 1.
+    """
+    from skimage.feature import peak_local_max
+
+    dt = cv2.distanceTransform(np.pad(region.mask.astype(np.uint8), 1), cv2.DIST_L2, 5)
+    r_max = float(dt.max())
+    peaks = peak_local_max(dt, min_distance=max(3, int(r_max * 0.8)), threshold_abs=max(4.0, 0.4 * r_max),
+                           num_peaks=2, exclude_border=False)
+    if len(peaks) < 2:
+        return 1.0
+    (y0, x0), (y1, x1) = peaks
+    n = int(np.hypot(y1 - y0, x1 - x0)) + 2
+    line = dt[np.linspace(y0, y1, n).round().astype(int), np.linspace(x0, x1, n).round().astype(int)]
+    return float(line.min() / min(dt[y0, x0], dt[y1, x1]))
 
 
 def segment(gray: np.ndarray, *, min_area_px: float = 60.0, name: str = "image") -> list[Region]:
