@@ -59,7 +59,7 @@ class StepGeometry:
         """(n,) least TCP height at arc length s (mm) while moving horizontally (planning margin included)."""
         s = np.asarray(s, dtype=float)
         cone = np.minimum(self.z_table_clear, np.minimum(self.start.z + s, self.goal.z + (self.length - s)))
-        need = np.maximum(cone + PLAN_MARGIN_MM, min(self.start.z, self.goal.z))
+        need = np.maximum(cone, min(self.start.z, self.goal.z))  # the cone is a rule, not a collision
         if len(self.z_min):
             inside = (s[:, None] >= self.s_lo[None, :]) & (s[:, None] <= self.s_hi[None, :])
             need = np.maximum(need, np.where(inside, self.z_min[None, :] + PLAN_MARGIN_MM, -np.inf).max(axis=1))
@@ -83,7 +83,7 @@ def step_geometry(name: str, start: Pose, goal: Pose, solids: Solids, movers: Mo
         every = (solids.z_hi + solids.margin_z)[:, None] - movers.dz_lo[None, :]
         top = max(top, z_table_clear + PLAN_MARGIN_MM, float(every.max()) + PLAN_MARGIN_MM if every.size else top)
     elif length > 1e-9:
-        top = max(top, min(z_table_clear, (start.z + goal.z + length) / 2.0) + PLAN_MARGIN_MM)
+        top = max(top, min(z_table_clear, (start.z + goal.z + length) / 2.0))
     if len(z_min):
         top = max(top, float(z_min.max()) + PLAN_MARGIN_MM)
     return StepGeometry(name, start, goal, top, s_lo, s_hi, z_min, z_table_clear, length)

@@ -48,6 +48,10 @@ class ProfileMaker:
         self._otg = Ruckig(1)
         self._inp = InputParameter(1)
         self._traj = Trajectory(1)
+        self._limits: tuple[float, float, float] | None = None
+        self._stretched = False
+        for name in ("current_velocity", "current_acceleration", "target_velocity", "target_acceleration"):
+            setattr(self._inp, name, [0.0])
 
     def rest_to_rest(self, start: float, goal: float, v_max: float, a_max: float, j_max: float,
                      min_duration: float | None = None) -> Profile1D:
@@ -57,15 +61,16 @@ class ProfileMaker:
             return Profile1D(np.zeros(7), np.full(8, float(goal)), z, z, np.zeros(7), 0.0)
         inp = self._inp
         inp.current_position = [float(start)]
-        inp.current_velocity = [0.0]
-        inp.current_acceleration = [0.0]
         inp.target_position = [float(goal)]
-        inp.target_velocity = [0.0]
-        inp.target_acceleration = [0.0]
-        inp.max_velocity = [float(v_max)]
-        inp.max_acceleration = [float(a_max)]
-        inp.max_jerk = [float(j_max)]
-        inp.minimum_duration = float(min_duration) if min_duration else None
+        limits = (v_max, a_max, j_max)
+        if limits != self._limits:  # setting ruckig's inputs costs more than computing the profile
+            inp.max_velocity = [float(v_max)]
+            inp.max_acceleration = [float(a_max)]
+            inp.max_jerk = [float(j_max)]
+            self._limits = limits
+        if min_duration or self._stretched:
+            inp.minimum_duration = float(min_duration) if min_duration else None
+            self._stretched = bool(min_duration)
         result = self._otg.calculate(inp, self._traj)
         if result not in (Result.Working, Result.Finished):
             raise ProfileError(f"ruckig could not time a move from {start:g} to {goal:g}: {result.name}")

@@ -150,67 +150,89 @@ class ArchTimer:
         ``z_share``: fraction of the TCP limits for the vertical profiles; ``delay`` in [0, 1] moves
         the blended starts from the earliest feasible (0) to no overlap (1).
         """
-        up = self._cart(geom.start.z, geom.z_top, z_share)
-        down = self._cart(geom.z_top, geom.goal.z, z_share)
         across = self._cart(0.0, geom.length, 1.0)
-        t_across = up.duration
-        t_down = up.duration + across.duration
-        if blend and across.duration > 0:
-            t_across, t_down = self._blend_starts(geom, up, down, across)
-            t_across += delay * (up.duration - t_across)
-            t_down += delay * (t_across + across.duration - t_down)
-        total = max(t_down + down.duration, t_across + across.duration)
-        lim = self.lim
-        yaw = self.maker.rest_to_rest(geom.start.yaw_deg, geom.goal.yaw_deg, lim.q_vel[3], lim.q_acc[3],
-                                      lim.q_jerk[3], min_duration=total if total > 0 else None)
-        total = max(total, yaw.duration)
-        a = np.array([geom.start.x, geom.start.y])
-        u = geom.direction
-
-        def evaluate(t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-            z = np.where(t < t_down, up.position(t), down.position(t - t_down))
-            s = across.position(t - t_across)
-            xyz = np.column_stack([a[0] + s * u[0], a[1] + s * u[1], z])
-            return xyz, yaw.position(t)
-
-        return evaluate, total
+        need = self._need(geom, across)
+        return self._with_yaw(geom, self._arch(geom, blend, z_share, delay, across, need))
 
     def best_schedule(self, geom: StepGeometry, blend: bool
                       ) -> tuple[Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]], float, float]:
         """The blend variant that is fastest once slowed to the TCP speed and acceleration norms:
         (evaluator, unit duration, the time scale those norms need)."""
-        if not blend:
-            return (*self.schedule(geom, False), 1.0)
+        across = self._cart(0.0, geom.length, 1.0)
+        vertical = abs(geom.z_top - geom.start.z) + abs(geom.z_top - geom.goal.z) > 1e-9
+        if not (blend and vertical and across.duration > 0):
+            return (*self._with_yaw(geom, self._arch(geom, False, 1.0, 0.0, across, None)), 1.0)
+        need = self._need(geom, across)
         dt = self.lim.period_s
         best = None
         for z_share, delay in BLEND_VARIANTS:
-            evaluate, total = self.schedule(geom, True, z_share, delay)
-            xyz, _ = evaluate(np.arange(0.0, total + dt, dt))
-            d1 = np.diff(xyz, axis=0)
-            d2 = np.diff(d1, axis=0)
-            k = max(1.0, np.sqrt((d1 * d1).sum(axis=1)).max() / dt / self.lim.tcp_speed if len(d1) else 1.0,
-                    np.sqrt(np.sqrt((d2 * d2).sum(axis=1)).max() / dt ** 2 / self.lim.tcp_acc) if len(d2) else 1.0)
+            arch = self._arch(geom, True, z_share, delay, across, need)
+            evaluate, total, overlaps = arch
+            k = 1.0
+            if overlaps:
+                xyz = evaluate(np.arange(0.0, total + dt, dt))
+                d1 = np.diff(xyz, axis=0)
+                d2 = np.diff(d1, axis=0)
+                k = max(1.0, float(np.sqrt((d1 * d1).sum(axis=1)).max()) / dt / self.lim.tcp_speed,
+                        math.sqrt(float(np.sqrt((d2 * d2).sum(axis=1)).max()) / dt ** 2 / self.lim.tcp_acc))
             if best is None or total * k < best[0]:
-                best = (total * k, evaluate, total, k)
-        return best[1], best[2], best[3]
+                best = (total * k, arch, k)
+        return (*self._with_yaw(geom, best[1]), best[2])
 
-    def _blend_starts(self, geom: StepGeometry, up: Profile1D, down: Profile1D,
-                      across: Profile1D) -> tuple[float, float]:
-        """Earliest start of the horizontal profile and of the descent that keep z >= required_z(s)."""
+    def _need(self, geom: StepGeometry, across: Profile1D) -> tuple[np.ndarray, np.ndarray]:
+        """Times tau on a fine grid of the horizontal profile and the TCP height needed at each."""
         fine = self.lim.period_s / SCHEDULE_OVERSAMPLING
         tau = np.arange(0.0, across.duration + fine, fine)
-        need = geom.required_z(across.position(tau))
+        return tau, geom.required_z(across.position(tau))
+
+    def _arch(self, geom: StepGeometry, blend: bool, z_share: float, delay: float, across: Profile1D,
+              need: tuple[np.ndarray, np.ndarray] | None):
+        """(xyz evaluator, duration, whether vertical and horizontal motion overlap)."""
+        up = self._cart(geom.start.z, geom.z_top, z_share)
+        down = self._cart(geom.z_top, geom.goal.z, z_share)
+        t_across = up.duration
+        t_down = up.duration + across.duration
+        if blend and need is not None:
+            t_across, t_down = self._blend_starts(up, down, across, *need)
+            t_across += delay * (up.duration - t_across)
+            t_down += delay * (t_across + across.duration - t_down)
+        total = max(t_down + down.duration, t_across + across.duration)
+        overlaps = t_across < up.duration - 1e-12 or t_down < t_across + across.duration - 1e-12
+        x0, y0 = geom.start.x, geom.start.y
+        ux, uy = geom.direction
+
+        def evaluate(t: np.ndarray) -> np.ndarray:
+            z = np.where(t < t_down, up.position(t), down.position(t - t_down))
+            s = across.position(t - t_across)
+            return np.column_stack([x0 + s * ux, y0 + s * uy, z])
+
+        return evaluate, total, overlaps
+
+    def _with_yaw(self, geom: StepGeometry, arch) -> tuple[Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]],
+                                                          float]:
+        """Add the yaw, stretched over the whole step (the step lasts longer if the yaw needs it)."""
+        evaluate_xyz, total, _ = arch
+        lim = self.lim
+        yaw = self.maker.rest_to_rest(geom.start.yaw_deg, geom.goal.yaw_deg, lim.q_vel[3], lim.q_acc[3],
+                                      lim.q_jerk[3], min_duration=total if total > 0 else None)
+        return (lambda t: (evaluate_xyz(t), yaw.position(t))), max(total, yaw.duration)
+
+    @staticmethod
+    def _blend_starts(up: Profile1D, down: Profile1D, across: Profile1D, tau: np.ndarray,
+                      need: np.ndarray) -> tuple[float, float]:
+        """Earliest start of the horizontal profile and of the descent that keep z >= the needed
+        height at every fine time tau of the horizontal profile."""
+        fine = tau[1] - tau[0] if len(tau) > 1 else 1e-4
         # rising: first time the up profile reaches each needed height (grid-conservative: later)
         t_up = np.arange(0.0, up.duration + fine, fine)
         z_up = np.maximum.accumulate(up.position(t_up))
-        i = np.searchsorted(z_up, need - 1e-9, side="left")
-        if (i >= len(t_up)).any():  # needs more than the cruise height: cannot blend this step
+        i = z_up.searchsorted(need - 1e-9, side="left")
+        if i.max() >= len(t_up):  # needs more than the cruise height: cannot blend this step
             return up.duration, up.duration + across.duration
         t_across = max(0.0, float((t_up[i] - tau).max()))
         # falling: last time the down profile is still above each needed height (conservative: earlier)
         t_dn = np.arange(0.0, down.duration + fine, fine)
         z_dn = np.minimum.accumulate(down.position(t_dn))
-        j = np.searchsorted(-z_dn, -need + 1e-9, side="right") - 1  # last index with z_dn >= need
-        j = np.clip(j, 0, len(t_dn) - 1)
+        j = np.maximum((-z_dn).searchsorted(-need + 1e-9, side="right") - 1, 0)  # last index with z_dn >= need
         t_down = max(up.duration, float((t_across + tau - t_dn[j]).max()))
         return t_across, t_down
