@@ -173,6 +173,12 @@ class FakeCell:
                 "mirror": True, "rms_residual_mm": 0.1, "max_residual_mm": 0.2,
                 "residuals_mm": [0.1] * len(rows), "points": len(rows), "condition": 10.0}
 
+    def recent_cycles(self, n: int = 20) -> list[dict]:
+        return [{"id": 2, "started_at": 1000.0, "ended_at": 1012.5, "outcome": "done", "ok": True,
+                 "steps": [{"pick": "gear6", "place": "flange", "ok": True}], "faults": [], "detail": {}},
+                {"id": 1, "started_at": 900.0, "ended_at": None, "outcome": "running", "ok": None,
+                 "steps": [], "faults": [], "detail": {}}][:n]
+
     def last_acquisition(self):
         return None
 

@@ -363,6 +363,33 @@ def test_views(api):
     assert info["tcp_port"] == PORT and info["jog_speed_max"] <= 250
 
 
+def test_library_log_and_geometry_for_the_gui(cell, tmp_path):
+    from controller import CONFIG_DIR
+
+    settings = ApiSettings(tcp_port=PORT, library_dir=CONFIG_DIR / "parts", tasks=({"pick": "gear6",
+                           "place": "flange", "method": None},), robot={"base_radius": 300.0,
+                           "platform_radius": 78.0, "upper_arm": 800.0, "forearm": 2000.0, "tool_length": 100.0})
+    served = build_api(cell, TokenStore({VIEW: "viewer"}), settings)
+    try:
+        c = client(served, VIEW)
+        lib = c.get("/api/library").json()
+        gear = next(p for p in lib["parts"] if p["name"] == "gear6")
+        assert gear["symmetry"] == 6 and gear["thumbnail"] == "/api/library/gear6.png"
+        assert lib["tasks"] == [{"pick": "gear6", "place": "flange", "method": None}]
+        png = c.get(gear["thumbnail"])
+        assert png.status_code == 200 and png.content.startswith(b"\x89PNG")
+        assert c.get("/api/library/nosuchpart.png").status_code == 404
+        cycles = c.get("/api/log", params={"n": 5}).json()["cycles"]
+        assert [x["id"] for x in cycles] == [2, 1] and cycles[0]["duration_s"] == 12.5
+        info = c.get("/api/info").json()
+        assert info["robot"]["forearm"] == 2000.0
+        status = c.get("/api/status").json()
+        assert status["instance"] == info["instance"]
+        assert TestClient(served, base_url=BASE).get("/api/library").status_code == 401
+    finally:
+        close_api(served)
+
+
 def test_static_page_and_security_headers(api):
     r = TestClient(api, base_url=BASE).get("/")
     assert r.status_code == 200 and "deltacell" in r.text

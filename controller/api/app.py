@@ -17,6 +17,7 @@ The endpoints, roles and error codes are described in docs/api.md; in short:
   wrong state, 422 malformed body, 423 lock missing/held by another, 503 cell fault.
 """
 import logging
+import secrets
 from dataclasses import dataclass
 from importlib import metadata
 from pathlib import Path
@@ -37,6 +38,7 @@ from controller.api.auth import (CREDENTIAL_QUERY_KEYS, SESSION_COOKIE, Role, Se
                                  role_allows)
 from controller.api.events import event_stream
 from controller.api.guard import HostOriginGuard, SecurityHeaders
+from controller.api.library import PART_NAME_RE, list_parts, reference_png
 from controller.api.lock import ControlLock, HoldToRun, LockError
 from controller.cell import POINT_NAME_RE
 from controller.cell_states import StateError
@@ -63,6 +65,10 @@ class ApiSettings:
     sim: bool = False
     static_dir: Path = STATIC_DIR
     min_status_hz: float = 10.0
+    library_dir: Path | None = None  # the part library the GUI lists
+    default_method: str = "fd"
+    tasks: tuple[dict, ...] = ()  # [cell].tasks: {pick, place, method}
+    robot: dict | None = None  # [robot] geometry for the GUI's 3D view (mm)
 
 
 @dataclass(frozen=True)
@@ -215,8 +221,10 @@ def create_app(controller: Any, tokens: TokenStore, settings: ApiSettings,
         return {"held": True, "holder": lease.holder,
                 "expires_in_s": round(lease.remaining_s(lock.now()), 3)}
 
+    instance = secrets.token_hex(8)  # new per daemon run: lets a client tell a restart from a reconnect
+
     def api_status() -> dict:
-        return {**controller.status(), "lock": lock_state()}
+        return {**controller.status(), "lock": lock_state(), "instance": instance}
 
     viewer_errors = _err(401, 403)
     operator_errors = _err(400, 401, 403, 409, 503)
@@ -236,16 +244,45 @@ def create_app(controller: Any, tokens: TokenStore, settings: ApiSettings,
                                                             description="end the stream after this many events")] = None):
         """Server-sent events: ``status`` (>= 10/s), ``transition``, ``log``, ``acquisition``,
         ``plan``, ``cycle``; each ``data`` is JSON."""
-        async for event in event_stream(controller, api_status, lambda d: {**d, "lock": lock_state()},
+        async for event in event_stream(controller, api_status,
+                                        lambda d: {**d, "lock": lock_state(), "instance": instance},
                                         limit=limit, min_status_hz=settings.min_status_hz):
             yield event
 
     @app.get("/api/info", response_model=m.InfoOut, responses=viewer_errors, tags=["state"])
     def get_info(who: Viewer) -> dict:
         """Version, listening address and the leases the daemon uses."""
-        return {"version": version, "sim": settings.sim, "tcp_host": settings.tcp_host,
+        return {"version": version, "instance": instance, "sim": settings.sim, "tcp_host": settings.tcp_host,
                 "tcp_port": settings.tcp_port, "lock_lease_s": lock.lease_s,
-                "jog_lease_s": hold.lease_s, "jog_speed_max": settings.jog_speed_max}
+                "jog_lease_s": hold.lease_s, "jog_speed_max": settings.jog_speed_max, "robot": settings.robot}
+
+    @app.get("/api/library", response_model=m.LibraryOut, responses=viewer_errors, tags=["state"])
+    def get_library(who: Viewer) -> dict:
+        """The part library (names, reference-image links, parts.toml figures), methods and tasks."""
+        parts = list_parts(settings.library_dir) if settings.library_dir else []
+        return {"parts": parts, "methods": ["fd", "svm", "fused"], "default_method": settings.default_method,
+                "tasks": list(settings.tasks)}
+
+    @app.get("/api/library/{name}.png", response_class=Response, tags=["state"],
+             responses={200: {"content": {"image/png": {}}, "description": "the reference image"},
+                        **_err(401, 403, 404)})
+    def get_reference_image(who: Viewer, name: Annotated[str, PathParam(pattern=PART_NAME_RE)]) -> Response:
+        try:
+            png = reference_png(settings.library_dir, name) if settings.library_dir else None
+        except FileNotFoundError:
+            png = None
+        if png is None:
+            raise HTTPException(404, f"no part {name!r} in the library")
+        return Response(png, media_type="image/png")
+
+    @app.get("/api/log", response_model=m.LogOut, responses=viewer_errors, tags=["state"])
+    def get_log(who: Viewer, n: Annotated[int, Query(ge=1, le=1000, description="cycles, newest first")] = 20) -> dict:
+        """The stored cycle log, newest first."""
+        cycles = controller.recent_cycles(n)
+        for c in cycles:
+            if c.get("ended_at") is not None and c.get("started_at") is not None:
+                c.setdefault("duration_s", round(c["ended_at"] - c["started_at"], 3))
+        return {"cycles": cycles}
 
     @app.get("/api/whoami", response_model=m.WhoAmIOut, responses=viewer_errors, tags=["auth"])
     def whoami(who: Viewer) -> dict:

@@ -100,6 +100,7 @@ class StatusOut(Response):
     seq: int
     time: float
     lock: LockStateOut = Field(description="the control lock (added by the API)")
+    instance: str = Field(description="new for every daemon run (added by the API)")
 
 
 # ------------------------------------------------------------------ lock, session
@@ -139,14 +140,60 @@ class WhoAmIOut(BaseModel):
     via: Literal["token", "cookie"]
 
 
+class RobotGeometryOut(Response):
+    base_radius: float
+    platform_radius: float
+    upper_arm: float
+    forearm: float
+    tool_length: float = 0.0
+
+
 class InfoOut(BaseModel):
     version: str
+    instance: str
     sim: bool
     tcp_host: str | None
     tcp_port: int | None
     lock_lease_s: float
     jog_lease_s: float
     jog_speed_max: float = Field(description="mm/s at the TCP (ISO 10218 reduced speed <= 250)")
+    robot: RobotGeometryOut | None = Field(description="[robot] geometry, mm")
+
+
+class LibraryPartOut(Response):
+    name: str
+    thumbnail: str
+    height_mm: float | None = None
+    radius_mm: float | None = None
+    symmetry: int | None = None
+    material: str | None = None
+
+
+class LibraryTaskOut(Response):
+    pick: str
+    place: str
+    method: str | None = None
+
+
+class LibraryOut(BaseModel):
+    parts: list[LibraryPartOut]
+    methods: list[str]
+    default_method: str
+    tasks: list[LibraryTaskOut]
+
+
+class CycleLogOut(Response):
+    id: int
+    started_at: float
+    ended_at: float | None = None
+    outcome: str | None = None
+    ok: bool | None = None
+    duration_s: float | None = None
+    steps: list[Any] = []
+
+
+class LogOut(BaseModel):
+    cycles: list[CycleLogOut]
 
 
 # ------------------------------------------------------------------ commands

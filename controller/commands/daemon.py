@@ -70,7 +70,11 @@ def run(args: argparse.Namespace) -> int:
                                session_ttl_s=config.daemon.session_ttl_s,
                                jog_speed_max=config.robot.jog_speed_max,
                                tcp_host=config.daemon.tcp_host if bound_port else None,
-                               tcp_port=bound_port, sim=args.sim)
+                               tcp_port=bound_port, sim=args.sim, library_dir=config.library_dir,
+                               default_method=config.cell.method,
+                               tasks=tuple(t.model_dump() for t in config.cell.tasks),
+                               robot=config.robot.model_dump(include={"base_radius", "platform_radius",
+                                                                      "upper_arm", "forearm", "tool_length"}))
         served = build_api(controller, tokens, settings)
         where = str(paths.socket) + (f" and http://{config.daemon.tcp_host}:{bound_port}" if bound_port else "")
 
