@@ -193,7 +193,7 @@ def _soft_coverage(gray: np.ndarray, fg: np.ndarray, filled: np.ndarray, bg_leve
     return alpha
 
 
-def _subpixel_contour(coverage: np.ndarray, fallback: np.ndarray) -> np.ndarray:
+def _subpixel_contour(coverage: np.ndarray) -> np.ndarray:
     """Outer 0.5 iso-line of the coverage at 1/CONTOUR_UPSAMPLE px, counter-clockwise on screen, crop px (x, y).
 
     The iso-line of the bilinearly interpolated coverage is traced on a
@@ -203,8 +203,6 @@ def _subpixel_contour(coverage: np.ndarray, fallback: np.ndarray) -> np.ndarray:
     h, w = coverage.shape
     up = cv2.resize(coverage, (w * u, h * u), interpolation=cv2.INTER_LINEAR)
     contours, _ = cv2.findContours((up >= 0.5).astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
-    if not contours:
-        return fallback
     line = max(contours, key=len).reshape(-1, 2).astype(np.float64)
     line = (line + 0.5) / u - 0.5  # fine pixel centres -> crop px
     x, y = line[:, 0], line[:, 1]
@@ -240,19 +238,18 @@ def _measure(gray: np.ndarray, fg: np.ndarray, filled: np.ndarray, x0: int, y0: 
     """A Region from one filled silhouette (crop at x0, y0), or None when its soft area is too small."""
     h, w = image_shape
     ch, cw = filled.shape
-    ys, xs = np.mgrid[y0:y0 + ch, x0:x0 + cw].astype(np.float32)
-    level = background.level(xs, ys)
+    a, b, c = background.plane
+    level = np.add.outer(c * np.arange(y0, y0 + ch, dtype=np.float32),
+                         a + b * np.arange(x0, x0 + cw, dtype=np.float32))
     cov = _soft_coverage(gray, fg & filled, filled, level, background.light)
-    area = float(cov.sum())
+    m = cv2.moments(cov)
+    area = float(m["m00"])
     if area < min_area_px:
         return None
-    cx = float((cov * xs).sum() / area)
-    cy = float((cov * ys).sum() / area)
-    npx = float(filled.sum())
-    pcx = float((filled * xs).sum() / npx)
-    pcy = float((filled * ys).sum() / npx)
-    pix = np.argwhere(filled)[:, ::-1].astype(np.float64)
-    contour = _subpixel_contour(cov, pix) + (x0, y0)
+    cx, cy = x0 + m["m10"] / area, y0 + m["m01"] / area
+    mb = cv2.moments(filled, binaryImage=True)
+    pcx, pcy = x0 + mb["m10"] / mb["m00"], y0 + mb["m01"] / mb["m00"]
+    contour = _subpixel_contour(cov) + (x0, y0)
     radius = float(np.hypot(contour[:, 0] - cx, contour[:, 1] - cy).max())
     flags = []
     rows, cols = np.nonzero(filled.any(axis=1))[0], np.nonzero(filled.any(axis=0))[0]
