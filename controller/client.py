@@ -45,9 +45,9 @@ def _reason(response: httpx.Response) -> str:
 
 
 class DaemonClient:
-    """Talks to the daemon of one state dir with the token of ``role``."""
+    """Talks to the daemon of one state dir with the token of ``role`` (None: the strongest in the file)."""
 
-    def __init__(self, state_dir: Path | str | None = None, role: Role = "operator",
+    def __init__(self, state_dir: Path | str | None = None, role: Role | None = None,
                  timeout_s: float = 10.0):
         self.paths: StatePaths = state_paths(state_dir)
         if not self.paths.socket.exists():

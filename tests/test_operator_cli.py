@@ -148,3 +148,22 @@ def test_gui_without_tcp_is_exit_2(tmp_path_factory, capsys):
     with ServedFake(tmp_path_factory.mktemp("d")) as served:
         assert cli(served, "gui", "--no-browser") == 2
     assert "--tcp-port" in capsys.readouterr().err
+
+
+def test_viewer_only_state_dir_with_socket_symlink(daemon, tmp_path_factory, capsys):
+    """An operator's own state dir: a symlink to the daemon's socket and a file with a viewer token."""
+    import os
+
+    from controller.api.auth import read_token
+
+    mine = tmp_path_factory.mktemp("v")
+    (mine / "daemon.sock").symlink_to(daemon.paths.socket)
+    viewer = read_token(daemon.paths.tokens, "viewer")
+    (mine / "tokens.json").write_text(json.dumps({"tokens": {viewer: "viewer"}}))
+    os.chmod(mine / "tokens.json", 0o600)
+    assert main(["status", "--state-dir", str(mine)]) == 0
+    assert "state DISABLED" in capsys.readouterr().out
+    assert main(["power", "on", "--state-dir", str(mine)]) == 2
+    assert "operator role" in capsys.readouterr().err
+    assert main(["estop", "--state-dir", str(mine)]) == 0  # e-stop is open to viewers
+    assert daemon.cell.state == CellState.ESTOP

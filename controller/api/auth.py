@@ -80,15 +80,17 @@ def create_token_file(path: Path) -> None:
         os.fsync(f.fileno())
 
 
-def read_token(path: Path, role: Role = "operator") -> str:
-    """The first token of ``role`` in the token file (for the operator commands)."""
+def read_token(path: Path, role: Role | None = None) -> str:
+    """The first token of ``role`` in the token file (None: operator if there is one, else viewer)."""
     if not path.exists():
         raise UserError(f"{path}: no token file (is the daemon set up in this --state-dir?)")
     _check_private(path)
-    for token, r in _parse_tokens(path).items():
-        if r == role:
-            return token
-    raise UserError(f"{path}: no {role} token")
+    tokens = _parse_tokens(path)
+    for wanted in ([role] if role else ["operator", "viewer"]):
+        for token, r in tokens.items():
+            if r == wanted:
+                return token
+    raise UserError(f"{path}: no {role or 'operator or viewer'} token")
 
 
 class TokenStore:

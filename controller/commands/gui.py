@@ -24,7 +24,7 @@ def run(args: argparse.Namespace) -> int:
     from controller.client import DaemonClient
     from controller.errors import UserError
 
-    with DaemonClient(args.state_dir, role="viewer" if args.viewer else "operator") as client:
+    with DaemonClient(args.state_dir, role="viewer" if args.viewer else None) as client:
         answer = client.post("/api/gui-code")
     if not answer.get("url"):
         raise UserError("the daemon serves no TCP port for a browser; start it with --tcp-port N "
