@@ -104,6 +104,9 @@ class CanConfig(Section):
     master_node_id: int = Field(127, ge=1, le=127)
     # udp_multicast only: channel is the multicast group (e.g. 239.74.163.2), this its UDP port
     udp_port: int = Field(43113, ge=1024, le=65535)
+    # where the SYNC loop runs: its own process (nothing in the controller can delay it),
+    # a thread, or auto = process unless the bus is the in-process virtual one
+    bus_loop: Literal["auto", "thread", "process"] = "auto"
 
     @model_validator(mode="after")
     def _channel_fits_interface(self) -> "CanConfig":
@@ -117,6 +120,9 @@ class CanConfig(Section):
                                  "address such as 239.74.163.2") from None
             if not group.is_multicast:
                 raise ValueError(f"channel {self.channel!r} is not a multicast address")
+        if self.bus_loop == "process" and self.interface == "virtual":
+            raise ValueError("bus_loop = \"process\" cannot reach the in-process virtual bus; "
+                             "use udp_multicast or socketcan")
         if self.heartbeat_period_ms < 2 * self.sync_period_ms:
             raise ValueError("heartbeat_period_ms must be at least two SYNC periods")
         return self

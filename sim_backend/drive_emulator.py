@@ -114,6 +114,17 @@ class DriveEmulator:
         return self.node.nmt.state
 
     @property
+    def position_counts(self) -> float:
+        """The encoder position (counts, after homing offsets): what the motor really did."""
+        return self._motor.position + self._offset
+
+    def place(self, position_counts: float) -> None:
+        """Put the motor at rest at ``position_counts`` (a powered-off axis moved by hand)."""
+        with self._lock:
+            self._motor = MotorState(position_counts - self._offset, 0.0, 0.0)
+            self._demand = self._prev_target = self._motor.position
+
+    @property
     def position_user(self) -> int:
         return round((self._motor.position + self._offset) / self._factor())
 

@@ -16,7 +16,7 @@ from drivers.cia402.motion_bus import AxisSpec, BusSpec, CiA402MotionBus
 if TYPE_CHECKING:
     from controller.config import CellFileConfig
 
-__all__ = ["AxisSpec", "BusSpec", "CiA402MotionBus", "bus_spec", "axis_specs", "open_motion_bus"]
+__all__ = ["AxisSpec", "BusSpec", "CiA402MotionBus", "bus_spec", "axis_specs", "open_motion_bus"]  # + bus_process.ProcessMotionBus
 
 
 def axis_specs(config: "CellFileConfig", eds_override: str | None = None) -> list[AxisSpec]:
@@ -35,13 +35,22 @@ def bus_spec(config: "CellFileConfig") -> BusSpec:
                    master_node_id=c.master_node_id, udp_port=c.udp_port)
 
 
-def open_motion_bus(config: "CellFileConfig", activate: bool = True, eds_override: str | None = None) -> CiA402MotionBus:
+def open_motion_bus(config: "CellFileConfig", activate: bool = True, eds_override: str | None = None):
     """The real CiA 402 MotionBus for ``config.axes`` on ``config.can``: configured, and activated
     (SYNC running, CSP selected, axes still disabled) unless ``activate`` is False.
 
+    ``can.bus_loop`` chooses where the bus loop runs: "process" (a ProcessMotionBus, its own
+    process: nothing in the caller's process can delay a SYNC), "thread" (a CiA402MotionBus in
+    this process), "auto" (process unless the bus is the in-process virtual one).
     Raises DriverConfigError (bad EDS, bus, node id, a drive that never boots) or DriverError.
     """
-    bus = CiA402MotionBus(axis_specs(config, eds_override), bus_spec(config))
+    from drivers.cia402.bus_process import ProcessMotionBus
+
+    mode = config.can.bus_loop
+    if mode == "auto":
+        mode = "thread" if config.can.interface == "virtual" else "process"
+    kind = ProcessMotionBus if mode == "process" else CiA402MotionBus
+    bus = kind(axis_specs(config, eds_override), bus_spec(config))
     bus.configure()
     if activate:
         try:

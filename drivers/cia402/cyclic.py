@@ -43,7 +43,7 @@ class AxisChannel:
     rpdo_cob: int
     rpdo_fmt: str  # controlword, target position
     tpdo1_cob: int
-    tpdo1_fmt: str  # statusword, position actual[, mode display]
+    tpdo1_fmt: str  # statusword, position actual
     tpdo2_cob: int
     tpdo2_fmt: str  # following error actual | position demand
     tpdo2_is_demand: bool
@@ -53,7 +53,6 @@ class AxisChannel:
     track_actual: bool = True  # setpoint follows the actual position (not enabled yet)
     statusword: int = 0
     position: int = 0
-    mode_display: int = 0
     following_error_units: float = 0.0
     velocity_deg_s: float = 0.0
     rx_cycle: int = -1  # loop cycle of the last TPDO1
@@ -72,7 +71,45 @@ class LoopStats:
 
     cycles: int = 0
     missed: int = 0
-    lateness_s: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    lateness_s: np.ndarray = field(default_factory=lambda: np.zeros(0))  # wake-up after each SYNC deadline
+    latency_s: np.ndarray = field(default_factory=lambda: np.zeros(0))  # setpoint-to-feedback (LatencyProbe)
+
+
+class LatencyProbe:
+    """Setpoint-to-feedback latency of one axis, for bench/bus.py.
+
+    Records when each cycle's setpoint went out; when the drive reports a demand
+    (position actual + following error actual, in TPDO2), the latency is the time
+    since the first cycle of the run of cycles that sent that value.
+    """
+
+    def __init__(self, axis_index: int = 0, size: int = 1 << 16, search_cycles: int = 100) -> None:
+        self.axis_index = axis_index
+        self._t = np.zeros(size)
+        self._sp = np.zeros(size, dtype=np.int64)
+        self._size, self._search = size, search_cycles
+        self._first = self._last = -1
+        self.samples: list[float] = []
+
+    def sent(self, cycle: int, t: float, setpoint: int) -> None:
+        if self._first < 0:
+            self._first = cycle
+        self._t[cycle % self._size] = t
+        self._sp[cycle % self._size] = setpoint
+        self._last = cycle
+
+    def reported(self, t: float, demand: int) -> None:
+        oldest = max(self._first, self._last - self._search + 1)
+        for k in range(self._last, oldest - 1, -1):
+            if abs(int(self._sp[k % self._size]) - demand) <= 1:
+                value = self._sp[k % self._size]
+                while k - 1 >= self._first and self._last - (k - 1) < self._size \
+                        and self._sp[(k - 1) % self._size] == value:
+                    k -= 1
+                if k == self._first:
+                    return  # the run may have begun before the probe: no honest sample
+                self.samples.append(t - self._t[k % self._size])
+                return
 
 
 class CyclicLoop:
@@ -107,8 +144,8 @@ class CyclicLoop:
         self._heartbeat = can.Message(arbitration_id=0x700 + master_node_id, data=b"\x05", is_extended_id=False)
         self._rpdo = [can.Message(arbitration_id=a.rpdo_cob, data=bytes(struct.calcsize(a.rpdo_fmt)),
                                   is_extended_id=False) for a in axes]
-        #: optional hook ``trace(cycle, t_sync, setpoints)`` for bench/bus.py; None in production
-        self.trace = None
+        #: optional LatencyProbe (bench/bus.py); None in production
+        self.probe: LatencyProbe | None = None
         self.bus_errors = 0
         self._promote_receiver = PromoteOnce(CAN_RECEIVE_PRIORITY)
 
@@ -130,7 +167,8 @@ class CyclicLoop:
 
     def stats(self) -> LoopStats:
         n = min(self.cycle, len(self._lateness))
-        return LoopStats(self.cycle, self.missed, self._lateness[:n].copy())
+        latency = np.array(self.probe.samples) if self.probe is not None else np.zeros(0)
+        return LoopStats(self.cycle, self.missed, self._lateness[:n].copy(), latency)
 
 
     def _send(self, msg: can.Message) -> None:
@@ -168,8 +206,9 @@ class CyclicLoop:
             self._send_setpoints()
             if self.cycle % self._hb_every == 0:
                 self._send(self._heartbeat)
-            if self.trace is not None:
-                self.trace(self.cycle, t_sync, [a.setpoint for a in self.axes])
+            probe = self.probe
+            if probe is not None:
+                probe.sent(self.cycle, t_sync, self.axes[probe.axis_index].setpoint)
             self._monitor(time.monotonic())
             self.cycle += 1
 
@@ -258,11 +297,12 @@ class CyclicLoop:
             cycles = max(1, self.cycle - axis.rx_cycle)
             axis.velocity_deg_s = axis.scale.to_deg(position - axis.position) / (cycles * self.period_s)
         axis.statusword, axis.position = values[0], position
-        if len(values) > 2:
-            axis.mode_display = values[2]
         axis.rx_cycle = self.cycle
         axis.rx_time = time.monotonic()
 
     def on_tpdo2(self, axis: AxisChannel, data: bytes) -> None:
         (value,) = struct.unpack_from(axis.tpdo2_fmt, data)
         axis.following_error_units = (value - axis.position) if axis.tpdo2_is_demand else value
+        probe = self.probe
+        if probe is not None and axis is self.axes[probe.axis_index]:
+            probe.reported(time.perf_counter(), int(axis.position + axis.following_error_units))

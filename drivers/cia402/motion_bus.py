@@ -27,7 +27,7 @@ from canopen.sdo import SdoAbortedError, SdoCommunicationError
 from drivers.cia402 import state_machine as sm
 from drivers.cia402.boot import NMT_PRE_OPERATIONAL, NMT_START, HeartbeatMonitor
 from drivers.cia402.can_bus import open_can_bus
-from drivers.cia402.cyclic import AxisChannel, CyclicLoop
+from drivers.cia402.cyclic import AxisChannel, CyclicLoop, LatencyProbe, LoopStats
 from drivers.cia402.emcy import describe_emcy
 from drivers.cia402.object_dictionary import OdFeatures, check_object_dictionary, load_eds
 from drivers.cia402.pdo_mapping import PdoLayout, entry_for, write_pdo
@@ -36,6 +36,7 @@ from drivers.interfaces import (AxisState, BusState, DriverConfigError, DriverEr
                                 LifecycleState, MotionBus)
 
 S = DriveState
+FOLLOWING_ERROR_PERIOD_S = 0.02  # TPDO2 (0x60F4) every this often
 #: (from, controlword, to): up to OPERATION ENABLED and back, one CiA 402 transition each
 PATH_UP = ((S.QUICK_STOP_ACTIVE, sm.CW_DISABLE_VOLTAGE, S.SWITCH_ON_DISABLED),
            (S.SWITCH_ON_DISABLED, sm.CW_SHUTDOWN, S.READY_TO_SWITCH_ON),
@@ -204,14 +205,13 @@ class CiA402MotionBus(MotionBus):
 
     def _map_pdos(self, drive: _Drive) -> tuple[PdoLayout, ...]:
         od, n, sdo = drive.od, drive.spec.node_id, drive.node.sdo
-        tpdo1 = [entry_for(od, 0x6041), entry_for(od, 0x6064)]
-        if drive.features.mode_display_mappable:
-            tpdo1.append(entry_for(od, 0x6061))
-        tpdo2 = [entry_for(od, 0x60F4 if drive.features.following_error_actual else 0x6062)]
-        layouts = (write_pdo(sdo, od, 0x1400, 0x1600, 0x200 + n, (entry_for(od, 0x6040), entry_for(od, 0x607A))),
-                   write_pdo(sdo, od, 0x1800, 0x1A00, 0x180 + n, tuple(tpdo1)),
-                   write_pdo(sdo, od, 0x1801, 0x1A01, 0x280 + n, tuple(tpdo2)))
-        return layouts
+        # 6 + 6 bytes per axis and cycle (~49 % of 1 Mbit/s for 4 axes at 2 ms); the following
+        # error comes in a second TPDO every ~20 ms, which is plenty for its watchdog
+        tpdo2 = (entry_for(od, 0x60F4 if drive.features.following_error_actual else 0x6062),)
+        every = max(1, min(240, int(round(FOLLOWING_ERROR_PERIOD_S / self.cycle_period_s))))
+        return (write_pdo(sdo, od, 0x1400, 0x1600, 0x200 + n, (entry_for(od, 0x6040), entry_for(od, 0x607A))),
+                write_pdo(sdo, od, 0x1800, 0x1A00, 0x180 + n, (entry_for(od, 0x6041), entry_for(od, 0x6064))),
+                write_pdo(sdo, od, 0x1801, 0x1A01, 0x280 + n, tpdo2, transmission_type=every))
 
     def activate(self) -> None:
         """Start SYNC + setpoints + master heartbeat, NMT start every node, select CSP (confirmed)."""
@@ -364,9 +364,10 @@ class CiA402MotionBus(MotionBus):
             raise DriverError(f"{', '.join(wrong)}: not {target.value}")
 
     def _mode_display(self, drive: _Drive) -> int:
-        if drive.features.mode_display_mappable:
-            return drive.channel.mode_display
-        return drive.node.sdo[0x6061].raw
+        try:
+            return drive.node.sdo[0x6061].raw
+        except (SdoAbortedError, SdoCommunicationError) as exc:
+            raise DriverError(f"{drive.label}: reading modes of operation display: {exc}") from None
 
     def _select_mode(self, mode: int) -> None:
         """Write 0x6060 and confirm 0x6061 (canopen's op_mode setter does not confirm)."""
@@ -558,3 +559,15 @@ class CiA402MotionBus(MotionBus):
     def loop(self) -> CyclicLoop | None:
         """The running bus loop (statistics for bench/bus.py and `deltacell drives`)."""
         return self._loop
+
+    # diagnostics, as ProcessMotionBus offers them
+    def timing(self) -> LoopStats:
+        return self._loop.stats() if self._loop is not None else LoopStats()
+
+    def start_latency_probe(self, axis_index: int = 0) -> None:
+        if self._loop is not None:
+            self._loop.probe = LatencyProbe(axis_index)
+
+    def drives_info(self) -> list[dict]:
+        return [{"name": d.spec.name, "node_id": d.spec.node_id, "identity": d.identity, "notes": list(d.notes)}
+                for d in self._drives]

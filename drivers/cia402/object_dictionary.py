@@ -48,7 +48,6 @@ class OdFeatures:
     interpolation_period: bool  # 0x60C2
     following_error_actual: bool  # 0x60F4 (else 0x6062 demand vs actual)
     following_error_window: bool  # 0x6065
-    mode_display_mappable: bool  # 0x6061 in TPDO1
     homing_method: bool  # 0x6098
     error_code: bool  # 0x603F
     supported_modes_default: int | None  # 0x6502 default in the EDS (the drive's own value is read by SDO)
@@ -100,7 +99,6 @@ def check_object_dictionary(od: canopen.ObjectDictionary, source: str, needs_hom
         interpolation_period=_has(od, 0x60C2, 2),
         following_error_actual=fe_actual,
         following_error_window=0x6065 in od,
-        mode_display_mappable=od[0x6061].pdo_mappable,
         homing_method=0x6098 in od,
         error_code=0x603F in od,
         supported_modes_default=modes.default if isinstance(modes, odm.ODVariable) else None,

@@ -7,6 +7,7 @@ import threading
 BUS_LOOP_PRIORITY = 50
 CAN_RECEIVE_PRIORITY = 45
 EMULATOR_PRIORITY = 40
+RPC_PRIORITY = 30  # the bus process's command thread
 
 
 def promote_current_thread(priority: int) -> bool:

@@ -1,0 +1,248 @@
+"""CANopen bus loop timing: four CiA 402 axes at a 2 ms SYNC while vision and planning run.
+
+    python bench/bus.py [--seconds 60] [--axes 4] [--period-ms 2] [--drives process|thread]
+                        [--load vision,planning | none] [--out bench/out]
+
+The real driver (drivers.cia402) streams a triangle wave to every axis for
+--seconds. The emulated drives run in their own process (`deltacell sim-cell`
+on udp_multicast over loopback, like real drives on their own CPUs) with
+``--drives process``, or in this process on the virtual bus with ``--drives
+thread``. Meanwhile --load threads in this process run the project's vision
+(render + segment + recognise + pose) and planning (collision-free pick and
+place) in a loop.
+
+Printed: SYNC lateness against the ideal 2 ms grid (median, p99, max),
+SYNC-to-SYNC interval error, missed cycles, setpoint-to-feedback latency (from
+the cycle that sends a setpoint to the TPDO in which the drive reports it as its
+demand: one SYNC to apply it plus transport), the worst-case bus load of the
+cycle at 1 Mbit/s, and the work the load threads got done. PNG: bus_timing.png.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import random
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+from controller import CONFIG_DIR  # noqa: E402
+from controller.config import parse_config  # noqa: E402
+
+
+def frame_bits(data_bytes: int) -> int:
+    """Worst-case bits of a classic CAN 2.0A frame with bit stuffing, plus the 3-bit intermission."""
+    return 8 * data_bytes + 47 + (34 + 8 * data_bytes - 1) // 4
+
+
+def worst_case_load(axes: int, period_s: float, bitrate: int = 1_000_000) -> float:
+    """Per cycle: SYNC, and per axis RPDO (6 bytes), TPDO1 (6 bytes), TPDO2 (4 bytes) every 20 ms,
+    heartbeats (1 byte) of the axes and the master every 100 ms."""
+    bits = frame_bits(0) + axes * (2 * frame_bits(6) + frame_bits(4) * period_s / 0.02)
+    bits += frame_bits(1) * (axes + 1) * period_s / 0.1
+    return bits / (bitrate * period_s)
+
+
+def make_config(axes: int, period_ms: float, interface: str, port: int):
+    names = ["q0", "q1", "q2", "yaw"] + [f"x{i}" for i in range(4, axes)]
+    can = {"interface": interface, "sync_period_ms": period_ms,
+           "channel": "239.74.163.2" if interface == "udp_multicast" else f"bench-{port}", "udp_port": port}
+    return {"axes": [{"name": names[i], "node_id": i + 1, "eds": str(CONFIG_DIR / "eds" / "deltacell_sim_drive.eds")}
+                     for i in range(axes)], "can": can}
+
+
+# ----------------------------------------------------------------- load
+def vision_load(stop: threading.Event, counter: list[int]) -> None:
+    from controller.vision.library import load_library
+    from controller.vision.pipeline import acquire
+    from sim_backend.scene_render import random_placements, render_scene
+
+    library = load_library(CONFIG_DIR / "parts")
+    rng = np.random.default_rng(0)
+    while not stop.is_set():
+        scene = render_scene(random_placements(rng, 6), seed=int(rng.integers(1 << 30)))
+        acquire(scene.image, library, method="fd", pose="fft")
+        counter[0] += 1
+
+
+def planning_load(stop: threading.Event, counter: list[int]) -> None:
+    from controller.config import RobotConfig
+    from controller.planning import Scene, plan_pick_place
+
+    rng = random.Random(0)
+    robot = RobotConfig()
+    while not stop.is_set():
+        scene = Scene.from_json({
+            "home": {"x": 0, "y": 0, "z": -1500, "yaw_deg": 0},
+            "pick": {"x": rng.uniform(-350, -200), "y": rng.uniform(-100, 100), "yaw_deg": rng.uniform(0, 90),
+                     "height_mm": 40, "radius_mm": 45},
+            "place": {"x": rng.uniform(200, 350), "y": rng.uniform(-100, 100), "yaw_deg": 90, "height_mm": 60},
+            "obstacles": [{"x": rng.uniform(-50, 50), "y": rng.uniform(-50, 50), "radius_mm": 60, "height_mm": 120}],
+            "table_z": -1800, "clearance_mm": 10})
+        plan_pick_place(scene, robot)
+        counter[0] += 1
+
+
+LOADS = {"vision": vision_load, "planning": planning_load}
+
+
+# ----------------------------------------------------------------- drives
+def start_drive_process(config_path: Path) -> tuple[subprocess.Popen, dict]:
+    proc = subprocess.Popen([sys.executable, "-m", "controller.cli", "sim-cell", "--no-chuck", "--json",
+                             "--config", str(config_path)], cwd=ROOT, stdout=subprocess.PIPE, text=True)
+    line = proc.stdout.readline()
+    if not line:
+        raise SystemExit(f"sim-cell did not start (exit {proc.wait()})")
+    return proc, json.loads(line)
+
+
+def triangle(n: int, axes: int, period_s: float, amplitude_deg: float = 30.0, speed_deg_s: float = 60.0) -> np.ndarray:
+    t = np.arange(n) * period_s
+    phase = (t * speed_deg_s / amplitude_deg) % 2.0
+    wave = amplitude_deg * np.where(phase < 1.0, phase, 2.0 - phase)
+    return np.repeat(wave[:, None], axes, axis=1)
+
+
+def percentiles(x: np.ndarray) -> str:
+    if len(x) == 0:
+        return "no samples"
+    p50, p99 = np.percentile(x, [50, 99])
+    return f"median {p50:.3f}  p95 {np.percentile(x, 95):.3f}  p99 {p99:.3f}  max {x.max():.3f}"
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--seconds", type=float, default=60.0)
+    ap.add_argument("--axes", type=int, default=4)
+    ap.add_argument("--period-ms", type=float, default=2.0)
+    ap.add_argument("--drives", choices=("process", "thread"), default="process",
+                    help="emulated drives in a sim-cell process (udp_multicast) or in this process (virtual)")
+    ap.add_argument("--loop", choices=("process", "thread"), default="process",
+                    help="the driver's bus loop in its own process or in a thread of this one")
+    ap.add_argument("--load", default="vision,planning", help="comma list of vision, planning; or none")
+    ap.add_argument("--out", type=Path, default=ROOT / "bench" / "out")
+    args = ap.parse_args()
+    from tqdm import tqdm
+
+    from drivers.cia402 import open_motion_bus
+    from sim_backend.drives import start_sim_drives
+
+    period = args.period_ms / 1000.0
+    port = 46000 + os.getpid() % 2000
+    interface = "udp_multicast" if args.drives == "process" or args.loop == "process" else "virtual"
+    data = make_config(args.axes, args.period_ms, interface, port)
+    data["can"]["bus_loop"] = args.loop
+    config = parse_config(data)
+    tmp = Path(tempfile.mkdtemp(prefix="bench-bus-"))
+    proc = sim = None
+    if args.drives == "process":
+        cfg_path = tmp / "bus.toml"
+        cfg_path.write_text(_toml(data))
+        proc, where = start_drive_process(cfg_path)
+        print(f"drives: sim-cell process {proc.pid} on {where['can']}")
+    else:
+        sim = start_sim_drives(config)
+        print(f"drives: in this process on {config.can.interface} {config.can.channel}")
+    bus = open_motion_bus(config)
+    print(f"bus loop: {type(bus).__name__} ({'its own process' if args.loop == 'process' else 'a thread here'})")
+    loads = [name for name in args.load.split(",") if name and name != "none"]
+    stop = threading.Event()
+    counters = {name: [0] for name in loads}
+    threads = [threading.Thread(target=LOADS[name], args=(stop, counters[name]), daemon=True) for name in loads]
+    try:
+        bus.enable()
+        for t in threads:
+            t.start()
+        time.sleep(1.0)  # let the load threads reach their steady state
+        before = bus.timing()
+        bus.start_latency_probe(0)
+        chunk = int(1.0 / period)
+        wave = triangle(int(args.seconds / period) + 2 * chunk, args.axes, period)
+        position = 0
+        with tqdm(total=int(args.seconds), unit="s", desc="bus", mininterval=1.0) as bar:
+            t0 = time.monotonic()
+            while time.monotonic() - t0 < args.seconds:
+                state = bus.read()
+                if state.fault:
+                    print(f"FAULT: {state.fault}")
+                    break
+                if state.queued < chunk and position < len(wave):
+                    bus.stream(wave[position:position + chunk])
+                    position += chunk
+                time.sleep(0.1)
+                bar.update(int(time.monotonic() - t0) - bar.n)
+        after = bus.timing()
+        cycles = after.cycles - before.cycles
+        lateness = after.lateness_s[before.cycles:after.cycles] * 1000.0
+        missed = after.missed - before.missed
+        latency = after.latency_s * 1000.0
+        load = worst_case_load(len(config.axes), period)
+    finally:
+        stop.set()
+        for t in threads:
+            t.join(timeout=30)
+        bus.shutdown()
+        if sim is not None:
+            sim.close()
+        if proc is not None:
+            proc.terminate()
+            proc.wait(timeout=10)
+    intervals = np.abs(np.diff(lateness)) if len(lateness) > 1 else np.array([])
+    print(f"\n{args.axes} axes, SYNC {args.period_ms:g} ms, {cycles} cycles in {args.seconds:g} s, "
+          f"drives: {args.drives}, bus loop: {args.loop}, load: {', '.join(loads) or 'none'}")
+    print(f"SYNC lateness vs ideal grid (ms):   {percentiles(lateness)}")
+    print(f"SYNC interval error |dt - T| (ms):  {percentiles(intervals)}")
+    print(f"missed cycles:                      {missed}")
+    print(f"setpoint-to-feedback latency (ms):  {percentiles(latency)}  ({len(latency)} matched)")
+    print(f"worst-case bus load at 1 Mbit/s:    {load * 100:.1f} %")
+    for name in loads:
+        print(f"load '{name}': {counters[name][0]} iterations ({counters[name][0] / args.seconds:.2f}/s)")
+    _plot(args.out, lateness, intervals, latency, args)
+    return 0
+
+
+def _plot(out: Path, lateness, intervals, latency, args) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out.mkdir(parents=True, exist_ok=True)
+    fig, ax = plt.subplots(1, 3, figsize=(15, 4))
+    for a, data, title in ((ax[0], lateness, "SYNC lateness (ms)"), (ax[1], intervals, "|SYNC interval - T| (ms)"),
+                           (ax[2], latency, "setpoint-to-feedback latency (ms)")):
+        if len(data):
+            a.hist(data, bins=100, log=True)
+            a.axvline(np.percentile(data, 99), color="r", linestyle="--", label="p99")
+            a.legend()
+        a.set_title(title)
+    fig.suptitle(f"{args.axes} axes, SYNC {args.period_ms:g} ms, {args.seconds:g} s, drives {args.drives}, "
+                 f"load {args.load}")
+    fig.tight_layout()
+    path = out / "bus_timing.png"
+    fig.savefig(path, dpi=90)
+    print(f"wrote {path}")
+
+
+def _toml(data: dict) -> str:
+    lines = []
+    for axis in data["axes"]:
+        lines.append("[[axes]]")
+        lines += [f"{k} = {json.dumps(v)}" for k, v in axis.items()]
+    lines.append("[can]")
+    lines += [f"{k} = {json.dumps(v)}" for k, v in data["can"].items()]
+    return "\n".join(lines) + "\n"
+
+
+if __name__ == "__main__":
+    sys.exit(main())

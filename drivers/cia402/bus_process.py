@@ -1,0 +1,186 @@
+"""The CiA 402 MotionBus in a process of its own, so that nothing in the controller's process
+(vision, planning, the API; Python's GIL) sits on the bus loop's path.
+
+``ProcessMotionBus`` spawns a child that runs ``CiA402MotionBus`` (its SYNC
+loop, CAN receive thread, watchdogs) and forwards every MotionBus call to it
+over a pipe. The child opens its own CAN bus, so the interface must cross
+processes (udp_multicast, socketcan); the in-process ``virtual`` bus cannot be
+reached. When the controller's process dies, the child sees the pipe close,
+disables the axes and stops SYNC and heartbeat (the drives' own consumers act
+if even that fails).
+"""
+from __future__ import annotations
+
+import gc
+import multiprocessing
+import sys
+import threading
+from typing import Sequence
+
+import numpy as np
+
+from drivers.cia402.cyclic import LatencyProbe, LoopStats
+from drivers.cia402.motion_bus import AxisSpec, BusSpec, CiA402MotionBus
+from drivers.cia402.realtime import RPC_PRIORITY, promote_current_thread
+from drivers.interfaces import BusState, DriverError, LifecycleState, MotionBus
+
+CALL_TIMEOUT_S = 60.0
+GC_INTERVAL_S = 1.0  # young-generation collection in the bus process when idle this long
+
+
+def _serve(conn, axes: Sequence[AxisSpec], spec: BusSpec, options: dict) -> None:
+    """The child: one CiA402MotionBus, driven by (method, args) messages until shutdown or EOF."""
+    # every thread here that can hold the GIL runs real-time too, so that a normal-priority
+    # process never preempts a GIL holder while the bus loop waits for it (priority inversion),
+    # and the loop gets the GIL back within half a millisecond
+    promote_current_thread(RPC_PRIORITY)
+    sys.setswitchinterval(0.0005)
+    # the cyclic collector's full passes stop every thread for milliseconds: collect young
+    # objects only, from the command thread, between calls
+    gc.disable()
+    bus = CiA402MotionBus(axes, spec, **options)
+    try:
+        while True:
+            if not conn.poll(GC_INTERVAL_S):
+                gc.collect(0)
+                continue
+            try:
+                method, args = conn.recv()
+            except (EOFError, OSError):
+                break  # the controller is gone
+            try:
+                conn.send((True, _dispatch(bus, method, args)))
+            except Exception as exc:  # noqa: BLE001 - every failure goes back to the caller
+                error = exc if isinstance(exc, DriverError) else DriverError(f"motion bus {method}: {exc}")
+                try:
+                    conn.send((False, error))
+                except (OSError, BrokenPipeError):
+                    break
+            if method == "shutdown":
+                break
+    finally:
+        bus.shutdown()
+
+
+def _dispatch(bus: CiA402MotionBus, method: str, args: tuple):
+    if method == "lifecycle_state":
+        return bus.lifecycle_state
+    if method == "timing":
+        return bus.loop.stats() if bus.loop is not None else LoopStats()
+    if method == "probe":
+        if bus.loop is not None:
+            bus.loop.probe = LatencyProbe(*args)
+        return None
+    if method == "drives_info":
+        return [{"name": d.spec.name, "node_id": d.spec.node_id, "identity": d.identity, "notes": list(d.notes)}
+                for d in bus.drives]
+    if method in ("configure", "activate", "deactivate", "shutdown", "error", "recover", "enable", "disable",
+                  "quick_stop", "fault_reset", "home", "stream", "read", "wait_idle"):
+        return getattr(bus, method)(*args)
+    raise DriverError(f"motion bus: unknown call {method!r}")
+
+
+class ProcessMotionBus(MotionBus):
+    """A MotionBus whose CiA 402 driver runs in a spawned child process (see the module doc)."""
+
+    def __init__(self, axes: Sequence[AxisSpec], bus: BusSpec, **options) -> None:
+        if bus.interface == "virtual":
+            raise DriverError("motion bus: a bus process cannot reach the in-process virtual CAN bus")
+        self.axis_names = tuple(a.name for a in axes)
+        self.cycle_period_s = bus.sync_period_s
+        ctx = multiprocessing.get_context("spawn")
+        self._conn, child = ctx.Pipe()
+        self._proc = ctx.Process(target=_serve, args=(child, tuple(axes), bus, options), daemon=True,
+                                 name="deltacell-motion-bus")
+        self._proc.start()
+        child.close()
+        self._lock = threading.Lock()
+        self._closed = False
+
+    def _call(self, method: str, *args, timeout_s: float = CALL_TIMEOUT_S):
+        with self._lock:
+            if self._closed or not self._proc.is_alive():
+                raise DriverError(f"motion bus process has exited (exit code {self._proc.exitcode}); "
+                                  f"cannot {method}")
+            try:
+                self._conn.send((method, args))
+                if not self._conn.poll(timeout_s):
+                    raise DriverError(f"motion bus process: no answer to {method} within {timeout_s:g} s")
+                ok, value = self._conn.recv()
+            except (EOFError, OSError, BrokenPipeError) as exc:
+                raise DriverError(f"motion bus process: lost during {method}: {exc}") from None
+        if ok:
+            return value
+        raise value
+
+    # lifecycle
+    @property
+    def lifecycle_state(self) -> LifecycleState:
+        if self._closed:
+            return LifecycleState.FINALIZED
+        return self._call("lifecycle_state")
+
+    def configure(self) -> None:
+        self._call("configure")
+
+    def activate(self) -> None:
+        self._call("activate")
+
+    def deactivate(self) -> None:
+        self._call("deactivate")
+
+    def shutdown(self) -> None:
+        if self._closed:
+            return
+        try:
+            if self._proc.is_alive():
+                self._call("shutdown", timeout_s=10.0)
+        except DriverError:
+            pass
+        finally:
+            self._closed = True
+            self._conn.close()
+            self._proc.join(timeout=5.0)
+            if self._proc.is_alive():
+                self._proc.kill()
+
+    def error(self) -> str | None:
+        return self._call("error")
+
+    def recover(self) -> None:
+        self._call("recover")
+
+    # MotionBus
+    def enable(self) -> None:
+        self._call("enable")
+
+    def disable(self) -> None:
+        self._call("disable")
+
+    def quick_stop(self) -> None:
+        self._call("quick_stop")
+
+    def fault_reset(self) -> None:
+        self._call("fault_reset")
+
+    def home(self) -> None:
+        self._call("home")
+
+    def stream(self, setpoints_deg: np.ndarray) -> None:
+        self._call("stream", np.asarray(setpoints_deg, dtype=float))
+
+    def read(self) -> BusState:
+        return self._call("read")
+
+    def wait_idle(self, timeout_s: float) -> bool:
+        return self._call("wait_idle", timeout_s, timeout_s=timeout_s + CALL_TIMEOUT_S)
+
+    # diagnostics (bench/bus.py)
+    def timing(self) -> LoopStats:
+        return self._call("timing")
+
+    def start_latency_probe(self, axis_index: int = 0) -> None:
+        self._call("probe", axis_index)
+
+    def drives_info(self) -> list[dict]:
+        return self._call("drives_info")
