@@ -13,6 +13,15 @@ and thread-CPU milliseconds (the machine is shared; CPU time shows the cost). Wr
 recognition_counts.png (successes per part, like Figs. 8 and 10) and
 confusion_<method>.png.
 
+Two more studies on the same kind of workspaces:
+
+- ablation "svm_texture" / "fused_texture": the SVM on GLCM + gray level only
+  (appearance without shape, close to the paper's SVM whose HOG cell was the
+  whole crop): it confuses parts of the same material, fused does not;
+- unknown objects: a library without UNKNOWN_PARTS (their model trained
+  too) sees all 14 parts; known parts must be recognised, the others get
+  label null (the SVM alone cannot reject them).
+
 The SVM is trained in-process from the library (seed --seed) unless --model is given.
 """
 from __future__ import annotations
@@ -28,7 +37,8 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from controller import CONFIG_DIR  # noqa: E402
-from controller.vision import svm  # noqa: E402
+from controller.vision import fused, svm  # noqa: E402
+from controller.vision import features as F  # noqa: E402
 from controller.vision.library import load_library  # noqa: E402
 from controller.vision.pipeline import Acquirer  # noqa: E402
 from controller.vision.pose import angle_error  # noqa: E402
@@ -37,7 +47,102 @@ from controller.vision.recognition import get_recogniser  # noqa: E402
 from sim_backend.scene_render import random_placements, render_scene  # noqa: E402
 
 METHODS = ("fd", "svm", "fused")
+ABLATION = ("svm_texture", "fused_texture")
+UNKNOWN_PARTS = ("hook", "cross_plate")  # share materials with flange/wedge and tab_rubber
 NONE = "(none)"  # rejected, or the part was not segmented as one region
+
+
+def texture_features(features: np.ndarray) -> np.ndarray:
+    """Material-only features from full feature vectors: the GLCM props averaged over the four
+    angles (so the stripe direction relative to the part's axis, i.e. shape, is gone) and the
+    gray level inside the part. No HOG, no radius/fill ratio."""
+    f = np.atleast_2d(features)
+    n_dist, n_ang = len(F.GLCM_DISTANCES), len(F.GLCM_ANGLES_DEG)
+    n_glcm = len(F.GLCM_PROPS) * n_dist * n_ang
+    n_hog = F.feature_length() - n_glcm - 4
+    glcm = f[:, n_hog:n_hog + n_glcm].reshape(len(f), len(F.GLCM_PROPS) * n_dist, n_ang).mean(axis=2)
+    return np.hstack([glcm, f[:, n_hog + n_glcm + 2:n_hog + n_glcm + 4]])
+
+
+def texture_recognisers(library, samples: svm.TrainingSet, seed: int) -> dict:
+    """Recognisers of the texture-only ablation: its SVM alone, and fused with FD."""
+    from controller.vision.recognition import Recognition
+
+    sub = svm.TrainingSet(texture_features(samples.features), samples.labels, samples.fd_distances,
+                          samples.source)
+    model = svm.train_library_model(library, sub, seed=seed)
+    weights = fused.FusionWeights.from_dict(model.info.fusion)
+    names = library.names
+
+    def appearance(region, gray):
+        return model.proba(texture_features(F.part_features(gray, F.view_of(region))))[0]
+
+    def svm_texture(region, gray):
+        p = appearance(region, gray)
+        return Recognition(names[int(p.argmax())], float(p.max()))
+
+    def fused_texture(region, gray):
+        q = fused.fused_proba(fused.fd_distance_row(region, library)[None], appearance(region, gray)[None], weights)
+        idx, score = fused.decide(q, weights)
+        return Recognition(names[int(idx[0])] if idx[0] >= 0 else None, float(score[0]))
+
+    print(f"texture-only SVM: held-out accuracy {model.info.heldout_accuracy:.3f}")
+    return {"svm_texture": svm_texture, "fused_texture": fused_texture}
+
+
+def sub_library(library, drop: tuple[str, ...], directory: Path):
+    """A copy of the library without the ``drop`` parts (the others' PNGs, its mm_per_px)."""
+    import shutil
+
+    directory.mkdir(parents=True, exist_ok=True)
+    for part in library.parts:
+        if part.name not in drop:
+            shutil.copy(part.image_path, directory / part.image_path.name)
+    if library.mm_per_px is not None:
+        (directory / "parts.toml").write_text(f"mm_per_px = {library.mm_per_px}\n")
+    return load_library(directory)
+
+
+def workspaces(names, n: int, seed: int, flip: float):
+    """The study's rendered workspaces: every part once, at random, a share of them upside down."""
+    rng = np.random.default_rng(seed)
+    for w in range(n):
+        placements = random_placements(rng, len(names), (500, 500), labels=names, flip_probability=flip,
+                                       gap_px=6.0)
+        yield render_scene(placements, (500, 500), seed=seed * 1000 + w)
+
+
+def recognised_pairs(recognisers: dict, scene) -> dict:
+    """(truth, predicted) per recogniser for the regions of one scene."""
+    regions = segment(scene.image)
+    found = match_truth([r.centroid_px for r in regions], scene.truth)
+    out = {}
+    for name, recognise in recognisers.items():
+        answers = [recognise(r, scene.image).label for r in regions]
+        out[name] = [(t.label, (answers[i] if i is not None else None) or NONE) for t, i in zip(scene.truth, found)]
+    return out
+
+
+def unknown_study(library, seed: int, n_workspaces: int, flip: float, directory: Path) -> None:
+    """Known parts recognised and UNKNOWN_PARTS rejected, per method, with a library lacking them."""
+    from tqdm import tqdm
+
+    known = sub_library(library, UNKNOWN_PARTS, directory)
+    model = svm.train_library_model(known, svm.synthesised_set(known, seed=seed), seed=seed)
+    recognisers = {m: get_recogniser(m, known, **({} if m == "fd" else {"model": model})) for m in METHODS}
+    pairs = {m: [] for m in METHODS}
+    for scene in tqdm(workspaces(library.names, n_workspaces, seed + 7, flip), total=n_workspaces,
+                      desc="unknown-object workspaces", unit="ws"):
+        for m, got in recognised_pairs(recognisers, scene).items():
+            pairs[m] += got
+    print(f"\nunknown objects: library without {', '.join(UNKNOWN_PARTS)}, {n_workspaces} workspaces")
+    for m in METHODS:
+        hits = [p == t for t, p in pairs[m] if t not in UNKNOWN_PARTS]
+        rejected = [p == NONE for t, p in pairs[m] if t in UNKNOWN_PARTS]
+        wrong = sorted({p for t, p in pairs[m] if t in UNKNOWN_PARTS and p != NONE})
+        print(f"  {m:6s} known parts recognised {sum(hits)}/{len(hits)} ({100 * np.mean(hits):.2f} %), "
+              f"unknown rejected {sum(rejected)}/{len(rejected)} ({100 * np.mean(rejected):.1f} %)"
+              + (f"; unknowns taken for {', '.join(wrong)}" if wrong else ""))
 
 
 def figures(values_ms: list[float]) -> str:
@@ -74,16 +179,12 @@ def run_study(library, model, n_workspaces: int, seed: int, flip: float):
     options = {"fd": {}, "svm": {"model": model}, "fused": {"model": model}}
     recognisers = {m: get_recogniser(m, library, **options[m]) for m in METHODS}
     acquirers = {m: Acquirer(library, m, "fft", **options[m]) for m in METHODS}
-    names = library.names
-    rng = np.random.default_rng(seed)
     pairs = {m: [] for m in METHODS}
     part_ms = {m: ([], []) for m in METHODS}
     workspace_ms = {m: ([], []) for m in METHODS}
     pose = {"angle": [], "flip_ok": [], "flipped_angle": []}
-    for w in tqdm(range(n_workspaces), desc="workspaces", unit="ws"):
-        placements = random_placements(rng, len(names), (500, 500), labels=names, flip_probability=flip,
-                                       gap_px=6.0)
-        scene = render_scene(placements, (500, 500), seed=seed * 1000 + w)
+    for scene in tqdm(workspaces(library.names, n_workspaces, seed, flip), total=n_workspaces,
+                      desc="workspaces", unit="ws"):
         regions = segment(scene.image)
         for method in METHODS:
             for region in regions:  # the recogniser alone, per part
@@ -123,16 +224,17 @@ def print_report(library, model, pairs, part_ms, workspace_ms, pose, n_ws):
           f"held-out accuracy {model.info.heldout_accuracy:.3f} ({model.info.n_test} of "
           f"{model.info.n_train + model.info.n_test})")
     print(f"\nsuccessful recognitions per part (of {n_ws}):")
-    print(f"{'part':14s}" + "".join(f"{m:>8s}" for m in METHODS))
+    methods = [m for m in METHODS + ABLATION if m in pairs]
+    print(f"{'part':14s}" + "".join(f"{m:>15s}" for m in methods))
     for name in names:
-        print(f"{name:14s}" + "".join(f"{sum(1 for t, p in pairs[m] if t == name and p == name):8d}"
-                                      for m in METHODS))
-    for m in METHODS:
+        print(f"{name:14s}" + "".join(f"{sum(1 for t, p in pairs[m] if t == name and p == name):15d}"
+                                      for m in methods))
+    for m in methods:
         ok = sum(1 for t, p in pairs[m] if t == p)
         per = [sum(1 for t, p in pairs[m] if t == n and p == n) / n_ws for n in names]
         print(f"{m:6s} total {ok}/{len(pairs[m])} = {100 * ok / len(pairs[m]):.2f} %, "
               f"worst part {names[int(np.argmin(per))]} {100 * min(per):.1f} %")
-    for m in METHODS:
+    for m in methods:
         mat = confusion(pairs[m], names)
         print(f"\nconfusions of {m} (true -> predicted: count):")
         off = [(names[i], (names + [NONE])[j], mat[i, j]) for i in range(len(names))
@@ -159,21 +261,22 @@ def plot(library, pairs, n_ws, out: Path) -> None:
 
     names = list(library.names)
     out.mkdir(parents=True, exist_ok=True)
-    fig, axes = plt.subplots(len(METHODS), 1, figsize=(10, 9), sharex=True)
-    for ax, m in zip(axes, METHODS):
-        counts = [sum(1 for t, p in pairs[m] if t == n and p == n) for n in names]
-        ax.bar(range(1, len(names) + 1), counts, color="tab:blue")
-        ax.axhline(n_ws, color="gray", lw=0.8, ls="--")
-        ax.set_ylim(0, n_ws * 1.1)
-        ax.set_ylabel("successes")
-        ok = sum(counts)
-        ax.set_title(f"{m}: {ok}/{len(pairs[m])} ({100 * ok / len(pairs[m]):.1f} %)")
-    axes[-1].set_xticks(range(1, len(names) + 1), [f"{i}\n{n}" for i, n in enumerate(names, 1)], fontsize=7)
-    fig.suptitle(f"successful recognitions per part in {n_ws} workspaces (paper Figs. 8, 10)")
-    fig.tight_layout()
-    fig.savefig(out / "recognition_counts.png", dpi=110)
-    plt.close(fig)
-    for m in METHODS:
+    for group, png in ((METHODS, "recognition_counts.png"), (ABLATION, "recognition_counts_texture.png")):
+        group = [m for m in group if m in pairs]
+        fig, axes = plt.subplots(len(group), 1, figsize=(10, 3 * len(group)), sharex=True, squeeze=False)
+        for ax, m in zip(axes[:, 0], group):
+            counts = [sum(1 for t, p in pairs[m] if t == n and p == n) for n in names]
+            ax.bar(range(1, len(names) + 1), counts, color="tab:blue")
+            ax.axhline(n_ws, color="gray", lw=0.8, ls="--")
+            ax.set_ylim(0, n_ws * 1.1)
+            ax.set_ylabel("successes")
+            ax.set_title(f"{m}: {sum(counts)}/{len(pairs[m])} ({100 * sum(counts) / len(pairs[m]):.1f} %)")
+        axes[-1, 0].set_xticks(range(1, len(names) + 1), [f"{i}\n{n}" for i, n in enumerate(names, 1)], fontsize=7)
+        fig.suptitle(f"successful recognitions per part in {n_ws} workspaces (paper Figs. 8, 10)")
+        fig.tight_layout()
+        fig.savefig(out / png, dpi=110)
+        plt.close(fig)
+    for m in pairs:
         mat = confusion(pairs[m], names)
         fig, ax = plt.subplots(figsize=(8, 7))
         ax.imshow(mat, cmap="Blues")
@@ -201,18 +304,30 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--model", type=Path, default=None, help="an SVM model file (default: train one now)")
     ap.add_argument("--flip", type=float, default=0.5, help="probability that a part lies upside down")
     ap.add_argument("--out", type=Path, default=ROOT / "bench" / "out")
+    ap.add_argument("--unknown-workspaces", type=int, default=20,
+                    help="workspaces of the unknown-object study (0: skip it)")
     args = ap.parse_args(argv)
     library = load_library(args.library)
+    t = time.perf_counter()
+    samples = svm.synthesised_set(library, seed=args.seed)
     if args.model is not None:
         model = svm.load_model(args.model, library_hash=library.content_hash)
     else:
-        t = time.perf_counter()
-        model = svm.train_library_model(library, svm.synthesised_set(library, seed=args.seed), seed=args.seed)
-        print(f"trained the SVM in {time.perf_counter() - t:.1f} s")
+        model = svm.train_library_model(library, samples, seed=args.seed)
+        print(f"synthesised {len(samples.labels)} samples and trained the SVM in {time.perf_counter() - t:.1f} s")
     pairs, part_ms, workspace_ms, pose = run_study(library, model, args.workspaces, args.seed + 1, args.flip)
+    ablation = texture_recognisers(library, samples, args.seed)
+    for scene in workspaces(library.names, args.workspaces, args.seed + 1, args.flip):  # the same scenes
+        for m, got in recognised_pairs(ablation, scene).items():
+            pairs.setdefault(m, []).extend(got)
     print_report(library, model, pairs, part_ms, workspace_ms, pose, args.workspaces)
     plot(library, pairs, args.workspaces, args.out)
-    print(f"\nwrote {args.out / 'recognition_counts.png'} and confusion_<method>.png")
+    print(f"\nwrote {args.out / 'recognition_counts.png'}, recognition_counts_texture.png and confusion_<method>.png")
+    if args.unknown_workspaces > 0:
+        import tempfile
+
+        with tempfile.TemporaryDirectory() as tmp:
+            unknown_study(library, args.seed, args.unknown_workspaces, args.flip, Path(tmp) / "known")
     return 0
 
 

@@ -27,7 +27,7 @@ import numpy as np
 from skimage.feature import graycomatrix, hog
 
 #: Bump when anything below changes the feature vector (model files record it).
-FEATURE_VERSION = "hog-glcm-3"
+FEATURE_VERSION = "hog-glcm-4"
 
 HOG_CROP_PX = 32  # the radius-sized square is resampled to this side (3x3 HOG blocks)
 HOG_CELL_PX = 8
@@ -38,6 +38,7 @@ GLCM_LEVELS = 16
 GLCM_DISTANCES = (1, 2)
 GLCM_ANGLES_DEG = (0.0, 45.0, 90.0, 135.0)  # paper offsets [0,1], [-1,1], [-1,0], [-1,-1]
 GLCM_PROPS = ("contrast", "correlation", "energy", "homogeneity")
+MATERIAL_CONTRAST = 14  # gray levels: closer to the background than this is a hole, not material
 _GLCM_ANGLES_RAD = [math.radians(a) for a in GLCM_ANGLES_DEG]
 _CROSS_3X3 = cv2.getStructuringElement(cv2.MORPH_CROSS, (3, 3))
 
@@ -110,7 +111,8 @@ def normalised_crops(gray: np.ndarray, view: PartView, *, orient: bool = True
                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """(hog_crop, hog_mask, glcm_crop, glcm_mask): the part's square crops, uint8 / bool.
 
-    glcm_mask is the silhouette eroded by 2 px (texture only, no edge blur).
+    glcm_mask is the part's material: the silhouette eroded by 2 px (no edge blur) without
+    the holes (pixels within MATERIAL_CONTRAST of the background, eroded by 1 px).
 
     The HOG crop spans the square of side 2 * radius, resampled to HOG_CROP_PX; the GLCM
     crop is GLCM_CROP_PX at the image's own scale. Pixels outside the silhouette are set
@@ -120,18 +122,26 @@ def normalised_crops(gray: np.ndarray, view: PartView, *, orient: bool = True
     angle, mirrored = moment_orientation(view.contour_px) if orient else (0.0, False)
     mask_u8 = view.mask.astype(np.uint8) * 255
     crops = []
+    background = None  # gray level around the part, from the radius-sized square's corners
     for side, scale in ((HOG_CROP_PX, 2.0 * max(view.radius_px, 1.0) / HOG_CROP_PX),
                         (GLCM_CROP_PX, 1.0)):
         tf = _crop_transform(view.centroid_px, angle, mirrored, scale, side)
         crop = _warp(gray, tf, side, cv2.BORDER_REPLICATE)
         inside = _warp(mask_u8, tf, side, cv2.BORDER_CONSTANT, view.mask_origin_px) >= 128
         outside = ~inside
-        if outside.any() and inside.any():
-            crop[outside] = np.uint8(np.median(crop[outside]))
+        if background is None and outside.any() and inside.any():
+            background = np.uint8(np.median(crop[outside]))
+        if background is not None:
+            crop[outside] = background
         crops += [crop, inside]
-    # texture is measured away from the silhouette edge, where blur mixes in the background
-    core = cv2.erode(crops[3].astype(np.uint8), _CROSS_3X3, iterations=2).astype(bool)
-    return crops[0], crops[1], crops[2], core if core.sum() >= 16 else crops[3]
+    glcm_crop, glcm_inside = crops[2], crops[3]
+    # texture is measured on the material only: away from the silhouette edge (blur mixes in the
+    # background) and not in the holes (they show the background, i.e. shape, not material)
+    material = cv2.erode(glcm_inside.astype(np.uint8), _CROSS_3X3, iterations=2)
+    if background is not None:
+        solid = np.abs(glcm_crop.astype(np.int16) - int(background)) > MATERIAL_CONTRAST
+        material = cv2.erode(material & solid.astype(np.uint8), _CROSS_3X3)
+    return crops[0], crops[1], glcm_crop, material.astype(bool) if material.sum() >= 16 else glcm_inside
 
 
 def hog_vector(crop: np.ndarray) -> np.ndarray:
