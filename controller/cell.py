@@ -128,7 +128,8 @@ class CellController:
         self._counters = {"cycles_done": 0, "steps_done": 0, "steps_failed": 0, "faults": 0}
         self._last_frame = None
         self._last_acq: dict | None = None
-        self._last_plan: dict | None = None
+        self._last_plan: tuple | None = None  # (Motion, scene)
+        self._last_plan_json: tuple | None = None  # (the _last_plan it was made from, JSON)
         self._jog: _JogLease | None = None
         self._holding = threading.Event()  # the chuck holds a part (vacuum must stay up)
         #: called with (Motion, scene dict) for every plan made (run --plots, benches)
@@ -189,6 +190,11 @@ class CellController:
                 self._subs.remove(q)
 
     events = subscribe  # alias named in the brief
+
+    def busy(self) -> bool:
+        """True while the worker runs a cycle, a goto or a jog."""
+        worker = self._worker
+        return worker is not None and worker.is_alive()
 
     def wait(self, timeout_s: float | None = None) -> CellState:
         """Block until the worker (cycle, goto, jog) has finished; returns the state then."""
@@ -542,7 +548,12 @@ class CellController:
     def last_plan(self) -> dict | None:
         """The last plan: the planner's JSON + "trajectory": {t, xyz, yaw, q, grip} lists (the
         rows the axes receive) + "segments" [{name, t_start, t_end}] + "scene"."""
-        return self._last_plan
+        last = self._last_plan
+        if last is None:
+            return None
+        if self._last_plan_json is None or self._last_plan_json[0] is not last:
+            self._last_plan_json = (last, {**last[0].to_json(), "scene": last[1]})
+        return self._last_plan_json[1]
 
     def camera_png(self, overlay: bool = True) -> bytes:
         """The latest camera frame as PNG (with the last acquisition drawn when ``overlay``)."""
@@ -686,7 +697,7 @@ class CellController:
             self._check_soft_limits(motion.q[bad[0]], what)
 
     def _set_last_plan(self, motion: Motion, scene: dict) -> None:
-        self._last_plan = {**motion.to_json(), "scene": scene}
+        self._last_plan = (motion, scene)  # turned into JSON when asked for, not on the way to motion
         for listener in list(self.plan_listeners):
             listener(motion, scene)
         self._publish({"type": "plan", "data": {"duration_s": motion.duration_s,
@@ -1107,6 +1118,7 @@ class CellController:
         scene = build_scene(a, b, others, home=cfg.home.model_dump(), table_z=cfg.table_z,
                             clearance_mm=cfg.clearance_mm)
         self._checkpoint(Event.ACQUIRED, step)
+        t_acquired = time.monotonic()
         try:
             motion = self.services.plan_pick_place(scene)
             motion = motion.resampled(self.backend.bus.cycle_period_s)
@@ -1118,8 +1130,9 @@ class CellController:
             self._set_last_plan(motion, scene)
             self._check_abort()
             self._sm.fire(Event.PLANNED, expect=CellState.PLAN)
-            image_to_motion_ms = (time.monotonic() - t_image) * 1000.0
         t_exec = time.monotonic()
+        timing_ms = {"image_to_motion": (t_exec - t_image) * 1e3, "capture_to_acquired": (t_acquired - t_image) * 1e3,
+                     "acquired_to_motion": (t_exec - t_acquired) * 1e3}
         if approach is not None:
             self._play(approach.q)
         self._execute(motion)
@@ -1143,7 +1156,8 @@ class CellController:
         ctx.placed(a, b)
         return {"pick": pick_label, "place": place_label, "ok": True, "method": method,
                 "verified_by_vision": ver.measured, "vision_error_mm": ver.error_mm,
-                "vision_error_deg": ver.error_deg, "image_to_motion_ms": image_to_motion_ms,
+                "vision_error_deg": ver.error_deg, "image_to_motion_ms": timing_ms["image_to_motion"],
+                "timing_ms": timing_ms,
                 "plan_ms": motion.summary.get("plan_ms"), "motion_s": motion.duration_s,
                 "executed_s": executed_s, "pick_pose": a.to_json(), "place_pose": b.to_json(),
                 "acquire_ms": acq.get("elapsed_ms")}

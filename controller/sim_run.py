@@ -163,11 +163,11 @@ def _follow(ctl, events: queue.Queue, t0: float, timeout_s: float, progress) -> 
     deadline = t0 + timeout_s
     last_cycle = None
     while True:
-        worker_done = ctl._worker is None or not ctl._worker.is_alive()
-        try:
-            item = events.get(timeout=0.1)
+        done = not ctl.busy()
+        try:  # once the worker is done: print what is still queued, then stop
+            item = events.get_nowait() if done else events.get(timeout=0.1)
         except queue.Empty:
-            if worker_done:
+            if done:
                 return
             if time.monotonic() > deadline:
                 ctl.estop(f"run timeout {timeout_s:g} s")
@@ -215,7 +215,9 @@ def _report(ctl, store, sim, snapshots, injected, t0, opts, config, first_id: in
                           "placement_error_mm": _r(meas["error_mm"]), "placement_error_deg": _r(meas["error_deg"]),
                           "on_top_error_mm": _r(meas["on_top_mm"]), "method": rec.get("method"),
                           "image_to_motion_ms": _r(rec.get("image_to_motion_ms")),
-                          "plan_ms": _r(rec.get("plan_ms")), "motion_s": _r(rec.get("motion_s")),
+                          "plan_ms": _r(rec.get("plan_ms")), "acquire_ms": _r(rec.get("acquire_ms")),
+                          "timing_ms": {k: _r(v) for k, v in (rec.get("timing_ms") or {}).items()},
+                          "motion_s": _r(rec.get("motion_s")),
                           "reason": rec.get("reason")})
         ok = log["outcome"] == "done" and len(steps) == len(config.cell.tasks) and all(s["ok"] for s in steps)
         all_ok &= ok
