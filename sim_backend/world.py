@@ -22,7 +22,8 @@ Collisions (paper §5.1, Table 4): parts and the end effector are vertical
 cylinders. Each time the TCP moves, the end effector's cylinder and the
 carried part's cylinder are checked against every other part's; a pair that
 starts to intersect (horizontal distance < sum of radii and vertical overlap
-> ``contact_tolerance_mm``) counts one collision. Thread-safe: the chuck
+> ``contact_tolerance_mm``) counts one collision; so does a mover pushed more
+than that below the table. Thread-safe: the chuck
 emulator, the bus glue and the camera call in from their own threads.
 """
 from __future__ import annotations
@@ -79,13 +80,17 @@ class EndEffectorCylinder:
     length_mm: float = 100.0
 
 
+#: ``Collision.part_index`` of the table (a mover pushed below ``table_z``)
+TABLE_INDEX = -1
+
+
 @dataclass(frozen=True)
 class Collision:
     """One collision: what moved into what, where the TCP was, and when (s, as fed to set_tcp)."""
 
     mover: str  # "end_effector" or "carried:<label>"
-    part_index: int
-    part_label: str
+    part_index: int  # TABLE_INDEX for the table
+    part_label: str  # "table" for the table
     tcp: TcpPose
     t_s: float | None
 
@@ -322,6 +327,8 @@ class World:
                            (h.z, h.z + self.geometry[h.label].height_mm)))
         now: set[tuple[str, int]] = set()
         for name, xy, r, zr in movers:
+            if zr[0] < self.table_z - self.contact_tolerance_mm:
+                now.add((name, TABLE_INDEX))
             for j, q in enumerate(self._parts):
                 if j == self._held:
                     continue
@@ -330,5 +337,6 @@ class World:
                                        self.contact_tolerance_mm):
                     now.add((name, j))
         for key in sorted(now - self._touching):
-            self._collisions.append(Collision(key[0], key[1], self._parts[key[1]].label, t, self._t_s))
+            label = "table" if key[1] == TABLE_INDEX else self._parts[key[1]].label
+            self._collisions.append(Collision(key[0], key[1], label, t, self._t_s))
         self._touching = now

@@ -158,10 +158,20 @@ def test_lift_over_is_collision_free_and_reset_keeps_the_count():
     assert w.collisions == 0
     w.set_tcp(600.0, 0.0, TABLE_Z + 20.0, 0.0)
     w.on_chuck_event("release")
-    w.set_tcp(600.0, 0.0, TABLE_Z - 5.0, 0.0)  # end effector pushed into the released disc
+    w.set_tcp(600.0, 0.0, TABLE_Z + 10.0, 0.0)  # end effector pushed into the released disc
     assert w.collisions == 1
     w.reset([on_table("disc", 0.0, 0.0)])
     assert w.collisions == 1 and len(w.parts()) == 1 and w.held_index is None
+
+
+def test_pushing_into_the_table_counts():
+    w = world(on_table("disc", 0.0, 0.0))
+    w.set_tcp(300.0, 0.0, TABLE_Z + 0.5, 0.0)  # end effector resting on the table: contact
+    assert w.collisions == 0
+    grip_at(w, 0)
+    w.set_tcp(0.0, 0.0, TABLE_Z + 17.0, 0.0)  # the carried disc 3 mm into the table
+    (c,) = w.collision_log()
+    assert (c.mover, c.part_label, c.part_index) == ("carried:disc", "table", -1)
 
 
 def test_cylinders_intersect():
