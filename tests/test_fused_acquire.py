@@ -1,0 +1,127 @@
+"""`acquire --method svm|fused` end to end: labels, flipped parts, unknown objects, --model refusals."""
+from __future__ import annotations
+
+import json
+import math
+import shutil
+
+import cv2
+import pytest
+
+from controller import CONFIG_DIR
+from controller.cli import main
+from controller.vision import svm
+from controller.vision.library import load_library
+from sim_backend.scene_render import Placement, render_scene
+
+KNOWN = ("bracket", "tab_anodised", "tab_knurl", "wedge")  # two of them share their contour
+UNKNOWN = "gear6"  # not in the small library: must come out as label null with fused
+
+
+def copy_library(dst, names):
+    """The shipped parts ``names`` as a library of their own (PNGs + the library's scale)."""
+    dst.mkdir(parents=True)
+    for n in names:
+        shutil.copy(CONFIG_DIR / "parts" / f"{n}.png", dst / f"{n}.png")
+    (dst / "parts.toml").write_text("mm_per_px = 2.0\n")
+    return dst
+
+
+def small_model(library, **kw):
+    samples = svm.synthesised_set(library, per_part=12, seed=1, show_progress=False)
+    return svm.train_library_model(library, samples, seed=1, C=10.0, gamma=0.003, **kw)
+
+
+@pytest.fixture(scope="module")
+def setup(tmp_path_factory):
+    root = tmp_path_factory.mktemp("fused")
+    lib_dir = copy_library(root / "lib", KNOWN)
+    library = load_library(lib_dir)
+    model = small_model(library)
+    svm.save_model(model, svm.cached_model_path(lib_dir))  # the library's cached model
+    svm.save_model(model, root / "model.skops")
+    placements = [Placement("bracket", (90.0, 90.0), 30.0, True), Placement("tab_anodised", (250.0, 95.0), 200.0),
+                  Placement("tab_knurl", (400.0, 100.0), 75.0, True), Placement("wedge", (110.0, 280.0), 300.0),
+                  Placement(UNKNOWN, (330.0, 300.0), 10.0)]
+    scene = render_scene(placements, (500, 400), seed=5)
+    cv2.imwrite(str(root / "ws.png"), scene.image)
+    return root, lib_dir, scene
+
+
+def acquire(capsys, *argv):
+    code = main(["acquire", *map(str, argv)])
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+def nearest(parts, truth):
+    return min(parts, key=lambda p: math.dist(p["centroid_px"], truth.centroid_px))
+
+
+@pytest.mark.parametrize("method", ["fused", "svm"])
+def test_known_parts_are_recognised_flipped_or_not(setup, capsys, method):
+    root, lib_dir, scene = setup
+    code, out, err = acquire(capsys, root / "ws.png", "--library", lib_dir, "--method", method, "--json")
+    assert code == 0, err
+    doc = json.loads(out)
+    assert doc["method"] == method and len(doc["parts"]) == 5
+    for t in scene.truth:
+        if t.label == UNKNOWN:
+            continue
+        p = nearest(doc["parts"], t)
+        assert p["label"] == t.label and 0.5 <= p["score"] <= 1.0
+        assert p["flipped"] == t.flipped
+
+
+def test_fused_rejects_an_unknown_object(setup, capsys):
+    root, lib_dir, scene = setup
+    code, out, _ = acquire(capsys, root / "ws.png", "--library", lib_dir, "--method", "fused", "--json")
+    (unknown,) = [t for t in scene.truth if t.label == UNKNOWN]
+    p = nearest(json.loads(out)["parts"], unknown)
+    assert code == 0 and p["label"] is None and p["role"] == "obstacle"
+
+
+def test_explicit_model_file_is_used(setup, capsys):
+    root, lib_dir, scene = setup
+    code, out, err = acquire(capsys, root / "ws.png", "--library", lib_dir, "--method", "fused",
+                             "--model", root / "model.skops", "--json")
+    assert code == 0, err
+    assert {p["label"] for p in json.loads(out)["parts"]} == set(KNOWN) | {None}
+
+
+def one_line_error(code, err, needle):
+    assert code == 2 and needle in err
+    assert err.count("\n") == 1 and "Traceback" not in err
+
+
+def test_model_of_another_library_is_refused(setup, capsys, tmp_path):
+    root, lib_dir, _ = setup
+    other = load_library(copy_library(tmp_path / "other", ("bracket", "wedge", "hook")))
+    svm.save_model(small_model(other), tmp_path / "other.skops")
+    for method in ("svm", "fused"):
+        one_line_error(*acquire(capsys, root / "ws.png", "--library", lib_dir, "--method", method,
+                                "--model", tmp_path / "other.skops")[::2], "another part library")
+
+
+@pytest.mark.parametrize("damage,needle", [("truncate", "truncated or corrupted"), ("missing", "no such model file"),
+                                           ("text", "truncated or corrupted")])
+def test_damaged_model_file_is_refused(setup, capsys, tmp_path, damage, needle):
+    root, lib_dir, _ = setup
+    bad = tmp_path / "bad.skops"
+    if damage == "truncate":
+        data = (root / "model.skops").read_bytes()
+        bad.write_bytes(data[: len(data) // 3])
+    elif damage == "text":
+        bad.write_text("this is not a model\n")
+    one_line_error(*acquire(capsys, root / "ws.png", "--library", lib_dir, "--method", "fused",
+                            "--model", bad)[::2], needle)
+
+
+def test_fused_needs_fusion_weights(setup, capsys, tmp_path):
+    root, lib_dir, _ = setup
+    svm.save_model(small_model(load_library(lib_dir), fusion=False), tmp_path / "plain.skops")
+    one_line_error(*acquire(capsys, root / "ws.png", "--library", lib_dir, "--method", "fused",
+                            "--model", tmp_path / "plain.skops")[::2], "no fusion weights")
+    code, _, err = acquire(capsys, root / "ws.png", "--library", lib_dir, "--method", "svm",
+                           "--model", tmp_path / "plain.skops")
+    assert code == 0, err
