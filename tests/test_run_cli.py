@@ -68,7 +68,7 @@ def test_injected_heartbeat_loss_is_detected_and_stops(tmp_path):
     (["run", "--sim", "--inject", "emcy:axis=1,code=zz"], "code=zz"),
     (["run", "--sim", "--inject", "heartbeat_loss:speed=3"], "'speed=3'"),
     (["run", "--sim", "--cycles", "0"], "--cycles 0"),
-    (["run", "--sim", "--report", "/nonexistent/dir/r.json"], "does not exist"),
+    (["run", "--sim", "--report", "/etc/hostname/r.json"], "cannot create folder"),
     (["log", "-n", "0"], "-n 0"),
 ])
 def test_bad_input_exit_2_one_line(argv, match, capsys):

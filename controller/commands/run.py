@@ -54,14 +54,13 @@ def run(args: argparse.Namespace) -> int:
     from sim_backend.sim_cell import parse_inject
 
     faults = [parse_inject(s) for s in args.inject]
-    for path, what in ((args.report, "--report"),):
-        if path is not None and not path.parent.exists():
-            raise UserError(f"{what} {path}: folder {path.parent} does not exist")
-    if args.plots is not None:
-        try:
-            args.plots.mkdir(parents=True, exist_ok=True)
-        except OSError as exc:
-            raise UserError(f"--plots {args.plots}: cannot create: {exc.strerror}") from None
+    for folder, what in ((args.report.parent if args.report else None, f"--report {args.report}"),
+                         (args.plots, f"--plots {args.plots}")):
+        if folder is not None:
+            try:
+                folder.mkdir(parents=True, exist_ok=True)
+            except OSError as exc:
+                raise UserError(f"{what}: cannot create folder {folder}: {exc.strerror}") from None
     from controller.api.logs import configure_logging
 
     configure_logging(json_lines=args.log_json, level="WARNING" if not args.log_json else "INFO")
