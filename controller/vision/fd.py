@@ -24,6 +24,7 @@ from typing import TYPE_CHECKING, Callable
 
 import numpy as np
 
+from controller.vision.preprocess import shoelace
 from controller.vision.recognition import Recognition
 
 if TYPE_CHECKING:
@@ -50,8 +51,7 @@ def resample_closed(contour: np.ndarray, n: int) -> np.ndarray:
 def fourier_descriptor(contour_px: np.ndarray, harmonics: int = FD_HARMONICS, points: int = FD_POINTS) -> np.ndarray:
     """Normalised FD magnitudes |F(k)|/|F(1)| for k = 2..K and -K..-1 (length 2K - 1)."""
     p = resample_closed(contour_px, points)
-    x, y = p[:, 0], p[:, 1]
-    if float(np.dot(x, np.roll(y, -1)) - np.dot(np.roll(x, -1), y)) < 0:
+    if shoelace(p) < 0:
         p = p[::-1]  # y down: positive shoelace = increasing phase = F(1) dominant
     f = np.fft.fft(p[:, 0] + 1j * p[:, 1])
     f[0] = 0.0

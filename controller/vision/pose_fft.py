@@ -21,9 +21,11 @@ import numpy as np
 
 from controller.vision.library import LibraryPart, region_signature
 from controller.vision.pose import PoseEstimate, reduce_angle
+from controller.vision.signature import N_THETA
 from controller.vision.preprocess import Region
 
 NEWTON_STEPS = 4
+REFINE_HARMONICS = N_THETA // 2  # all: cutting harmonics off costs accuracy (measured)
 #: a rival match is "as good" when its mismatch is below max(AMBIGUITY_FACTOR * best, AMBIGUITY_MARGIN);
 #: renders of the library's parts match at <= 0.009 with rivals >= 0.04 (a part whose 180-deg rival
 #: is below 0.05 is measured 2-fold symmetric, so the flag marks the nearly symmetric band)
@@ -40,10 +42,11 @@ def _normalised(s: np.ndarray) -> np.ndarray:
 
 def _refine(spec: np.ndarray, n: int, tau0: float) -> tuple[float, float]:
     """Maximise c(tau) = irfft(spec)(tau) near tau0 by Newton steps; returns (tau, c(tau))."""
+    spec = spec[:REFINE_HARMONICS + 1]
     m = np.arange(len(spec), dtype=np.float64)
     w = np.full(len(spec), 2.0)
     w[0] = 1.0
-    if n % 2 == 0:
+    if n % 2 == 0 and len(spec) == n // 2 + 1:
         w[-1] = 1.0
     omega = 2.0 * math.pi / n
     tau = tau0

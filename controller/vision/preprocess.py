@@ -108,6 +108,12 @@ def otsu_threshold(hist: np.ndarray) -> int:
     return int(np.argmax(between))
 
 
+def shoelace(p: np.ndarray) -> float:
+    """Signed area of a closed polygon (N, 2); positive = clockwise on screen in the y-down image frame."""
+    x, y = p[:, 0], p[:, 1]
+    return 0.5 * float(np.dot(x[:-1], y[1:]) - np.dot(x[1:], y[:-1]) + x[-1] * y[0] - x[0] * y[-1])
+
+
 def _hist(img: np.ndarray) -> np.ndarray:
     return cv2.calcHist([img], [0], None, [256], [0, 256]).ravel()
 
@@ -169,27 +175,27 @@ def foreground_mask(gray: np.ndarray, name: str = "image") -> tuple[np.ndarray, 
 
 def _soft_coverage(gray: np.ndarray, fg: np.ndarray, filled: np.ndarray, bg_level: np.ndarray,
                    light: bool) -> np.ndarray:
-    """Fraction of each pixel covered by the part, from the raw gray between local part and background levels."""
-    g = gray.astype(np.float32)
+    """Fraction of each pixel covered by the part, from the raw gray between local part and background levels.
+
+    1 well inside the filled silhouette, 0 well outside; in the 4-px band along the edge
+    (g - background) / (part level - background), the part level being the local mean of the
+    part's own pixels nearby. (A skewed texture, bright speckles on dark rubber, biases that mean:
+    clipping the texture to its quantiles first fixed the area but cost angle accuracy, measured.)
+    """
     inner = cv2.erode(filled, _K3, iterations=2)
     outer = cv2.dilate(filled, _K3, iterations=2)
+    alpha = inner.astype(np.float32)
+    band = np.nonzero(outer > inner)
     solid_mask = (inner & fg) > 0  # part material (holes excluded) well inside the edge
+    g_level = gray.astype(np.float32)
     solid = solid_mask.astype(np.float32)
-    if solid_mask.any():
-        # clip the texture to its interquartile range first: a skewed texture (bright speckles on
-        # dark rubber) would otherwise pull the local part level away from the typical edge pixel
-        lo, hi = np.percentile(g[solid_mask], (25, 75))
-        g_level = np.clip(g, lo, hi)
-    else:
-        g_level = g
-    num = cv2.GaussianBlur(g_level * solid, (0, 0), 2.5)
-    den = cv2.GaussianBlur(solid, (0, 0), 2.5)
-    part_level = np.where(den > 1e-3, num / np.maximum(den, 1e-3), bg_level - 60.0 if light else bg_level + 60.0)
-    span = part_level - bg_level
-    span = np.where(np.abs(span) < MIN_CONTRAST, np.sign(span + 1e-6) * MIN_CONTRAST, span)
-    alpha = np.clip((g - bg_level) / span, 0.0, 1.0)
-    alpha[inner > 0] = 1.0
-    alpha[outer == 0] = 0.0
+    num = cv2.GaussianBlur(g_level * solid, (0, 0), 2.5)[band]
+    den = cv2.GaussianBlur(solid, (0, 0), 2.5)[band]
+    bg = bg_level[band]
+    fallback = bg - 60.0 if light else bg + 60.0
+    span = np.where(den > 1e-3, num / np.maximum(den, 1e-3), fallback) - bg
+    span = np.where(np.abs(span) < MIN_CONTRAST, np.where(span < 0, -MIN_CONTRAST, MIN_CONTRAST), span)
+    alpha[band] = np.clip((gray[band] - bg) / span, 0.0, 1.0)
     return alpha
 
 
@@ -205,8 +211,7 @@ def _subpixel_contour(coverage: np.ndarray) -> np.ndarray:
     contours, _ = cv2.findContours((up >= 0.5).astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
     line = max(contours, key=len).reshape(-1, 2).astype(np.float64)
     line = (line + 0.5) / u - 0.5  # fine pixel centres -> crop px
-    x, y = line[:, 0], line[:, 1]
-    signed = 0.5 * float(np.dot(x, np.roll(y, -1)) - np.dot(np.roll(x, -1), y))
+    signed = shoelace(line)
     # with y down, a positive shoelace sum runs clockwise on screen
     return line[::-1].copy() if signed > 0 else line
 
