@@ -20,25 +20,26 @@ class ProfileError(UserError):
 
 @dataclass(frozen=True)
 class Profile1D:
-    """Seven constant-jerk phases: start times (7,), boundary states p/v/a (8,), jerks (7,)."""
+    """Seven constant-jerk phases: start times t0 (7,) and per-phase polynomial coefficients
+    coef (4, 7) of p + v tau + a/2 tau^2 + j/6 tau^3."""
 
     t0: np.ndarray
-    p: np.ndarray
-    v: np.ndarray
-    a: np.ndarray
-    j: np.ndarray
+    coef: np.ndarray
     duration: float
+    end: float
+
+    @classmethod
+    def of(cls, t0: np.ndarray, p: np.ndarray, v: np.ndarray, a: np.ndarray, j: np.ndarray,
+           duration: float) -> "Profile1D":
+        return cls(t0, np.stack([p[:7], v[:7], a[:7] / 2.0, j / 6.0]), float(duration), float(p[-1]))
 
     def position(self, t: np.ndarray) -> np.ndarray:
         """Position at times t (clamped to [0, duration])."""
         t = np.minimum(np.maximum(t, 0.0), self.duration)
-        k = np.maximum(self.t0.searchsorted(t, side="right") - 1, 0)
+        k = self.t0.searchsorted(t, side="right") - 1  # t0[0] = 0 <= t: k >= 0
         tau = t - self.t0[k]
-        return self.p[k] + tau * (self.v[k] + tau * (self.a[k] / 2.0 + tau * self.j[k] / 6.0))
-
-    @property
-    def end(self) -> float:
-        return float(self.p[-1])
+        c = self.coef[:, k]
+        return c[0] + tau * (c[1] + tau * (c[2] + tau * c[3]))
 
 
 class ProfileMaker:
@@ -58,7 +59,7 @@ class ProfileMaker:
         """Time-optimal (or stretched to ``min_duration``) jerk-limited move from rest to rest."""
         if abs(goal - start) < 1e-12 and not min_duration:
             z = np.zeros(8)
-            return Profile1D(np.zeros(7), np.full(8, float(goal)), z, z, np.zeros(7), 0.0)
+            return Profile1D.of(np.zeros(7), np.full(8, float(goal)), z, z, np.zeros(7), 0.0)
         inp = self._inp
         inp.current_position = [float(start)]
         inp.target_position = [float(goal)]
@@ -77,6 +78,6 @@ class ProfileMaker:
         prof = self._traj.profiles[0][0]
         t = np.asarray(prof.t, dtype=float)
         t0 = np.concatenate([[0.0], np.cumsum(t)[:-1]])
-        return Profile1D(t0, np.asarray(prof.p, dtype=float), np.asarray(prof.v, dtype=float),
-                         np.asarray(prof.a, dtype=float), np.asarray(prof.j, dtype=float),
-                         float(self._traj.duration))
+        return Profile1D.of(t0, np.asarray(prof.p, dtype=float), np.asarray(prof.v, dtype=float),
+                            np.asarray(prof.a, dtype=float), np.asarray(prof.j, dtype=float),
+                            float(self._traj.duration))

@@ -10,12 +10,13 @@ naming the time and the place. Units mm, deg, s.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
 from controller.config import RobotConfig
 from controller.kinematics import RotaryDelta
-from controller.planning.collision import Movers, Solids, below_table, first_collision, robot_movers
+from controller.planning.collision import CONTACT_TOL_MM, Movers, Solids, collision_matrix, robot_movers
 from controller.planning.scene import Cylinder, Scene
 from controller.planning.timing import Limits, derivative_peaks
 
@@ -46,6 +47,30 @@ class World:
     phases: tuple[tuple[Solids, Movers], ...]
     table_z: float
     clearance: float
+
+    @cached_property
+    def union(self) -> tuple[Solids, Movers, np.ndarray, np.ndarray]:
+        """All solids and envelopes of every phase (by label), which pairs apply in each phase
+        (phases, solids, envelopes), and each phase's lowest envelope dz."""
+        solids: dict[str, int] = {}
+        movers: dict[str, int] = {}
+        s_rows, m_rows = [], []
+        for s, m in self.phases:
+            for k, label in enumerate(s.labels):
+                if label not in solids:
+                    solids[label] = len(s_rows)
+                    s_rows.append((label, s.x[k], s.y[k], s.radius[k], s.z_lo[k], s.z_hi[k], s.margin_z[k]))
+            for k, label in enumerate(m.labels):
+                if label not in movers:
+                    movers[label] = len(m_rows)
+                    m_rows.append((label, m.radius[k], m.dz_lo[k], m.dz_hi[k]))
+        mask = np.zeros((len(self.phases), len(s_rows), len(m_rows)), dtype=bool)
+        for p, (s, m) in enumerate(self.phases):
+            rows = [solids[x] for x in s.labels]
+            cols = [movers[x] for x in m.labels]
+            mask[p][np.ix_(rows, cols)] = True
+        lowest = np.array([float(m.dz_lo.min()) for _, m in self.phases])
+        return Solids.of(s_rows), Movers.of(m_rows), mask, lowest
 
     def phase_index(self, grip: np.ndarray) -> np.ndarray:
         """(n,) 0 before the first grip, 1 while gripping, 2 after the release (for a 3-phase world)."""
@@ -133,17 +158,15 @@ def check_trajectory(tr: Trajectory, world: World, robot: RobotConfig) -> list[s
         problems.append(f"TCP speed {peaks['tcp_speed']:.4g} mm/s exceeds {lim.tcp_speed:g}")
     if peaks["tcp_acc"] > lim.tcp_acc * (1 + LIMIT_SLACK):
         problems.append(f"TCP acceleration {peaks['tcp_acc']:.4g} mm/s^2 exceeds {lim.tcp_acc:g}")
-    # collisions, phase by phase
+    # collisions: every sample against the solids and envelopes of its phase, in one pass
+    solids, movers, mask, lowest = world.union
     phase = world.phase_index(tr.grip)
-    for p, (solids, movers) in enumerate(world.phases):
-        idx = np.flatnonzero(phase == p)
-        if len(idx) == 0:
-            continue
-        hit = first_collision(xyz[idx], solids, movers, world.clearance)
-        if hit is not None:
-            problems.append(f"{hit[1]} {at(int(idx[hit[0]]))}")
-        low = below_table(xyz[idx], movers, world.table_z)
-        if low.any():
-            problems.append(f"{'carried part' if p == 1 else 'end effector'} goes below the table "
-                            f"{at(int(idx[np.argmax(low)]))}")
+    hit = collision_matrix(xyz, solids, movers, world.clearance) & mask[phase]
+    if hit.any():
+        i, k, m = np.argwhere(hit)[0]
+        problems.append(f"{movers.labels[m]} hits {solids.labels[k]} {at(int(i))}")
+    low = xyz[:, 2] + lowest[phase] < world.table_z - CONTACT_TOL_MM
+    if low.any():
+        i = int(np.argmax(low))
+        problems.append(f"{'carried part' if tr.grip[i] else 'end effector'} goes below the table {at(i)}")
     return problems
