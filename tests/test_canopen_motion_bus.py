@@ -248,3 +248,33 @@ def test_inverted_axis_and_gear_scale():
         emulator = sim["a0"]
         counts = emulator._motor.position + emulator._offset
         assert counts == pytest.approx(-2.0 * 4096 * 7.5 / 360.0, abs=3)
+
+
+def test_homing_mode6_where_the_mode_list_has_it(tmp_path):
+    own = sim_config(1).resolve("eds/deltacell_sim_drive.eds").read_text()
+    with_homing = tmp_path / "homing.eds"
+    with_homing.write_text(own.replace("DefaultValue=0x00000185", "DefaultValue=0x000001A5"))  # + bit 5
+    config = sim_config(2, eds=with_homing, axis={"homing": "mode6", "homing_method": 37})
+    with sim_cell(config) as (sim, bus):
+        bus.enable()
+        bus.stream(ramp(0.0, 3.0, 200))
+        assert bus.wait_idle(3.0)
+        assert not any(a.homed for a in bus.read().axes)
+        bus.home()  # method 37: the current position becomes the home offset (0)
+        state = bus.read()
+        assert all(a.homed for a in state.axes)
+        assert [a.position_deg for a in state.axes] == pytest.approx([0.0, 0.0], abs=0.005)
+        assert all(a.drive_state == DriveState.OPERATION_ENABLED for a in state.axes)  # as before homing
+        bus.stream(ramp(0.0, 1.0, 100))
+        assert bus.wait_idle(3.0), bus.read().fault
+
+
+def test_latency_probe_matches_the_first_cycle_that_sent_a_value():
+    from drivers.cia402.cyclic import LatencyProbe
+
+    probe = LatencyProbe()
+    for cycle, (t, sp) in enumerate([(0.000, 10), (0.002, 20), (0.004, 20), (0.006, 30)]):
+        probe.sent(cycle, t, sp)
+    probe.reported(0.0075, 21)  # 20 +- 1 rounding: first sent at 0.002
+    probe.reported(0.0080, 10)  # the first cycle of the probe: its run may have begun earlier
+    assert probe.samples == pytest.approx([0.0055])
