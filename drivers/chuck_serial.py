@@ -124,13 +124,13 @@ class SerialChuck(Chuck):
             self._transact(proto.GRIP)
             self._commanded = "grip"
             self._holding = False
-            state = self._wait(lambda s: s.vacuum_kpa >= self.grip_vacuum_kpa, timeout_s)
-            if state is None:
-                last = self._status()
-                raise DriverError(f"chuck {self.port}: grip not confirmed: vacuum {last.vacuum_kpa:.1f} kPa "
-                                  f"below {self.grip_vacuum_kpa:.1f} kPa after {timeout_s:.2f} s (no part?)")
-            self._holding = True
-            return state
+        done, state = self._wait(lambda s: s.vacuum_kpa >= self.grip_vacuum_kpa, timeout_s)
+        if not done:
+            raise DriverError(f"chuck {self.port}: grip not confirmed: vacuum {state.vacuum_kpa:.1f} kPa "
+                              f"below {self.grip_vacuum_kpa:.1f} kPa after {timeout_s:.2f} s (no part?)")
+        with self._lock:
+            self._holding = self._commanded == "grip"
+        return state
 
     def release(self, timeout_s: float = 0.5) -> ChuckState:
         """Vacuum off (blow-off), then wait until the reading falls below ``release_vacuum_kpa``."""
@@ -139,12 +139,11 @@ class SerialChuck(Chuck):
             self._transact(proto.RELEASE)
             self._commanded = "release"
             self._holding = False
-            state = self._wait(lambda s: s.vacuum_kpa < self.release_vacuum_kpa, timeout_s)
-            if state is None:
-                last = self._status()
-                raise DriverError(f"chuck {self.port}: release not confirmed: vacuum still {last.vacuum_kpa:.1f} kPa "
-                                  f"after {timeout_s:.2f} s")
-            return state
+        done, state = self._wait(lambda s: s.vacuum_kpa < self.release_vacuum_kpa, timeout_s)
+        if not done:
+            raise DriverError(f"chuck {self.port}: release not confirmed: vacuum still {state.vacuum_kpa:.1f} kPa "
+                              f"after {timeout_s:.2f} s")
+        return state
 
     def read(self) -> ChuckState:
         """Poll the chuck. A held part whose vacuum falls below the grip threshold latches 'vacuum lost'."""
@@ -170,14 +169,17 @@ class SerialChuck(Chuck):
             self._holding = False
         return ChuckState(self._commanded, gripped, status.vacuum_kpa, self._fault)
 
-    def _wait(self, done, timeout_s: float) -> ChuckState | None:
+    def _wait(self, done, timeout_s: float) -> tuple[bool, ChuckState]:
+        """Poll until ``done(state)`` or the timeout: (done, last state). The lock is taken per poll,
+        so a monitor's read() is not held up for the whole confirmation."""
         deadline = time.monotonic() + timeout_s
         while True:
-            state = self._to_state(self._status())
+            with self._lock:
+                state = self._to_state(self._status())
             if done(state):
-                return state
+                return True, state
             if time.monotonic() >= deadline:
-                return None
+                return False, state
             time.sleep(POLL_PERIOD_S)
 
     def _status(self) -> proto.Status:

@@ -188,6 +188,21 @@ def test_leak_never_seals(bench, chuck):
     assert bench.events == ["grip"]
 
 
+def test_read_from_another_thread_is_not_held_up_by_a_grip_wait(bench, chuck):
+    import threading
+
+    bench.emu.inject(ChuckFault.LEAK)
+    errors = []
+    grip = threading.Thread(target=lambda: errors.append(pytest.raises(DriverError, chuck.grip, timeout_s=2.0)))
+    grip.start()
+    while bench.emu.valve != "GRIP":
+        time.sleep(0.005)
+    state = chuck.read()  # served between the grip's status polls
+    assert grip.is_alive() and state.commanded == "grip" and not state.gripped
+    grip.join()
+    assert "grip not confirmed" in str(errors[0].value)
+
+
 def test_supply_lost_is_a_nak(bench, chuck):
     bench.emu.inject(ChuckFault.SUPPLY_LOST)
     with pytest.raises(ChuckNak, match=r"NAK 4 \(DEVICE_FAULT\)") as exc:
