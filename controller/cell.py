@@ -134,6 +134,8 @@ class CellController:
         self._holding = threading.Event()  # the chuck holds a part (vacuum must stay up)
         #: called with (Motion, scene dict) for every plan made (run --plots, benches)
         self.plan_listeners: list = []
+        #: TCP error (mm, deg) against the plan when the chuck acted last: {"grip": .., "release": ..}
+        self._tool_errors: dict[str, tuple[float, float]] = {}
         self._calibration = self._initial_calibration()
         self._closed = threading.Event()
         self._monitor = threading.Thread(target=self._monitor_loop, name="cell-monitor", daemon=True)
@@ -915,10 +917,19 @@ class CellController:
             if len(piece):
                 self._play(piece)
             action = actions[k]
+            if action is not None:
+                self._tool_errors[action] = self._pose_error(q[bounds[k + 1] - 1])
             if action == "grip":
                 self._chuck_act(Event.GRIP, Event.GRIPPED, True)
             elif action == "release":
                 self._chuck_act(Event.RELEASE, Event.RELEASED, False)
+
+    def _pose_error(self, q_planned: np.ndarray) -> tuple[float, float]:
+        """(mm, deg) between the TCP the axes really hold now and the planned one (FK of both)."""
+        st = self.backend.bus.read()
+        q = np.array([a.position_deg for a in st.axes][:4], float)
+        p, want = np.asarray(self.services.fk(q), float), np.asarray(self.services.fk(q_planned), float)
+        return float(np.linalg.norm(p[:3] - want[:3])), float(abs(p[3] - want[3]))
 
     def _chuck_act(self, begin: Event, end: Event, grip: bool) -> None:
         with self._sm.lock:
@@ -1131,6 +1142,7 @@ class CellController:
             self._check_abort()
             self._sm.fire(Event.PLANNED, expect=CellState.PLAN)
         t_exec = time.monotonic()
+        self._tool_errors = {}
         timing_ms = {"image_to_motion": (t_exec - t_image) * 1e3, "capture_to_acquired": (t_acquired - t_image) * 1e3,
                      "acquired_to_motion": (t_exec - t_acquired) * 1e3}
         if approach is not None:
@@ -1158,6 +1170,8 @@ class CellController:
                 "verified_by_vision": ver.measured, "vision_error_mm": ver.error_mm,
                 "vision_error_deg": ver.error_deg, "image_to_motion_ms": timing_ms["image_to_motion"],
                 "timing_ms": timing_ms,
+                "grip_tcp_error": self._tool_errors.get("grip"),  # (mm, deg): axes vs plan at grip
+                "release_tcp_error": self._tool_errors.get("release"),
                 "plan_ms": motion.summary.get("plan_ms"), "motion_s": motion.duration_s,
                 "executed_s": executed_s, "pick_pose": a.to_json(), "place_pose": b.to_json(),
                 "acquire_ms": acq.get("elapsed_ms")}

@@ -218,6 +218,8 @@ def _report(ctl, store, sim, snapshots, injected, t0, opts, config, first_id: in
                           "plan_ms": _r(rec.get("plan_ms")), "acquire_ms": _r(rec.get("acquire_ms")),
                           "timing_ms": {k: _r(v) for k, v in (rec.get("timing_ms") or {}).items()},
                           "motion_s": _r(rec.get("motion_s")),
+                          "release_tcp_error": rec.get("release_tcp_error"),
+                          "verified_by_vision": rec.get("verified_by_vision"),
                           "reason": rec.get("reason")})
         ok = log["outcome"] == "done" and len(steps) == len(config.cell.tasks) and all(s["ok"] for s in steps)
         all_ok &= ok
