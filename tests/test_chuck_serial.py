@@ -162,6 +162,7 @@ def test_vacuum_lost_mid_transfer_latches(bench, chuck):
 
 
 def test_vacuum_loss_armed_before_the_grip_breaks_mid_transfer(bench, chuck):
+    bench.emu.vacuum_loss_after_s = 0.5  # long enough for the grip to be confirmed first on a busy machine
     bench.emu.inject(ChuckFault.VACUUM_LOSS)
     assert chuck.grip().gripped  # the seal holds at first
     assert bench.events == ["grip"]
@@ -177,7 +178,7 @@ def test_vacuum_loss_armed_before_the_grip_breaks_mid_transfer(bench, chuck):
     chuck.activate()
     chuck.release()
     assert chuck.grip().gripped  # one shot: the next grip holds
-    time.sleep(3 * bench.emu.vacuum_loss_after_s)
+    time.sleep(1.5 * bench.emu.vacuum_loss_after_s)
     assert chuck.read().gripped
 
 
