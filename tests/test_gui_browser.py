@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from test_gui_browser_fake_cell import FakeGuiCell, add_pending_routes, make_plan, serve_gui
+from test_gui_browser_fake_cell import FakeGuiCell, make_plan, serve_gui
 
 CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
 CHROMEDRIVER = shutil.which("chromedriver") or "/usr/bin/chromedriver"
@@ -56,7 +56,6 @@ def browser():
 def served(browser):
     cell = FakeGuiCell()
     s = serve_gui(cell)
-    add_pending_routes(s.server.config.app, cell)
     yield s
     browser.get("about:blank")  # close the page's event stream so the server stops at once
     s.close()
@@ -319,5 +318,4 @@ def serve_gui_on(port: int, cell: FakeGuiCell, sessions):
     """Serve ``cell`` on ``port`` keeping an existing session store (a restarted daemon)."""
     s = serve_gui(cell, port=port)
     s.sessions._sessions.update(sessions._sessions)
-    add_pending_routes(s.server.config.app, cell)
     return s

@@ -7,7 +7,7 @@ frame) -> PLAN (a lift-over pick-and-place trajectory whose joint angles come fr
 real controller.kinematics IK, sampled at the control period) -> EXECUTE (the joints
 follow the trajectory in real time, status at 50 Hz) -> VERIFY -> IDLE.
 
-``serve_gui(cell)`` runs the API on 127.0.0.1 with uvicorn in a thread and returns the
+``serve_gui(cell)`` runs the real API (library, log, geometry included) on 127.0.0.1 with uvicorn in a thread and returns the
 page URL with a one-time login code.
 """
 from __future__ import annotations
@@ -48,15 +48,16 @@ def px_to_table(u: float, v: float) -> tuple[float, float]:
 
 
 def make_acquisition() -> dict:
-    parts = []
-    for label, role, u, v, a, r, _h in SCENE_PARTS:
+    parts, robot_parts = [], []
+    for label, role, u, v, a, r, h in SCENE_PARTS:
         x, y = px_to_table(u, v)
         parts.append({"label": label, "score": 0.97 if label else 0.31, "centroid_px": [u, v],
                       "angle_deg": a, "symmetry": 1, "scale": 1.0, "radius_px": r,
                       "area_px": int(np.pi * r * r * 0.7), "flipped": False, "role": role,
-                      "flags": [] if label else ["unknown"], "robot": {"x": x, "y": y, "yaw_deg": -a}})
+                      "flags": [] if label else ["touching_parts"]})
+        robot_parts.append({"label": label, "x": x, "y": y, "yaw_deg": -a, "radius_mm": r * MM_PER_PX, "height_mm": h})
     return {"image": "frame-0001.png", "size_px": [500, 500], "method": "fd", "pose": "fft",
-            "elapsed_ms": 3.2, "parts": parts}
+            "elapsed_ms": 3.2, "parts": parts, "robot_parts": robot_parts}
 
 
 def render_frame() -> bytes:
@@ -87,13 +88,12 @@ def make_plan(robot: RobotConfig, clearance: float = 10.0) -> FakePlan:
     """A lift-over pick-and-place (home -> pick -> place -> home) with real IK joint angles."""
     kin = RotaryDelta.from_config(robot)
     acq = make_acquisition()
-    pick, place = acq["parts"][0], acq["parts"][1]
-    obstacles = [{"x": p["robot"]["x"], "y": p["robot"]["y"], "radius_mm": p["radius_px"] * MM_PER_PX,
-                  "height_mm": h} for p, (*_, h) in zip(acq["parts"][2:], SCENE_PARTS[2:])]
-    pick_h, place_h = SCENE_PARTS[0][6], SCENE_PARTS[1][6]
+    pick, place = acq["robot_parts"][0], acq["robot_parts"][1]
+    obstacles = [{k: p[k] for k in ("x", "y", "radius_mm", "height_mm")} for p in acq["robot_parts"][2:]]
+    pick_h, place_h = pick["height_mm"], place["height_mm"]
     lift = TABLE_Z + max(o["height_mm"] for o in obstacles) + pick_h + 4 * clearance + 60
-    p_pick = (pick["robot"]["x"], pick["robot"]["y"], TABLE_Z + pick_h)
-    p_place = (place["robot"]["x"], place["robot"]["y"], TABLE_Z + place_h + pick_h)
+    p_pick = (pick["x"], pick["y"], TABLE_Z + pick_h)
+    p_place = (place["x"], place["y"], TABLE_Z + place_h + pick_h)
     waypoints = [HOME, (p_pick[0], p_pick[1], lift), p_pick, p_pick, (p_pick[0], p_pick[1], lift),
                  (p_place[0], p_place[1], lift), p_place, p_place, (p_place[0], p_place[1], lift), HOME]
     yaws = [0.0, 30.0, 30.0, 30.0, 30.0, 0.0, 0.0, 0.0, 0.0, 0.0]
@@ -147,6 +147,7 @@ class FakeGuiCell:
         self._acq: dict | None = None
         self._plan: FakePlan | None = None
         self._cycle_id = 0
+        self._log: list[dict] = []
         self._abort = threading.Event()
         self._closed = threading.Event()
         self._status_period = 1.0 / status_hz
@@ -260,6 +261,10 @@ class FakeGuiCell:
                 time.sleep(0.005)
             self._sm.fire(Event.EXECUTED, expect=CellState.EXECUTE)
             self._sm.fire(Event.DONE, expect=CellState.VERIFY)
+            self._log.append({"id": self._cycle_id, "started_at": self._cycle["started_at"], "ended_at": time.time(),
+                              "outcome": "done", "ok": True,
+                              "steps": [{"pick": self._cycle["pick"], "place": self._cycle["place"], "ok": True,
+                                         "placement_error_mm": 0.31, "placement_error_deg": 0.12}]})
             self._publish({"type": "cycle", "data": {"id": self._cycle_id, "ok": True}})
             self._publish({"type": "log", "data": {"level": "info", "message": f"cycle {self._cycle_id} done",
                                                    "at": time.time(), "cycle_id": self._cycle_id, "state": "IDLE"}})
@@ -344,6 +349,9 @@ class FakeGuiCell:
     def calibrate(self, correspondences=None) -> dict:
         raise UserError("calibrate is not simulated by this fake")
 
+    def recent_cycles(self, n: int) -> list[dict]:
+        return [dict(c) for c in reversed(self._log)][:n]
+
     def last_acquisition(self):
         return self._acq
 
@@ -389,8 +397,12 @@ def serve_gui(cell: FakeGuiCell, port: int = 0, session_ttl_s: float = 3600.0) -
     port = sock.getsockname()[1]
     sessions = SessionStore(session_ttl_s)
     tokens = TokenStore({"t" * 32: "operator", "v" * 32: "viewer"})
+    robot = cell.robot.model_dump()
     settings = ApiSettings(tcp_host="127.0.0.1", tcp_port=port, sim=True, lock_lease_s=5.0,
-                           jog_speed_max=cell.robot.jog_speed_max, min_status_hz=20.0)
+                           jog_speed_max=cell.robot.jog_speed_max, min_status_hz=20.0, library_dir=LIBRARY_DIR,
+                           tasks=({"pick": "bracket", "place": "plate2", "method": None},),
+                           robot={k: robot[k] for k in ("base_radius", "platform_radius", "upper_arm", "forearm",
+                                                        "tool_length")})
     app = build_api(cell, tokens, settings, sessions=sessions)
     server = uvicorn.Server(uvicorn.Config(app, log_level="warning", lifespan="off", timeout_graceful_shutdown=1))
     thread = threading.Thread(target=server.run, kwargs={"sockets": [sock]}, daemon=True)
@@ -403,33 +415,3 @@ def serve_gui(cell: FakeGuiCell, port: int = 0, session_ttl_s: float = 3600.0) -
     base = f"http://127.0.0.1:{port}"
     return ServedGui(f"{base}/?code={sessions.issue_code('operator')}", base, cell, sessions, server, thread)
 
-
-def add_pending_routes(served_app, cell: FakeGuiCell) -> None:
-    """GET /api/library, /api/library/NAME.png and /api/log in the shape docs/gui.md asks the
-    daemon for (not yet served by controller/api/app.py; no auth here: test fixture only)."""
-    from fastapi import HTTPException
-    from fastapi.responses import Response
-
-    import tomllib
-
-    app = served_app.fastapi
-    meta = tomllib.loads((LIBRARY_DIR / "parts.toml").read_text())["parts"]
-
-    @app.get("/api/library")
-    def library() -> dict:
-        parts = [{"name": name, "thumbnail": f"/api/library/{name}.png", **{k: v for k, v in meta[name].items()
-                  if k in ("height_mm", "radius_mm", "symmetry", "material")}} for name in sorted(meta)]
-        return {"parts": parts, "methods": ["fd", "svm", "fused"], "default_method": "fd",
-                "tasks": [{"pick": "bracket", "place": "plate2", "method": None}]}
-
-    @app.get("/api/library/{name}.png")
-    def thumbnail(name: str) -> Response:
-        if name not in meta:
-            raise HTTPException(404, f"no part {name!r} in the library")
-        return Response((LIBRARY_DIR / f"{name}.png").read_bytes(), media_type="image/png")
-
-    @app.get("/api/log")
-    def cycle_log(n: int = 20) -> dict:
-        return {"cycles": [{"id": i, "started_at": time.time() - 5 * (cell._cycle_id - i), "ok": True, "duration_s": 1.9,
-                            "steps": [{"pick": "bracket", "place": "plate2", "ok": True, "placement_error_mm": 0.31,
-                                       "placement_error_deg": 0.12}]} for i in range(cell._cycle_id, 0, -1)][:n]}

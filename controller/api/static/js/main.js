@@ -328,9 +328,8 @@ async function boot() {
       if (gui.loginProblem) banner(gui.loginProblem);
     }
   }
-  await initScene();
-  link.start();
-  await loadAll();
+  link.start(); // live state first; the 3D view (2 MB of three.js to parse) comes in parallel
+  await Promise.all([loadAll(), initScene()]);
   requestAnimationFrame(frame);
   gui.ready = true;
 }

@@ -4,10 +4,11 @@ import { partKind } from "./camera_view.js";
 
 /**
  * A part's pose for the table: robot-frame mm/deg when the daemon has mapped it through the
- * calibration (keys `table` {x, y, yaw_deg}, or x_mm/y_mm/yaw_deg), else image px/deg.
+ * calibration (the acquisition's `robot_parts[i]`, same order as `parts`, or a per-part
+ * `robot` {x, y, yaw_deg}), else image px/deg.
  */
-export function partPose(part) {
-  const t = part.table || part.pose_mm || part.robot;
+export function partPose(part, robotPart = null) {
+  const t = robotPart || part.robot || part.table;
   if (t && typeof t.x === "number") return { x: t.x, y: t.y, yaw: t.yaw_deg ?? t.yaw, unit: "mm" };
   if (typeof part.x_mm === "number") return { x: part.x_mm, y: part.y_mm, yaw: part.yaw_deg, unit: "mm" };
   return { x: part.centroid_px[0], y: part.centroid_px[1], yaw: part.angle_deg, unit: "px" };
@@ -21,8 +22,9 @@ export function renderPartsTable(tbody, unitCell, acquisition) {
     return null;
   }
   let unit = null;
-  for (const part of acquisition.parts) {
-    const pose = partPose(part);
+  const robotParts = Array.isArray(acquisition.robot_parts) ? acquisition.robot_parts : [];
+  acquisition.parts.forEach((part, i) => {
+    const pose = partPose(part, robotParts[i]);
     unit = unit || pose.unit;
     const kind = partKind(part);
     const flags = part.flags && part.flags.length ? ` (${part.flags.join(", ")})` : "";
@@ -33,7 +35,7 @@ export function renderPartsTable(tbody, unitCell, acquisition) {
       el("td", { class: "num" }, fmt(pose.y, 1)),
       el("td", { class: "num" }, fmt(pose.yaw, 1)),
       el("td", {}, part.role || "obstacle", flags)));
-  }
+  });
   if (unitCell) unitCell.textContent = unit === "mm" ? "x, y in mm (robot frame), yaw in deg" : "x, y in px (image), yaw in deg";
   return unit;
 }

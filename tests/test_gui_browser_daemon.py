@@ -1,0 +1,146 @@
+"""The operator page against the real `deltacell daemon --sim` in headless Chromium.
+
+The daemon runs as a subprocess on a copy of config/ (calibrate writes [calibration] back
+to its config file) with its own state dir. The simulated camera is calibrated through
+the API from its known pose (test setup, as `deltacell run --sim` does); everything else
+is done from the page: take control, power on, start one cycle, see the acquisition
+overlay and the planned path, press e-stop. Screenshots go to tests/artifacts/.
+"""
+from __future__ import annotations
+
+import json
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from test_gui_browser import ARTIFACTS, CHROMEDRIVER, CHROMIUM, click, launch_chromium, open_page, shot, wait_for
+
+REPO = Path(__file__).resolve().parent.parent
+
+pytest.importorskip("selenium.webdriver")
+pytestmark = [pytest.mark.browser, pytest.mark.slow,
+              pytest.mark.skipif(not (Path(CHROMIUM).exists() and Path(CHROMEDRIVER).exists()),
+                                 reason="needs Debian's chromium and chromium-driver (.ci/run installs them)")]
+
+
+def deltacell(*args: str, timeout: float = 30) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "controller.cli", *args], capture_output=True, text=True,
+                          timeout=timeout, cwd=REPO)
+
+
+@pytest.fixture
+def daemon(tmp_path):
+    config_dir = tmp_path / "config"
+    shutil.copytree(REPO / "config", config_dir, ignore=shutil.ignore_patterns("*.skops", "*.tmp"))
+    state = tmp_path / "state"
+    state.mkdir()
+    log = open(tmp_path / "daemon.log", "w")
+    proc = subprocess.Popen([sys.executable, "-m", "controller.cli", "daemon", "--sim",
+                             "--config", str(config_dir / "sim.toml"), "--state-dir", str(state), "--tcp-port", "0"],
+                            stdout=log, stderr=subprocess.STDOUT, cwd=REPO)
+    try:
+        deadline = time.monotonic() + 60
+        while not (state / "daemon.sock").exists():
+            if proc.poll() is not None or time.monotonic() > deadline:
+                raise AssertionError(f"the daemon did not come up: {(tmp_path / 'daemon.log').read_text()[-2000:]}")
+            time.sleep(0.1)
+        calibrate_from_sim_truth(config_dir / "sim.toml", state)
+        yield state
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        try:
+            proc.wait(timeout=20)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+        log.close()
+        ARTIFACTS.mkdir(exist_ok=True)
+        shutil.copy(tmp_path / "daemon.log", ARTIFACTS / "daemon.log")
+
+
+def calibrate_from_sim_truth(config_path: Path, state: Path) -> None:
+    """POST /api/calibrate with the sim camera's true correspondences (over the Unix socket)."""
+    import httpx
+
+    from controller.config import load_config
+    from controller.sim_run import sim_correspondences
+
+    tokens = json.loads((state / "tokens.json").read_text())["tokens"]
+    token = next(t for t, role in tokens.items() if role == "operator")
+    rows = [list(r) for r in sim_correspondences(load_config(config_path), 0.0)]
+    with httpx.Client(transport=httpx.HTTPTransport(uds=str(state / "daemon.sock")), base_url="http://daemon",
+                      headers={"Authorization": f"Bearer {token}"}, timeout=20) as client:
+        lock = client.post("/api/lock", json={"holder": "test setup"}).json()["lock_id"]
+        res = client.post("/api/calibrate", json={"correspondences": rows}, headers={"X-Deltacell-Lock": lock})
+        assert res.status_code == 200, res.text
+        client.request("DELETE", "/api/lock", headers={"X-Deltacell-Lock": lock})
+
+
+@pytest.fixture
+def page():
+    drv = launch_chromium()
+    drv.set_script_timeout(20)
+    yield drv
+    drv.quit()
+
+
+def until_settled(page, wanted: str, timeout: float) -> str:
+    """Wait until the state is ``wanted`` or a latched FAULT/ESTOP; return it."""
+    return wait_for(page, f"['{wanted}', 'FAULT', 'ESTOP'].includes(window.__gui.status.state) && window.__gui.status.state",
+                    timeout=timeout, what=wanted)
+
+
+def reset_from_page(page) -> None:
+    wait_for(page, "!document.querySelector('#btn-reset').disabled", what="reset usable")
+    click(page, "#btn-reset")
+    wait_for(page, "window.__gui.status.state === 'DISABLED'", what="DISABLED")
+
+
+def test_one_cycle_from_the_page_on_the_simulated_cell(daemon, page):
+    got = deltacell("gui", "--no-browser", "--state-dir", str(daemon))
+    assert got.returncode == 0, got.stderr
+    url = got.stdout.strip().splitlines()[-1]
+    assert url.startswith("http://127.0.0.1:") and "?code=" in url
+    open_page(page, url)
+    assert page.find_element("css selector", "#state-badge").text == "DISABLED"
+    click(page, "#btn-lock")
+    # the simulated drives share this machine with the whole test run: a heartbeat lost under load
+    # is a real fault the page must show; reset it from the page and try again (at most twice)
+    for attempt in range(3):
+        wait_for(page, "!document.querySelector('#btn-power').disabled", what="power-on usable")
+        click(page, "#btn-power")
+        if until_settled(page, "IDLE", 60) == "IDLE":
+            wait_for(page, "!document.querySelector('#btn-start').disabled", what="start usable")
+            click(page, "#btn-start")
+            wait_for(page, "window.__gui.status.state !== 'IDLE'", what="cycle started")
+            if until_settled(page, "IDLE", 120) == "IDLE":
+                break
+        assert page.find_element("css selector", "#fault-box").is_displayed()
+        shot(page, f"daemon-fault-{attempt}")
+        reset_from_page(page)
+    else:
+        pytest.fail("three faults in a row on the simulated cell: " + (ARTIFACTS / "daemon.log").name)
+    wait_for(page, "window.__gui.acquisition && window.__gui.tr", what="acquisition and plan")
+    # the overlay: every acquired region drawn over a loaded camera frame, at least two targets
+    wait_for(page, "document.querySelector('#camera-img').naturalWidth > 0", what="camera frame")
+    parts = page.execute_script("return window.__gui.acquisition.parts")
+    assert int(page.find_element("css selector", "#camera-overlay").get_attribute("data-parts")) == len(parts)
+    assert sum(p["role"] == "target" for p in parts) == 2
+    assert len(page.find_elements("css selector", "#parts-body tr")) == len(parts)
+    # the path: all three steps drawn, from the same trajectory the axes received
+    assert page.execute_script("return window.__gui.scene.pathStats().steps") == ["step0", "step1", "step2"]
+    worst = page.execute_script(
+        "const g = window.__gui; let w = 0; for (let i = 0; i < g.tr.n; i += 7) { const f = g.fk(g.tr.q[i]);"
+        " w = Math.max(w, Math.hypot(f.x - g.tr.xyz[i][0], f.y - g.tr.xyz[i][1], f.z - g.tr.xyz[i][2])); } return w;")
+    assert worst < 0.5, f"the page's FK of the plan's joints is {worst} mm off its xyz"
+    page.execute_script("window.scrollTo(0, 0)")
+    shot(page, "daemon-after-cycle")
+    click(page, "#btn-estop")
+    wait_for(page, "window.__gui.status.state === 'ESTOP'", what="ESTOP")
+    assert page.find_element("css selector", "#fault-box").is_displayed()
+    shot(page, "daemon-estop")
