@@ -1112,14 +1112,7 @@ class CellController:
         frame = self._capture()
         self._checkpoint(Event.CAPTURED, step)
         t_image = frame.timestamp_s
-        try:
-            acq = self.services.acquire(frame.image, (pick_label, place_label), method)
-        except UserError as exc:
-            raise self._step_abort(step, f"acquire: {exc}")
-        parts = robot_parts(acq, self._calibration, self.services.part_heights,
-                            cfg.unknown_part_height_mm, ctx, self.services.grip_offsets)
-        self._last_acq = {**acq, "robot_parts": [p.to_json() for p in parts]}
-        self._publish({"type": "acquisition", "data": {"parts": len(parts), "method": method}})
+        acq, parts = self._see(frame, step, method, ctx, "acquire")
         try:
             a = find_part(parts, pick_label, "pick", ctx)
             b = find_part(parts, place_label, "place", ctx, exclude=a)
@@ -1152,14 +1145,7 @@ class CellController:
             self._check_abort()
             self._sm.fire(Event.EXECUTED, expect=CellState.EXECUTE)
         executed_s = time.monotonic() - t_exec
-        frame2 = self._capture()
-        try:
-            acq2 = self.services.acquire(frame2.image, (pick_label, place_label), method)
-        except UserError as exc:
-            raise self._step_abort(step, f"verify: {exc}")
-        parts2 = robot_parts(acq2, self._calibration, self.services.part_heights,
-                             cfg.unknown_part_height_mm, ctx, self.services.grip_offsets)
-        self._last_acq = {**acq2, "robot_parts": [p.to_json() for p in parts2]}
+        _, parts2 = self._see(self._capture(), step, method, ctx, "verify")
         ver = verify_placement(parts2, a, b, tolerance_mm=cfg.placement_tolerance_mm,
                                tolerance_deg=cfg.placement_tolerance_deg)
         if not ver.ok:
@@ -1175,6 +1161,18 @@ class CellController:
                 "plan_ms": motion.summary.get("plan_ms"), "motion_s": motion.duration_s,
                 "executed_s": executed_s, "pick_pose": a.to_json(), "place_pose": b.to_json(),
                 "acquire_ms": acq.get("elapsed_ms")}
+
+    def _see(self, frame: Frame, step: dict, method: str, ctx: CycleContext, what: str):
+        """Acquire ``frame`` with the step's targets: (acquire JSON, robot-frame parts)."""
+        try:
+            acq = self.services.acquire(frame.image, (step["pick"], step["place"]), method)
+        except UserError as exc:
+            raise self._step_abort(step, f"{what}: {exc}")
+        parts = robot_parts(acq, self._calibration, self.services.part_heights,
+                            self.config.cell.unknown_part_height_mm, ctx, self.services.grip_offsets)
+        self._last_acq = {**acq, "robot_parts": [p.to_json() for p in parts]}
+        self._publish({"type": "acquisition", "data": {"parts": len(parts), "method": method, "for": what}})
+        return acq, parts
 
     def _approach_motion(self, motion: Motion, obstacles: list[dict]) -> Motion | None:
         """A plan_move to the motion's first row when the robot is not there (None if it is)."""
