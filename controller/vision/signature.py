@@ -15,8 +15,8 @@ import functools
 import cv2
 import numpy as np
 
-N_THETA = 720  # divisible by 2, 3, 4, 5, 6, 8, 9, 10, 12
-D_RHO_PX = 0.5
+N_THETA = 360  # divisible by 2, 3, 4, 5, 6, 8, 9, 10, 12; more gains no accuracy (Fourier refinement)
+D_RHO_PX = 1.0  # radial step; finer gains no accuracy (measured)
 MAX_SYMMETRY = 24
 SYMMETRY_TOLERANCE = 0.025  # energy fraction of the harmonics a k-fold symmetry forbids (texture at
 # the edge leaves ~1 % in a truly symmetric part's reference)
