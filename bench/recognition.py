@@ -18,6 +18,8 @@ Two more studies on the same kind of workspaces:
 - ablation "svm_texture" / "fused_texture": the SVM on GLCM + gray level only
   (appearance without shape, close to the paper's SVM whose HOG cell was the
   whole crop): it confuses parts of the same material, fused does not;
+- orientation: the SVM on moment-oriented crops vs on axis-aligned crops
+  (both trained on rotated samples);
 - unknown objects: a library without UNKNOWN_PARTS (their model trained
   too) sees all 14 parts; known parts must be recognised, the others get
   label null (the SVM alone cannot reject them).
@@ -121,6 +123,28 @@ def recognised_pairs(recognisers: dict, scene) -> dict:
         answers = [recognise(r, scene.image).label for r in regions]
         out[name] = [(t.label, (answers[i] if i is not None else None) or NONE) for t, i in zip(scene.truth, found)]
     return out
+
+
+def orientation_study(library, seed: int, n_workspaces: int, flip: float) -> None:
+    """SVM with crops turned to the region's moment orientation vs axis-aligned crops (both trained
+    on randomly rotated samples): held-out and workspace accuracy, training time."""
+    from tqdm import tqdm
+
+    print(f"\norientation: moment-normalised crops vs training on rotations only ({n_workspaces} workspaces)")
+    for orient in (True, False):
+        with Clock() as c:
+            samples = svm.synthesised_set(library, seed=seed, orient=orient, show_progress=False)
+            model = svm.train_library_model(library, samples, seed=seed, fusion=False)
+        recognise = get_recogniser("svm", library, model=model)
+        pairs = []
+        for scene in tqdm(workspaces(library.names, n_workspaces, seed + 11, flip), total=n_workspaces,
+                          desc=f"orient={orient}", unit="ws"):
+            pairs += recognised_pairs({"svm": recognise}, scene)["svm"]
+        ok = sum(t == p for t, p in pairs)
+        print(f"  {'moment-oriented' if orient else 'axis-aligned   '} crops: held-out {model.info.heldout_accuracy:.3f}, "
+              f"workspaces {ok}/{len(pairs)} ({100 * ok / len(pairs):.2f} %), C={model.info.C:g} "
+              f"gamma={model.info.gamma:.3g}, synthesis + training {c.wall_ms / 1e3:.1f} s wall, "
+              f"{c.cpu_ms / 1e3:.1f} s CPU")
 
 
 def unknown_study(library, seed: int, n_workspaces: int, flip: float, directory: Path) -> None:
@@ -304,6 +328,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--model", type=Path, default=None, help="an SVM model file (default: train one now)")
     ap.add_argument("--flip", type=float, default=0.5, help="probability that a part lies upside down")
     ap.add_argument("--out", type=Path, default=ROOT / "bench" / "out")
+    ap.add_argument("--orientation-workspaces", type=int, default=20,
+                    help="workspaces of the crop-orientation comparison (0: skip it)")
     ap.add_argument("--unknown-workspaces", type=int, default=20,
                     help="workspaces of the unknown-object study (0: skip it)")
     args = ap.parse_args(argv)
@@ -323,6 +349,8 @@ def main(argv: list[str] | None = None) -> int:
     print_report(library, model, pairs, part_ms, workspace_ms, pose, args.workspaces)
     plot(library, pairs, args.workspaces, args.out)
     print(f"\nwrote {args.out / 'recognition_counts.png'}, recognition_counts_texture.png and confusion_<method>.png")
+    if args.orientation_workspaces > 0:
+        orientation_study(library, args.seed, args.orientation_workspaces, args.flip)
     if args.unknown_workspaces > 0:
         import tempfile
 
@@ -332,4 +360,9 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from controller.errors import UserError
+
+    try:
+        sys.exit(main())
+    except UserError as exc:
+        sys.exit(f"bench/recognition.py: error: {exc}")

@@ -411,6 +411,7 @@ class TrainingSet:
     labels: np.ndarray  # (n,) str
     fd_distances: np.ndarray  # (n, n_parts)
     source: str  # "render", "warp" or the dataset folder
+    orient: bool = True  # features of crops turned to the region's moment orientation
 
 
 def sample_evidence(gray: np.ndarray, region: Any, library: Any, orient: bool = True
@@ -449,7 +450,8 @@ def _progress(iterable: Any, total: int, desc: str, show: bool | None) -> Any:
 
 
 def synthesised_set(library: Any, *, per_part: int = DEFAULT_PER_PART, seed: int = 0, source: str = "auto",
-                    aug: Augmentation = Augmentation(), show_progress: bool | None = True) -> TrainingSet:
+                    aug: Augmentation = Augmentation(), show_progress: bool | None = True,
+                    orient: bool = True) -> TrainingSet:
     """Training samples made from the library: rendered from part geometry ("render", when the
     renderer draws this library) or by warping the reference images ("warp"); deterministic for a seed."""
     from controller.errors import CellFault
@@ -473,11 +475,11 @@ def synthesised_set(library: Any, *, per_part: int = DEFAULT_PER_PART, seed: int
         regions = segment(gray)
         if not regions:
             raise CellFault(f"{part.image_path}: a synthesised sample shows no part (augmentation too strong)")
-        f, d = sample_evidence(gray, regions[0], library)
+        f, d = sample_evidence(gray, regions[0], library, orient)
         feats.append(f)
         dists.append(d)
         labels.append(part.name)
-    return TrainingSet(np.array(feats), np.array(labels), np.array(dists), source)
+    return TrainingSet(np.array(feats), np.array(labels), np.array(dists), source, orient)
 
 
 def dataset_set(dataset: Path, library: Any, *, show_progress: bool | None = True) -> TrainingSet:
@@ -540,7 +542,7 @@ def train_library_model(library: Any, ts: TrainingSet, *, seed: int = 0, C: floa
     """Train the SVM (and the fusion weights) for a library on a training set."""
     names = library.names
     return train_model(ts.features, ts.labels, library_hash=library.content_hash, seed=seed, source=ts.source,
-                       C=C, gamma=gamma, classes=[n for n in names if n in set(ts.labels)], n_jobs=n_jobs,
+                       orient=ts.orient, C=C, gamma=gamma, classes=[n for n in names if n in set(ts.labels)], n_jobs=n_jobs,
                        progress=progress,
                        fusion=(lambda tr, _te, m: _fit_fusion_oof(ts, names, m, tr, seed)) if fusion else None)
 
