@@ -51,18 +51,29 @@ class ProfileMaker:
         self._traj = Trajectory(1)
         self._limits: tuple[float, float, float] | None = None
         self._stretched = False
+        self._vias = (0.0, 0.0)
         for name in ("current_velocity", "current_acceleration", "target_velocity", "target_acceleration"):
             setattr(self._inp, name, [0.0])
 
     def rest_to_rest(self, start: float, goal: float, v_max: float, a_max: float, j_max: float,
                      min_duration: float | None = None) -> Profile1D:
         """Time-optimal (or stretched to ``min_duration``) jerk-limited move from rest to rest."""
-        if abs(goal - start) < 1e-12 and not min_duration:
+        return self.move(start, goal, 0.0, 0.0, v_max, a_max, j_max, min_duration)
+
+    def move(self, start: float, goal: float, v_start: float, v_goal: float, v_max: float, a_max: float,
+             j_max: float, min_duration: float | None = None) -> Profile1D:
+        """Time-optimal jerk-limited move from (start, v_start) to (goal, v_goal), zero acceleration at
+        both ends: one segment of a chain joined by via velocities."""
+        if abs(goal - start) < 1e-12 and not min_duration and v_start == v_goal == 0.0:
             z = np.zeros(8)
             return Profile1D.of(np.zeros(7), np.full(8, float(goal)), z, z, np.zeros(7), 0.0)
         inp = self._inp
         inp.current_position = [float(start)]
         inp.target_position = [float(goal)]
+        if (v_start, v_goal) != self._vias:
+            inp.current_velocity = [float(v_start)]
+            inp.target_velocity = [float(v_goal)]
+            self._vias = (v_start, v_goal)
         limits = (v_max, a_max, j_max)
         if limits != self._limits:  # setting ruckig's inputs costs more than computing the profile
             inp.max_velocity = [float(v_max)]
