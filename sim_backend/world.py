@@ -72,16 +72,20 @@ class TcpPose:
     yaw_deg: float = 0.0
 
 
+#: ``Collision.part_index`` of the table (a mover pushed below ``table_z``)
+TABLE_INDEX = -1
+
+
 @dataclass(frozen=True)
-class EndEffectorCylinder:
-    """The chuck's envelope: radius, and length from the TCP upwards (mm)."""
+class EndEffector:
+    """The chuck's envelope: radius, and length from the TCP upwards (mm).
+
+    Same fields and defaults as ``controller.planning.scene.EndEffector`` (either may be
+    passed); not imported from there because importing the planning package costs seconds.
+    """
 
     radius_mm: float = 40.0
     length_mm: float = 100.0
-
-
-#: ``Collision.part_index`` of the table (a mover pushed below ``table_z``)
-TABLE_INDEX = -1
 
 
 @dataclass(frozen=True)
@@ -140,7 +144,7 @@ class World:
     """Parts on the table, the TCP and the chuck's grip (see the module docstring)."""
 
     def __init__(self, parts: Iterable[PartPose], geometry: Mapping[str, PartGeometry], table_z: float,
-                 end_effector: EndEffectorCylinder = EndEffectorCylinder(), *,
+                 end_effector: EndEffector = EndEffector(), *,
                  grip_tolerance_mm: float = 5.0, grip_height_tolerance_mm: float = 3.0,
                  contact_tolerance_mm: float = 1.0) -> None:
         self.geometry = dict(geometry)
@@ -156,7 +160,7 @@ class World:
         self.reset(parts)
 
     @classmethod
-    def from_config(cls, config, end_effector: EndEffectorCylinder = EndEffectorCylinder()) -> "World":
+    def from_config(cls, config, end_effector: EndEffector = EndEffector()) -> "World":
         """From a CellFileConfig: [sim].parts on the table at [cell].table_z, geometry from the library."""
         geometry = load_part_geometry(config.library_dir)
         sim_parts = config.sim.parts if config.sim is not None else []
