@@ -54,7 +54,7 @@ from pydantic import ValidationError
 from controller import calibration
 from controller.backend import Backend
 from controller.cell_states import (BUSY_STATES, LATCHED_STATES, MOTION_STATES, CellState, Event,
-                                    StateError, StateMachine, Transition, allowed_events)
+                                    StateError, StateMachine, Transition, allowed_events, next_state)
 from controller.config import AssemblyStep, CellFileConfig
 from controller.cycle import (CycleContext, StepError, build_scene, find_part, grip_edges, robot_parts,
                               verify_placement)
@@ -255,9 +255,11 @@ class CellController:
         with self._sm.lock:
             if self._sm.state is CellState.IDLE and self._calibration is None:
                 raise StateError("start: the camera is not calibrated (run deltacell calibrate)")
+            next_state(self._sm.state, Event.START)  # refuse before logging a cycle
+            cycle_id = self.store.begin_cycle({"steps": plan_steps, "method": method})
+            self._cycle = _cycle_info(cycle_id, 0, cycles, plan_steps)
             self._sm.fire(Event.START)
             self._clear_requests()
-            cycle_id = self.store.begin_cycle({"steps": plan_steps, "method": method})
             self._spawn(self._run_cycles, cycles, plan_steps, method, cycle_id)
         return {"cycle_id": cycle_id, "cycles": cycles, "steps": plan_steps}
 
@@ -1053,9 +1055,8 @@ class CellController:
         for k in range(n):
             if k > 0:
                 cycle_id = self.store.begin_cycle({"steps": steps, "method": method})
-            started = time.time()
-            self._cycle = {"id": cycle_id, "index": k, "of": n, "step_index": 0, "steps": len(steps),
-                           "pick": steps[0]["pick"], "place": steps[0]["place"], "started_at": started}
+            self._cycle = _cycle_info(cycle_id, k, n, steps)
+            started = self._cycle["started_at"]
             records: list[dict] = []
             outcome = "done"
             try:
@@ -1220,6 +1221,11 @@ def draw_acquisition(image: np.ndarray, acq: dict) -> np.ndarray:
         cv2.putText(out, text, (c[0] - int(r), c[1] - int(r) - 3), cv2.FONT_HERSHEY_SIMPLEX, 0.35, colour, 1,
                     cv2.LINE_AA)
     return out
+
+
+def _cycle_info(cycle_id: int, index: int, of: int, steps: list[dict]) -> dict:
+    return {"id": cycle_id, "index": index, "of": of, "step_index": 0, "steps": len(steps),
+            "pick": steps[0]["pick"], "place": steps[0]["place"], "started_at": time.time()}
 
 
 class _Stopped(Exception):

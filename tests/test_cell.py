@@ -390,3 +390,39 @@ def test_status_is_json(cell):
     st = ctl.status()
     json.dumps(st)
     assert st["state"] == "DISABLED" and "power_on" in st["allowed"]
+
+
+def test_setpoints_refused_outside_motion_states(cell):
+    ctl = cell()
+    ctl.power_on()
+    rows = np.zeros((3, 4))
+    with pytest.raises(StateError, match="motion refused in state IDLE"):
+        ctl._stream(rows)
+    ctl.estop("x")
+    with pytest.raises(Exception):
+        ctl._stream(rows)
+    assert ctl.backend.bus.streamed_rows == 0
+
+
+def test_structured_json_logs_carry_cycle_and_state(cell, capsys):
+    import io
+    import json as _json
+
+    from controller.api.logs import configure_logging
+
+    buf = io.StringIO()
+    handler = configure_logging(json_lines=True, level="INFO", stream=buf)
+    try:
+        ctl = cell()
+        ctl.power_on()
+        ctl.start()
+        assert ctl.wait(30) is CellState.IDLE
+    finally:
+        import logging
+
+        for name in ("deltacell", "controller", "drivers", "sim_backend", "uvicorn.error"):
+            logging.getLogger(name).removeHandler(handler)
+    records = [_json.loads(line) for line in buf.getvalue().splitlines() if line.strip()]
+    cell_recs = [r for r in records if r.get("logger") == "deltacell.cell"]
+    assert any(r.get("state") == "CAPTURE" and r.get("cycle_id") is not None for r in cell_recs)
+    assert {"time", "level", "message"} <= set(cell_recs[0])
