@@ -203,41 +203,53 @@ def mermaid() -> str:
 
 
 def draw_png(path) -> None:
-    """Draw the table as a PNG (matplotlib, circular layout; fault/estop edges in red)."""
-    import math
-
+    """Draw the table as a PNG (matplotlib; the cycle left to right, fault/estop edges folded)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    order = [S.DISABLED, S.HOMING, S.IDLE, S.JOG, S.CAPTURE, S.ACQUIRE, S.PLAN, S.EXECUTE,
-             S.GRIP, S.RELEASE, S.VERIFY, S.PAUSED]
-    pos = {s: (math.cos(2 * math.pi * i / len(order) + math.pi / 2) * 4,
-               math.sin(2 * math.pi * i / len(order) + math.pi / 2) * 4) for i, s in enumerate(order)}
-    pos[S.FAULT] = (-7.5, -3.5)
-    pos[S.ESTOP] = (7.5, -3.5)
-    fig, ax = plt.subplots(figsize=(13, 10))
+    pos = {S.DISABLED: (0, 4), S.HOMING: (3, 4), S.IDLE: (6, 4), S.JOG: (9.5, 4.6),
+           S.CAPTURE: (0, 1.5), S.ACQUIRE: (3, 1.5), S.PLAN: (6, 1.5), S.EXECUTE: (9.5, 1.5),
+           S.GRIP: (12.5, 2.6), S.RELEASE: (12.5, 0.4), S.PAUSED: (9.5, -0.8), S.VERIFY: (4.5, -0.8),
+           S.FAULT: (1.5, -3), S.ESTOP: (9, -3)}
+    edges: dict[tuple[CellState, CellState], list[str]] = {}
     for (src, ev), dst in TRANSITIONS.items():
-        faulty = ev in (E.FAULT, E.ESTOP)
+        if ev not in (E.FAULT, E.ESTOP):
+            edges.setdefault((src, dst), []).append(ev.value)
+    fig, ax = plt.subplots(figsize=(14, 9))
+    for (src, dst), names in edges.items():
         (x0, y0), (x1, y1) = pos[src], pos[dst]
+        back = (dst, src) in edges
         ax.annotate("", xy=(x1, y1), xytext=(x0, y0),
-                    arrowprops=dict(arrowstyle="-|>", color="tab:red" if faulty else "tab:blue",
-                                    alpha=0.12 if faulty else 0.8, shrinkA=22, shrinkB=22,
-                                    connectionstyle="arc3,rad=0.12"))
-        if not faulty:
-            ax.text(x0 * 0.45 + x1 * 0.55, y0 * 0.45 + y1 * 0.55, ev.value, fontsize=7,
-                    color="tab:blue", ha="center")
+                    arrowprops=dict(arrowstyle="-|>", color="tab:blue", shrinkA=24, shrinkB=24,
+                                    connectionstyle=f"arc3,rad={0.18 if back else 0.08}"))
+        mx, my = x0 * 0.5 + x1 * 0.5, y0 * 0.5 + y1 * 0.5
+        dx, dy = (y1 - y0), (x0 - x1)  # label off the line, on the arc's side
+        norm = max((dx * dx + dy * dy) ** 0.5, 1e-9)
+        off = 0.28 if back else 0.15
+        ax.text(mx + dx / norm * off, my + dy / norm * off, " / ".join(names), fontsize=8,
+                color="tab:blue", ha="center", va="center",
+                bbox=dict(boxstyle="round,pad=0.1", fc="white", ec="none", alpha=0.8))
     for s, (x, y) in pos.items():
         colour = "mistyrose" if s in LATCHED_STATES else "honeydew" if s in MOTION_STATES else "white"
         ax.text(x, y, s.value, ha="center", va="center", fontsize=10, fontweight="bold",
                 bbox=dict(boxstyle="round,pad=0.5", fc=colour, ec="black"))
-    ax.set_xlim(-9, 9)
-    ax.set_ylim(-6, 5.5)
+    faulting = [st.value for st in CellState if (st, E.FAULT) in TRANSITIONS]
+    ax.text(5.25, -4.3, "fault: every state but FAULT/ESTOP -> FAULT     estop: every state -> ESTOP\n"
+            "reset: FAULT/ESTOP -> DISABLED (the only way out of the latch)", ha="center", fontsize=9,
+            color="tab:red")
+    for latched in LATCHED_STATES:
+        (x, y) = pos[latched]
+        ax.annotate("", xy=(x, y), xytext=(x, y + 1.3), arrowprops=dict(arrowstyle="-|>", color="tab:red"))
+    ax.text(5.25, -2.2, f"{len(faulting)} fault edges, {len(CellState)} estop edges", fontsize=8,
+            color="tab:red", ha="center")
+    ax.set_xlim(-1.5, 14)
+    ax.set_ylim(-4.8, 5.5)
     ax.set_axis_off()
-    ax.set_title("deltacell cell state machine (from controller.cell_states.TRANSITIONS)\n"
-                 "green: motion allowed; red: latched (reset only); faint red: fault/estop edges")
-    fig.savefig(path, dpi=110, bbox_inches="tight")
+    ax.set_title("deltacell cell state machine, drawn from controller.cell_states.TRANSITIONS\n"
+                 "green: motion allowed; red: latched (reset only)")
+    fig.savefig(path, dpi=100, bbox_inches="tight")
     plt.close(fig)
 
 
