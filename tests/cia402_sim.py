@@ -45,3 +45,17 @@ def wait_for(predicate, timeout_s: float = 2.0, step_s: float = 0.005) -> bool:
             return True
         time.sleep(step_s)
     return predicate()
+
+
+@contextlib.contextmanager
+def raw_master(config: CellFileConfig, node_id: int, eds: Path | str):
+    """A plain canopen master (no deltacell driver) on the config's virtual channel, with one RemoteNode."""
+    import canopen
+
+    network = canopen.Network()
+    network.NOTIFIER_CYCLE = 0.1
+    network.connect(interface="virtual", channel=config.can.channel, receive_own_messages=False)
+    try:
+        yield network, network.add_node(node_id, str(eds))
+    finally:
+        network.disconnect()

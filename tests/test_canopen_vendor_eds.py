@@ -5,7 +5,7 @@ import canopen
 import numpy as np
 import pytest
 
-from cia402_sim import TECHNOSOFT, ZEROERR, sim_cell, sim_config
+from cia402_sim import TECHNOSOFT, ZEROERR, raw_master, sim_cell, sim_config
 from drivers.cia402.object_dictionary import check_object_dictionary, load_eds
 from drivers.cia402.pdo_mapping import entry_for, read_pdo, write_pdo
 from drivers.interfaces import DriverConfigError, DriveState
@@ -47,44 +47,30 @@ def test_own_eds_reproduces_the_vendor_quirks():
     pytest.param(ZEROERR, marks=needs_zeroerr), pytest.param(TECHNOSOFT, marks=needs_technosoft), OWN_EDS])
 def test_mapping_written_by_sdo_reads_back_on_any_eds(eds):
     config = sim_config(1, eds=eds)
-    with start_sim_drives(config) as sim:
-        network = canopen.Network()
-        network.NOTIFIER_CYCLE = 0.1
-        network.connect(interface="virtual", channel=config.can.channel, receive_own_messages=False)
-        try:
-            node = network.add_node(1, str(eds))
-            entries = (entry_for(node.object_dictionary, 0x6041), entry_for(node.object_dictionary, 0x6064),
-                       entry_for(node.object_dictionary, 0x6061))
-            layout = write_pdo(node.sdo, node.object_dictionary, 0x1800, 0x1A00, 0x181, entries)
-            assert layout.fmt == "<Hib"
-            back = read_pdo(node.sdo, node.object_dictionary, 0x1800, 0x1A00)
-            assert back.entries == entries and back.cob_id == 0x181
-        finally:
-            network.disconnect()
+    with start_sim_drives(config), raw_master(config, 1, eds) as (network, node):
+        entries = (entry_for(node.object_dictionary, 0x6041), entry_for(node.object_dictionary, 0x6064),
+                   entry_for(node.object_dictionary, 0x6061))
+        layout = write_pdo(node.sdo, node.object_dictionary, 0x1800, 0x1A00, 0x181, entries)
+        assert layout.fmt == "<Hib"
+        back = read_pdo(node.sdo, node.object_dictionary, 0x1800, 0x1A00)
+        assert back.entries == entries and back.cob_id == 0x181
 
 
 @needs_zeroerr
 def test_canopen_241_save_drops_array_mapping_entries_which_write_pdo_avoids():
     """Why the driver writes mappings itself: PdoMap.save() on an ARRAY-typed 1Axx writes no entry."""
     config = sim_config(1, eds=ZEROERR)
-    with start_sim_drives(config):
-        network = canopen.Network()
-        network.NOTIFIER_CYCLE = 0.1
-        network.connect(interface="virtual", channel=config.can.channel, receive_own_messages=False)
-        try:
-            node = network.add_node(1, str(ZEROERR))
-            tpdo = node.tpdo[2]
-            tpdo.read()
-            tpdo.clear()
-            tpdo.add_variable(0x6041)
-            tpdo.add_variable(0x60F4)
-            tpdo.save()
-            wanted = tuple(entry_for(node.object_dictionary, i) for i in (0x6041, 0x60F4))
-            back = read_pdo(node.sdo, node.object_dictionary, 0x1801, 0x1A01)
-            assert back.entries != wanted  # sub 0 says 2 but the EDS defaults (6041, 6064) are still there
-            assert write_pdo(node.sdo, node.object_dictionary, 0x1801, 0x1A01, 0x281, wanted).entries == wanted
-        finally:
-            network.disconnect()
+    with start_sim_drives(config), raw_master(config, 1, ZEROERR) as (network, node):
+        tpdo = node.tpdo[2]
+        tpdo.read()
+        tpdo.clear()
+        tpdo.add_variable(0x6041)
+        tpdo.add_variable(0x60F4)
+        tpdo.save()
+        wanted = tuple(entry_for(node.object_dictionary, i) for i in (0x6041, 0x60F4))
+        back = read_pdo(node.sdo, node.object_dictionary, 0x1801, 0x1A01)
+        assert back.entries != wanted  # sub 0 says 2 but the EDS defaults (6041, 6064) are still there
+        assert write_pdo(node.sdo, node.object_dictionary, 0x1801, 0x1A01, 0x281, wanted).entries == wanted
 
 
 @needs_zeroerr

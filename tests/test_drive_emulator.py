@@ -1,10 +1,9 @@
 """The CiA 402 drive emulator seen from a plain canopen master, and its motor model."""
 import threading
 
-import canopen
 import pytest
 
-from cia402_sim import TECHNOSOFT, sim_config, wait_for
+from cia402_sim import TECHNOSOFT, raw_master, sim_config, wait_for
 from drivers.cia402 import state_machine as sm
 from drivers.cia402.boot import HeartbeatMonitor
 from drivers.interfaces import DriveState
@@ -16,16 +15,11 @@ from sim_backend.motor_model import MotorParams, MotorState, step, stop_step
 def drive():
     """One emulated drive (node 1) and a raw canopen master on the same virtual channel."""
     config = sim_config(1)
-    sim = start_sim_drives(config, start=False)
-    network = canopen.Network()
-    network.NOTIFIER_CYCLE = 0.1
-    network.connect(interface="virtual", channel=config.can.channel, receive_own_messages=False)
-    node = network.add_node(1, str(config.resolve(config.axes[0].eds)))
-    monitor = HeartbeatMonitor(network, 1)
-    sim.start()
-    yield sim["a0"], network, node, monitor, sim
-    network.disconnect()
-    sim.close()
+    with start_sim_drives(config, start=False) as sim, \
+            raw_master(config, 1, config.resolve(config.axes[0].eds)) as (network, node):
+        monitor = HeartbeatMonitor(network, 1)
+        sim.start()
+        yield sim["a0"], network, node, monitor, sim
 
 
 def test_boot_up_identity_and_heartbeat_producer(drive):
@@ -97,24 +91,17 @@ def test_drive_watches_the_master_heartbeat_and_reacts_per_0x6007(drive):
 @pytest.mark.skipif(not TECHNOSOFT.is_file(), reason="vendor EDS not present")
 def test_homing_mode6_on_an_eds_that_lists_it():
     config = sim_config(1, eds=TECHNOSOFT)
-    with start_sim_drives(config) as sim:
-        network = canopen.Network()
-        network.NOTIFIER_CYCLE = 0.1
-        network.connect(interface="virtual", channel=config.can.channel, receive_own_messages=False)
-        try:
-            node = network.add_node(1, str(TECHNOSOFT))
-            node.sdo[0x6098].raw = 35
-            node.sdo[0x607C].raw = 1234
-            node.sdo[0x6060].raw = sm.MODE_HOMING
-            assert node.sdo[0x6061].raw == sm.MODE_HOMING
-            for cw in (sm.CW_SHUTDOWN, sm.CW_SWITCH_ON, sm.CW_ENABLE_OPERATION,
-                       sm.CW_ENABLE_OPERATION | sm.CW_HOMING_START):
-                node.sdo[0x6040].raw = cw
-            status = node.sdo[0x6041].raw
-            assert status & sm.SW_OP_SPECIFIC_12 and status & sm.SW_TARGET_REACHED
-            assert node.sdo[0x6064].raw == 1234
-        finally:
-            network.disconnect()
+    with start_sim_drives(config), raw_master(config, 1, TECHNOSOFT) as (network, node):
+        node.sdo[0x6098].raw = 35
+        node.sdo[0x607C].raw = 1234
+        node.sdo[0x6060].raw = sm.MODE_HOMING
+        assert node.sdo[0x6061].raw == sm.MODE_HOMING
+        for cw in (sm.CW_SHUTDOWN, sm.CW_SWITCH_ON, sm.CW_ENABLE_OPERATION,
+                   sm.CW_ENABLE_OPERATION | sm.CW_HOMING_START):
+            node.sdo[0x6040].raw = cw
+        status = node.sdo[0x6041].raw
+        assert status & sm.SW_OP_SPECIFIC_12 and status & sm.SW_TARGET_REACHED
+        assert node.sdo[0x6064].raw == 1234
 
 
 # ---------------------------------------------------------------- motor model
