@@ -236,6 +236,8 @@ class SerialChuck(Chuck):
                     self._rx.clear()
                 self._serial.write(frame)
                 reply = self._await(self._seq, time.monotonic() + self.timeout_s)
+            except serial.SerialTimeoutException:
+                raise self._latch(f"write of {verb} timed out (device not reading?)") from None
             except _PORT_ERRORS as exc:
                 self._close()
                 raise self._latch(f"port gone: {exc}") from None

@@ -18,6 +18,7 @@ Faults for the reliability work are switched with ``inject`` / ``clear``;
 from __future__ import annotations
 
 import enum
+import logging
 import math
 import os
 import random
@@ -32,6 +33,8 @@ from typing import Callable
 
 from drivers import chuck_protocol as proto
 from sim_backend.fault_switches import FaultSwitches
+
+log = logging.getLogger(__name__)
 
 
 class ChuckFault(enum.Enum):
@@ -221,7 +224,7 @@ class ChuckEmulator:
             self._break_at = None
             self._sealed = False
             self._retarget(self._model.open_kpa, self._model.rise_tau_s)
-        self._on_event("vacuum_lost")
+        self._notify("vacuum_lost")
 
     def _handle(self, line: bytes) -> None:
         msg = proto.decode_line(line)
@@ -249,7 +252,7 @@ class ChuckEmulator:
                 out = b"".join(self._corrupt(r) for r in replies)
             master = self._master
         for name in events:
-            self._on_event(name)
+            self._notify(name)
         if out and master is not None:
             try:
                 os.write(master, out)
@@ -290,7 +293,7 @@ class ChuckEmulator:
                 return proto.Message(msg.seq, proto.NAK, (str(int(proto.NakCode.DEVICE_FAULT)),))
             if self._valve != "GRIP":
                 self._valve = "GRIP"
-                self._sealed = bool(self._has_part()) and ChuckFault.LEAK not in self._faults
+                self._sealed = self._part_under_tool() and ChuckFault.LEAK not in self._faults
                 if self._sealed and self._break_at is not None:
                     self._break_at = time.monotonic() + self.vacuum_loss_after_s
                 m = self._model
@@ -304,6 +307,20 @@ class ChuckEmulator:
             self._retarget(0.0, self._model.fall_tau_s)
             events.append("release")
         return proto.Message(msg.seq, proto.ACK, (proto.RELEASE,))
+
+    def _part_under_tool(self) -> bool:
+        try:
+            return bool(self._has_part())
+        except Exception:  # noqa: BLE001 - a failing hook means no seal, not a dead device
+            log.exception("chuck emulator: has_part_under_tool failed")
+            return False
+
+    def _notify(self, name: str) -> None:
+        """Tell the listener; a failing listener is logged, it must not stop the device thread."""
+        try:
+            self._on_event(name)
+        except Exception:  # noqa: BLE001
+            log.exception("chuck emulator: the %r listener failed", name)
 
     def _vacuum_now(self) -> float:
         return vacuum_at(self._v0, self._target, self._tau, time.monotonic() - self._t0)

@@ -269,3 +269,18 @@ def test_other_protocol_refused_at_configure(bench):
     with pytest.raises(DriverConfigError, match="chuck.protocol 'modbus'"):
         chuck.configure()
     assert bench.emu.executed == []
+
+
+def test_failing_world_hooks_do_not_stop_the_device(caplog):
+    def boom(*_):
+        raise RuntimeError("world bug")
+
+    with ChuckEmulator(has_part_under_tool=boom, on_event=boom) as emu:
+        chuck = SerialChuck(chuck_config(), port=str(emu.link_path))
+        chuck.configure()
+        chuck.activate()
+        with pytest.raises(DriverError, match="grip not confirmed"):
+            chuck.grip(timeout_s=0.1)  # no seal
+        assert chuck.release().commanded == "release"  # still answering
+        chuck.shutdown()
+    assert "has_part_under_tool failed" in caplog.text and "listener failed" in caplog.text
