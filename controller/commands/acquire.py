@@ -14,7 +14,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("images", nargs="+", type=Path, metavar="IMAGE")
     p.add_argument("--library", type=Path, default=None, metavar="DIR",
                    help="part library folder (default: the config's [cell].library, config/parts)")
-    p.add_argument("--method", choices=("fd", "svm", "fused"), default="fd", help="recognition method")
+    p.add_argument("--method", choices=("fd", "svm", "fused"), default="fused", help="recognition method")
     p.add_argument("--pose", choices=("msm", "fft"), default="fft", help="pose method")
     p.add_argument("--targets", default="", metavar="A,B", help="comma-separated target part names")
     p.add_argument("--model", type=Path, default=None, metavar="MODEL", help="SVM model file (svm, fused)")
