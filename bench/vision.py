@@ -78,6 +78,7 @@ def evaluate(scenes, acquirer: Acquirer, library) -> dict:
             part = library[p.label]
             err = angle_error(p.angle_deg, t.angle_deg, part.symmetry)
             res["angle_all"].append(err)
+            res.setdefault("angle_by_part", defaultdict(list))[t.label].append(err)
             if part.symmetry == 1:
                 res["angle_asym"].append(err)
                 res["flip_ok"].append(p.flipped == t.flipped)
@@ -89,12 +90,16 @@ def evaluate(scenes, acquirer: Acquirer, library) -> dict:
 
 def report(name: str, res: dict, library) -> None:
     print(f"\n== {name} ==")
-    print("recognition per part (correct / seen; the three tab_* plates share one contour and count as one):")
+    print("recognition per part (correct / seen; the three tab_* plates share one contour and count as one),")
+    print("and the angle error of the recognised ones (deg, modulo symmetry: median / max):")
     rates = []
+    by_part = res.get("angle_by_part", {})
     for label in library.names:
         ok, n = res["per_part"].get(label, (0, 0))
         if n:
-            print(f"  {label:14s} {ok:3d}/{n:3d}  {100 * ok / n:5.1f} %")
+            a = by_part.get(label, [])
+            angle = f"{np.median(a):7.3f} / {np.max(a):7.3f}" if a else "-"
+            print(f"  {label:14s} k={library[label].symmetry} {ok:3d}/{n:3d}  {100 * ok / n:5.1f} %   angle {angle}")
             if label not in SAME_CONTOUR:
                 rates.append((ok, n))
     ok, n = sum(r[0] for r in rates), sum(r[1] for r in rates)
@@ -183,11 +188,13 @@ def pictures(scenes, acquirers: dict[str, Acquirer], results: dict[str, dict]) -
     fig, axes = plt.subplots(1, 3, figsize=(15, 4))
     for m, res in results.items():
         a = np.asarray(res["angle_asym"])
-        axes[0].hist(np.clip(a, 0, 5), bins=50, alpha=0.6, label=f"fd+{m} (median {np.median(a):.3f} deg)")
-        axes[1].hist(np.asarray(res["centroid_px"]).clip(0, 2), bins=50, alpha=0.6, label=f"fd+{m}")
-        axes[2].hist(np.asarray(res["scale_rel"]).clip(0, 0.05) * 100, bins=50, alpha=0.6, label=f"fd+{m}")
+        axes[0].hist(np.clip(a, 0, 5), bins=np.linspace(0, 5, 101), alpha=0.6,
+                     label=f"fd+{m} (median {np.median(a):.3f} deg)")
+        axes[1].hist(np.asarray(res["centroid_px"]).clip(0, 1), bins=np.linspace(0, 1, 101), alpha=0.6, label=f"fd+{m}")
+        axes[2].hist(np.asarray(res["scale_rel"]).clip(0, 0.05) * 100, bins=np.linspace(0, 5, 101), alpha=0.6,
+                     label=f"fd+{m}")
     axes[0].set_xlabel("angle error, asymmetric parts (deg, clipped at 5)")
-    axes[1].set_xlabel("centroid error (px, clipped at 2)")
+    axes[1].set_xlabel("centroid error (px, clipped at 1)")
     axes[2].set_xlabel("scale error (%, clipped at 5)")
     for ax in axes:
         ax.set_yscale("log")

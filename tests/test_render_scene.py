@@ -136,8 +136,9 @@ def test_committed_library_is_what_the_generator_writes(tmp_path):
     for path in sorted(tmp_path.iterdir()):
         committed = CONFIG_DIR / "parts" / path.name
         assert committed.exists(), path.name
-        if path.suffix == ".png":
-            assert np.array_equal(cv2.imread(str(path), 0), cv2.imread(str(committed), 0)), path.name
+        if path.suffix == ".png":  # within one gray level: other CPUs may round SIMD filters differently
+            new, old = cv2.imread(str(path), 0).astype(int), cv2.imread(str(committed), 0).astype(int)
+            assert new.shape == old.shape and np.abs(new - old).max() <= 1 and (new != old).mean() < 0.01, path.name
         else:
             assert path.read_text() == committed.read_text()
 
