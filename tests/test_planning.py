@@ -290,7 +290,7 @@ def check_refusal_is_real(scene: Scene, strategy: str, message: str) -> None:
     elif "is not clear" in message:
         # brute force: the envelopes at that endpoint hit an obstacle (or the support)
         tz, c = scene.table_z, scene.clearance_mm
-        which = {"home": (home, False), "pick": (pick, False), "place": (place, True)}[message.split(" ")[0]]
+        which = {"home": (home, False), "pick": (pick, True), "place": (place, True)}[message.split(" ")[0]]
         p, carrying = which
         movers = [(scene.end_effector.radius_mm, 0.0), (PLATFORM[0], PLATFORM[1])] + (
             [(scene.pick.radius_mm, -scene.pick.height_mm)] if carrying else [])

@@ -294,6 +294,7 @@ def plan_pick_place(scene: Scene, robot: RobotConfig, *, interp: str = "ruckig",
             raise PlanningError(f"pick ({scene.pick.x:g}, {scene.pick.y:g}) mm lies inside {label}")
     _check_clear(home, s0, m0, world.clearance, "home")
     _check_clear(pick, s0, m0, world.clearance, "pick")
+    _check_clear(pick, s1, m1, world.clearance, "pick")  # the part itself must stand clear to leave
     _check_clear(place, s1, m1, world.clearance, "place")
     common = dict(clearance=world.clearance, table_z=world.table_z, strategy=strategy)
     steps = [step_geometry("home->pick", home, pick, s0, m0, lift_start=0.0, lift_goal=scene.lift_mm, **common),

@@ -183,7 +183,11 @@ class ArchTimer:
         """Times tau on a fine grid of the horizontal profile and the TCP height needed at each."""
         fine = self.lim.period_s / SCHEDULE_OVERSAMPLING
         tau = np.arange(0.0, across.duration + fine, fine)
-        return tau, geom.required_z(across.position(tau))
+        need = geom.required_z(across.position(tau))
+        # an interval may begin between two grid times: ask for its height one grid step early and late
+        need[1:] = np.maximum(need[1:], need[:-1].copy())
+        need[:-1] = np.maximum(need[:-1], need[1:].copy())
+        return tau, need
 
     def _arch(self, geom: StepGeometry, blend: bool, z_share: float, delay: float, across: Profile1D,
               need: tuple[np.ndarray, np.ndarray] | None):
