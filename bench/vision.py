@@ -9,7 +9,8 @@ error, flip accuracy, time per workspace and per part; the paper's Table 3
 (nine prescribed angles) for both pose methods; the FD distance margin; the
 time of one 500x500 workspace and of a 2048x2048 image with 40 parts
 (wall clock and process CPU, OpenCV single-threaded and default). Writes
-bench/out/vision_overlay.png and bench/out/vision_errors.png.
+bench/out/vision_overlay.png, vision_errors.png and vision_recognition.png (the
+paper's Fig. 8).
 """
 from __future__ import annotations
 
@@ -59,7 +60,7 @@ def workspaces(n: int, seed: int, backgrounds: list[str]):
 
 def evaluate(scenes, acquirer: Acquirer, library) -> dict:
     res = defaultdict(list)
-    per_part = defaultdict(lambda: [0, 0])
+    per_part = defaultdict(lambda: [0, 0, 0])  # correct (tab_* group as one), seen, exact label
     for scene in tqdm(scenes, desc=f"fd+{acquirer.pose}", leave=False):
         t0 = time.perf_counter()
         c0 = time.process_time()
@@ -72,6 +73,7 @@ def evaluate(scenes, acquirer: Acquirer, library) -> dict:
             per_part[t.label][1] += 1
             ok = (p.label in SAME_CONTOUR) if t.label in SAME_CONTOUR else p.label == t.label
             per_part[t.label][0] += ok
+            per_part[t.label][2] += p.label == t.label
             res["centroid_px"].append(math.dist(p.centroid_px, t.centroid_px))
             if p.label is None or not ok:
                 continue
@@ -95,11 +97,12 @@ def report(name: str, res: dict, library) -> None:
     rates = []
     by_part = res.get("angle_by_part", {})
     for label in library.names:
-        ok, n = res["per_part"].get(label, (0, 0))
+        ok, n, exact = res["per_part"].get(label, (0, 0, 0))
         if n:
             a = by_part.get(label, [])
             angle = f"{np.median(a):7.3f} / {np.max(a):7.3f}" if a else "-"
-            print(f"  {label:14s} k={library[label].symmetry} {ok:3d}/{n:3d}  {100 * ok / n:5.1f} %   angle {angle}")
+            group = f"  (exact label {exact}/{n})" if label in SAME_CONTOUR else ""
+            print(f"  {label:14s} k={library[label].symmetry} {ok:3d}/{n:3d}  {100 * ok / n:5.1f} %   angle {angle}{group}")
             if label not in SAME_CONTOUR:
                 rates.append((ok, n))
     ok, n = sum(r[0] for r in rates), sum(r[1] for r in rates)
@@ -201,7 +204,21 @@ def pictures(scenes, acquirers: dict[str, Acquirer], results: dict[str, dict]) -
         ax.legend()
     fig.tight_layout()
     fig.savefig(OUT / "vision_errors.png", dpi=100)
-    print(f"\nwrote {OUT / 'vision_overlay.png'} and {OUT / 'vision_errors.png'}")
+    # the paper's Fig. 8: successful recognitions per part
+    fig, ax = plt.subplots(figsize=(12, 3.5))
+    names = sorted({n for res in results.values() for n in res["per_part"]})
+    x = np.arange(len(names))
+    for i, (m, res) in enumerate(results.items()):
+        ax.bar(x + 0.4 * i - 0.2, [res["per_part"].get(n, (0, 0, 0))[2] for n in names], 0.4,
+               label=f"fd+{m} exact label")
+    ax.plot(x, [max(res["per_part"].get(n, (0, 0, 0))[1] for res in results.values()) for n in names], "k_", ms=20,
+            label="seen")
+    ax.set_xticks(x, names, rotation=30, ha="right")
+    ax.set_ylabel("recognitions")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(OUT / "vision_recognition.png", dpi=100)
+    print(f"\nwrote {OUT / 'vision_overlay.png'}, {OUT / 'vision_errors.png'} and {OUT / 'vision_recognition.png'}")
 
 
 def main() -> int:
