@@ -6,9 +6,11 @@ benches talk to. Every state change goes through the transition table in
 through ``_stream``, which refuses them outside ``MOTION_STATES``. FAULT and
 ESTOP latch until ``reset()``.
 
-Threads: the caller's (API handlers), one worker (a cycle, a goto, a jog) and
-one monitor (polls the bus and the chuck at ~50 Hz, latches faults, pushes
-status events to subscribers at ~20 Hz).
+Threads: the caller's (API handlers), one worker (a cycle, a goto, a jog), one
+monitor (polls the bus at 50 Hz, latches its faults, pushes status events to
+subscribers at 25 Hz) and one chuck poller (5-10 Hz; vacuum lost while carrying
+is a fault), so that a serial device that stops answering never blocks the bus
+monitor.
 
 Errors: ``StateError`` (a UserError) for a command in the wrong state — the
 daemon maps it to HTTP 409, so catch it before UserError; ``UserError`` for
@@ -139,8 +141,10 @@ class CellController:
         self._calibration = self._initial_calibration()
         self._closed = threading.Event()
         self._monitor = threading.Thread(target=self._monitor_loop, name="cell-monitor", daemon=True)
+        self._chuck_poller = threading.Thread(target=self._chuck_loop, name="cell-chuck", daemon=True)
         self._read_devices()
         self._monitor.start()
+        self._chuck_poller.start()
 
     # ------------------------------------------------------------------ state
     @property
@@ -597,6 +601,7 @@ class CellController:
             worker.join(10.0)
         self._closed.set()
         self._monitor.join(2.0)
+        self._chuck_poller.join(2.0)
         try:
             if self.backend.bus.lifecycle_state == LifecycleState.ACTIVE:
                 self.backend.bus.disable()
@@ -779,8 +784,10 @@ class CellController:
         try:
             cs = self.backend.chuck.read()
         except Exception as exc:  # noqa: BLE001
-            if self._holding.is_set():
+            if self._holding.is_set() or self._sm.state in BUSY_STATES:
                 self._latch_fault("chuck", f"chuck read failed: {exc}")
+            else:
+                self._chuck = {**self._chuck, "error": str(exc)[:200]}
             return
         self._chuck = {"commanded": cs.commanded, "gripped": bool(cs.gripped),
                        "vacuum_kpa": float(cs.vacuum_kpa)}
@@ -795,10 +802,16 @@ class CellController:
         while not self._closed.wait(0.02):
             tick += 1
             self._read_devices()
-            if tick % (5 if self._holding.is_set() else 10) == 0:  # 10 Hz holding, 5 Hz else
-                self._read_chuck()
             if self._subs and tick % 2 == 0:
                 self._publish({"type": "status", "data": self.status()})
+
+    def _chuck_loop(self) -> None:
+        """Poll the chuck (10 Hz holding, 5 Hz else) in its own thread: a serial device that
+        stops answering blocks this one, never the bus monitor. Not while the worker is
+        gripping or releasing (it talks to the chuck then)."""
+        while not self._closed.wait(0.1 if self._holding.is_set() else 0.2):
+            if self._sm.state not in (CellState.GRIP, CellState.RELEASE):
+                self._read_chuck()
 
     def _stream(self, rows: np.ndarray) -> None:
         """The only way setpoints reach the axes: refused outside MOTION_STATES."""
