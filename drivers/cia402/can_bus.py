@@ -9,9 +9,7 @@ from drivers.interfaces import DriverConfigError
 def open_can_bus(interface: str, channel: str, bitrate: int, udp_port: int | None = None) -> can.BusABC:
     """A python-can bus; DriverConfigError naming interface and channel when it cannot be opened."""
     kwargs: dict = {"interface": interface, "channel": channel}
-    if interface == "udp_multicast":
-        from can.interfaces import udp_multicast  # noqa: F401 - fails early without msgpack
-
+    if interface == "udp_multicast":  # needs msgpack; without it can.Bus raises CanInterfaceNotImplementedError
         kwargs.update(port=udp_port or 43113, hop_limit=0)  # hop limit 0: never leaves this host
     elif interface == "socketcan":
         pass  # the bitrate of a socketcan link is set with `ip link`, not here

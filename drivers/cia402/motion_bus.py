@@ -382,7 +382,7 @@ class CiA402MotionBus(MotionBus):
     def _on_emcy(self, drive: _Drive, err) -> None:
         if err.code == 0:
             if drive.channel is not None:
-                drive.channel.errors.append(f"EMCY 0x0000 error reset")
+                drive.channel.errors.append("EMCY 0x0000 error reset")
             return
         text = f"{drive.label}: EMCY {describe_emcy(err.code)} (error register 0x{err.register:02X})"
         if drive.channel is not None:
@@ -492,14 +492,17 @@ class CiA402MotionBus(MotionBus):
             loop.monitor_states = False
             for drive in self._drives:
                 drive.channel.track_actual = True
-            self._walk(PATH_DOWN[:1], S.SWITCHED_ON) if was_enabled else None
+            if was_enabled:
+                self._walk(PATH_DOWN[:1], S.SWITCHED_ON)
             try:
                 self._select_mode(sm.MODE_HOMING)
                 self._walk(PATH_UP, S.OPERATION_ENABLED)
                 for d in to_home:
                     d.channel.controlword = sm.CW_ENABLE_OPERATION | sm.CW_HOMING_START
                 attained = sm.SW_OP_SPECIFIC_12 | sm.SW_TARGET_REACHED
-                done = lambda d: d.channel.statusword & attained == attained or d.channel.statusword & sm.SW_OP_SPECIFIC_13
+
+                def done(d: _Drive) -> bool:  # homing attained, or homing error
+                    return d.channel.statusword & attained == attained or bool(d.channel.statusword & sm.SW_OP_SPECIFIC_13)
                 if not self._wait(lambda: all(done(d) for d in to_home), self.homing_timeout_s):
                     raise DriverError(f"{', '.join(d.label for d in to_home if not done(d))}: homing did not finish "
                                       f"within {self.homing_timeout_s:g} s")
