@@ -105,3 +105,13 @@ def test_otsu_threshold_splits_two_modes():
     hist[40:50] = 100
     hist[200:210] = 50
     assert 49 <= otsu_threshold(hist) < 200
+
+
+def test_strong_light_gradient_that_saturates_the_table_still_segments():
+    rng = np.random.default_rng(5)
+    scene = render_scene(random_placements(rng, 6), light_gradient=0.3, seed=5)  # 222 * 1.3 clips at 255
+    assert (scene.image == 255).mean() > 0.05
+    regions = segment(scene.image)
+    assert len(regions) == 6
+    for region, d, t in _match(regions, scene.truth):
+        assert d < 0.5 and region.area_px == pytest.approx(t.area_px, rel=0.04)

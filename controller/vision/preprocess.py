@@ -140,7 +140,7 @@ def estimate_background(med: np.ndarray, otsu: int) -> tuple[Background, np.ndar
     # fit the plane on a coarse grid of pixels on the background side, away from parts
     step = max(1, min(h, w) // 64)
     small = med[::step, ::step]
-    bg = small > otsu if light else small <= otsu
+    bg = ((small > otsu) if light else (small <= otsu)) & (small > 0) & (small < 255)  # saturated: off the plane
     bg = cv2.erode(bg.astype(np.uint8), _K3).astype(bool)
     ys, xs = np.nonzero(bg)
     if len(xs) < 3:
