@@ -44,11 +44,6 @@ def frame_problem(image: object, size_px: tuple[int, int] | None = None) -> str 
     return None
 
 
-def is_stale(frame: Frame, previous: Frame | None, now_s: float, stale_after_s: float) -> bool:
-    """A frame is stale when it repeats the previous sequence number or is older than ``stale_after_s``."""
-    return (previous is not None and frame.sequence <= previous.sequence) or now_s - frame.timestamp_s > stale_after_s
-
-
 class CameraBase(Camera):
     """Lifecycle, fault latch and frame numbering for a camera; subclasses open, grab and close."""
 

@@ -4,10 +4,10 @@ import numpy as np
 import pytest
 
 from controller.config import CameraConfig
-from drivers.camera_base import CorruptFrame, frame_problem, is_stale
+from drivers.camera_base import CorruptFrame, frame_problem
 from drivers.camera_folder import FolderCamera
 from drivers.camera_opencv import OpenCVCamera, capture_source
-from drivers.interfaces import DriverConfigError, DriverError, Frame, LifecycleState
+from drivers.interfaces import DriverConfigError, DriverError, LifecycleState
 
 
 def started(camera):
@@ -46,13 +46,6 @@ def test_frame_problem_size_and_torn_frame():
     dark_top = image(30)
     dark_top[:10] = 0  # black rows elsewhere are scene content, not a torn transfer
     assert frame_problem(dark_top) is None
-
-
-def test_is_stale():
-    a, b = Frame(image(1), 10.0, 1), Frame(image(1), 10.5, 2)
-    assert not is_stale(b, a, now_s=10.6, stale_after_s=1.0)
-    assert is_stale(a, a, now_s=10.1, stale_after_s=1.0)  # repeated sequence
-    assert is_stale(b, a, now_s=12.0, stale_after_s=1.0)  # too old
 
 
 # ------------------------------------------------------------------ folder camera
