@@ -2,7 +2,7 @@
 
 Errors map to the CLI's exit codes: no daemon answering -> ``DaemonUnavailable``
 (a CellFault, exit 1); a refused command (wrong state 409, bad input 400/422,
-no lock 423, 401/403) -> ``ApiError`` (a UserError, exit 2) with the daemon's
+no or foreign lock 409, 401/403) -> ``ApiError`` (a UserError, exit 2) with the daemon's
 one-line reason; a daemon-side failure (5xx) -> ``CellFault`` (exit 1).
 """
 from __future__ import annotations

@@ -176,9 +176,9 @@ def test_only_the_lock_holder_moves(api, cell):
     a, b = client(api), client(api)
     lock_a = take_lock(a, "a")
     r = b.post("/api/lock", json={"holder": "b"})
-    assert r.status_code == 423 and "'a'" in r.json()["error"]
-    assert b.post("/api/power-on").status_code == 423
-    assert b.post("/api/power-on", headers={"X-Deltacell-Lock": "forged"}).status_code == 423
+    assert r.status_code == 409 and "'a'" in r.json()["error"]
+    assert b.post("/api/power-on").status_code == 409
+    assert b.post("/api/power-on", headers={"X-Deltacell-Lock": "forged"}).status_code == 409
     assert not cell.moved()
     assert a.post("/api/power-on", headers=lock_a).status_code == 200
     assert cell.state == CellState.IDLE
@@ -191,11 +191,11 @@ def test_lock_lease_expires_and_renewal_extends_it(api, cell, clock):
     clock.t += 4.0
     assert a.put("/api/lock", headers=lock_a).status_code == 200
     clock.t += 4.0  # 8 s after taking it, 4 s after renewing: still held
-    assert b.post("/api/lock").status_code == 423
+    assert b.post("/api/lock").status_code == 409
     clock.t += 1.5  # holder vanished: no renewal
     lock_b = take_lock(b, "b")
-    assert a.post("/api/power-on", headers=lock_a).status_code == 423
-    assert a.put("/api/lock", headers=lock_a).status_code == 423
+    assert a.post("/api/power-on", headers=lock_a).status_code == 409
+    assert a.put("/api/lock", headers=lock_a).status_code == 409
     assert b.post("/api/power-on", headers=lock_b).status_code == 200
 
 
@@ -449,6 +449,19 @@ def test_openapi_is_valid_and_documents_errors(api):
     for path, method, op in ops:
         if path != "/api/session" or method != "post":
             assert "401" in op["responses"], (method, path)
-    assert spec["paths"]["/api/jog"]["post"]["responses"]["423"]
+    assert spec["paths"]["/api/jog"]["post"]["responses"]["409"]
     assert "text/event-stream" in spec["paths"]["/api/events"]["get"]["responses"]["200"]["content"]
     assert {"HTTPBearer", "APIKeyCookie"} <= set(spec["components"]["securitySchemes"])
+
+
+def test_method_not_allowed_lists_every_method_of_the_path(api):
+    r = client(api).patch("/api/lock")
+    assert r.status_code == 405
+    assert set(r.headers["allow"].split(", ")) == {"GET", "POST", "PUT", "DELETE"}
+
+
+def test_bad_body_is_reported_before_the_lock(api, cell):
+    r = client(api).post("/api/jog", json={"mode": "joint", "axis": 0, "delta": 1.0, "speed": 999})
+    assert r.status_code == 422  # not 409 "needs the lock"
+    r = client(api).post("/api/jog", json={"mode": "joint", "axis": 0, "delta": 1.0})
+    assert r.status_code == 409 and "control lock" in r.json()["error"]

@@ -14,7 +14,7 @@ The endpoints, roles and error codes are described in docs/api.md; in short:
   power-off, jog stop and e-stop never wait for the lock;
 - errors are ``{"error": "one line"}``: 400 bad input, 401 no/wrong
   credential, 403 wrong role or refused Host/Origin, 404 nothing there, 409
-  wrong state, 422 malformed body, 423 lock missing/held by another, 503 cell fault.
+  wrong state or a missing/foreign control lock, 422 malformed body, 503 cell fault.
 """
 import logging
 import secrets
@@ -90,9 +90,24 @@ def _one_line(exc: BaseException) -> str:
     return text[0] if text else type(exc).__name__
 
 
+def _methods_at(app: FastAPI, scope: dict) -> list[str]:
+    """Every HTTP method some route serves at this request's path."""
+    from starlette.routing import Match
+
+    methods: set[str] = set()
+    for route in app.router.routes:
+        match, _ = route.matches(scope)
+        if match is not Match.NONE and getattr(route, "methods", None):
+            methods |= set(route.methods)
+    return sorted(methods)
+
+
 def _install_error_handlers(app: FastAPI) -> None:
     async def http_error(request: Request, exc: StarletteHTTPException) -> JSONResponse:
-        return _error_response(exc.status_code, str(exc.detail), getattr(exc, "headers", None))
+        headers = dict(getattr(exc, "headers", None) or {})
+        if exc.status_code == 405:  # Starlette names only the first route's methods
+            headers["Allow"] = ", ".join(_methods_at(app, request.scope))
+        return _error_response(exc.status_code, str(exc.detail), headers or None)
 
     async def validation_error(request: Request, exc: RequestValidationError) -> JSONResponse:
         errors = exc.errors()
@@ -110,7 +125,7 @@ def _install_error_handlers(app: FastAPI) -> None:
         return _error_response(400, _one_line(exc))
 
     async def lock_error(request: Request, exc: LockError) -> JSONResponse:
-        return _error_response(423, _one_line(exc))
+        return _error_response(409, _one_line(exc))
 
     async def cell_fault(request: Request, exc: Exception) -> JSONResponse:
         log.warning("cell fault on %s %s: %s", request.method, request.url.path, exc)
@@ -162,7 +177,8 @@ def create_app(controller: Any, tokens: TokenStore, settings: ApiSettings,
         version = "0"
     app = FastAPI(title="deltacell daemon API", version=version,
                   description="Cell controller of a vision-guided delta robot. See docs/api.md.",
-                  docs_url="/api/docs", redoc_url=None, openapi_url="/openapi.json")
+                  docs_url="/api/docs", redoc_url=None, openapi_url="/openapi.json",
+                  responses=_err(400, 401, 403))  # unparsable body; no credential; Host/Origin guard
     app.state.hold_to_run = hold
     app.state.lock = lock
     app.state.sessions = sessions
@@ -206,12 +222,8 @@ def create_app(controller: Any, tokens: TokenStore, settings: ApiSettings,
     Viewer = Annotated[Principal, Depends(requires("viewer"))]
     Operator = Annotated[Principal, Depends(requires("operator"))]
 
-    async def lock_holder(who: Operator,
-                    lock_id: Annotated[str | None, Header(alias=LOCK_HEADER,
-                                                          description="id from POST /api/lock")] = None) -> str:
-        return lock.check(lock_id).lock_id
-
-    Holder = Annotated[str, Depends(lock_holder)]
+    # commands that can move call lock.check(lock_id) first thing in their body, not as a dependency:
+    # FastAPI validates the body only after the dependencies, and bad input should be reported first
     LockId = Annotated[str | None, Header(alias=LOCK_HEADER, description="id from POST /api/lock")]
 
     def lock_state() -> dict:
@@ -228,7 +240,7 @@ def create_app(controller: Any, tokens: TokenStore, settings: ApiSettings,
 
     viewer_errors = _err(401, 403)
     operator_errors = _err(400, 401, 403, 409, 503)
-    holder_errors = _err(400, 401, 403, 409, 423, 503)
+    holder_errors = _err(400, 401, 403, 409, 422, 503)
 
     # ---------------------------------------------------------------- reading
     @app.get("/api/status", response_model=m.StatusOut, responses=viewer_errors, tags=["state"])
@@ -330,17 +342,17 @@ def create_app(controller: Any, tokens: TokenStore, settings: ApiSettings,
         return {"lock_id": lease.lock_id, "holder": lease.holder, "lease_s": lock.lease_s,
                 "expires_in_s": round(lease.remaining_s(lock.now()), 3)}
 
-    @app.post("/api/lock", response_model=m.LockOut, responses=_err(401, 403, 422, 423), tags=["lock"])
+    @app.post("/api/lock", response_model=m.LockOut, responses=_err(401, 403, 409, 422), tags=["lock"])
     def take_lock(who: Operator, body: m.LockIn | None = None) -> dict:
-        """Take the control lock (423 while another client holds it). Renew with PUT before it expires."""
+        """Take the control lock (409 while another client holds it). Renew with PUT before it expires."""
         return lease_out(lock.acquire((body or m.LockIn()).holder))
 
-    @app.put("/api/lock", response_model=m.LockOut, responses=_err(401, 403, 423), tags=["lock"])
+    @app.put("/api/lock", response_model=m.LockOut, responses=_err(401, 403, 409), tags=["lock"])
     def renew_lock(who: Operator, lock_id: LockId = None) -> dict:
         """Extend the lease by lock_lease_s from now."""
         return lease_out(lock.renew(lock_id))
 
-    @app.delete("/api/lock", response_model=m.OkOut, responses=_err(401, 403, 423), tags=["lock"])
+    @app.delete("/api/lock", response_model=m.OkOut, responses=_err(401, 403, 409), tags=["lock"])
     def release_lock(who: Operator, lock_id: LockId = None) -> dict:
         lock.release(lock_id)
         return {"ok": True}
@@ -372,26 +384,30 @@ def create_app(controller: Any, tokens: TokenStore, settings: ApiSettings,
         return api_status()
 
     @app.post("/api/power-on", response_model=m.StatusOut, responses=holder_errors, tags=["commands"])
-    def power_on(lock_id: Holder) -> dict:
+    def power_on(who: Operator, lock_id: LockId = None) -> dict:
         """DISABLED -> HOMING -> IDLE: enable and home the axes (blocks until IDLE)."""
+        lock.check(lock_id)
         controller.power_on()
         return api_status()
 
     @app.post("/api/start", response_model=m.StartOut, responses=holder_errors, tags=["commands"])
-    def start(lock_id: Holder, body: m.StartIn | None = None) -> dict:
+    def start(who: Operator, body: m.StartIn | None = None, lock_id: LockId = None) -> dict:
         """Run assembly cycles (returns at once; follow /api/events)."""
+        lock.check(lock_id)
         body = body or m.StartIn()
         steps = [s.model_dump(exclude_none=True) for s in body.steps] if body.steps else None
         return controller.start(cycles=body.cycles, method=body.method, steps=steps)
 
     @app.post("/api/resume", response_model=m.StatusOut, responses=holder_errors, tags=["commands"])
-    def resume(lock_id: Holder) -> dict:
+    def resume(who: Operator, lock_id: LockId = None) -> dict:
+        lock.check(lock_id)
         controller.resume()
         return api_status()
 
     @app.post("/api/reset", response_model=m.StatusOut, responses=holder_errors, tags=["commands"])
-    def reset(lock_id: Holder) -> dict:
+    def reset(who: Operator, lock_id: LockId = None) -> dict:
         """FAULT/ESTOP -> DISABLED: clear the latch (power on again to move)."""
+        lock.check(lock_id)
         controller.reset()
         return api_status()
 
@@ -406,19 +422,22 @@ def create_app(controller: Any, tokens: TokenStore, settings: ApiSettings,
         return {"jog_id": jog_id, "lease_s": hold.lease_s, "result": result}
 
     @app.post("/api/jog", response_model=m.JogOut, responses=holder_errors, tags=["jog"])
-    def jog_step(lock_id: Holder, body: m.JogIn) -> dict:
+    def jog_step(who: Operator, body: m.JogIn, lock_id: LockId = None) -> dict:
         """One jog step (TCP <= jog_speed_max). Hold-to-run: renew within lease_s or it stops."""
+        lock.check(lock_id)
         return start_jog(lambda: controller.jog(body.mode, body.axis, body.delta, speed=body.speed,
                                                 wait=False))
 
     @app.post("/api/jog/velocity", response_model=m.JogOut, responses=holder_errors, tags=["jog"])
-    def jog_velocity(lock_id: Holder, body: m.JogVelocityIn) -> dict:
+    def jog_velocity(who: Operator, body: m.JogVelocityIn, lock_id: LockId = None) -> dict:
         """Jog at a velocity until stopped or no longer renewed (hold-to-run)."""
+        lock.check(lock_id)
         return start_jog(lambda: controller.jog_velocity(body.mode, body.axis, body.velocity))
 
     @app.post("/api/jog/renew", response_model=m.JogOut, responses=holder_errors, tags=["jog"])
-    def jog_renew(lock_id: Holder, body: m.JogRenewIn) -> dict:
+    def jog_renew(who: Operator, body: m.JogRenewIn, lock_id: LockId = None) -> dict:
         """Keep the running jog going for another lease_s."""
+        lock.check(lock_id)
         try:
             hold.renew(body.jog_id)
         except LockError as exc:
@@ -438,23 +457,28 @@ def create_app(controller: Any, tokens: TokenStore, settings: ApiSettings,
 
     # ---------------------------------------------------------------- points
     @app.post("/api/teach", response_model=m.PointOut, responses=holder_errors, tags=["points"])
-    def teach(lock_id: Holder, body: m.TeachIn) -> dict:
+    def teach(who: Operator, body: m.TeachIn, lock_id: LockId = None) -> dict:
         """Store the current pose under a name (with ``pixel``: a calibration correspondence)."""
+        lock.check(lock_id)
         return controller.teach(body.name, pixel=tuple(body.pixel) if body.pixel else None)
 
     @app.delete("/api/points/{name}", response_model=m.OkOut, responses=holder_errors, tags=["points"])
-    def delete_point(lock_id: Holder, name: Annotated[str, PathParam(pattern=POINT_NAME_RE)]) -> dict:
+    def delete_point(who: Operator, name: Annotated[str, PathParam(pattern=POINT_NAME_RE)],
+                     lock_id: LockId = None) -> dict:
+        lock.check(lock_id)
         controller.delete_point(name)
         return {"ok": True}
 
     @app.post("/api/goto", response_model=m.GotoOut, responses=holder_errors, tags=["points"])
-    def goto(lock_id: Holder, body: m.GotoIn) -> dict:
+    def goto(who: Operator, body: m.GotoIn, lock_id: LockId = None) -> dict:
         """Plan a collision-free move to a taught point and start it (returns once planned)."""
+        lock.check(lock_id)
         return controller.goto(body.name, wait=False)
 
     @app.post("/api/calibrate", response_model=m.CalibrateOut, responses=holder_errors, tags=["points"])
-    def calibrate(lock_id: Holder, body: m.CalibrateIn | None = None) -> dict:
+    def calibrate(who: Operator, body: m.CalibrateIn | None = None, lock_id: LockId = None) -> dict:
         """Image -> table homography from >= 4 correspondences (default: taught points with a pixel)."""
+        lock.check(lock_id)
         rows = body.correspondences if body is not None else None
         return controller.calibrate([tuple(r) for r in rows] if rows else None)
 
@@ -503,7 +527,7 @@ def create_app(controller: Any, tokens: TokenStore, settings: ApiSettings,
 
 def _declare_sse_as_openapi_31(app: FastAPI) -> None:
     """FastAPI describes SSE bodies with OpenAPI 3.2's ``itemSchema`` inside a 3.1 document,
-    which 3.1 validators (and schemathesis) refuse; describe the stream as a string instead."""
+    which 3.1 validators refuse; move it to ``schema`` (schemathesis checks each event against it)."""
     generate = app.openapi
 
     def openapi() -> dict[str, Any]:
@@ -512,10 +536,9 @@ def _declare_sse_as_openapi_31(app: FastAPI) -> None:
             for op in item.values():
                 for answer in op.get("responses", {}).values():
                     for media in answer.get("content", {}).values():
-                        if "itemSchema" in media:
-                            del media["itemSchema"]
-                            media["schema"] = {"type": "string", "description": "SSE events; each "
-                                               "data line is JSON"}
+                        if "itemSchema" in media:  # the schema of one event, as 3.2 means it
+                            media["schema"] = {**media.pop("itemSchema"),
+                                               "description": "one server-sent event; data is JSON"}
         return spec
 
     app.openapi = openapi  # type: ignore[method-assign]

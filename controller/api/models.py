@@ -9,13 +9,12 @@ from __future__ import annotations
 
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, ConfigDict, Field
 
 from controller.cell import POINT_NAME_RE
 
 Method = Literal["fd", "svm", "fused"]
 PointName = Annotated[str, Field(pattern=POINT_NAME_RE, examples=["cal-1"])]
-JOG_AXES_CARTESIAN = ("x", "y", "z", "yaw")
 N_JOINTS = 4
 
 
@@ -215,39 +214,53 @@ class StartOut(Response):
     cycles: int
 
 
-def _check_axis(mode: str, axis: int | str) -> None:
-    if mode == "joint" and not (isinstance(axis, int) and 0 <= axis < N_JOINTS):
-        raise ValueError(f"axis: a joint jog names joint 0..{N_JOINTS - 1}")
-    if mode == "cartesian" and axis not in JOG_AXES_CARTESIAN:
-        raise ValueError(f"axis: a cartesian jog names one of {', '.join(JOG_AXES_CARTESIAN)}")
+JointAxis = Annotated[int, Field(ge=0, lt=N_JOINTS, description="joint q0..q3")]
+CartesianAxis = Literal["x", "y", "z", "yaw"]
+JogSpeed = Annotated[float, Field(gt=0, le=250, description="mm/s at the TCP; capped at "
+                                                            "[robot].jog_speed_max (<= 250)")]
+JogDelta = Annotated[float, Field(ge=-1000, le=1000)]
+JogVelocity = Annotated[float, Field(ge=-250, le=250)]
 
 
-class JogIn(Request):
-    """One jog step: ``delta`` deg (joint) or mm / deg for yaw (cartesian)."""
+class JointJogIn(Request):
+    """One joint step: ``delta`` deg."""
 
-    mode: Literal["joint", "cartesian"]
-    axis: int | str = Field(description="joint 0..3, or x | y | z | yaw")
-    delta: Annotated[float, Field(ge=-1000, le=1000)]
-    speed: Annotated[float, Field(gt=0, le=250)] | None = Field(
-        None, description="mm/s at the TCP; capped at [robot].jog_speed_max (<= 250)")
-
-    @model_validator(mode="after")
-    def _axis(self) -> "JogIn":
-        _check_axis(self.mode, self.axis)
-        return self
+    mode: Literal["joint"]
+    axis: JointAxis
+    delta: JogDelta
+    speed: JogSpeed | None = None
 
 
-class JogVelocityIn(Request):
-    """Hold-to-run jog: ``velocity`` deg/s (joint) or mm/s / deg/s for yaw (cartesian)."""
+class CartesianJogIn(Request):
+    """One TCP step: ``delta`` mm (x, y, z) or deg (yaw)."""
 
-    mode: Literal["joint", "cartesian"]
-    axis: int | str = Field(description="joint 0..3, or x | y | z | yaw")
-    velocity: Annotated[float, Field(ge=-250, le=250)]
+    mode: Literal["cartesian"]
+    axis: CartesianAxis
+    delta: JogDelta
+    speed: JogSpeed | None = None
 
-    @model_validator(mode="after")
-    def _axis(self) -> "JogVelocityIn":
-        _check_axis(self.mode, self.axis)
-        return self
+
+#: a jog step; ``mode`` tells which (the schema says which axes each mode takes)
+JogIn = Annotated[JointJogIn | CartesianJogIn, Field(discriminator="mode")]
+
+
+class JointJogVelocityIn(Request):
+    """Hold-to-run joint jog: ``velocity`` deg/s."""
+
+    mode: Literal["joint"]
+    axis: JointAxis
+    velocity: JogVelocity
+
+
+class CartesianJogVelocityIn(Request):
+    """Hold-to-run TCP jog: ``velocity`` mm/s (x, y, z) or deg/s (yaw)."""
+
+    mode: Literal["cartesian"]
+    axis: CartesianAxis
+    velocity: JogVelocity
+
+
+JogVelocityIn = Annotated[JointJogVelocityIn | CartesianJogVelocityIn, Field(discriminator="mode")]
 
 
 class JogRenewIn(Request):

@@ -2,7 +2,7 @@
 power, calibrate, gui) share: finding the daemon, holding the control lock, waiting for a move.
 
 Exit codes (docs/api.md): 0 done; 2 refused — bad arguments, wrong state (the
-daemon's reason, HTTP 409), lock held by another client (423), no permission;
+daemon's reason, HTTP 409), lock held by another client (also 409), no permission;
 1 runtime — no daemon answering, a cell fault, a move that ended in FAULT/ESTOP.
 """
 from __future__ import annotations
