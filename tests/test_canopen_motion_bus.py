@@ -278,3 +278,25 @@ def test_latency_probe_matches_the_first_cycle_that_sent_a_value():
     probe.reported(0.0075, 21)  # 20 +- 1 rounding: first sent at 0.002
     probe.reported(0.0080, 10)  # the first cycle of the probe: its run may have begun earlier
     assert probe.samples == pytest.approx([0.0055])
+
+
+def test_a_drive_that_reboots_mid_operation_latches_a_fault(cell):
+    sim, bus = cell
+    bus.enable()
+    bus._network.send_message(0, bytes([0x81, 2]))  # NMT reset node 2: boot-up, PRE-OPERATIONAL
+    assert wait_for(lambda: bus.read().fault is not None, 2.0)
+    assert "a1" in bus.read().fault
+    assert sim["a0"].drive_state != DriveState.OPERATION_ENABLED  # the other axis got the quick stop
+    with pytest.raises(DriverError, match="OPERATIONAL"):
+        bus.fault_reset()  # the rebooted node needs recover() (re-configuration)
+
+
+def test_sim_drives_fault_switches_are_checked():
+    config = sim_config(2)
+    with start_sim_drives(config) as sim:
+        with pytest.raises(ValueError, match="unknown fault kind"):
+            sim.inject("meteor", axis=0)
+        sim.inject("tpdo_frozen")  # every axis
+        assert all("tpdo_frozen" in sim[a]._faults for a in ("a0", "a1"))
+        sim.clear("tpdo_frozen", axis="a1")
+        assert "tpdo_frozen" in sim["a0"]._faults and "tpdo_frozen" not in sim["a1"]._faults
