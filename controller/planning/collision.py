@@ -103,11 +103,6 @@ def first_collision(xyz: np.ndarray, solids: Solids, movers: Movers, clearance: 
     return int(i), f"{movers.labels[m]} hits {solids.labels[k]}"
 
 
-def below_table(xyz: np.ndarray, movers: Movers, table_z: float) -> np.ndarray:
-    """(n,) True where the lowest envelope goes below the table plane."""
-    return xyz[:, 2] + lowest_point(movers) < table_z - CONTACT_TOL_MM
-
-
 def path_intervals(a: np.ndarray, b: np.ndarray, solids: Solids, movers: Movers,
                    clearance: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Where the horizontal segment a -> b (xy mm) passes over each solid, for each mover.

@@ -168,7 +168,7 @@ class _StepPlanner:
         self.interp = interp
         self.blend = blend
         self.arch = ArchTimer(self.lim)
-        self.bspline = BSplineTimer(self.kin, self.lim)
+        self.bspline = BSplineTimer(self.kin, self.lim) if interp == "bspline" else None
 
     def _ruckig(self, geom: StepGeometry, blend: bool) -> Sampled:
         evaluate_xyz, duration, k0 = self.arch.best_schedule(geom, blend)
@@ -215,9 +215,10 @@ class _StepPlanner:
 
 
 def _time_steps(planner: _StepPlanner, steps: list[StepGeometry], world: World, grips: tuple[bool, ...],
-                build) -> tuple[list[Sampled], Trajectory, tuple[Segment, ...]]:
-    """Time every step with its preferred variant and validate the whole; if that fails, replan
-    step by step (each validated on its own, falling back to gentler variants)."""
+                build, poses: tuple[tuple[Pose, str], ...]) -> tuple[list[Sampled], Trajectory, tuple[Segment, ...]]:
+    """Time every step with its preferred variant and validate the whole; if that fails, say why:
+    an end pose out of reach, a lift out of the workspace, or replan step by step (each validated
+    on its own, falling back to gentler variants)."""
     try:
         timed = [planner.first(g) for g in steps]
         trajectory, segments = build(timed)
@@ -225,6 +226,8 @@ def _time_steps(planner: _StepPlanner, steps: list[StepGeometry], world: World, 
             return timed, trajectory, segments
     except TimingError:
         pass
+    for pose, what in poses:
+        _check_pose(planner.kin, planner.lim, pose, what)
     for geom, (solids, movers) in zip(steps, world.phases):  # one phase per step
         _check_path_reachable(planner.kin, geom, solids, movers)
     timed = [planner.plan(g, World((phase,), world.table_z, world.clearance), grip)
@@ -280,10 +283,7 @@ def plan_pick_place(scene: Scene, robot: RobotConfig, *, interp: str = "ruckig",
     pick = Pose(pick.x, pick.y, pick.z, nearest_yaw(pick.yaw_deg, home.yaw_deg, lim.q_min[3], lim.q_max[3]))
     place = Pose(place.x, place.y, place.z, nearest_yaw(place.yaw_deg, pick.yaw_deg, lim.q_min[3], lim.q_max[3]))
     poses = ((home, "home"), (pick, "pick"), (place, "place"))
-    if not kin.reachable(np.array([p.xyz for p, _ in poses])).all():
-        for pose, what in poses:
-            _check_pose(kin, lim, pose, what)
-    for pose, what in poses:
+    for pose, what in poses:  # (the arm angles and conditioning are checked in the timing pass)
         if not lim.q_min[3] <= pose.yaw_deg <= lim.q_max[3]:
             _check_pose(kin, lim, pose, what)
     (s0, m0), (s1, m1), (s2, m2) = world.phases
@@ -310,7 +310,7 @@ def plan_pick_place(scene: Scene, robot: RobotConfig, *, interp: str = "ruckig",
                           ("release", *_dwell(place, timed[1].q[-1], release_s, dt), False),
                           ("place->home", timed[2].xyz, timed[2].yaw, timed[2].q, False)], dt)
 
-    timed, trajectory, segments = _time_steps(planner, steps, world, (False, True, False), build)
+    timed, trajectory, segments = _time_steps(planner, steps, world, (False, True, False), build, poses)
     infos = tuple(StepInfo(g.name, g.via_points(), g.z_top, float(s.time_scale)) for g, s in zip(steps, timed))
     return Plan(trajectory, segments, float(trajectory.t[-1]), (time.perf_counter() - t0) * 1e3,
                 lim.to_json(), True, interp, strategy, blend, infos)
@@ -337,14 +337,15 @@ def plan_move(start: Any, goal: Any, obstacles: Iterable[Any], robot: RobotConfi
     movers = robot_movers(ee.radius_mm, ee.length_mm, robot.platform_radius, robot.tool_length)
     world = World(((solids, movers),), table_z, clearance_mm)
     for pose, what in ((start, "start"), (goal, "goal")):
-        _check_pose(planner.kin, planner.lim, pose, what)
+        _check_pose(planner.kin, planner.lim, pose, what)  # (a jog target: refuse early and precisely)
         _check_clear(pose, solids, movers, clearance_mm, what)
         if pose.z < table_z:
             raise PlanningError(f"{what} ({pose.x:g}, {pose.y:g}, {pose.z:g}) mm lies below the table z={table_z:g}")
     geom = step_geometry("move", start, goal, solids, movers, clearance=clearance_mm, table_z=table_z,
                          lift_start=0.0, lift_goal=0.0, strategy=strategy)
     build = lambda timed: _assemble([("move", timed[0].xyz, timed[0].yaw, timed[0].q, False)], planner.lim.period_s)
-    (s,), trajectory, segments = _time_steps(planner, [geom], world, (False,), build)
+    (s,), trajectory, segments = _time_steps(planner, [geom], world, (False,), build,
+                                             ((start, "start"), (goal, "goal")))
     return Plan(trajectory, segments, float(trajectory.t[-1]), (time.perf_counter() - t0) * 1e3,
                 planner.lim.to_json(), True, interp, strategy, blend,
                 (StepInfo("move", geom.via_points(), geom.z_top, float(s.time_scale)),))

@@ -31,7 +31,7 @@ from controller.planning.profiles import Profile1D, ProfileMaker
 #: blend variants tried (share of the TCP limits for the vertical profiles, delay of the overlap 0..1)
 BLEND_VARIANTS = ((0.7, 0.0),)
 #: refinement of the time grid used to schedule the blend, relative to the control period
-SCHEDULE_OVERSAMPLING = 4
+SCHEDULE_OVERSAMPLING = 2
 
 
 class TimingError(UserError):
