@@ -145,3 +145,13 @@ def _toml(config) -> str:
     lines += ["[can]", f'interface = "{c.interface}"', f'channel = "{c.channel}"', f"udp_port = {c.udp_port}",
               f"heartbeat_period_ms = {c.heartbeat_period_ms}", f"boot_timeout_s = {c.boot_timeout_s}"]
     return "\n".join(lines) + "\n"
+
+
+def test_config_errors_come_back_from_the_bus_process_and_it_exits():
+    from drivers.interfaces import DriverConfigError
+    import multiprocessing
+
+    config = udp_config(1)  # nothing answers on this port
+    with pytest.raises(DriverConfigError, match="never booted"):
+        open_motion_bus(config)
+    assert wait_for(lambda: not multiprocessing.active_children(), 5.0)

@@ -51,11 +51,11 @@ def open_motion_bus(config: "CellFileConfig", activate: bool = True, eds_overrid
         mode = "thread" if config.can.interface == "virtual" else "process"
     kind = ProcessMotionBus if mode == "process" else CiA402MotionBus
     bus = kind(axis_specs(config, eds_override), bus_spec(config))
-    bus.configure()
-    if activate:
-        try:
+    try:
+        bus.configure()
+        if activate:
             bus.activate()
-        except BaseException:
-            bus.shutdown()
-            raise
+    except BaseException:
+        bus.shutdown()
+        raise
     return bus
