@@ -45,6 +45,21 @@ def true_correspondences(config) -> list[list[float]]:
     return [[*map(float, p), *map(float, q)] for p, q in zip(uv, xy)]
 
 
+def power_on(client, lock_id: str, attempts: int = 3) -> None:
+    """Power on; on a loaded machine the simulated drives may miss a heartbeat: reset and retry."""
+    from controller.errors import CellFault
+
+    for attempt in range(1, attempts + 1):
+        try:
+            client.post("/api/power-on", lock_id=lock_id)
+            return
+        except CellFault as exc:
+            print(f"power on, attempt {attempt}: {exc}")
+            if attempt == attempts:
+                raise
+            client.post("/api/reset", lock_id=lock_id)
+
+
 async def poll(client_id: int, base: str, transport_factory, token: str, rate_hz: float, until: float,
                out: list, states: collections.Counter) -> None:
     import httpx
@@ -62,6 +77,23 @@ async def poll(client_id: int, base: str, transport_factory, token: str, rate_hz
                 out.append((t0, (t1 - t0) * 1000.0))
                 states[r.json()["state"]] += 1
             next_t += period
+
+
+async def follow_events(base: str, transport_factory, token: str, until: float, stamps: list) -> None:
+    """Record the arrival time of every ``status`` event on /api/events until ``until``."""
+    import httpx
+
+    async with httpx.AsyncClient(transport=transport_factory(), base_url=base,
+                                 headers={"Authorization": f"Bearer {token}"}, timeout=None) as http:
+        async with http.stream("GET", "/api/events") as r:
+            event = None
+            async for line in r.aiter_lines():
+                if line.startswith("event:"):
+                    event = line[6:].strip()
+                elif line.startswith("data:") and event == "status":
+                    stamps.append(time.perf_counter())
+                if time.perf_counter() >= until:
+                    return
 
 
 def plot(samples: np.ndarray, path: Path, title: str) -> None:
@@ -108,7 +140,7 @@ def main() -> int:
         with DaemonProcess(state, config=cfg_path, tcp_port=0 if args.tcp else None, log=log) as daemon:
             with DaemonClient(state, timeout_s=60) as c:
                 with c.control_lock("bench api") as lock_id:
-                    c.post("/api/power-on", lock_id=lock_id)
+                    power_on(c, lock_id)
                     cal = c.post("/api/calibrate", {"correspondences": true_correspondences(config)},
                                  lock_id=lock_id)
                     started = c.post("/api/start", {"cycles": args.cycles}, lock_id=lock_id)
@@ -124,11 +156,13 @@ def main() -> int:
             token = read_token(state / "tokens.json", "viewer")
             samples: list = []
             states: collections.Counter = collections.Counter()
+            event_stamps: list = []
 
             async def run_all() -> None:
                 until = time.perf_counter() + args.seconds
                 tasks = [asyncio.create_task(poll(i, base, transport, token, args.rate, until, samples, states))
                          for i in range(args.clients)]
+                tasks.append(asyncio.create_task(follow_events(base, transport, token, until, event_stamps)))
                 with tqdm(total=int(args.seconds), unit="s", desc="polling") as bar:
                     while not all(t.done() for t in tasks):
                         await asyncio.sleep(1.0)
@@ -153,6 +187,11 @@ def main() -> int:
           f"p99 {np.percentile(ms, 99):.2f}  max {ms.max():.2f}   (target p99 <= 20 ms)")
     print(f"states while polling: " + ", ".join(f"{s} {100 * n / total:.0f}%" for s, n in states.most_common())
           + f"; in a cycle {100 * busy / total:.0f}%")
+    if len(event_stamps) > 2:
+        gaps = np.diff(event_stamps) * 1000.0
+        print(f"/api/events (one subscriber meanwhile): {len(event_stamps) / args.seconds:.1f} status events/s; "
+              f"gap ms median {np.median(gaps):.1f}  p95 {np.percentile(gaps, 95):.1f}  max {gaps.max():.1f}"
+              f"   (target >= 10/s)")
     if final.get("fault"):
         print(f"fault: {final['fault']['kind']}: {final['fault']['text']}")
     print(f"after: {final['state']}, cycles done {final['counters']['cycles_done']}, steps done "

@@ -3,6 +3,7 @@ import json
 import os
 import signal
 import stat
+import time
 
 import pytest
 
@@ -72,6 +73,22 @@ def test_operator_session_power_teach_points_estop_reset(daemon, capsys):
     assert [p["name"] for p in points] == ["p1"]
     assert cli(state, "jog", "--joint", "0", "--step", "500") == 2  # beyond the soft limits
     assert "soft limit" in capsys.readouterr().err
+    assert cli(state, "jog", "--along", "z", "--velocity", "-20", "--duration", "0.3") == 0
+    capsys.readouterr()
+    with DaemonClient(state) as c:
+        z0 = c.status()["tcp"]["z"]
+        with c.control_lock("test hold-to-run") as lock_id:
+            c.post("/api/jog/velocity", {"mode": "cartesian", "axis": "z", "velocity": 20.0}, lock_id=lock_id)
+            # no renewal: the jog must end by itself
+            deadline = time.monotonic() + 20
+            while c.status()["state"] == "JOG" and time.monotonic() < deadline:
+                time.sleep(0.05)
+            status = c.status()
+        assert status["state"] == "IDLE" and status["jog"] is None
+        assert status["tcp"]["z"] > z0  # it did move up before it stopped
+        events = list(c.events(limit=5))
+        assert {name for name, _ in events} >= {"status"}
+        assert all("instance" in d for name, d in events if name == "status")
     assert cli(state, "estop") == 0
     assert "state ESTOP" in capsys.readouterr().out
     assert cli(state, "jog", "--joint", "0", "--step", "1") == 2  # latched
