@@ -51,6 +51,12 @@ def plot_plan(plan: Plan, scene: Scene | None, out: Path | str) -> None:
             ax.plot(p[:, 0], p[:, 1], p[:, 2], color=colour, lw=2, label=seg.name)
     for step in plan.steps:
         ax.plot(step.via[:, 0], step.via[:, 1], step.via[:, 2], ":", color="0.3", lw=0.8)
+    lo = np.minimum(tr.xyz.min(axis=0), [ax.get_xlim()[0], ax.get_ylim()[0], ax.get_zlim()[0]])
+    hi = np.maximum(tr.xyz.max(axis=0), [ax.get_xlim()[1], ax.get_ylim()[1], ax.get_zlim()[1]])
+    ax.set_xlim(lo[0], hi[0])
+    ax.set_ylim(lo[1], hi[1])
+    ax.set_zlim(lo[2], hi[2])
+    ax.set_box_aspect(np.maximum(hi - lo, 1.0))  # true proportions
     ax.set_xlabel("x mm")
     ax.set_ylabel("y mm")
     ax.set_zlabel("z mm")
