@@ -29,7 +29,10 @@ def workspace(tmp_path_factory):
 
 
 def _run(capsys, *argv):
-    code = main(list(argv))
+    argv = list(argv)
+    if argv[0] == "acquire" and "--method" not in argv:
+        argv += ["--method", "fd"]  # these tests check the paper's FD path (the default is fused)
+    code = main(argv)
     out, err = capsys.readouterr()
     return code, out, err
 

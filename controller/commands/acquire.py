@@ -55,10 +55,12 @@ def run(args: argparse.Namespace) -> int:
         library_dir = load_config(args.config).library_dir
     library = load_library(library_dir)
     options = {"model": args.model} if args.model is not None else {}
-    acquirer = Acquirer(library, args.method, args.pose, args.targets.split(","), **options)
     several = len(args.images) > 1
+    acquirer = None
     for path in args.images:
         gray = read_gray(path)
+        if acquirer is None:  # after the first image reads: a bad path fails before any model loads
+            acquirer = Acquirer(library, args.method, args.pose, args.targets.split(","), **options)
         acq = acquirer(gray, name=str(path))
         if args.overlay is not None:
             out = overlay_path(args.overlay, path, several)

@@ -15,6 +15,7 @@ bytes): a model trained on the library records it.
 """
 from __future__ import annotations
 
+import functools
 import hashlib
 import tomllib
 from dataclasses import dataclass
@@ -51,6 +52,19 @@ class LibraryPart:
     radius_mm: float | None = None
     grip_offset_mm: tuple[float, float] = (0.0, 0.0)
     material: str | None = None
+
+    @functools.cached_property
+    def spectrum(self) -> np.ndarray:
+        """Normalised spectrum of the signature (controller.vision.pose_fft.signature_spectrum)."""
+        from controller.vision.pose_fft import signature_spectrum
+
+        return signature_spectrum(self.signature)
+
+    @functools.cached_property
+    def spectrum_mirrored(self) -> np.ndarray:
+        from controller.vision.pose_fft import signature_spectrum
+
+        return signature_spectrum(self.signature_mirrored)
 
     @property
     def centroid_px(self) -> tuple[float, float]:

@@ -62,14 +62,14 @@ def _refine(spec: np.ndarray, n: int, tau0: float) -> tuple[float, float]:
     return tau, value
 
 
-def match_signatures(target: np.ndarray, reference: np.ndarray, symmetry: int = 1) -> tuple[float, float, float]:
-    """(angle_deg CCW, mismatch of the best rotation, mismatch of the best non-equivalent rival).
+def signature_spectrum(signature: np.ndarray) -> np.ndarray:
+    """rfft of the mean-removed, unit-energy signature (what the correlation needs of a signature)."""
+    return np.fft.rfft(_normalised(signature))
 
-    Mismatch = 1 - normalised correlation (0 = identical shape).
-    """
-    n = len(target)
-    t, r = _normalised(target), _normalised(reference)
-    spec = np.conj(np.fft.rfft(t)) * np.fft.rfft(r)
+
+def match_spectra(target: np.ndarray, reference: np.ndarray, n: int, symmetry: int = 1) -> tuple[float, float, float]:
+    """``match_signatures`` on precomputed ``signature_spectrum`` values of signatures of length n."""
+    spec = np.conj(target) * reference
     corr = np.fft.irfft(spec, n=n)
     k = int(np.argmax(corr))
     tau, value = _refine(spec, n, float(k))
@@ -83,6 +83,14 @@ def match_signatures(target: np.ndarray, reference: np.ndarray, symmetry: int = 
     return tau * 360.0 / n, 1.0 - value, 1.0 - rival_value
 
 
+def match_signatures(target: np.ndarray, reference: np.ndarray, symmetry: int = 1) -> tuple[float, float, float]:
+    """(angle_deg CCW, mismatch of the best rotation, mismatch of the best non-equivalent rival).
+
+    Mismatch = 1 - normalised correlation (0 = identical shape).
+    """
+    return match_spectra(signature_spectrum(target), signature_spectrum(reference), len(target), symmetry)
+
+
 def is_ambiguous(best: float, rivals: list[float]) -> bool:
     """True when a rival (another rotation, or the other side up) matches nearly as well as the best."""
     return bool(rivals) and min(rivals) < max(AMBIGUITY_FACTOR * best, AMBIGUITY_MARGIN)
@@ -91,11 +99,12 @@ def is_ambiguous(best: float, rivals: list[float]) -> bool:
 def estimate_pose(region: Region, part: LibraryPart) -> PoseEstimate:
     """Pose of ``region`` as an instance of ``part`` (FFT signature correlation)."""
     sig = region_signature(region)
+    spec = signature_spectrum(sig)
     k = part.symmetry
-    options = [(False, part.signature)]
+    options = [(False, part.spectrum)]
     if not part.mirror_symmetric:
-        options.append((True, part.signature_mirrored))
-    results = [(flip, *match_signatures(sig, ref, k)) for flip, ref in options]
+        options.append((True, part.spectrum_mirrored))
+    results = [(flip, *match_spectra(spec, ref, len(sig), k)) for flip, ref in options]
     results.sort(key=lambda r: r[2])
     flipped, angle, best, rival = results[0]
     ambiguous = is_ambiguous(best, [rival] + [r[2] for r in results[1:]])
