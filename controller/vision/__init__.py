@@ -17,10 +17,14 @@ Public API (others call it; keep it stable):
   centroid_px (sub-pixel area centroid), area_px, radius_px,
   pixel_centroid_px, edge_px (Canny edge pixels), flags ("touches_border",
   "touching_parts"). Uniform or non-image input -> ``ImageError``.
-- ``controller.vision.pipeline.acquire(image, library, *, method="fd", pose="fft",
-  targets=(), **recogniser_options) -> Acquisition``;
-  ``Acquisition.to_json()`` is DESIGN.md §3's acquire object (without "image",
-  which the caller adds).
+- ``controller.vision.pipeline.Acquirer(library, method="fd", pose="fft",
+  targets=(), **recogniser_options)``, called as ``acquirer(gray, name) ->
+  Acquisition`` (builds the recogniser once; svm/fused take ``model=PATH``), and
+  the one-shot ``acquire(image, library, ...)``. ``Acquisition.to_json(image)``
+  is DESIGN.md §3's acquire object; ``Acquisition.parts`` are AcquiredPart
+  (label | None, score, centroid_px, angle_deg, symmetry, scale, radius_px,
+  area_px, flipped, role, flags, plus the Region and the recogniser's
+  distances). Unknown regions and touching parts: label None, pose None.
 - Recognisers plug in through ``controller.vision.recognition.METHOD_MODULES``:
   a module with ``make_recogniser(library, **options)`` returning
   ``f(region, gray) -> Recognition(label | None, score in [0, 1], distances)``.
@@ -29,5 +33,13 @@ Public API (others call it; keep it stable):
 - Pose: ``controller.vision.pose_fft.estimate_pose`` (default, FFT circular
   cross-correlation of polar area signatures + sub-sample refinement) and
   ``controller.vision.pose_msm.estimate_pose`` (the paper's modulus-shift
-  matching), both ``(region, part) -> PoseEstimate``.
+  matching), both ``(region, part) -> PoseEstimate(angle_deg in [0, 360/k),
+  scale, flipped, centroid_px, residual, ambiguous)``.
+- Overlay: ``controller.vision.overlay.draw_overlay(gray, acquisition) -> BGR``.
+
+Measured by bench/vision.py (65 rendered 500x500 workspaces, light table):
+fd+fft angle error of asymmetric parts median 0.03 deg, p95 0.15, max 0.22;
+centroid median 0.04 px; scale median 0.05 %; FD recognition 100 % on the
+distinct contours. fd+msm: angle median 2.6 deg (it fails on non-star-shaped
+parts, as its polar sort implies).
 """
