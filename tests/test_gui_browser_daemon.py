@@ -36,7 +36,7 @@ def deltacell(*args: str, timeout: float = 30) -> subprocess.CompletedProcess:
 @pytest.fixture
 def daemon(tmp_path):
     config_dir = tmp_path / "config"
-    shutil.copytree(REPO / "config", config_dir, ignore=shutil.ignore_patterns("*.skops", "*.tmp"))
+    shutil.copytree(REPO / "config", config_dir, ignore=shutil.ignore_patterns("*.tmp"))  # keeps a cached SVM model
     state = tmp_path / "state"
     state.mkdir()
     log = open(tmp_path / "daemon.log", "w")

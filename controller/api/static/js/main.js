@@ -255,6 +255,7 @@ const link = new LiveLink(api, {
     if (before && before.state !== status.state) log.add(`${before.state} → ${status.state}`);
     if (api.lockId && status.lock && !status.lock.held) { api.lockId = null; clearInterval(lockTimer); }
     statusPanel.render(status, link.rateHz());
+    if (gui.liveAt === undefined) gui.liveAt = performance.now(); // ms since navigation: bench/gui.py
     if (scene && !playback.playing && $("#follow-live").checked && status.joints_deg) {
       const pose = JSON.stringify([status.joints_deg, status.chuck && status.chuck.gripped]);
       if (pose !== gui.shownPose) {

@@ -19,10 +19,16 @@ export function webglAvailable() {
   }
 }
 
+/** Lambert shading: software WebGL (SwiftShader, headless) spends most of a frame on
+ * per-pixel PBR; Lambert keeps the animation at the display rate. */
+function matte(colour, opacity = 1) {
+  return new THREE.MeshLambertMaterial({ color: colour, transparent: opacity < 1, opacity });
+}
+
 /** A unit cylinder mesh (height 1 along y) to be stretched between two points. */
 function rod(radius, colour) {
   const mesh = new THREE.Mesh(new THREE.CylinderGeometry(radius, radius, 1, 12),
-    new THREE.MeshStandardMaterial({ color: colour, metalness: 0.3, roughness: 0.6 }));
+    matte(colour));
   mesh.matrixAutoUpdate = true;
   return mesh;
 }
@@ -44,8 +50,8 @@ function stretch(mesh, a, b) {
 
 /** A vertical cylinder standing on z0 (a part or an obstacle envelope). */
 function standing(x, y, z0, radius, height, colour, opacity) {
-  const mesh = new THREE.Mesh(new THREE.CylinderGeometry(radius, radius, height, 40),
-    new THREE.MeshStandardMaterial({ color: colour, transparent: opacity < 1, opacity, roughness: 0.8 }));
+  const mesh = new THREE.Mesh(new THREE.CylinderGeometry(radius, radius, height, 28),
+    matte(colour, opacity));
   mesh.rotation.x = Math.PI / 2; // cylinder axis y -> robot z
   mesh.position.set(x, y, z0 + height / 2);
   return mesh;
@@ -55,7 +61,8 @@ export class Scene3D {
   constructor(container, geom) {
     this.container = container;
     this.geom = geom;
-    this.renderer = new THREE.WebGLRenderer({ antialias: true, preserveDrawingBuffer: true });
+    // no MSAA: headless and software (SwiftShader) WebGL spend most of a frame on it
+    this.renderer = new THREE.WebGLRenderer({ antialias: false });
     this.renderer.setPixelRatio(Math.min(window.devicePixelRatio || 1, 2));
     container.append(this.renderer.domElement);
     this.scene = new THREE.Scene();
@@ -112,7 +119,7 @@ export class Scene3D {
     const g = this.geom;
     const robot = new THREE.Group();
     const base = new THREE.Mesh(new THREE.CylinderGeometry(g.base_radius + 90, g.base_radius + 90, 40, 6),
-      new THREE.MeshStandardMaterial({ color: 0x8a939c, metalness: 0.4, roughness: 0.5 }));
+      matte(0x8a939c));
     base.rotation.x = Math.PI / 2;
     base.position.z = 60;
     robot.add(base);
@@ -122,7 +129,7 @@ export class Scene3D {
       const s = shoulder(g, i);
       const u = motorDirection(i);
       const motor = new THREE.Mesh(new THREE.BoxGeometry(120, 200, 120),
-        new THREE.MeshStandardMaterial({ color: 0x37474f }));
+        matte(0x37474f));
       motor.position.set(s[0], s[1], s[2]);
       motor.rotation.z = Math.atan2(u[1], u[0]);
       robot.add(motor);
@@ -134,14 +141,14 @@ export class Scene3D {
       robot.add(...pair);
     }
     this.platform = new THREE.Mesh(new THREE.CylinderGeometry(g.platform_radius + 25, g.platform_radius + 25, 30, 6),
-      new THREE.MeshStandardMaterial({ color: 0x455a64 }));
+      matte(0x455a64));
     this.platform.rotation.x = Math.PI / 2;
     robot.add(this.platform);
     this.tool = new THREE.Group(); // the chuck, with a pointer showing the tool yaw
-    const chuck = new THREE.Mesh(new THREE.CylinderGeometry(22, 22, 1, 16), new THREE.MeshStandardMaterial({ color: 0x263238 }));
+    const chuck = new THREE.Mesh(new THREE.CylinderGeometry(22, 22, 1, 16), matte(0x263238));
     chuck.rotation.x = Math.PI / 2;
     this.chuck = chuck;
-    const pointer = new THREE.Mesh(new THREE.BoxGeometry(90, 12, 12), new THREE.MeshStandardMaterial({ color: 0xfdd835 }));
+    const pointer = new THREE.Mesh(new THREE.BoxGeometry(90, 12, 12), matte(0xfdd835));
     pointer.position.x = 45;
     this.tool.add(chuck, pointer);
     robot.add(this.tool);
@@ -194,7 +201,7 @@ export class Scene3D {
   setTable(tableZ) {
     this.tableZ = tableZ;
     const table = new THREE.Mesh(new THREE.BoxGeometry(2400, 2400, 40),
-      new THREE.MeshStandardMaterial({ color: 0xd7ccc8, roughness: 0.9 }));
+      matte(0xd7ccc8));
     table.position.set(0, 0, tableZ - 20);
     const grid = new THREE.GridHelper(2400, 24, 0x9e9e9e, 0xbdbdbd);
     grid.rotation.x = Math.PI / 2;
@@ -253,7 +260,7 @@ export class Scene3D {
       if (idx.length) keep(idx[idx.length - 1]);
       if (pts.length < 2) continue;
       const curve = new THREE.CatmullRomCurve3(pts, false, "centripetal");
-      const tube = new THREE.Mesh(new THREE.TubeGeometry(curve, Math.min(1200, pts.length * 2), 5, 6, false),
+      const tube = new THREE.Mesh(new THREE.TubeGeometry(curve, Math.min(400, pts.length), 5, 6, false),
         new THREE.MeshBasicMaterial({ color: STEP_COLOURS[k] }));
       tube.name = `step${k}`;
       group.add(tube);

@@ -1,0 +1,205 @@
+"""Operator page figures in headless Chromium: page load, live update rate, animation frames.
+
+Targets (issue 7): page load <= 1 s on loopback; live state >= 10 updates/s; the animation
+smooth (no frame over 50 ms). Runs `deltacell daemon --sim` on a copy of config/ (or, with
+--fake, the browser tests' stand-in cell behind the real API), loads the page --loads times
+with the browser cache disabled, runs one cycle from the page, counts the status events the
+page receives while it runs, then plays the plan's animation for --seconds and records every
+requestAnimationFrame interval. Prints median / p95 / max and writes bench/out/gui.png.
+
+    python3 bench/gui.py [--fake] [--loads 10] [--seconds 10]
+"""
+from __future__ import annotations
+
+import argparse
+import shutil
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(REPO / "tests"))  # the browser tests' launcher and stand-in cell
+
+OUT = REPO / "bench" / "out"
+
+
+def figures(name: str, values, unit: str, target: str = "") -> str:
+    v = np.asarray(values, float)
+    if not v.size:
+        return f"{name}: no samples"
+    return (f"{name}: median {np.median(v):.1f} {unit}, p95 {np.percentile(v, 95):.1f} {unit}, "
+            f"max {v.max():.1f} {unit} (n={v.size}){'  target ' + target if target else ''}")
+
+
+def start_daemon(tmp: Path):
+    """`deltacell daemon --sim` on a copy of config/, calibrated from the sim truth; (proc, state, url)."""
+    from test_gui_browser_daemon import calibrate_from_sim_truth
+
+    shutil.copytree(REPO / "config", tmp / "config", ignore=shutil.ignore_patterns("*.tmp"))  # keeps a cached SVM model
+    state = tmp / "state"
+    state.mkdir()
+    log = open(tmp / "daemon.log", "w")
+    proc = subprocess.Popen([sys.executable, "-m", "controller.cli", "daemon", "--sim", "--config",
+                             str(tmp / "config" / "sim.toml"), "--state-dir", str(state), "--tcp-port", "0"],
+                            stdout=log, stderr=subprocess.STDOUT, cwd=REPO)
+    deadline = time.monotonic() + 60
+    while not (state / "daemon.sock").exists():
+        if proc.poll() is not None or time.monotonic() > deadline:
+            raise SystemExit(f"the daemon did not come up: {(tmp / 'daemon.log').read_text()[-1500:]}")
+        time.sleep(0.1)
+    calibrate_from_sim_truth(tmp / "config" / "sim.toml", state)
+    return proc, state
+
+
+def login_url(state: Path | None, served) -> str:
+    if served is not None:
+        return served.new_login_url()
+    got = subprocess.run([sys.executable, "-m", "controller.cli", "gui", "--no-browser", "--state-dir", str(state)],
+                         capture_output=True, text=True, timeout=30, cwd=REPO)
+    if got.returncode != 0:
+        raise SystemExit(f"deltacell gui: {got.stderr.strip()}")
+    return got.stdout.strip().splitlines()[-1]
+
+
+def measure_loads(page, url_of, n: int) -> tuple[list[float], list[float]]:
+    """Per load: ms to the load event, and ms until the page shows live state."""
+    from test_gui_browser import wait_for
+
+    from tqdm import tqdm
+
+    page.execute_cdp_cmd("Network.enable", {})
+    page.execute_cdp_cmd("Network.setCacheDisabled", {"cacheDisabled": True})
+    load_ms, live_ms = [], []
+    for _ in tqdm(range(n), desc="page loads", leave=False):
+        page.get("about:blank")
+        page.get(url_of())
+        wait_for(page, "window.__gui && window.__gui.link && window.__gui.link.link === 'live' && window.__gui.ready",
+                 timeout=30, what="live")
+        nav = page.execute_script("const e = performance.getEntriesByType('navigation')[0]; return e.loadEventEnd;")
+        live = page.execute_script("return window.__gui.liveAt")
+        load_ms.append(nav)
+        live_ms.append(live)
+    page.execute_cdp_cmd("Network.setCacheDisabled", {"cacheDisabled": False})
+    return load_ms, live_ms
+
+
+def run_cycle(page) -> list[float]:
+    """Power on and run one cycle from the page; the status inter-arrival times (ms) meanwhile."""
+    from test_gui_browser import click, wait_for
+
+    page.execute_script("window.__arrivals = []; const h = window.__gui.link.h.onStatus;"
+                        "window.__gui.link.h.onStatus = (s) => { window.__arrivals.push(performance.now()); h(s); };")
+    click(page, "#btn-lock")
+    for _ in range(3):
+        if page.execute_script("return window.__gui.status.state") == "FAULT":
+            wait_for(page, "!document.querySelector('#btn-reset').disabled", what="reset usable")
+            click(page, "#btn-reset")
+            wait_for(page, "window.__gui.status.state === 'DISABLED'", what="DISABLED")
+        wait_for(page, "!document.querySelector('#btn-power').disabled", what="power usable")
+        click(page, "#btn-power")
+        st = wait_for(page, "['IDLE', 'FAULT'].includes(window.__gui.status.state) && window.__gui.status.state",
+                      timeout=60, what="IDLE")
+        if st != "IDLE":
+            continue
+        page.execute_script("window.__arrivals = []")
+        wait_for(page, "!document.querySelector('#btn-start').disabled", what="start usable")
+        click(page, "#btn-start")
+        wait_for(page, "window.__gui.status.state !== 'IDLE'", what="started")
+        st = wait_for(page, "['IDLE', 'FAULT', 'ESTOP'].includes(window.__gui.status.state) && window.__gui.status.state",
+                      timeout=120, what="cycle end")
+        if st == "IDLE":
+            t = np.array(page.execute_script("return window.__arrivals"))
+            return list(np.diff(t))
+    raise SystemExit("the simulated cell faulted three times in a row")
+
+
+def measure_animation(page, seconds: float) -> list[float]:
+    from test_gui_browser import click, wait_for
+
+    wait_for(page, "!!(window.__gui.tr && window.__gui.scene)", what="plan shown")
+    page.execute_script("window.__gui.playback.frames.reset()")
+    click(page, "#btn-play")
+    time.sleep(seconds)
+    click(page, "#btn-play")
+    return page.execute_script("return window.__gui.playback.frames.intervals")
+
+
+def plot(load_ms, live_ms, gaps_ms, frames_ms, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(1, 3, figsize=(15, 4))
+    ax[0].plot(load_ms, "o-", label="load event")
+    ax[0].plot(live_ms, "s-", label="live state shown")
+    ax[0].axhline(1000, color="r", ls="--", label="target 1 s")
+    ax[0].set(title="page load (cache disabled)", xlabel="load #", ylabel="ms")
+    ax[0].legend()
+    ax[1].hist(gaps_ms, bins=40)
+    ax[1].axvline(100, color="r", ls="--", label="10 updates/s")
+    ax[1].set(title="live status: time between updates", xlabel="ms", ylabel="count")
+    ax[1].legend()
+    ax[2].plot(frames_ms, lw=0.7)
+    ax[2].axhline(50, color="r", ls="--", label="50 ms")
+    ax[2].set(title="animation: requestAnimationFrame intervals", xlabel="frame", ylabel="ms")
+    ax[2].legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--fake", action="store_true", help="the browser tests' stand-in cell instead of the sim daemon")
+    ap.add_argument("--loads", type=int, default=10)
+    ap.add_argument("--seconds", type=float, default=10.0)
+    args = ap.parse_args()
+
+    from test_gui_browser import launch_chromium
+
+    OUT.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix="deltacell-bench-gui-"))
+    proc = served = state = None
+    if args.fake:
+        from test_gui_browser_fake_cell import FakeGuiCell, serve_gui
+
+        served = serve_gui(FakeGuiCell())
+        subject = "stand-in cell behind the real API"
+    else:
+        proc, state = start_daemon(tmp)
+        subject = "deltacell daemon --sim"
+    page = launch_chromium()
+    try:
+        page.set_script_timeout(30)
+        load_ms, live_ms = measure_loads(page, lambda: login_url(state, served), args.loads)
+        gaps = run_cycle(page)
+        frames = measure_animation(page, args.seconds)
+    finally:
+        page.quit()
+        if served is not None:
+            served.close()
+        if proc is not None:
+            proc.send_signal(signal.SIGTERM)
+            proc.wait(timeout=20)
+    rate = 1000.0 / np.mean(gaps) if gaps else 0.0
+    print(f"operator page on {subject}, headless Chromium (SwiftShader WebGL), loopback; "
+          f"load average {Path('/proc/loadavg').read_text().split()[0]}")
+    print(figures("page load (load event)", load_ms, "ms", "<= 1000 ms"))
+    print(figures("page load to live state shown", live_ms, "ms", "<= 1000 ms"))
+    print(figures("live status: time between updates during a cycle", gaps, "ms"))
+    print(f"live status rate during a cycle: {rate:.1f} updates/s  target >= 10")
+    print(figures("animation frame interval", frames, "ms", "every frame <= 50 ms"))
+    print(f"animation frames over 50 ms: {int(np.sum(np.asarray(frames) > 50))} of {len(frames)}")
+    plot(load_ms, live_ms, gaps, frames, OUT / "gui.png")
+    print(f"wrote {OUT / 'gui.png'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
