@@ -377,3 +377,26 @@ def test_validate_finds_collisions_and_limit_violations():
     assert not any("hits" in p or "speed" in p for p in validate(calm, scene, ROBOT))
     low = _straight([0, 0, -1500], [0, 0, -1810], n=400)
     assert any("below the table" in p for p in validate(low, scene, ROBOT))
+
+
+@pytest.mark.parametrize("interp", ["ruckig", "bspline"])
+@pytest.mark.parametrize("blend", [True, False])
+def test_degenerate_moves(interp, blend):
+    home = {"x": 0, "y": 0, "z": -1500, "yaw_deg": 0}
+    still = plan_move(home, home, [], ROBOT, interp=interp, blend=blend)
+    assert np.allclose(still.trajectory.xyz, [0, 0, -1500]) and len(still.trajectory) >= 2
+    turn = plan_move(home, dict(home, yaw_deg=90), [], ROBOT, interp=interp, blend=blend)
+    assert np.allclose(turn.trajectory.xyz, [0, 0, -1500], atol=1e-9) and np.isclose(turn.trajectory.yaw[-1], 90)
+    assert oracle_limits(turn) == []
+    same_spot = Scene.from_json(scene_with(place={"x": -300, "y": 100, "yaw_deg": 120, "height_mm": 0}))
+    plan = plan_pick_place(same_spot, ROBOT, interp=interp, blend=blend)
+    assert oracle_collisions(plan, same_spot) == [] and oracle_limits(plan) == []
+    assert plan.steps[1].cruise_z >= same_spot.pick_pose.z + same_spot.lift_mm  # lifted and set down again
+    with pytest.raises(PlanningError, match="below the table"):
+        plan_move(home, dict(home, z=-1810), [], ROBOT, interp=interp, blend=blend)
+
+
+def test_yaw_takes_the_short_way_round():
+    scene = Scene.from_json(scene_with(**{"pick.yaw_deg": 179, "place.yaw_deg": -179}))
+    yaw = plan_pick_place(scene, ROBOT).trajectory.yaw
+    assert 180 < yaw.max() <= 181 + 1e-9 and abs(yaw[-1]) < 1e-9  # 179 -> 181 (= -179), then home to 0

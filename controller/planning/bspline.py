@@ -162,7 +162,14 @@ class BSplineTimer:
         return np.vstack(points), np.concatenate(times)
 
     def time(self, geom: StepGeometry, blend: bool, what: str) -> Sampled:
-        if blend:
+        via = geom.via_points()
+        if np.abs(np.diff(via, axis=0)).max() < 1e-9:  # nothing moves
+            q = self.kin.ik_pose(via[:1, :3], via[:1, 3])
+            if not np.isfinite(q).all():
+                raise TimingError(f"{what}: the pose is out of reach")
+            return Sampled(np.repeat(via[:1, :3], 2, axis=0), np.repeat(via[:1, 3], 2), np.repeat(q, 2, axis=0), 1.0)
+        corners = int((np.linalg.norm(np.diff(via[:, :3], axis=0), axis=1) > 1e-6).sum()) > 1
+        if blend and corners:
             pieces, _ = rounded_path(geom, self.spacing)
             xyz, t = self._chain_times(pieces)
             via = np.column_stack([xyz, _yaw_by_arc(xyz, geom.start.yaw_deg, geom.goal.yaw_deg)])
