@@ -351,6 +351,7 @@ class Augmentation:
     blur_sigma: tuple[float, float] = (0.4, 1.0)  # px
     flip_probability: float = 0.5  # the part lies upside down (mirrored)
     shift_px: float = 2.0
+    dark_probability: float = 0.25  # rendered samples only: the part on the dark background
 
 
 def _light(image: np.ndarray, rng: np.random.Generator, aug: Augmentation) -> np.ndarray:
@@ -384,14 +385,16 @@ def warp_sample(reference: np.ndarray, centroid_px: tuple[float, float], rng: np
 
 def render_sample(label: str, side_px: int, rng: np.random.Generator, mm_per_px: float = 2.0,
                   aug: Augmentation = Augmentation()) -> np.ndarray:
-    """One part drawn by the simulated cell's renderer from its geometry at a random pose (uint8)."""
+    """One part drawn by the simulated cell's renderer from its geometry at a random pose, on the
+    light or (``aug.dark_probability``) the dark background (uint8)."""
     from sim_backend.scene_render import Placement, render_scene
 
     centre = (side_px - 1) / 2.0 + rng.uniform(-aug.shift_px, aug.shift_px, 2)
     placement = Placement(label, (float(centre[0]), float(centre[1])), rng.uniform(*aug.angle_deg),
                           bool(rng.random() < aug.flip_probability), rng.uniform(*aug.scale))
-    scene = render_scene([placement], (side_px, side_px), mm_per_px=mm_per_px, light_gradient=0.0,
-                         noise_sigma=0.0, blur_sigma=rng.uniform(*aug.blur_sigma),
+    background = "dark" if rng.random() < aug.dark_probability else "light"
+    scene = render_scene([placement], (side_px, side_px), mm_per_px=mm_per_px, background=background,
+                         light_gradient=0.0, noise_sigma=0.0, blur_sigma=rng.uniform(*aug.blur_sigma),
                          seed=int(rng.integers(1 << 31)))
     out = _light(scene.image.astype(np.float32), rng, aug)
     out += rng.normal(0.0, rng.uniform(*aug.noise_sigma), out.shape)
