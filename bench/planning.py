@@ -164,24 +164,26 @@ def bench_kinematics(robot) -> None:
     r = 700 * np.sqrt(rng.uniform(0, 1, n))
     t = rng.uniform(-np.pi, np.pi, n)
     xyz = np.column_stack([r * np.cos(t), r * np.sin(t), rng.uniform(-1800, -1300, n)])
-    ik_ms, fk_ms, cond_ms = [], [], []
+    times: dict[str, list[float]] = {"IK": [], "FK": [], "cond": []}
+    cpu: dict[str, list[float]] = {"IK": [], "FK": [], "cond": []}
     for _ in range(30):
-        t0 = time.perf_counter()
-        q = kin.ik(xyz)
-        t1 = time.perf_counter()
-        back = kin.fk(q)
-        t2 = time.perf_counter()
-        kin.condition_number_at(back, q)
-        t3 = time.perf_counter()
-        ik_ms.append((t1 - t0) * 1e3)
-        fk_ms.append((t2 - t1) * 1e3)
-        cond_ms.append((t3 - t2) * 1e3)
+        for name, f in (("IK", lambda: kin.ik(xyz)), ("FK", lambda: kin.fk(q)),
+                        ("cond", lambda: kin.condition_number_at(back, q))):
+            t0, c0 = time.perf_counter(), time.thread_time()
+            out = f()
+            times[name].append((time.perf_counter() - t0) * 1e3)
+            cpu[name].append((time.thread_time() - c0) * 1e3)
+            if name == "IK":
+                q = out
+            elif name == "FK":
+                back = out
     err = np.linalg.norm(back - xyz, axis=1)
-    print(f"\nkinematics, {n} poses in r <= 700 mm, z -1800..-1300 mm:")
-    print(f"  IK   {figures(ik_ms, 'ms')}")
-    print(f"  FK   {figures(fk_ms, 'ms')}")
-    print(f"  cond {figures(cond_ms, 'ms')}")
-    print(f"  |FK(IK(p)) - p| {figures(err, 'mm', 9)}")
+    print(f"\nkinematics, {n} poses in r <= 700 mm, z -1800..-1300 mm (30 runs):")
+    for name in times:
+        print(f"  {name:4s} wall {figures(times[name], 'ms')}")
+        print(f"  {'':4s} cpu  {figures(cpu[name], 'ms')}")
+    print(f"  |FK(IK(p)) - p|: median {np.median(err):.2e}  p95 {np.percentile(err, 95):.2e}  "
+          f"max {err.max():.2e} mm")
 
 
 def main() -> None:
