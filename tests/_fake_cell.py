@@ -238,3 +238,20 @@ class ServedFake:
         for s in self.sockets:
             s.close()
         self.paths.socket.unlink(missing_ok=True)
+
+
+def listening_addresses(port: int) -> list[str]:
+    """Local addresses (hex, as /proc/net/tcp* spell them: 0100007F is 127.0.0.1) listening on ``port``."""
+    found = []
+    for table in ("/proc/net/tcp", "/proc/net/tcp6"):
+        try:
+            with open(table) as f:
+                rows = f.read().splitlines()[1:]
+        except OSError:
+            continue
+        for row in rows:
+            fields = row.split()
+            addr, hexport = fields[1].split(":")
+            if int(hexport, 16) == port and fields[3] == "0A":  # 0A: LISTEN
+                found.append(addr)
+    return found

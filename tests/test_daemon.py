@@ -9,7 +9,7 @@ import stat
 import httpx
 import pytest
 
-from _fake_cell import ServedFake
+from _fake_cell import ServedFake, listening_addresses
 from controller.api.auth import TokenStore, read_token
 from controller.api.logs import configure_logging
 from controller.api.server import bind_loopback, bind_unix
@@ -89,22 +89,6 @@ def test_only_loopback_may_be_bound(host):
         bind_loopback(host, 0)
 
 
-def _listeners(port):
-    """Local addresses (hex, as in /proc/net/tcp*) of LISTEN sockets on ``port``."""
-    found = []
-    for table in ("/proc/net/tcp", "/proc/net/tcp6"):
-        try:
-            lines = open(table).read().splitlines()[1:]
-        except OSError:
-            continue
-        for line in lines:
-            fields = line.split()
-            addr, hexport = fields[1].split(":")
-            if int(hexport, 16) == port and fields[3] == "0A":
-                found.append(addr)
-    return found
-
-
 def test_served_on_unix_socket_and_loopback_only(short_dir):
     with ServedFake(short_dir, tcp_port=0) as served:
         assert mode(served.paths.socket) == 0o660
@@ -116,7 +100,7 @@ def test_served_on_unix_socket_and_loopback_only(short_dir):
             assert not client.get("/api/lock")["held"]  # released on leaving the block
             assert client.post("/api/estop")["state"] == "ESTOP"
         assert served.cell.state == CellState.ESTOP
-        assert _listeners(served.tcp_port) == ["0100007F"]  # 127.0.0.1, not 0.0.0.0
+        assert listening_addresses(served.tcp_port) == ["0100007F"]  # 127.0.0.1, not 0.0.0.0
         url = f"http://127.0.0.1:{served.tcp_port}/api/status"
         token = read_token(served.paths.tokens, "viewer")
         ok = httpx.get(url, headers={"Authorization": f"Bearer {token}"})

@@ -7,26 +7,12 @@ import time
 
 import pytest
 
+from _fake_cell import listening_addresses
 from controller.api.spawn import DaemonProcess, portable_config
 from controller.cli import main
 from controller.client import DaemonClient
 
 pytestmark = pytest.mark.slow
-
-
-def _listening_addresses(port):
-    found = []
-    for table in ("/proc/net/tcp", "/proc/net/tcp6"):
-        try:
-            rows = open(table).read().splitlines()[1:]
-        except OSError:
-            continue
-        for row in rows:
-            f = row.split()
-            addr, hexport = f[1].split(":")
-            if int(hexport, 16) == port and f[3] == "0A":
-                found.append(addr)
-    return found
 
 
 @pytest.fixture(scope="module")
@@ -57,7 +43,7 @@ def test_comes_up_disabled_private_files_loopback_only(daemon, capsys):
     with DaemonClient(state) as c:
         info = c.get("/api/info")
     assert info["sim"] is True
-    assert _listening_addresses(info["tcp_port"]) == ["0100007F"]
+    assert listening_addresses(info["tcp_port"]) == ["0100007F"]
 
 
 def test_operator_session_power_teach_points_estop_reset(daemon, capsys):

@@ -365,30 +365,33 @@ def create_app(controller: Any, tokens: TokenStore, settings: ApiSettings,
         controller.estop(reason=f"e-stop via the API ({who.role}, {who.via})")
         return api_status()
 
-    @app.post("/api/stop", response_model=m.StatusOut, responses=operator_errors, tags=["commands"])
-    def stop(who: Operator) -> dict:
-        """Finish the current step, then IDLE (no lock needed)."""
-        controller.stop()
-        return api_status()
+    def status_command(path: str, call: Callable[[], Any], doc: str, needs_lock: bool) -> None:
+        """POST ``path``: ``call()`` on the controller, answer the status (operator; lock if needed)."""
+        if needs_lock:
+            def endpoint(who: Operator, lock_id: LockId = None) -> dict:
+                lock.check(lock_id)
+                call()
+                return api_status()
+        else:
+            def endpoint(who: Operator) -> dict:
+                call()
+                return api_status()
+        endpoint.__doc__ = doc
+        app.post(path, response_model=m.StatusOut, responses=holder_errors if needs_lock else operator_errors,
+                 tags=["commands"], name=path.rsplit("/", 1)[-1].replace("-", "_"))(endpoint)
 
-    @app.post("/api/pause", response_model=m.StatusOut, responses=operator_errors, tags=["commands"])
-    def pause(who: Operator) -> dict:
-        """Decelerate along the path and hold (no lock needed)."""
-        controller.pause()
-        return api_status()
-
-    @app.post("/api/power-off", response_model=m.StatusOut, responses=operator_errors, tags=["commands"])
-    def power_off(who: Operator) -> dict:
-        """IDLE -> DISABLED: disable the drives (no lock needed)."""
-        controller.power_off()
-        return api_status()
-
-    @app.post("/api/power-on", response_model=m.StatusOut, responses=holder_errors, tags=["commands"])
-    def power_on(who: Operator, lock_id: LockId = None) -> dict:
-        """DISABLED -> HOMING -> IDLE: enable and home the axes (blocks until IDLE)."""
-        lock.check(lock_id)
-        controller.power_on()
-        return api_status()
+    status_command("/api/stop", lambda: controller.stop(), "Finish the current step, then IDLE (no lock needed).",
+                   needs_lock=False)
+    status_command("/api/pause", lambda: controller.pause(), "Decelerate along the path and hold (no lock needed).",
+                   needs_lock=False)
+    status_command("/api/power-off", lambda: controller.power_off(),
+                   "IDLE -> DISABLED: disable the drives (no lock needed).", needs_lock=False)
+    status_command("/api/power-on", lambda: controller.power_on(),
+                   "DISABLED -> HOMING -> IDLE: enable and home the axes (blocks until IDLE).", needs_lock=True)
+    status_command("/api/resume", lambda: controller.resume(), "PAUSED -> EXECUTE: continue the paused motion.",
+                   needs_lock=True)
+    status_command("/api/reset", lambda: controller.reset(),
+                   "FAULT/ESTOP -> DISABLED: clear the latch (power on again to move).", needs_lock=True)
 
     @app.post("/api/start", response_model=m.StartOut, responses=holder_errors, tags=["commands"])
     def start(who: Operator, body: m.StartIn | None = None, lock_id: LockId = None) -> dict:
@@ -397,19 +400,6 @@ def create_app(controller: Any, tokens: TokenStore, settings: ApiSettings,
         body = body or m.StartIn()
         steps = [s.model_dump(exclude_none=True) for s in body.steps] if body.steps else None
         return controller.start(cycles=body.cycles, method=body.method, steps=steps)
-
-    @app.post("/api/resume", response_model=m.StatusOut, responses=holder_errors, tags=["commands"])
-    def resume(who: Operator, lock_id: LockId = None) -> dict:
-        lock.check(lock_id)
-        controller.resume()
-        return api_status()
-
-    @app.post("/api/reset", response_model=m.StatusOut, responses=holder_errors, tags=["commands"])
-    def reset(who: Operator, lock_id: LockId = None) -> dict:
-        """FAULT/ESTOP -> DISABLED: clear the latch (power on again to move)."""
-        lock.check(lock_id)
-        controller.reset()
-        return api_status()
 
     # ---------------------------------------------------------------- jog
     def start_jog(move: Callable[[], dict]) -> dict:
