@@ -1,7 +1,7 @@
 // The joint curves of the plan (paper Fig. 18) on a <canvas>: q0, q1, q2 (deg) against
 // time (s), the three steps tinted in their colours, the grip and release dwells as grey bands,
-// and a cursor that follows the animation. The curves are drawn once into an offscreen
-// bitmap; each animation frame only copies it and draws the cursor.
+// and a cursor that follows the animation. The curves are drawn once per plan; the cursor
+// is an element moved by a CSS transform, so an animation frame repaints nothing.
 import { STEP_COLOURS, dwells, stepOfSamples } from "./trajectory.js";
 
 export const JOINT_COLOURS = Object.freeze(["#d81b60", "#1e88e5", "#43a047", "#757575"]);
@@ -18,8 +18,9 @@ export function ticks(lo, hi, n = 5) {
 }
 
 export class JointPlot {
-  constructor(canvas) {
+  constructor(canvas, cursor) {
     this.canvas = canvas;
+    this.cursor = cursor;
     this.tr = null;
     this.cursorT = null;
     this.margin = { l: 46, r: 10, t: 10, b: 28 };
@@ -31,11 +32,11 @@ export class JointPlot {
     const ratio = window.devicePixelRatio || 1;
     const w = Math.max(200, Math.round(this.canvas.clientWidth * ratio));
     const h = Math.max(120, Math.round(this.canvas.clientHeight * ratio));
-    if (this.canvas.width === w && this.canvas.height === h && this.bitmap) return;
+    if (this.canvas.width === w && this.canvas.height === h && this.drawn) return;
     this.canvas.width = w;
     this.canvas.height = h;
     this.ratio = ratio;
-    this.drawBitmap();
+    this.drawCurves();
     this.drawCursor(this.cursorT);
   }
 
@@ -43,20 +44,18 @@ export class JointPlot {
   setTrajectory(tr, plan = null) {
     this.tr = tr;
     this.dwells = dwells(plan);
-    this.drawBitmap();
+    this.drawCurves();
     this.drawCursor(null);
   }
 
   xOf(t) { return this.margin.l * this.ratio + ((t - this.t0) / (this.t1 - this.t0 || 1)) * this.plotW; }
   yOf(q) { return this.margin.t * this.ratio + (1 - (q - this.qLo) / (this.qHi - this.qLo || 1)) * this.plotH; }
 
-  drawBitmap() {
+  drawCurves() {
     const { width: w, height: h } = this.canvas;
     const r = this.ratio || 1;
-    this.bitmap = document.createElement("canvas");
-    this.bitmap.width = w;
-    this.bitmap.height = h;
-    const ctx = this.bitmap.getContext("2d");
+    this.drawn = true;
+    const ctx = this.canvas.getContext("2d");
     ctx.fillStyle = "#fff";
     ctx.fillRect(0, 0, w, h);
     this.plotW = w - (this.margin.l + this.margin.r) * r;
@@ -122,16 +121,16 @@ export class JointPlot {
     }
   }
 
-  /** Draw the bitmap plus a vertical cursor at time t (null: no cursor). */
+  /** Move the cursor to time t (s); null hides it. */
   drawCursor(t) {
     this.cursorT = t;
-    if (!this.bitmap) return;
-    const ctx = this.canvas.getContext("2d");
-    ctx.drawImage(this.bitmap, 0, 0);
-    if (t === null || !this.tr) return;
-    const x = this.xOf(t);
-    ctx.strokeStyle = "#111";
-    ctx.lineWidth = 1.5 * (this.ratio || 1);
-    ctx.beginPath(); ctx.moveTo(x, this.margin.t * this.ratio); ctx.lineTo(x, this.margin.t * this.ratio + this.plotH); ctx.stroke();
+    if (!this.cursor) return;
+    if (t === null || !this.tr) { this.cursor.hidden = true; return; }
+    const r = this.ratio || 1;
+    this.cursor.hidden = false;
+    this.cursor.style.top = `${this.margin.t}px`;
+    this.cursor.style.height = `${this.plotH / r}px`;
+    this.cursor.style.transform = `translateX(${this.xOf(t) / r - 1}px)`;
   }
+
 }

@@ -59,7 +59,7 @@ const points = new PointsPanel($("#points-body"), {
   remove: (name) => act(() => api.deletePoint(name).then(loadPoints), `delete ${name}`),
 });
 const jog = new JogPanel($("#jog-panel"), { api, log: (t) => log.add(t), error: showError });
-const plot = new JointPlot($("#joint-plot"));
+const plot = new JointPlot($("#joint-plot"), $("#joint-cursor"));
 let scene = null;
 let geom = geometryFrom(null);
 
@@ -85,8 +85,12 @@ const playback = new Playback((i, t) => {
   if (!tr) return;
   if (scene) scene.setJoints(tr.q[i], tr.grip[i]);
   plot.drawCursor(t);
-  $("#play-time").textContent = `${(t - tr.t[0]).toFixed(2)} / ${playback.duration.toFixed(2)} s`;
-  $("#scrub").value = String(Math.round(((t - tr.t[0]) / (playback.duration || 1)) * 1000));
+  const now = performance.now();
+  if (!playback.playing || !(now - (gui.textAt || 0) < 100)) { // the time readout at 10 Hz: text repaints cost frames
+    gui.textAt = now;
+    $("#play-time").textContent = `${(t - tr.t[0]).toFixed(2)} / ${playback.duration.toFixed(2)} s`;
+    $("#scrub").value = String(Math.round(((t - tr.t[0]) / (playback.duration || 1)) * 1000));
+  }
 });
 gui.playback = playback;
 
