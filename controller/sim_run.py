@@ -119,10 +119,17 @@ def run_sim(opts: RunOptions, progress: Callable[[str], None] = print) -> dict:
                  f"{len(config.cell.tasks)} steps x {opts.cycles} cycles")
         events = ctl.subscribe()
         t0 = time.monotonic()
+        truth = _JointRecorder(sim)
         injected = _schedule_faults(sim, opts.faults, t0, progress)
         first_id = ctl.start(cycles=opts.cycles, method=opts.method)["cycle_id"]
         _follow(ctl, events, t0, opts.timeout_s, progress)
         ctl.unsubscribe(events)
+        rec = ctl.fault_record()
+        if rec is not None:  # the report says when the motors (not the controller's view) stood still
+            rec_stop = truth.stopped_after(rec["detected_mono"], timeout_s=3.0)
+            if rec_stop is not None:
+                ctl._fault["stopped_mono"] = rec_stop
+        truth.close()
         for inj in injected:
             inj["timer"].cancel()
         snapshots.append(sim.world.to_json())
@@ -134,6 +141,36 @@ def run_sim(opts: RunOptions, progress: Callable[[str], None] = print) -> dict:
         return report
     finally:
         ctl.shutdown()
+
+
+class _JointRecorder:
+    """Samples the emulated motors' joint angles (the simulator's truth) every few ms."""
+
+    def __init__(self, sim, period_s: float = 0.005) -> None:
+        self._sim, self._period = sim, period_s
+        self.samples: list[tuple[float, np.ndarray]] = []
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="run-joint-truth", daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        while not self._stop.wait(self._period):
+            self.samples.append((time.monotonic(), self._sim.joints_deg()))
+
+    def stopped_after(self, t_mono: float, timeout_s: float, still_deg_s: float = 0.5) -> float | None:
+        """First time after ``t_mono`` when every joint moves slower than ``still_deg_s``."""
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            pts = [(t, q) for t, q in list(self.samples) if t >= t_mono]
+            for (ta, qa), (tb, qb) in zip(pts, pts[1:]):
+                if np.max(np.abs(qb - qa)) / max(tb - ta, 1e-6) < still_deg_s:
+                    return ta
+            time.sleep(0.02)
+        return None
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(1.0)
 
 
 def _schedule_faults(sim, faults, t0: float, progress) -> list[dict]:
