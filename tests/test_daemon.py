@@ -185,3 +185,21 @@ def test_json_lines_logs_carry_cycle_and_state():
     assert record["message"] == "CAPTURE --captured--> ACQUIRE"
     assert record["cycle_id"] == 7 and record["state"] == "ACQUIRE" and record["level"] == "INFO"
     assert "WARNING deltacell.cell: slow cycle_id=8" in second
+
+
+def test_sessions_survive_a_restart_as_digests_only(short_dir):
+    from controller.api.auth import SessionStore
+
+    path = short_dir / "sessions.json"
+    first = SessionStore(3600.0, path=path)
+    session_id, role = first.redeem(first.issue_code("operator"))
+    assert mode(path) == 0o600
+    assert session_id not in path.read_text()  # only its digest is stored
+    second = SessionStore(3600.0, path=path)  # the daemon restarted
+    assert second.role_of(session_id) == "operator"
+    second.revoke(session_id)
+    assert SessionStore(3600.0, path=path).role_of(session_id) is None
+    third = SessionStore(3600.0, path=path)
+    other, _ = third.redeem(third.issue_code("viewer"))
+    assert SessionStore(3600.0, path=path).role_of(other) == "viewer"
+    assert SessionStore(3600.0, path=path, clock=lambda: 1e12).role_of(other) is None  # expired by then

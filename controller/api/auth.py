@@ -126,19 +126,47 @@ class TokenStore:
 
 
 class SessionStore:
-    """One-time login codes and the browser sessions they turn into (in memory, expiring).
+    """One-time login codes and the browser sessions they turn into (expiring).
 
-    Times are ``clock()`` seconds (monotonic by default).
+    Times are ``clock()`` seconds since the epoch. With ``path`` the sessions (as
+    digests, never the ids themselves) are kept in that file (mode 0600), so a
+    daemon restart does not log the browsers out; codes live in memory only.
     """
 
     def __init__(self, session_ttl_s: float, code_ttl_s: float = 120.0,
-                 clock: Callable[[], float] = time.monotonic):
+                 clock: Callable[[], float] = time.time, path: Path | None = None):
         self.session_ttl_s = session_ttl_s
         self.code_ttl_s = code_ttl_s
         self._clock = clock
+        self._path = path
         self._codes: dict[str, tuple[Role, float]] = {}
-        self._sessions: dict[str, tuple[Role, float]] = {}
+        self._sessions: dict[str, tuple[Role, float]] = self._load() if path is not None else {}
         self._mutex = threading.Lock()
+
+    def _load(self) -> dict[str, tuple[Role, float]]:
+        """Unexpired sessions from the file; a missing, foreign or unreadable file gives none."""
+        assert self._path is not None
+        try:
+            _check_private(self._path)
+            doc = json.loads(self._path.read_text(encoding="utf-8"))
+        except (OSError, UserError, UnicodeDecodeError, json.JSONDecodeError):
+            return {}
+        now = self._clock()
+        sessions = doc.get("sessions", {}) if isinstance(doc, dict) else {}
+        return {d: (r, float(u)) for d, (r, u) in sessions.items()
+                if r in ROLES and isinstance(u, (int, float)) and u > now}
+
+    def _save(self) -> None:
+        """Rewrite the sessions file atomically (temp file 0600, fsync, rename); call under the mutex."""
+        if self._path is None:
+            return
+        tmp = self._path.with_name(self._path.name + ".tmp")
+        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+        with os.fdopen(fd, "w", encoding="utf-8") as f:
+            json.dump({"sessions": {d: [r, u] for d, (r, u) in self._sessions.items()}}, f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, self._path)
 
     def _expire(self, now: float) -> None:
         for table in (self._codes, self._sessions):
@@ -164,6 +192,7 @@ class SessionStore:
                 return None
             session_id = secrets.token_urlsafe(32)
             self._sessions[_digest(session_id)] = (entry[0], now + self.session_ttl_s)
+            self._save()
             return session_id, entry[0]
 
     def role_of(self, session_id: str) -> Role | None:
@@ -175,4 +204,5 @@ class SessionStore:
 
     def revoke(self, session_id: str) -> None:
         with self._mutex:
-            self._sessions.pop(_digest(session_id), None)
+            if self._sessions.pop(_digest(session_id), None) is not None:
+                self._save()

@@ -32,6 +32,11 @@ class StatePaths:
         return self.root / "tokens.json"
 
     @property
+    def sessions(self) -> Path:
+        """Browser sessions as digests with their expiry (JSON, mode 0600)."""
+        return self.root / "sessions.json"
+
+    @property
     def database(self) -> Path:
         """The cell's SQLite database (teach points, calibration, cycle log)."""
         return self.root / DB_NAME

@@ -32,7 +32,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from controller.api.app import ApiSettings, build_api, close_api
-    from controller.api.auth import TokenStore
+    from controller.api.auth import SessionStore, TokenStore
     from controller.api.logs import configure_logging
     from controller.api.paths import state_paths
     from controller.api.server import bind_loopback, bind_unix, serve
@@ -75,7 +75,8 @@ def run(args: argparse.Namespace) -> int:
                                tasks=tuple(t.model_dump() for t in config.cell.tasks),
                                robot=config.robot.model_dump(include={"base_radius", "platform_radius",
                                                                       "upper_arm", "forearm", "tool_length"}))
-        served = build_api(controller, tokens, settings)
+        served = build_api(controller, tokens, settings,
+                           sessions=SessionStore(settings.session_ttl_s, path=paths.sessions))
         where = str(paths.socket) + (f" and http://{config.daemon.tcp_host}:{bound_port}" if bound_port else "")
 
         def started() -> None:
