@@ -21,7 +21,8 @@ from controller.planning.bspline import BSplineTimer
 from controller.planning.collision import Movers, Solids, first_collision, robot_movers
 from controller.planning.path import StepGeometry, step_geometry
 from controller.planning.scene import (EndEffector, Pose, Scene, SceneError, cylinder_from, pose_from)
-from controller.planning.timing import ArchTimer, Limits, Sampled, TimingError, sample_within_limits
+from controller.planning.timing import (ArchTimer, Limits, Sampled, TimingError, sample_within_limits,
+                                        step_limit_ratios)
 from controller.planning.validate import Trajectory, World, check_trajectory, obstacle_rows, scene_world
 
 INTERPS = ("ruckig", "bspline")
@@ -196,6 +197,42 @@ class _StepPlanner:
         """The preferred variant, not yet validated."""
         return next(self._variants(geom))()
 
+    def first_all(self, steps: list[StepGeometry]) -> list[Sampled]:
+        """``first`` for every step; for ruckig the steps share one IK and one limit check."""
+        if self.interp != "ruckig":
+            return [self.first(g) for g in steps]
+        dt = self.lim.period_s
+        scheds = [self.arch.best_schedule(g, self.blend) for g in steps]
+        xyz, yaw, ks = [], [], []
+        for evaluate_xyz, duration, k0 in scheds:
+            k = max(1.0, k0 * 1.001)
+            n = max(1, math.ceil(duration * k / dt - 1e-9))
+            x, y = evaluate_xyz(np.minimum(np.arange(n + 1) * dt / k, duration))
+            xyz.append(x)
+            yaw.append(y)
+            ks.append(k)
+        q = self.kin.ik_pose(np.vstack(xyz), np.concatenate(yaw))
+        bounds = np.cumsum([0] + [len(x) for x in xyz])
+        ratios = step_limit_ratios(np.vstack(xyz), q, bounds[:-1], self.lim)
+        out = []
+        for i, (geom, (evaluate_xyz, duration, _)) in enumerate(zip(steps, scheds)):
+            qi = q[bounds[i]:bounds[i + 1]]
+            if not np.isfinite(qi).all():
+                p = xyz[i][int(np.argmin(np.isfinite(qi).all(axis=1)))]
+                raise TimingError(f"{geom.name}: passes through an unreachable pose near "
+                                  f"({p[0]:.0f}, {p[1]:.0f}, {p[2]:.0f}) mm")
+            if ratios[i] <= 1.0:
+                out.append(Sampled(xyz[i], yaw[i], qi, ks[i]))
+                continue
+            kin = self.kin
+
+            def evaluate(t: np.ndarray, f=evaluate_xyz):
+                x, y = f(t)
+                return x, y, kin.ik_pose(x, y)
+
+            out.append(sample_within_limits(evaluate, duration, self.lim, geom.name, ks[i] * max(1.0, ratios[i])))
+        return out
+
     def plan(self, geom: StepGeometry, world: World, grip: bool) -> Sampled:
         """The first variant that passes validation on its own (PlanningError with the last problem)."""
         problem = "no variant tried"
@@ -220,7 +257,7 @@ def _time_steps(planner: _StepPlanner, steps: list[StepGeometry], world: World, 
     an end pose out of reach, a lift out of the workspace, or replan step by step (each validated
     on its own, falling back to gentler variants)."""
     try:
-        timed = [planner.first(g) for g in steps]
+        timed = planner.first_all(steps)
         trajectory, segments = build(timed)
         if not check_trajectory(trajectory, world, planner.robot):
             return timed, trajectory, segments

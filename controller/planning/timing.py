@@ -96,6 +96,31 @@ def limit_ratio(xyz: np.ndarray, q: np.ndarray, lim: Limits) -> float:
                math.sqrt(p["tcp_acc"] / lim.tcp_acc))
 
 
+def step_limit_ratios(xyz: np.ndarray, q: np.ndarray, starts: np.ndarray, lim: Limits) -> np.ndarray:
+    """``limit_ratio`` of each run of samples beginning at ``starts`` (differences that straddle two
+    runs count for the earlier one: conservative)."""
+    dt = lim.period_s
+    if len(q) < 4:
+        return np.array([limit_ratio(xyz, q, lim)] * len(starts))
+    d1 = np.diff(q, axis=0)
+    d2 = np.diff(d1, axis=0)
+    d3 = np.diff(d2, axis=0)
+    x1 = np.diff(xyz, axis=0)
+    x2 = np.diff(x1, axis=0)
+    idx = np.minimum(starts, len(d3) - 1)
+    worst = lambda a: np.maximum.reduceat(np.abs(a[:len(d3)]), idx, axis=0)
+    r = np.column_stack([(worst(d1) / dt / lim.q_vel).max(axis=1),
+                         np.sqrt((worst(d2) / dt ** 2 / lim.q_acc).max(axis=1)),
+                         np.cbrt((worst(d3) / dt ** 3 / lim.q_jerk).max(axis=1)),
+                         worst(np.sqrt((x1 * x1).sum(axis=1))) / dt / lim.tcp_speed,
+                         np.sqrt(worst(np.sqrt((x2 * x2).sum(axis=1))) / dt ** 2 / lim.tcp_acc)])
+    r = r.max(axis=1)
+    # the last differences (beyond len(d3)) belong to the last run
+    tail = limit_ratio(xyz[-4:], q[-4:], lim)
+    r[-1] = max(r[-1], tail)
+    return r
+
+
 @dataclass(frozen=True)
 class Sampled:
     """One timed step sampled at the control period from t = 0 (both ends at rest)."""
