@@ -16,11 +16,15 @@ ZEROERR = VENDOR_EDS / "ZeroErr_Driver_V1.5.eds"
 
 
 def sim_config(n_axes: int = 2, eds: Path | str | None = None, axis: dict | None = None, **can) -> CellFileConfig:
-    """Axes a0..a{n-1} on nodes 1..n, on a virtual channel no other test shares; short heartbeats."""
+    """Axes a0..a{n-1} on nodes 1..n, on a virtual channel no other test shares.
+
+    Heartbeats at the default 100 ms (consumer time 300 ms): shorter ones trip on this shared
+    machine's scheduling stalls.
+    """
     axes = [{"name": f"a{i}", "node_id": i + 1, **({"eds": str(eds)} if eds else {}), **(axis or {})}
             for i in range(n_axes)]
     can_section = {"interface": "virtual", "channel": f"test-{uuid.uuid4().hex[:10]}",
-                   "heartbeat_period_ms": 50, "boot_timeout_s": 0.6, **can}
+                   "heartbeat_period_ms": 100, "boot_timeout_s": 1.0, **can}
     return parse_config({"axes": axes, "can": can_section})
 
 

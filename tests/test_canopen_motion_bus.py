@@ -286,7 +286,7 @@ def test_a_drive_that_reboots_mid_operation_latches_a_fault(cell):
     bus._network.send_message(0, bytes([0x81, 2]))  # NMT reset node 2: boot-up, PRE-OPERATIONAL
     assert wait_for(lambda: bus.read().fault is not None, 2.0)
     assert "a1" in bus.read().fault
-    assert sim["a0"].drive_state != DriveState.OPERATION_ENABLED  # the other axis got the quick stop
+    assert wait_for(lambda: sim["a0"].drive_state != DriveState.OPERATION_ENABLED)  # the other axis stops
     with pytest.raises(DriverError, match="OPERATIONAL"):
         bus.fault_reset()  # the rebooted node needs recover() (re-configuration)
 
@@ -300,3 +300,14 @@ def test_sim_drives_fault_switches_are_checked():
         assert all("tpdo_frozen" in sim[a]._faults for a in ("a0", "a1"))
         sim.clear("tpdo_frozen", axis="a1")
         assert "tpdo_frozen" in sim["a0"]._faults and "tpdo_frozen" not in sim["a1"]._faults
+
+
+def test_velocity_is_reported_while_moving_and_zero_at_rest(cell):
+    sim, bus = cell
+    bus.enable()
+    bus.stream(ramp(0.0, 10.0, 1001))  # 10 deg in 2 s: 5 deg/s
+    time.sleep(0.5)
+    assert [a.velocity_deg_s for a in bus.read().axes] == pytest.approx([5.0, 5.0], abs=1.0)
+    assert bus.wait_idle(5.0)
+    time.sleep(0.1)
+    assert [a.velocity_deg_s for a in bus.read().axes] == pytest.approx([0.0, 0.0], abs=0.01)

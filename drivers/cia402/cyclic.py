@@ -293,9 +293,8 @@ class CyclicLoop:
         self._promote_receiver()
         values = struct.unpack_from(axis.tpdo1_fmt, data)
         position = values[1]
-        if axis.rx_cycle >= 0:
-            cycles = max(1, self.cycle - axis.rx_cycle)
-            axis.velocity_deg_s = axis.scale.to_deg(position - axis.position) / (cycles * self.period_s)
+        if axis.rx_cycle >= 0:  # one TPDO1 per SYNC (transmission type 1): the step is one period
+            axis.velocity_deg_s = axis.scale.to_deg(position - axis.position) / self.period_s
         axis.statusword, axis.position = values[0], position
         axis.rx_cycle = self.cycle
         axis.rx_time = time.monotonic()

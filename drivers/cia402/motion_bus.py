@@ -37,6 +37,7 @@ from drivers.interfaces import (AxisState, BusState, DriverConfigError, DriverEr
 
 S = DriveState
 FOLLOWING_ERROR_PERIOD_S = 0.02  # TPDO2 (0x60F4) every this often
+SDO_TIMEOUT_S = 1.0
 #: (from, controlword, to): up to OPERATION ENABLED and back, one CiA 402 transition each
 PATH_UP = ((S.QUICK_STOP_ACTIVE, sm.CW_DISABLE_VOLTAGE, S.SWITCH_ON_DISABLED),
            (S.SWITCH_ON_DISABLED, sm.CW_SHUTDOWN, S.READY_TO_SWITCH_ON),
@@ -172,7 +173,7 @@ class CiA402MotionBus(MotionBus):
         spec, b = drive.spec, self.bus_spec
         drive.node = canopen.RemoteNode(spec.node_id, drive.od)
         self._network.add_node(drive.node)
-        drive.node.sdo.RESPONSE_TIMEOUT = 0.5
+        drive.node.sdo.RESPONSE_TIMEOUT = SDO_TIMEOUT_S
         drive.monitor = HeartbeatMonitor(self._network, spec.node_id)
         drive.monitor.boot(drive.label, b.boot_timeout_s)
         sdo = drive.node.sdo
