@@ -182,8 +182,9 @@ class FakeCell:
     def last_acquisition(self):
         return None
 
-    def last_plan(self):
-        return {"duration_s": 1.0, "segments": []}
+    def last_plan(self):  # numpy values and a NaN, as a real plan may carry
+        return {"duration_s": 1.0, "segments": [], "trajectory": {"t": np.array([0.0, 0.5])},
+                "min_clearance_mm": float("nan")}
 
     def camera_png(self, overlay: bool = True) -> bytes:
         ok, buf = cv2.imencode(".png", np.zeros((4, 4), np.uint8))

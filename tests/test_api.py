@@ -356,7 +356,9 @@ def test_teach_points_goto_calibrate(api, cell):
 def test_views(api):
     c = client(api, VIEW)
     assert c.get("/api/acquisition").status_code == 404
-    assert c.get("/api/plan").json()["duration_s"] == 1.0
+    plan = c.get("/api/plan").json()
+    assert plan["duration_s"] == 1.0 and plan["trajectory"]["t"] == [0.0, 0.5]
+    assert plan["min_clearance_mm"] is None  # NaN is not JSON
     r = c.get("/api/camera.png")
     assert r.headers["content-type"] == "image/png" and r.content.startswith(b"\x89PNG")
     info = c.get("/api/info").json()

@@ -36,6 +36,7 @@ from starlette.types import ASGIApp
 from controller.api import models as m
 from controller.api.auth import (CREDENTIAL_QUERY_KEYS, SESSION_COOKIE, Role, SessionStore, TokenStore,
                                  role_allows)
+from controller.api.encode import to_json
 from controller.api.events import event_stream
 from controller.api.guard import HostOriginGuard, SecurityHeaders
 from controller.api.library import PART_NAME_RE, list_parts, reference_png
@@ -307,21 +308,21 @@ def create_app(controller: Any, tokens: TokenStore, settings: ApiSettings,
 
     @app.get("/api/acquisition", responses={200: {"content": {"application/json": {}}}, **_err(401, 403, 404)},
              tags=["state"])
-    def get_acquisition(who: Viewer) -> dict[str, Any]:
+    def get_acquisition(who: Viewer) -> Response:
         """The last acquisition (DESIGN.md acquire JSON plus each part's robot-frame pose)."""
         acq = controller.last_acquisition()
         if acq is None:
             raise HTTPException(404, "no acquisition yet")
-        return acq
+        return Response(to_json(acq), media_type="application/json")
 
     @app.get("/api/plan", responses={200: {"content": {"application/json": {}}}, **_err(401, 403, 404)},
              tags=["state"])
-    def get_plan(who: Viewer) -> dict[str, Any]:
+    def get_plan(who: Viewer) -> Response:
         """The last plan: path, trajectory rows, segments and scene."""
         plan = controller.last_plan()
         if plan is None:
             raise HTTPException(404, "no plan yet")
-        return plan
+        return Response(to_json(plan), media_type="application/json")
 
     @app.get("/api/camera.png", response_class=Response,
              responses={200: {"content": {"image/png": {}}, "description": "the latest frame"},

@@ -14,6 +14,8 @@ from typing import Any, AsyncIterator, Callable, Protocol
 
 from fastapi.sse import ServerSentEvent
 
+from controller.api.encode import to_json
+
 
 class EventSource(Protocol):
     def subscribe(self) -> queue.Queue: ...
@@ -56,7 +58,7 @@ async def event_stream(source: EventSource, status: Callable[[], dict],
                     if isinstance(data, dict) and "lock" not in data:
                         data = decorate(data)
                 sent += 1
-                yield ServerSentEvent(event=kind, data=data, id=str(sent))
+                yield ServerSentEvent(event=kind, raw_data=to_json(data), id=str(sent))
                 if limit is not None and sent >= limit:
                     return
             await asyncio.sleep(poll_s)
