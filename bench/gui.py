@@ -107,6 +107,7 @@ def run_cycle(page) -> list[float]:
         if st != "IDLE":
             continue
         page.execute_script("window.__arrivals = []")
+        click(page, 'input[name="method"][value="fd"]')  # needs no trained SVM model
         wait_for(page, "!document.querySelector('#btn-start').disabled", what="start usable")
         click(page, "#btn-start")
         wait_for(page, "window.__gui.status.state !== 'IDLE'", what="started")

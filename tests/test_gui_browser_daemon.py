@@ -115,6 +115,8 @@ def test_one_cycle_from_the_page_on_the_simulated_cell(daemon, page):
         wait_for(page, "!document.querySelector('#btn-power').disabled", what="power-on usable")
         click(page, "#btn-power")
         if until_settled(page, "IDLE", 60) == "IDLE":
+            # FD needs no trained model (svm/fused would train the library's SVM on first use)
+            click(page, 'input[name="method"][value="fd"]')
             wait_for(page, "!document.querySelector('#btn-start').disabled", what="start usable")
             click(page, "#btn-start")
             wait_for(page, "window.__gui.status.state !== 'IDLE'", what="cycle started")
@@ -126,11 +128,16 @@ def test_one_cycle_from_the_page_on_the_simulated_cell(daemon, page):
     else:
         pytest.fail("three faults in a row on the simulated cell: " + (ARTIFACTS / "daemon.log").name)
     wait_for(page, "window.__gui.acquisition && window.__gui.tr", what="acquisition and plan")
-    # the overlay: every acquired region drawn over a loaded camera frame, at least two targets
+    # the overlay: every region of the last acquisition (the cycle's verifying capture) drawn
+    # over a loaded camera frame, and listed in the parts table
     wait_for(page, "document.querySelector('#camera-img').naturalWidth > 0", what="camera frame")
     parts = page.execute_script("return window.__gui.acquisition.parts")
+    assert len(parts) >= 3
     assert int(page.find_element("css selector", "#camera-overlay").get_attribute("data-parts")) == len(parts)
-    assert sum(p["role"] == "target" for p in parts) == 2
+    drawn = page.execute_script(
+        "const c = document.querySelector('#camera-overlay'); const d = c.getContext('2d').getImageData(0, 0, c.width, c.height).data;"
+        "let k = 0; for (let i = 3; i < d.length; i += 4) if (d[i] > 0) k++; return k;")
+    assert drawn > 500, "the overlay canvas is empty"
     assert len(page.find_elements("css selector", "#parts-body tr")) == len(parts)
     # the path: all three steps drawn, from the same trajectory the axes received
     assert page.execute_script("return window.__gui.scene.pathStats().steps") == ["step0", "step1", "step2"]
@@ -138,7 +145,7 @@ def test_one_cycle_from_the_page_on_the_simulated_cell(daemon, page):
         "const g = window.__gui; let w = 0; for (let i = 0; i < g.tr.n; i += 7) { const f = g.fk(g.tr.q[i]);"
         " w = Math.max(w, Math.hypot(f.x - g.tr.xyz[i][0], f.y - g.tr.xyz[i][1], f.z - g.tr.xyz[i][2])); } return w;")
     assert worst < 0.5, f"the page's FK of the plan's joints is {worst} mm off its xyz"
-    page.execute_script("window.scrollTo(0, 0)")
+    page.execute_script("window.scrollTo(0, 0); document.querySelector('#toast').hidden = true;")
     shot(page, "daemon-after-cycle")
     click(page, "#btn-estop")
     wait_for(page, "window.__gui.status.state === 'ESTOP'", what="ESTOP")
