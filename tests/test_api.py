@@ -467,3 +467,16 @@ def test_bad_body_is_reported_before_the_lock(api, cell):
     assert r.status_code == 422  # not 409 "needs the lock"
     r = client(api).post("/api/jog", json={"mode": "joint", "axis": 0, "delta": 1.0})
     assert r.status_code == 409 and "control lock" in r.json()["error"]
+
+
+def test_commands_are_logged_with_their_outcome(api, caplog):
+    import logging
+
+    with caplog.at_level(logging.INFO, logger="deltacell.api"):
+        client(api).get("/api/status")
+        client(api).post("/api/estop")
+        client(api, VIEW).post("/api/lock")
+    lines = [(r.levelname, r.getMessage()) for r in caplog.records if r.name == "deltacell.api"]
+    assert ("INFO", "POST /api/estop -> 200") in lines
+    assert ("WARNING", "POST /api/lock -> 403") in lines
+    assert not any("GET" in msg for _, msg in lines)

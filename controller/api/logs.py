@@ -43,3 +43,36 @@ def configure_logging(json_lines: bool = False, level: str = "INFO",
         logger.setLevel(level)
         logger.propagate = False
     return handler
+
+
+class CommandLog:
+    """ASGI middleware: one INFO record per state-changing API request (method, path, status, listener).
+
+    GETs (status polling at 50 Hz) are not logged; refusals are logged at WARNING.
+    """
+
+    def __init__(self, app, logger: logging.Logger | None = None):
+        self.app = app
+        self.log = logger or logging.getLogger("deltacell.api")
+
+    async def __call__(self, scope, receive, send) -> None:
+        if scope["type"] != "http" or scope.get("method") in ("GET", "HEAD", "OPTIONS") \
+                or not scope.get("path", "").startswith("/api/"):
+            await self.app(scope, receive, send)
+            return
+        status = {"code": 500}
+
+        async def watch(message: dict) -> None:
+            if message["type"] == "http.response.start":
+                status["code"] = message["status"]
+            await send(message)
+
+        try:
+            await self.app(scope, receive, watch)
+        finally:
+            server = scope.get("server")
+            via = "unix" if server is None or server[1] is None else f"tcp:{server[1]}"
+            level = logging.INFO if status["code"] < 400 else logging.WARNING
+            self.log.log(level, "%s %s -> %d", scope["method"], scope["path"], status["code"],
+                         extra={"method": scope["method"], "path": scope["path"], "status": status["code"],
+                                "listener": via})
