@@ -67,7 +67,7 @@ from drivers.interfaces import DriverError, Frame, LifecycleState
 
 log = logging.getLogger("deltacell.cell")
 
-__all__ = ["CellController", "CellState", "Event", "StateError", "POINT_NAME_RE"]
+__all__ = ["CellController", "CellState", "Event", "StateError", "POINT_NAME_RE", "build_cell"]
 
 POINT_NAME_RE = r"^[A-Za-z0-9][A-Za-z0-9_.\-]{0,63}$"
 _SUBSCRIBER_QUEUE = 256
@@ -1174,7 +1174,12 @@ class CellController:
                 "release_tcp_error": self._tool_errors.get("release"),
                 "plan_ms": motion.summary.get("plan_ms"), "motion_s": motion.duration_s,
                 "executed_s": executed_s, "pick_pose": a.to_json(), "place_pose": b.to_json(),
-                "acquire_ms": acq.get("elapsed_ms")}
+                "acquire_ms": acq.get("elapsed_ms"),
+                "acquisition": {"method": acq.get("method"), "pose": acq.get("pose"),
+                                "parts": [p.to_json() for p in parts]},
+                "plan": {k: motion.summary.get(k) for k in ("interp", "strategy", "duration_s", "plan_ms",
+                                                             "collision_free", "segments")},
+                "scene": scene}
 
     def _see(self, frame: Frame, step: dict, method: str, ctx: CycleContext, what: str):
         """Acquire ``frame`` with the step's targets: (acquire JSON, robot-frame parts)."""
@@ -1214,6 +1219,22 @@ class CellController:
         self._check_abort()
         self._abort_step(f"{step['pick']} -> {step['place']}: {reason}")
         return _StepAborted(step, reason)
+
+
+def build_cell(config: CellFileConfig, store, *, sim: bool, config_path: Path | None = None) -> CellController:
+    """The controller with its devices, built in the order that keeps the bus safe: vision and
+    planning first (loading them is heavy and would starve a running bus loop past the drives'
+    heartbeat timeout), then the backend (its bus thread starts), then the controller."""
+    from controller.backend import build_backend
+    from controller.services import default_services
+
+    services = default_services(config)
+    backend = build_backend(config, sim=sim)
+    try:
+        return CellController(config, backend, store, services=services, config_path=config_path)
+    except BaseException:
+        backend.close()
+        raise
 
 
 def draw_acquisition(image: np.ndarray, acq: dict) -> np.ndarray:

@@ -77,10 +77,8 @@ def world_placement(world_json: dict, geometry, pick: str, place: str) -> dict:
 
 def run_sim(opts: RunOptions, progress: Callable[[str], None] = print) -> dict:
     """Run the simulated cell per ``opts``; returns the report dict (see the module doc)."""
-    from controller.backend import build_backend
-    from controller.cell import CellController
+    from controller.cell import build_cell
     from controller.config import load_config
-    from controller.services import default_services
     from controller.store import Store
 
     config = load_config(opts.config_path, sim=True)
@@ -89,9 +87,8 @@ def run_sim(opts: RunOptions, progress: Callable[[str], None] = print) -> dict:
     if not config.cell.tasks:
         raise UserError("cell.tasks: no assembly steps configured")
     store = Store.open(opts.state_dir)
-    # vision/planning first: loading them is heavy, and the bus must not starve once it runs
-    services = default_services(config)
-    backend = build_backend(config, sim=True)
+    ctl = build_cell(config, store, sim=True)
+    backend = ctl.backend
     sim = backend.sim
     snapshots: list[dict] = []
     original_prepare = backend.prepare_cycle
@@ -102,7 +99,6 @@ def run_sim(opts: RunOptions, progress: Callable[[str], None] = print) -> dict:
             original_prepare(k)
 
     backend.prepare_cycle = prepare
-    ctl = CellController(config, backend, store, services=services)
     plans: list[tuple] = []
     ctl.plan_listeners.append(lambda motion, scene: plans.append((motion, scene, ctl.status()["cycle"])))
     ctl.plan_listeners.extend(opts.extra_listeners)
