@@ -147,11 +147,83 @@ def _toml(config) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _bus_children() -> list[int]:
+    """Our child processes running drivers.cia402.bus_process."""
+    found = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            ppid = int(stat.read_text().rsplit(")", 1)[1].split()[1])
+            cmdline = (stat.parent / "cmdline").read_bytes()
+        except (OSError, ValueError, IndexError):
+            continue
+        if ppid == os.getpid() and b"drivers.cia402.bus_process" in cmdline:
+            found.append(int(stat.parent.name))
+    return found
+
+
 def test_config_errors_come_back_from_the_bus_process_and_it_exits():
     from drivers.interfaces import DriverConfigError
-    import multiprocessing
 
     config = udp_config(1)  # nothing answers on this port
     with pytest.raises(DriverConfigError, match="never booted"):
         open_motion_bus(config)
-    assert wait_for(lambda: not multiprocessing.active_children(), 5.0)
+    assert wait_for(lambda: not _bus_children(), 5.0)
+
+
+def test_a_script_without_a_main_guard_can_open_the_bus(tmp_path):
+    """The bus process is not multiprocessing's spawn: it does not re-run the caller's script."""
+    config = udp_config(1)
+    toml = tmp_path / "cell.toml"
+    toml.write_text(_toml(config))
+    script = tmp_path / "no_guard.py"
+    script.write_text(textwrap.dedent(f"""
+        from controller.config import load_config
+        from drivers.cia402 import open_motion_bus
+        bus = open_motion_bus(load_config({str(toml)!r}))
+        print("axes", [a.name for a in bus.read().axes], flush=True)
+        bus.shutdown()
+    """))
+    with start_sim_drives(config):
+        out = subprocess.run([sys.executable, str(script)], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.count("axes ['a0']") == 1
+
+
+def test_sim_cell_hosts_the_world_motors_parked_at_home_and_the_camera(tmp_path):
+    from controller.config import load_config
+    from controller.kinematics import RotaryDelta
+    from sim_backend.sim_camera import SimCameraClient
+
+    port = random.randint(47000, 48999)
+    axes = "".join(f'[[axes]]\nname = "{n}"\nnode_id = {i + 1}\neds = "{OWN_EDS}"\n'
+                   for i, n in enumerate(("q0", "q1", "q2", "yaw")))
+    toml = tmp_path / "cell.toml"
+    toml.write_text(axes + f'[can]\ninterface = "udp_multicast"\nchannel = "239.74.163.2"\nudp_port = {port}\n'
+                    f'[cell]\nlibrary = "{ROOT / "config" / "parts"}"\n'
+                    '[sim]\nparts = [{label = "gear6", x = -300.0, y = 100.0}]\n')
+    config = load_config(toml)
+    proc = subprocess.Popen([sys.executable, "-m", "controller.cli", "sim-cell", "--config", str(toml), "--json",
+                             "--no-chuck", "--camera-socket", str(tmp_path / "cam.sock")],
+                            cwd=ROOT, stdout=subprocess.PIPE, text=True)
+    try:
+        where = json.loads(proc.stdout.readline())
+        assert where["camera_socket"] == str(tmp_path / "cam.sock")
+        bus = open_motion_bus(config)
+        try:
+            q = np.array([a.position_deg for a in bus.read().axes])
+        finally:
+            bus.shutdown()
+        home = config.cell.home
+        xyz = RotaryDelta.from_config(config.robot).fk(q[None, :3])[0]
+        assert xyz == pytest.approx([home.x, home.y, home.z], abs=0.5)
+        camera = SimCameraClient(config.camera, where["camera_socket"])
+        camera.configure()
+        camera.activate()
+        try:
+            frame = camera.capture()
+        finally:
+            camera.shutdown()
+        assert frame.image.shape[:2] == (config.camera.height_px, config.camera.width_px)
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=10) == 0

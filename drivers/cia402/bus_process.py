@@ -1,9 +1,10 @@
 """The CiA 402 MotionBus in a process of its own, so that nothing in the controller's process
 (vision, planning, the API; Python's GIL) sits on the bus loop's path.
 
-``ProcessMotionBus`` spawns a child that runs ``CiA402MotionBus`` (its SYNC
-loop, CAN receive thread, watchdogs) and forwards every MotionBus call to it
-over a pipe. The child opens its own CAN bus, so the interface must cross
+``ProcessMotionBus`` starts ``python -m drivers.cia402.bus_process`` (not
+multiprocessing's spawn, which would re-run the caller's main script), which
+runs ``CiA402MotionBus`` (its SYNC loop, CAN receive thread, watchdogs); every
+MotionBus call is forwarded over an authenticated Unix-socket connection. The child opens its own CAN bus, so the interface must cross
 processes (udp_multicast, socketcan); the in-process ``virtual`` bus cannot be
 reached. When the controller's process dies, the child sees the pipe close,
 disables the axes and stops SYNC and heartbeat (the drives' own consumers act
@@ -12,9 +13,14 @@ if even that fails).
 from __future__ import annotations
 
 import gc
-import multiprocessing
+import os
+import secrets
+import subprocess
 import sys
+import tempfile
 import threading
+from multiprocessing.connection import Client, Listener
+from pathlib import Path
 from typing import Sequence
 
 import numpy as np
@@ -25,11 +31,13 @@ from drivers.cia402.realtime import RPC_PRIORITY, promote_current_thread
 from drivers.interfaces import BusState, DriverError, LifecycleState, MotionBus
 
 CALL_TIMEOUT_S = 60.0
+START_TIMEOUT_S = 30.0
 GC_INTERVAL_S = 1.0  # young-generation collection in the bus process when idle this long
 
 
-def _serve(conn, axes: Sequence[AxisSpec], spec: BusSpec, options: dict) -> None:
+def _serve(conn) -> None:
     """The child: one CiA402MotionBus, driven by (method, args) messages until shutdown or EOF."""
+    axes, spec, options = conn.recv()
     # every thread here that can hold the GIL runs real-time too, so that a normal-priority
     # process never preempts a GIL holder while the bus loop waits for it (priority inversion),
     # and the loop gets the GIL back within half a millisecond
@@ -80,6 +88,13 @@ def _dispatch(bus: CiA402MotionBus, method: str, args: tuple):
     raise DriverError(f"motion bus: unknown call {method!r}")
 
 
+def _accept(listener: Listener):
+    try:
+        return listener.accept()
+    except (OSError, EOFError) as exc:  # closed listener, failed authentication
+        return exc
+
+
 class ProcessMotionBus(MotionBus):
     """A MotionBus whose CiA 402 driver runs in a spawned child process (see the module doc)."""
 
@@ -88,19 +103,34 @@ class ProcessMotionBus(MotionBus):
             raise DriverError("motion bus: a bus process cannot reach the in-process virtual CAN bus")
         self.axis_names = tuple(a.name for a in axes)
         self.cycle_period_s = bus.sync_period_s
-        ctx = multiprocessing.get_context("spawn")
-        self._conn, child = ctx.Pipe()
-        self._proc = ctx.Process(target=_serve, args=(child, tuple(axes), bus, options), daemon=True,
-                                 name="deltacell-motion-bus")
-        self._proc.start()
-        child.close()
+        self._dir = tempfile.TemporaryDirectory(prefix="deltacell-bus-")
+        address = os.path.join(self._dir.name, "bus.sock")
+        authkey = secrets.token_bytes(32)
+        root = str(Path(__file__).resolve().parents[2])
+        env = {**os.environ, "DELTACELL_BUS_AUTHKEY": authkey.hex(),
+               "PYTHONPATH": os.pathsep.join(filter(None, [root, os.environ.get("PYTHONPATH")]))}
+        with Listener(address, family="AF_UNIX", authkey=authkey) as listener:
+            self._proc = subprocess.Popen([sys.executable, "-m", "drivers.cia402.bus_process", address],
+                                          env=env, stdin=subprocess.DEVNULL)
+            accepted: list = []
+            waiter = threading.Thread(target=lambda: accepted.append(_accept(listener)), daemon=True)
+            waiter.start()
+            waiter.join(START_TIMEOUT_S)
+            if not accepted or isinstance(accepted[0], Exception):
+                self._proc.kill()
+                self._proc.wait()
+                self._dir.cleanup()
+                why = accepted[0] if accepted else f"no connection within {START_TIMEOUT_S:g} s"
+                raise DriverError(f"motion bus process did not start: {why}")
+            self._conn = accepted[0]
+        self._conn.send((tuple(axes), bus, options))
         self._lock = threading.Lock()
         self._closed = False
 
     def _call(self, method: str, *args, timeout_s: float = CALL_TIMEOUT_S):
         with self._lock:
-            if self._closed or not self._proc.is_alive():
-                raise DriverError(f"motion bus process has exited (exit code {self._proc.exitcode}); "
+            if self._closed or self._proc.poll() is not None:
+                raise DriverError(f"motion bus process has exited (exit code {self._proc.poll()}); "
                                   f"cannot {method}")
             try:
                 self._conn.send((method, args))
@@ -133,16 +163,19 @@ class ProcessMotionBus(MotionBus):
         if self._closed:
             return
         try:
-            if self._proc.is_alive():
+            if self._proc.poll() is None:
                 self._call("shutdown", timeout_s=10.0)
         except DriverError:
             pass
         finally:
             self._closed = True
             self._conn.close()
-            self._proc.join(timeout=5.0)
-            if self._proc.is_alive():
+            try:
+                self._proc.wait(timeout=5.0)
+            except subprocess.TimeoutExpired:
                 self._proc.kill()
+                self._proc.wait()
+            self._dir.cleanup()
 
     def error(self) -> str | None:
         return self._call("error")
@@ -184,3 +217,7 @@ class ProcessMotionBus(MotionBus):
 
     def drives_info(self) -> list[dict]:
         return self._call("drives_info")
+
+
+if __name__ == "__main__":  # the child: python -m drivers.cia402.bus_process ADDRESS
+    _serve(Client(sys.argv[1], family="AF_UNIX", authkey=bytes.fromhex(os.environ.pop("DELTACELL_BUS_AUTHKEY"))))
