@@ -105,13 +105,13 @@ def sub_library(library, drop: tuple[str, ...], directory: Path):
     return load_library(directory)
 
 
-def workspaces(names, n: int, seed: int, flip: float):
+def workspaces(names, n: int, seed: int, flip: float, background: str = "light"):
     """The study's rendered workspaces: every part once, at random, a share of them upside down."""
     rng = np.random.default_rng(seed)
     for w in range(n):
         placements = random_placements(rng, len(names), (500, 500), labels=names, flip_probability=flip,
                                        gap_px=6.0)
-        yield render_scene(placements, (500, 500), seed=seed * 1000 + w)
+        yield render_scene(placements, (500, 500), background=background, seed=seed * 1000 + w)
 
 
 def recognised_pairs(recognisers: dict, scene) -> dict:
@@ -125,7 +125,7 @@ def recognised_pairs(recognisers: dict, scene) -> dict:
     return out
 
 
-def orientation_study(library, seed: int, n_workspaces: int, flip: float) -> None:
+def orientation_study(library, seed: int, n_workspaces: int, flip: float, background: str) -> None:
     """SVM with crops turned to the region's moment orientation vs axis-aligned crops (both trained
     on randomly rotated samples): held-out and workspace accuracy, training time."""
     from tqdm import tqdm
@@ -137,17 +137,18 @@ def orientation_study(library, seed: int, n_workspaces: int, flip: float) -> Non
             model = svm.train_library_model(library, samples, seed=seed, fusion=False)
         recognise = get_recogniser("svm", library, model=model)
         pairs = []
-        for scene in tqdm(workspaces(library.names, n_workspaces, seed + 11, flip), total=n_workspaces,
+        for scene in tqdm(workspaces(library.names, n_workspaces, seed + 11, flip, background), total=n_workspaces,
                           desc=f"orient={orient}", unit="ws"):
             pairs += recognised_pairs({"svm": recognise}, scene)["svm"]
         ok = sum(t == p for t, p in pairs)
-        print(f"  {'moment-oriented' if orient else 'axis-aligned   '} crops: held-out {model.info.heldout_accuracy:.3f}, "
+        kind = "moment-oriented" if orient else "axis-aligned   "
+        print(f"  {kind} crops: held-out {model.info.heldout_accuracy:.3f}, "
               f"workspaces {ok}/{len(pairs)} ({100 * ok / len(pairs):.2f} %), C={model.info.C:g} "
               f"gamma={model.info.gamma:.3g}, synthesis + training {c.wall_ms / 1e3:.1f} s wall, "
               f"{c.cpu_ms / 1e3:.1f} s CPU")
 
 
-def unknown_study(library, seed: int, n_workspaces: int, flip: float, directory: Path) -> None:
+def unknown_study(library, seed: int, n_workspaces: int, flip: float, background: str, directory: Path) -> None:
     """Known parts recognised and UNKNOWN_PARTS rejected, per method, with a library lacking them."""
     from tqdm import tqdm
 
@@ -155,7 +156,7 @@ def unknown_study(library, seed: int, n_workspaces: int, flip: float, directory:
     model = svm.train_library_model(known, svm.synthesised_set(known, seed=seed), seed=seed)
     recognisers = {m: get_recogniser(m, known, **({} if m == "fd" else {"model": model})) for m in METHODS}
     pairs = {m: [] for m in METHODS}
-    for scene in tqdm(workspaces(library.names, n_workspaces, seed + 7, flip), total=n_workspaces,
+    for scene in tqdm(workspaces(library.names, n_workspaces, seed + 7, flip, background), total=n_workspaces,
                       desc="unknown-object workspaces", unit="ws"):
         for m, got in recognised_pairs(recognisers, scene).items():
             pairs[m] += got
@@ -196,7 +197,7 @@ class Clock:
         self.cpu_ms = (time.thread_time() - self.cpu) * 1e3
 
 
-def run_study(library, model, n_workspaces: int, seed: int, flip: float):
+def run_study(library, model, n_workspaces: int, seed: int, flip: float, background: str):
     """Per method: (truth, predicted) pairs, timings (wall, cpu) per part and per workspace; fused pose errors."""
     from tqdm import tqdm
 
@@ -207,7 +208,7 @@ def run_study(library, model, n_workspaces: int, seed: int, flip: float):
     part_ms = {m: ([], []) for m in METHODS}
     workspace_ms = {m: ([], []) for m in METHODS}
     pose = {"angle": [], "flip_ok": [], "flipped_angle": []}
-    for scene in tqdm(workspaces(library.names, n_workspaces, seed, flip), total=n_workspaces,
+    for scene in tqdm(workspaces(library.names, n_workspaces, seed, flip, background), total=n_workspaces,
                       desc="workspaces", unit="ws"):
         regions = segment(scene.image)
         for method in METHODS:
@@ -328,6 +329,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--model", type=Path, default=None, help="an SVM model file (default: train one now)")
     ap.add_argument("--flip", type=float, default=0.5, help="probability that a part lies upside down")
     ap.add_argument("--out", type=Path, default=ROOT / "bench" / "out")
+    ap.add_argument("--background", choices=("light", "dark"), default="light", help="workspace background")
     ap.add_argument("--orientation-workspaces", type=int, default=20,
                     help="workspaces of the crop-orientation comparison (0: skip it)")
     ap.add_argument("--unknown-workspaces", type=int, default=20,
@@ -341,21 +343,22 @@ def main(argv: list[str] | None = None) -> int:
     else:
         model = svm.train_library_model(library, samples, seed=args.seed)
         print(f"synthesised {len(samples.labels)} samples and trained the SVM in {time.perf_counter() - t:.1f} s")
-    pairs, part_ms, workspace_ms, pose = run_study(library, model, args.workspaces, args.seed + 1, args.flip)
+    scenes = (library.names, args.workspaces, args.seed + 1, args.flip, args.background)
+    pairs, part_ms, workspace_ms, pose = run_study(library, model, *scenes[1:])
     ablation = texture_recognisers(library, samples, args.seed)
-    for scene in workspaces(library.names, args.workspaces, args.seed + 1, args.flip):  # the same scenes
+    for scene in workspaces(*scenes):  # the same scenes
         for m, got in recognised_pairs(ablation, scene).items():
             pairs.setdefault(m, []).extend(got)
     print_report(library, model, pairs, part_ms, workspace_ms, pose, args.workspaces)
     plot(library, pairs, args.workspaces, args.out)
     print(f"\nwrote {args.out / 'recognition_counts.png'}, recognition_counts_texture.png and confusion_<method>.png")
     if args.orientation_workspaces > 0:
-        orientation_study(library, args.seed, args.orientation_workspaces, args.flip)
+        orientation_study(library, args.seed, args.orientation_workspaces, args.flip, args.background)
     if args.unknown_workspaces > 0:
         import tempfile
 
         with tempfile.TemporaryDirectory() as tmp:
-            unknown_study(library, args.seed, args.unknown_workspaces, args.flip, Path(tmp) / "known")
+            unknown_study(library, args.seed, args.unknown_workspaces, args.flip, args.background, Path(tmp) / "known")
     return 0
 
 

@@ -545,8 +545,8 @@ def train_library_model(library: Any, ts: TrainingSet, *, seed: int = 0, C: floa
     """Train the SVM (and the fusion weights) for a library on a training set."""
     names = library.names
     return train_model(ts.features, ts.labels, library_hash=library.content_hash, seed=seed, source=ts.source,
-                       orient=ts.orient, C=C, gamma=gamma, classes=[n for n in names if n in set(ts.labels)], n_jobs=n_jobs,
-                       progress=progress,
+                       orient=ts.orient, C=C, gamma=gamma, classes=[n for n in names if n in set(ts.labels)],
+                       n_jobs=n_jobs, progress=progress,
                        fusion=(lambda tr, _te, m: _fit_fusion_oof(ts, names, m, tr, seed)) if fusion else None)
 
 
