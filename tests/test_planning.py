@@ -400,3 +400,17 @@ def test_yaw_takes_the_short_way_round():
     scene = Scene.from_json(scene_with(**{"pick.yaw_deg": 179, "place.yaw_deg": -179}))
     yaw = plan_pick_place(scene, ROBOT).trajectory.yaw
     assert 180 < yaw.max() <= 181 + 1e-9 and abs(yaw[-1]) < 1e-9  # 179 -> 181 (= -179), then home to 0
+
+
+@pytest.mark.parametrize("interp", ["ruckig", "bspline"])
+def test_nothing_slides_over_a_contact(interp):
+    """Leaving or reaching the part (or its support), the TCP rises at least as fast as it moves
+    sideways until it is the clearance above the contact."""
+    scene = Scene.from_json(EXAMPLE)
+    plan = plan_pick_place(scene, ROBOT, interp=interp)
+    tr, c = plan.trajectory, scene.clearance_mm
+    for contact in (scene.pick_pose, scene.place_pose):
+        d = np.hypot(tr.xyz[:, 0] - contact.x, tr.xyz[:, 1] - contact.y)
+        near = (d < c) & (d > 1e-6)
+        assert near.any()
+        assert (tr.xyz[near, 2] - contact.z >= d[near] - 1e-6).all()

@@ -11,9 +11,11 @@ strategies choose the cruise height:
 
 Blending (see ``timing``) may start the horizontal motion before P1 and the
 descent before P2; it stays above ``required_z(s)``, the height the TCP needs
-at arc length s along the line: the crossed solids' tops (+ clearance) and a
-45-degree departure/approach cone until the lowest envelope clears the table
-by the clearance. Units mm, degrees.
+at arc length s along the line: the crossed solids' tops (+ clearance), and
+45-degree departure / approach cones -- until the lowest envelope clears the
+table by the clearance, and, where the step starts or ends in contact (the
+chuck on a part, a part on its support), until it is the clearance above the
+contact -- so that nothing slides sideways over a surface. Units mm, degrees.
 """
 from __future__ import annotations
 
@@ -39,6 +41,8 @@ class StepGeometry:
     z_min: np.ndarray  # ... and the TCP height each requires
     z_table_clear: float  # TCP height at which the lowest envelope clears the table by the clearance
     length: float  # horizontal distance start -> goal
+    depart_mm: float = 0.0  # rise at least this much (at >= 45 deg) before moving away from the start
+    approach_mm: float = 0.0  # likewise onto the goal
 
     @property
     def direction(self) -> np.ndarray:
@@ -58,8 +62,13 @@ class StepGeometry:
     def required_z(self, s: np.ndarray) -> np.ndarray:
         """(n,) least TCP height at arc length s (mm) while moving horizontally (planning margin included)."""
         s = np.asarray(s, dtype=float)
-        cone = np.minimum(self.z_table_clear, np.minimum(self.start.z + s, self.goal.z + (self.length - s)))
-        need = np.maximum(cone, min(self.start.z, self.goal.z))  # the cone is a rule, not a collision
+        to_go = self.length - s
+        cone = np.minimum(self.z_table_clear, np.minimum(self.start.z + s, self.goal.z + to_go))
+        # off the start contact in the first half of the line, onto the goal contact in the second
+        contact = np.where(s <= 0.5 * self.length, self.start.z + np.minimum(s, self.depart_mm),
+                           self.goal.z + np.minimum(to_go, self.approach_mm))
+        # (the cones are rules, not collisions: no planning margin)
+        need = np.maximum(np.maximum(cone, contact), min(self.start.z, self.goal.z))
         if len(self.z_min):
             inside = (s[:, None] >= self.s_lo[None, :]) & (s[:, None] <= self.s_hi[None, :])
             need = np.maximum(need, np.where(inside, self.z_min[None, :] + PLAN_MARGIN_MM, -np.inf).max(axis=1))
@@ -86,4 +95,7 @@ def step_geometry(name: str, start: Pose, goal: Pose, solids: Solids, movers: Mo
         top = max(top, min(z_table_clear, (start.z + goal.z + length) / 2.0))
     if len(z_min):
         top = max(top, float(z_min.max()) + PLAN_MARGIN_MM)
-    return StepGeometry(name, start, goal, top, s_lo, s_hi, z_min, z_table_clear, length)
+    depart = min(clearance, lift_start)
+    approach = min(clearance, lift_goal)
+    top = max(top, start.z + depart, goal.z + approach)
+    return StepGeometry(name, start, goal, top, s_lo, s_hi, z_min, z_table_clear, length, depart, approach)

@@ -29,7 +29,7 @@ from controller.planning.path import StepGeometry
 from controller.planning.profiles import Profile1D, ProfileMaker
 
 #: blend variants tried (share of the TCP limits for the vertical profiles, delay of the overlap 0..1)
-BLEND_VARIANTS = ((0.7, 0.0),)
+BLEND_VARIANTS = ((0.8, 0.0),)
 #: refinement of the time grid used to schedule the blend, relative to the control period
 SCHEDULE_OVERSAMPLING = 2
 
