@@ -41,24 +41,30 @@ def _normalised(s: np.ndarray) -> np.ndarray:
 
 
 def _refine(spec: np.ndarray, n: int, tau0: float) -> tuple[float, float]:
-    """Maximise c(tau) = irfft(spec)(tau) near tau0 by Newton steps; returns (tau, c(tau))."""
+    """Maximise c(tau) = irfft(spec)(tau) near tau0 by Newton steps; returns (tau, c(tau)).
+
+    c(tau) = (1/n) sum_m w_m Re(spec_m exp(j omega m tau)), w = 1 for DC (and Nyquist), else 2.
+    """
     spec = spec[:REFINE_HARMONICS + 1]
-    m = np.arange(len(spec), dtype=np.float64)
     w = np.full(len(spec), 2.0)
     w[0] = 1.0
     if n % 2 == 0 and len(spec) == n // 2 + 1:
         w[-1] = 1.0
-    omega = 2.0 * math.pi / n
+    a = spec * w
+    om = (2.0 * math.pi / n) * np.arange(len(spec), dtype=np.float64)
+    om2 = om * om
     tau = tau0
     for _ in range(NEWTON_STEPS):
-        e = spec * np.exp(1j * omega * m * tau) * w
-        d1 = float(np.sum((1j * omega * m * e).real))
-        d2 = float(np.sum((-(omega * m) ** 2 * e).real))
+        e = a * np.exp(1j * om * tau)
+        d1 = -float(np.dot(om, e.imag))  # d/dtau Re(a e^{j om tau}) = -om Im(...)
+        d2 = -float(np.dot(om2, e.real))
         if d2 >= 0:
             break
-        step = -d1 / d2
-        tau += max(-1.0, min(1.0, step))
-    value = float(np.sum((spec * np.exp(1j * omega * m * tau) * w).real)) / n
+        step = max(-1.0, min(1.0, -d1 / d2))
+        tau += step
+        if abs(step) < 1e-7:
+            break
+    value = float((a * np.exp(1j * om * tau)).real.sum()) / n
     return tau, value
 
 
