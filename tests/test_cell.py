@@ -426,3 +426,14 @@ def test_structured_json_logs_carry_cycle_and_state(cell, capsys):
     cell_recs = [r for r in records if r.get("logger") == "deltacell.cell"]
     assert any(r.get("state") == "CAPTURE" and r.get("cycle_id") is not None for r in cell_recs)
     assert {"time", "level", "message"} <= set(cell_recs[0])
+
+
+def test_real_backend_refuses_sim_devices_naming_the_key():
+    from controller.backend import build_backend
+    from controller.config import load_config
+
+    cfg = load_config(sim=True)
+    with pytest.raises(UserError, match=r"chuck\.port: 'sim' needs --sim"):
+        build_backend(cfg, sim=False)
+    with pytest.raises(UserError, match=r"\[sim\] section"):
+        build_backend(parse_config({}), sim=True)
