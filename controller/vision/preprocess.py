@@ -2,13 +2,16 @@
 
     segment(gray, *, min_area_px=60.0) -> list[Region]
 
-Steps: median filter (3x3); background polarity and level from the image
-border; flat-field correction (a plane fitted to the background, so +-15 %
-illumination across the image does not move the threshold); Otsu
+Steps: median filter (3x3); background polarity from the image border;
+flat-field correction (a plane fitted to the unsaturated background, so
++-15 % illumination across the image does not move the threshold); Otsu
 binarisation of the (log) contrast against that background (never below
-``MIN_CONTRAST`` gray levels, so an empty table yields no parts); opening then
-closing (3x3); hole filling; one connected region per part; Canny edges of
-each filled silhouette (for the paper's MSM).
+``MIN_CONTRAST`` gray levels, so an empty table yields no parts); for each
+connected component: hole filling, opening then closing (3x3, done per
+component crop because it is cheaper than on the whole image), one filled
+region per part; Canny edges of each filled silhouette (``Region.edge_px``,
+computed on first use, for the paper's MSM). A uniform image (all black,
+all white) raises ImageError.
 
 Each region also carries a soft silhouette ``coverage`` (the fraction of
 each pixel covered by the part, from the raw gray levels between the local
