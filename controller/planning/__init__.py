@@ -22,6 +22,18 @@ t_start, t_end: "home->pick", "grip", "pick->place", "release", "place->home"; o
 A scene that cannot be planned, or whose plan fails validation, raises ``PlanningError``
 (a ``UserError``: exit 2) with the reason on one line; nothing is returned that was not validated.
 
+Paths (``path``): each step is the paper's P0 P1 P2 P3. ``liftover`` lifts above everything in the
+scene; ``smart`` only above what the horizontal line crosses (for the envelope that crosses it,
+the carried part included) and at least ``scene.lift_mm`` off a contact. Leaving or reaching a
+contact or the table the TCP rises at >= 45 deg until it is ``clearance_mm`` clear, so nothing
+slides over a surface. Timing (``timing``, ``bspline``): ruckig -- per-axis jerk-limited
+profiles (z up, along the line, z down, yaw over the whole step), overlapped when blending;
+bspline -- quintic B-spline through joint-space via points (corners rounded and via times
+from Ruckig segments chained by via velocities when blending). Both are slowed uniformly
+until the joint velocity/acceleration/jerk limits and the TCP speed/acceleration norms hold.
+A step that fails validation is retried without blending (and, for bspline, with denser via
+points) before the plan is refused.
+
 Collision model: vertical cylinders with their z extents -- obstacles (with the clearance
 horizontally and above), the part being picked and the support it is placed on (touching
 allowed), the chuck (``end_effector``: radius, length up from the TCP), the platform

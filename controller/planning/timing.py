@@ -7,7 +7,10 @@ Without blending they run one after the other (the robot stops at P1 and P2).
 With blending the horizontal profile starts as early, and the descent as
 early, as the height constraints of ``StepGeometry.required_z`` allow (an
 Adept-style arch: the TCP does not stop at the via points). The start times
-follow in closed form from the inverse of the monotone z profiles.
+follow in closed form from the inverse of the monotone z profiles. While they
+overlap the horizontal profile the vertical ones get ``BLEND_VARIANTS``' share
+of the TCP limits; what the two together still exceed of the norms is taken
+out by the uniform time scale below.
 
 Every sampled step is then checked against the joint limits (velocity,
 acceleration, jerk per joint, by finite differences of IK at the control
