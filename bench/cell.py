@@ -61,7 +61,7 @@ def main() -> int:
         report = run_sim(RunOptions(cycles=args.cycles, method=args.method, state_dir=Path(state)),
                          progress=progress)
     bar.close()
-    steps = [s for c in report["cycles"] for s in c["steps"]]
+    steps = [s for c in report["cycles"] for s in c["steps"] if s.get("timing_ms")]  # steps that ran
     timing = [s.get("timing_ms") or {} for s in steps]
     print(f"\n{len(report['cycles'])} cycles, {len(steps)} steps, method {args.method or 'per step'}; "
           f"ok={report['ok']}, collisions={report['collisions']}, faults={len(report['faults'])}")

@@ -142,7 +142,7 @@ def run_sim(opts: RunOptions, progress: Callable[[str], None] = print) -> dict:
 class _JointRecorder:
     """Samples the emulated motors' joint angles (the simulator's truth) every few ms."""
 
-    def __init__(self, sim, period_s: float = 0.005) -> None:
+    def __init__(self, sim, period_s: float = 0.01) -> None:
         self._sim, self._period = sim, period_s
         self.samples: list[tuple[float, np.ndarray]] = []
         self._stop = threading.Event()

@@ -28,7 +28,7 @@ import numpy as np
 from controller.errors import UserError
 
 #: glue thread period: TCP -> world (s)
-GLUE_PERIOD_S = 0.004
+GLUE_PERIOD_S = 0.005
 
 #: --inject kinds: target device and the parameters each takes
 FAULT_KINDS: dict[str, tuple[str, frozenset[str]]] = {
@@ -38,6 +38,8 @@ FAULT_KINDS: dict[str, tuple[str, frozenset[str]]] = {
     "tpdo_frozen": ("drive", frozenset({"axis", "at"})),
     "bus_off": ("drive", frozenset({"axis", "at"})),
     "chuck_timeout": ("chuck", frozenset({"at", "count"})),
+    "chuck_garbage": ("chuck", frozenset({"at", "count"})),
+    "chuck_port_gone": ("chuck", frozenset({"at"})),
     "vacuum_loss": ("chuck", frozenset({"at"})),
     "camera_fail": ("camera", frozenset({"at", "count"})),
     "corrupt_frame": ("camera", frozenset({"at", "count"})),
@@ -91,7 +93,9 @@ def parse_inject(spec: str) -> FaultSpec:
 class SimCell:
     """The simulated devices of one cell (see the module docstring)."""
 
-    def __init__(self, config) -> None:
+    def __init__(self, config, never_boot: tuple[str, ...] = ()) -> None:
+        """``never_boot``: axis names whose emulated drive stays silent from power-up (the
+        driver must refuse the cell naming it)."""
         from controller.kinematics import RotaryDelta
         from drivers.chuck_serial import SerialChuck
         from drivers.cia402 import open_motion_bus
@@ -111,9 +115,11 @@ class SimCell:
             self.drives = start_sim_drives(config, start=False)
             self._closers.append(self.drives.close)
             self._park_at_home()
+            for name in never_boot:
+                self.drives.inject("never_boots", name)
             self.drives.start()
-            self.chuck_emulator = ChuckEmulator(has_part_under_tool=self.world.has_part_under_tool,
-                                                on_event=self.world.on_chuck_event, seed=config.sim.seed)
+            self.chuck_emulator = ChuckEmulator(has_part_under_tool=self._has_part_under_tool,
+                                                on_event=self._on_chuck_event, seed=config.sim.seed)
             port = self.chuck_emulator.start()
             self._closers.append(self.chuck_emulator.stop)
             self.chuck = SerialChuck(config.chuck, port=port)
@@ -157,14 +163,26 @@ class SimCell:
         xyz = self._kin.fk(q[None, :3])[0]
         return np.array([xyz[0], xyz[1], xyz[2], q[3]])
 
+    def _sync_tcp(self) -> None:
+        try:
+            p = self.tcp()
+        except Exception:  # noqa: BLE001 - emulators closing
+            return
+        if np.all(np.isfinite(p)):
+            self.world.set_tcp(*p, t_s=time.monotonic())
+
     def _glue_loop(self) -> None:
         while not self._stop.wait(GLUE_PERIOD_S):
-            try:
-                p = self.tcp()
-            except Exception:  # noqa: BLE001 - emulators closing
-                continue
-            if np.all(np.isfinite(p)):
-                self.world.set_tcp(*p, t_s=time.monotonic())
+            self._sync_tcp()
+
+    # the chuck acts where the motors really are, not where the glue last saw them
+    def _has_part_under_tool(self) -> bool:
+        self._sync_tcp()
+        return self.world.has_part_under_tool()
+
+    def _on_chuck_event(self, name: str) -> None:
+        self._sync_tcp()
+        self.world.on_chuck_event(name)
 
     # ------------------------------------------------------------ cycles, faults
     def prepare_cycle(self, index: int) -> None:
@@ -191,11 +209,33 @@ class SimCell:
         if target == "chuck":
             if kind == "chuck_timeout":
                 self.chuck_emulator.inject(ChuckFault.NO_REPLY, p.get("count"))
+            elif kind == "chuck_garbage":  # noise before each reply and the reply's CRC broken
+                self.chuck_emulator.inject(ChuckFault.GARBAGE, p.get("count"))
+                self.chuck_emulator.inject(ChuckFault.BAD_CHECKSUM, p.get("count"))
+            elif kind == "chuck_port_gone":  # cable pulled: clear_faults() plugs it back
+                self.chuck_emulator.port_gone()
             else:
                 self.chuck_emulator.inject(ChuckFault.VACUUM_LOSS)
             return kind
         self.camera.inject(kind, p.get("count", 1))
         return kind
+
+    def clear_faults(self) -> None:
+        """Switch every injected device fault off (a drive FAULT still needs the controller's reset)."""
+        self.drives.clear()
+        self.chuck_emulator.clear()
+        self.camera.clear()
+        self.chuck_emulator.restore_port()
+
+    def restore(self) -> None:
+        """The operator clears the cell after a fault: tool released, table laid out as
+        [sim].parts, the motors back at home (as if moved there by hand, drives disabled)."""
+        from drivers.interfaces import LifecycleState
+
+        if self.chuck.lifecycle_state == LifecycleState.ACTIVE:
+            self.chuck.release(timeout_s=2.0)
+        self.world.reset(self._initial_parts)
+        self._park_at_home()
 
     def close(self) -> None:
         self._stop.set()
