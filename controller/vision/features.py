@@ -19,6 +19,7 @@ model files record it and are refused when it differs.
 """
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -27,7 +28,7 @@ import numpy as np
 from skimage.feature import graycomatrix, hog
 
 #: Bump when anything below changes the feature vector (model files record it).
-FEATURE_VERSION = "hog-glcm-4"
+FEATURE_VERSION = "hog-glcm-5"
 
 HOG_CROP_PX = 32  # the radius-sized square is resampled to this side (3x3 HOG blocks)
 HOG_CELL_PX = 8
@@ -120,14 +121,18 @@ def normalised_crops(gray: np.ndarray, view: PartView, *, orient: bool = True
     crops axis-aligned (for measuring the benefit of the normalisation).
     """
     angle, mirrored = moment_orientation(view.contour_px) if orient else (0.0, False)
-    mask_u8 = view.mask.astype(np.uint8) * 255
+    # gray and silhouette of the mask's box, warped together; what lies beyond the box is
+    # background, replaced below by the background level anyway
+    h, w = view.mask.shape
+    x0, y0 = view.mask_origin_px
+    box = np.dstack([gray[y0:y0 + h, x0:x0 + w], view.mask.astype(np.uint8) * 255])
     crops = []
     background = None  # gray level around the part, from the radius-sized square's corners
     for side, scale in ((HOG_CROP_PX, 2.0 * max(view.radius_px, 1.0) / HOG_CROP_PX),
                         (GLCM_CROP_PX, 1.0)):
         tf = _crop_transform(view.centroid_px, angle, mirrored, scale, side)
-        crop = _warp(gray, tf, side, cv2.BORDER_REPLICATE)
-        inside = _warp(mask_u8, tf, side, cv2.BORDER_CONSTANT, view.mask_origin_px) >= 128
+        both = _warp(box, tf, side, cv2.BORDER_REPLICATE, (x0, y0))
+        crop, inside = both[:, :, 0].copy(), both[:, :, 1] >= 128
         outside = ~inside
         if background is None and outside.any() and inside.any():
             background = np.uint8(np.median(crop[outside]))
@@ -151,26 +156,30 @@ def hog_vector(crop: np.ndarray) -> np.ndarray:
                feature_vector=True)
 
 
+@functools.lru_cache(maxsize=4)
+def _glcm_weights(levels: int) -> np.ndarray:
+    """(7, levels^2) weights of the GLCM sums below, over the flattened (i, j) grid."""
+    i, j = np.meshgrid(np.arange(levels, dtype=np.float64), np.arange(levels, dtype=np.float64), indexing="ij")
+    d2 = (i - j) ** 2
+    return np.stack([d2, 1.0 / (1.0 + d2), i, j, i * i, j * j, i * j]).reshape(7, -1)
+
+
 def glcm_props(p: np.ndarray) -> np.ndarray:
     """GLCM_PROPS of normalised co-occurrence matrices p (L, L, n_dist, n_angle), props-major.
 
-    The same formulas as ``skimage.feature.graycoprops`` (tests check it) in one
-    vectorised pass: its per-property calls cost 4x its work on 48 px crops.
+    The same formulas as ``skimage.feature.graycoprops`` (tests check it) as a few
+    matrix-vector products: its per-property calls cost 4x its work on 48 px crops.
     """
-    levels = np.arange(p.shape[0], dtype=np.float64)
-    i, j = levels[:, None, None, None], levels[None, :, None, None]
-    diff2 = (i - j) ** 2
-    contrast = (p * diff2).sum(axis=(0, 1))
-    homogeneity = (p / (1.0 + diff2)).sum(axis=(0, 1))
-    energy = np.sqrt((p**2).sum(axis=(0, 1)))
-    mu_i, mu_j = (p * i).sum(axis=(0, 1)), (p * j).sum(axis=(0, 1))
-    sd_i = np.sqrt((p * (i - mu_i) ** 2).sum(axis=(0, 1)))
-    sd_j = np.sqrt((p * (j - mu_j) ** 2).sum(axis=(0, 1)))
-    cov = (p * (i - mu_i) * (j - mu_j)).sum(axis=(0, 1))
-    flat = (sd_i < 1e-15) | (sd_j < 1e-15)  # a uniform patch: skimage defines correlation 1
-    correlation = np.where(flat, 1.0, cov / np.where(flat, 1.0, sd_i * sd_j))
+    flat = p.reshape(p.shape[0] * p.shape[1], -1)
+    contrast, homogeneity, mu_i, mu_j, ii, jj, ij = _glcm_weights(p.shape[0]) @ flat
+    energy = np.sqrt((flat * flat).sum(axis=0))
+    sd_i = np.sqrt(np.maximum(ii - mu_i**2, 0.0))
+    sd_j = np.sqrt(np.maximum(jj - mu_j**2, 0.0))
+    cov = ij - mu_i * mu_j
+    uniform = (sd_i < 1e-7) | (sd_j < 1e-7)  # a uniform patch: skimage defines correlation 1
+    correlation = np.where(uniform, 1.0, cov / np.where(uniform, 1.0, sd_i * sd_j))
     by_name = {"contrast": contrast, "correlation": correlation, "energy": energy, "homogeneity": homogeneity}
-    return np.concatenate([by_name[name].ravel() for name in GLCM_PROPS])
+    return np.concatenate([by_name[name] for name in GLCM_PROPS])
 
 
 def glcm_vector(crop: np.ndarray, inside: np.ndarray) -> np.ndarray:
