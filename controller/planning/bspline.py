@@ -19,7 +19,6 @@ planner validates every sample. Units mm, deg, s.
 from __future__ import annotations
 
 import numpy as np
-from scipy.interpolate import make_interp_spline
 
 from controller.kinematics import RotaryDelta
 from controller.planning.path import StepGeometry
@@ -162,6 +161,8 @@ class BSplineTimer:
         return np.vstack(points), np.concatenate(times)
 
     def time(self, geom: StepGeometry, blend: bool, what: str) -> Sampled:
+        from scipy.interpolate import make_interp_spline  # scipy.interpolate takes long to import
+
         via = geom.via_points()
         if np.abs(np.diff(via, axis=0)).max() < 1e-9:  # nothing moves
             q = self.kin.ik_pose(via[:1, :3], via[:1, 3])
