@@ -74,7 +74,8 @@ async def poll(client_id: int, base: str, transport_factory, token: str, rate_hz
             r = await http.get("/api/status")
             t1 = time.perf_counter()
             if r.status_code == 200:
-                out.append((t0, (t1 - t0) * 1000.0))
+                app_ms = float(r.headers.get("server-timing", "app;dur=nan").split("dur=")[1])
+                out.append((t0, (t1 - t0) * 1000.0, app_ms))
                 states[r.json()["state"]] += 1
             next_t += period
 
@@ -185,6 +186,10 @@ def main() -> int:
           f"{args.rate:g} Hz for {args.seconds:g} s: {len(ms)} answers ({len(ms) / args.seconds:.0f}/s)")
     print(f"latency ms: median {np.median(ms):.2f}  p95 {np.percentile(ms, 95):.2f}  "
           f"p99 {np.percentile(ms, 99):.2f}  max {ms.max():.2f}   (target p99 <= 20 ms)")
+    inside = lat[:, 2][np.isfinite(lat[:, 2])]
+    if inside.size:
+        print(f"  of which inside the daemon's app (Server-Timing): median {np.median(inside):.2f}  "
+              f"p95 {np.percentile(inside, 95):.2f}  p99 {np.percentile(inside, 99):.2f}  max {inside.max():.2f}")
     print(f"states while polling: " + ", ".join(f"{s} {100 * n / total:.0f}%" for s, n in states.most_common())
           + f"; in a cycle {100 * busy / total:.0f}%")
     if len(event_stamps) > 2:

@@ -397,7 +397,9 @@ def test_static_page_and_security_headers(api):
     assert r.status_code == 200 and "deltacell" in r.text
     assert r.headers["x-frame-options"] == "DENY"
     assert r.headers["referrer-policy"] == "no-referrer"
-    assert client(api).get("/api/status").headers["cache-control"] == "no-store"
+    status = client(api).get("/api/status")
+    assert status.headers["cache-control"] == "no-store"
+    assert float(status.headers["server-timing"].split("dur=")[1]) >= 0
 
 
 # ---------------------------------------------------------------- events

@@ -41,7 +41,7 @@ from controller.api.events import event_stream
 from controller.api.guard import HostOriginGuard, SecurityHeaders
 from controller.api.library import PART_NAME_RE, list_parts, reference_png
 from controller.api.lock import ControlLock, HoldToRun, LockError
-from controller.api.logs import CommandLog
+from controller.api.logs import CommandLog, ServerTiming
 from controller.cell import POINT_NAME_RE
 from controller.cell_states import StateError
 from controller.errors import CellFault, UserError
@@ -544,7 +544,7 @@ def build_api(controller: Any, tokens: TokenStore, settings: ApiSettings,
               sessions: SessionStore | None = None, lock: ControlLock | None = None) -> ASGIApp:
     """The app to serve: ``create_app`` behind the Host/Origin guard and the security headers."""
     app = create_app(controller, tokens, settings, sessions=sessions, lock=lock)
-    served = SecurityHeaders(CommandLog(HostOriginGuard(app, settings.tcp_port)))
+    served = ServerTiming(SecurityHeaders(CommandLog(HostOriginGuard(app, settings.tcp_port))))
     served.fastapi = app  # type: ignore[attr-defined]  # for close_api and tests
     return served
 

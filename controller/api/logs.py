@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import logging
 import sys
+import time
 from typing import TextIO
 
 from pythonjsonlogger.json import JsonFormatter
@@ -76,3 +77,27 @@ class CommandLog:
             self.log.log(level, "%s %s -> %d", scope["method"], scope["path"], status["code"],
                          extra={"method": scope["method"], "path": scope["path"], "status": status["code"],
                                 "listener": via})
+
+
+class ServerTiming:
+    """ASGI middleware: ``Server-Timing: app;dur=MS`` on every answer — the time from the request
+    reaching the app to its answer starting, so a client can tell the daemon's own time from the
+    machine's queueing (bench/api.py reports both)."""
+
+    def __init__(self, app):
+        self.app = app
+
+    async def __call__(self, scope, receive, send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        t0 = time.perf_counter()
+
+        async def timed(message: dict) -> None:
+            if message["type"] == "http.response.start":
+                ms = (time.perf_counter() - t0) * 1000.0
+                message = {**message, "headers": [*message.get("headers", []),
+                                                  (b"server-timing", f"app;dur={ms:.3f}".encode())]}
+            await send(message)
+
+        await self.app(scope, receive, timed)
