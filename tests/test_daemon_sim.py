@@ -57,6 +57,10 @@ def test_operator_session_power_teach_points_estop_reset(daemon, capsys):
     assert cli(state, "points", "--json") == 0
     points = json.loads(capsys.readouterr().out)
     assert [p["name"] for p in points] == ["p1"]
+    assert cli(state, "jog", "--x", "20", "--speed", "200") == 0
+    assert cli(state, "goto", "p1", "--json") == 0
+    arrived = json.loads(capsys.readouterr().out.splitlines()[-1])["status"]["tcp"]
+    assert abs(arrived["x"] - points[0]["x"]) < 0.5 and abs(arrived["y"] - points[0]["y"]) < 0.5
     assert cli(state, "jog", "--joint", "0", "--step", "500") == 2  # beyond the soft limits
     assert "soft limit" in capsys.readouterr().err
     assert cli(state, "jog", "--along", "z", "--velocity", "-20", "--duration", "0.3") == 0
@@ -80,6 +84,29 @@ def test_operator_session_power_teach_points_estop_reset(daemon, capsys):
     assert cli(state, "jog", "--joint", "0", "--step", "1") == 2  # latched
     assert cli(state, "reset") == 0
     assert "state DISABLED" in capsys.readouterr().out
+
+
+def test_calibrate_from_a_correspondence_file(daemon, tmp_path, capsys):
+    """The simulated camera's true mapping, written as a CSV, gives a near-zero residual."""
+    import numpy as np
+
+    from controller.config import load_config
+    from sim_backend.sim_camera import camera_view
+
+    proc, state, _ = daemon
+    config = load_config(state / "sim.toml")
+    view = camera_view(config.sim.camera, (config.camera.width_px, config.camera.height_px))
+    uv = np.array([[50, 50], [450, 50], [450, 450], [50, 450], [250, 150], [150, 300]], float)
+    rows = np.hstack([uv, view.to_table(uv)])
+    corr = tmp_path / "corr.csv"
+    corr.write_text("u_px,v_px,x_mm,y_mm\n" + "\n".join(",".join(f"{v:.6f}" for v in r) for r in rows) + "\n")
+    assert cli(state, "calibrate", "--file", str(corr), "--json") == 0, capsys.readouterr().err
+    cal = json.loads(capsys.readouterr().out)
+    assert cal["points"] == 6 and cal["rms_residual_mm"] < 0.01
+    assert np.allclose(np.array(cal["homography"]) / cal["homography"][2][2], view.homography(), atol=1e-6)
+    assert "[calibration]" in (state / "sim.toml").read_text()  # written back into the daemon's config
+    assert cli(state, "status", "--json") == 0
+    assert json.loads(capsys.readouterr().out)["calibrated"] is True
 
 
 def test_sigterm_shuts_down_cleanly(daemon):
