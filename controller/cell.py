@@ -365,10 +365,16 @@ class CellController:
         fault = bus.read().fault
         if fault:
             raise CellFault(f"reset: the bus fault persists: {fault}")
+        try:  # the operator may have taken the part out of the tool meanwhile
+            if not self.backend.chuck.read().gripped:
+                self._holding.clear()
+        except DriverError as exc:
+            raise CellFault(f"reset: the chuck does not answer: {exc}") from None
         with self._sm.lock:
             self._sm.fire(Event.RESET)
             self._fault = None
             self._homed = False
+            self._holding.clear()  # what the tool holds now is the operator's business
             self._clear_requests()
             self._abort.clear()
         return self.status()

@@ -437,3 +437,26 @@ def test_real_backend_refuses_sim_devices_naming_the_key():
         build_backend(cfg, sim=False)
     with pytest.raises(UserError, match=r"\[sim\] section"):
         build_backend(parse_config({}), sim=True)
+
+
+def test_calibrate_writes_config_back_and_a_new_controller_uses_it(tmp_path):
+    from controller.config import load_config
+
+    cfg_path = tmp_path / "cell.toml"
+    cfg_path.write_text("# my cell\n[robot]\ncontrol_period_s = 0.004\n\n[cell]\ntasks = [{ pick = \"a\", place = \"b\" }]\n")
+    world = cf.World({"a": (0.0, 0.0, 0.0)})
+    ctl = CellController(load_config(cfg_path), cf.fake_backend(world), Store(tmp_path / "s.db"),
+                         services=cf.fake_services(world), config_path=cfg_path)
+    try:
+        res = ctl.calibrate(cf.identity_calibration_rows())
+    finally:
+        ctl.shutdown()
+    assert res["written_to"] == str(cfg_path)
+    reloaded = load_config(cfg_path)
+    assert reloaded.calibration.points == 5 and "# my cell" in cfg_path.read_text()
+    again = CellController(reloaded, cf.fake_backend(world), Store(tmp_path / "other.db"),
+                           services=cf.fake_services(world))
+    try:
+        assert again.status()["calibrated"] is True  # from the config, not the (empty) store
+    finally:
+        again.shutdown()
