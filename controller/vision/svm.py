@@ -41,9 +41,9 @@ TRUSTED_TYPES = [
     "sklearn.linear_model._logistic.LogisticRegression",
 ]
 
-C_GRID = (1.0, 10.0, 100.0)
+C_GRID = (1.0, 10.0, 100.0, 1000.0)
 MIN_PER_CLASS = 5  # 9:1 split, then 3-fold searches and calibration need this many per class
-GAMMA_FACTORS = (0.25, 1.0, 4.0)  # times 1 / n_features (sklearn's "scale" on standardised data)
+GAMMA_FACTORS = (0.25, 1.0, 4.0, 16.0)  # times 1 / n_features (sklearn's "scale" on standardised data)
 
 
 class ModelError(UserError):
