@@ -374,7 +374,6 @@ class CellController:
             self._sm.fire(Event.RESET)
             self._fault = None
             self._homed = False
-            self._holding.clear()  # what the tool holds now is the operator's business
             self._clear_requests()
             self._abort.clear()
         return self.status()
