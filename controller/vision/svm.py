@@ -17,7 +17,8 @@ from __future__ import annotations
 
 import json
 import zipfile
-from dataclasses import asdict, dataclass, field
+import os
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
@@ -243,7 +244,7 @@ def split_9_1(y: np.ndarray, seed: int) -> tuple[np.ndarray, np.ndarray]:
 def train_model(x: np.ndarray, y: Sequence[str], *, library_hash: str, seed: int = 0,
                 source: str = "synthesised", orient: bool = True, C: float | None = None,
                 gamma: float | None = None, classes: Sequence[str] | None = None,
-                n_jobs: int = 1, fusion: Callable[[np.ndarray, np.ndarray, np.ndarray], dict] | None = None,
+                n_jobs: int = 1, fusion: "Callable[[np.ndarray, np.ndarray, SvmModel], dict] | None" = None,
                 progress: Callable[[str], None] | None = None) -> SvmModel:
     """Search C/gamma (unless given), fit on the 9 part, test on the 1 part.
 
@@ -268,23 +269,17 @@ def train_model(x: np.ndarray, y: Sequence[str], *, library_hash: str, seed: int
     model = SvmModel(pipeline, info)
     if fusion is not None:
         say("fit fusion weights")
-        model = SvmModel(pipeline, _replace(info, fusion=fusion(train, test, model)))
+        model = SvmModel(pipeline, replace(info, fusion=fusion(train, test, model)))
     return model
 
 
-def _replace(info: ModelInfo, **changes: Any) -> ModelInfo:
-    from dataclasses import replace
-
-    return replace(info, **changes)
-
-
 def save_model(model: SvmModel, path: Path) -> None:
-    """Write the model file atomically (a skops archive)."""
+    """Write the model file atomically (a skops archive; concurrent writers do not collide)."""
     import skops.io as sio
 
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
+    tmp = path.with_name(f"{path.stem}.{os.getpid()}.skops.tmp")
     sio.dump({"format": MODEL_FORMAT, "info": model.info.to_json(), "pipeline": model.pipeline}, tmp)
     tmp.replace(path)
 
