@@ -26,7 +26,7 @@ def test_enable_stream_read_follows_the_setpoints(cell):
     bus.enable()
     assert all(a.drive_state == DriveState.OPERATION_ENABLED for a in bus.read().axes)
     bus.stream(ramp(0.0, 5.0, 300))
-    assert bus.wait_idle(5.0)
+    assert bus.wait_idle(5.0), bus.read().fault
     time.sleep(0.05)  # let the axes settle on the last setpoint
     state = bus.read()
     assert state.fault is None and state.queued == 0
@@ -258,7 +258,7 @@ def test_homing_mode6_where_the_mode_list_has_it(tmp_path):
     with sim_cell(config) as (sim, bus):
         bus.enable()
         bus.stream(ramp(0.0, 3.0, 200))
-        assert bus.wait_idle(3.0)
+        assert bus.wait_idle(3.0), bus.read().fault
         assert not any(a.homed for a in bus.read().axes)
         bus.home()  # method 37: the current position becomes the home offset (0)
         state = bus.read()
@@ -308,6 +308,6 @@ def test_velocity_is_reported_while_moving_and_zero_at_rest(cell):
     bus.stream(ramp(0.0, 10.0, 1001))  # 10 deg in 2 s: 5 deg/s
     time.sleep(0.5)
     assert [a.velocity_deg_s for a in bus.read().axes] == pytest.approx([5.0, 5.0], abs=1.0)
-    assert bus.wait_idle(5.0)
+    assert bus.wait_idle(5.0), bus.read().fault
     time.sleep(0.1)
     assert [a.velocity_deg_s for a in bus.read().axes] == pytest.approx([0.0, 0.0], abs=0.01)

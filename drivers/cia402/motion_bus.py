@@ -30,7 +30,7 @@ from drivers.cia402.can_bus import open_can_bus
 from drivers.cia402.cyclic import AxisChannel, CyclicLoop, LatencyProbe, LoopStats
 from drivers.cia402.emcy import describe_emcy
 from drivers.cia402.object_dictionary import OdFeatures, check_object_dictionary, load_eds
-from drivers.cia402.pdo_mapping import PdoLayout, entry_for, write_pdo
+from drivers.cia402.pdo_mapping import PdoLayout, disable_pdo, entry_for, write_pdo
 from drivers.cia402.sdo_config import DriveSettings, PositionScale, configure_drive, read_identity
 from drivers.interfaces import (AxisState, BusState, DriverConfigError, DriverError, DriveState,
                                 LifecycleState, MotionBus)
@@ -195,7 +195,7 @@ class CiA402MotionBus(MotionBus):
                 homing_method=spec.homing_method if spec.homing == "mode6" else None)
             drive.scale, notes = configure_drive(sdo, drive.features, settings, spec.invert)
             drive.notes = tuple(notes)
-            drive.layouts = self._map_pdos(drive)
+            drive.layouts = self._map_pdos(drive)  # may add notes
         except (SdoAbortedError, SdoCommunicationError) as exc:
             raise DriverError(f"{drive.label}: SDO failed during configuration: {exc}") from None
         except DriverError as exc:
@@ -210,6 +210,12 @@ class CiA402MotionBus(MotionBus):
         # error comes in a second TPDO every ~20 ms, which is plenty for its watchdog
         tpdo2 = (entry_for(od, 0x60F4 if drive.features.following_error_actual else 0x6062),)
         every = max(1, min(240, int(round(FOLLOWING_ERROR_PERIOD_S / self.cycle_period_s))))
+        unused = [i for i in od if 0x1401 <= i <= 0x15FF or 0x1802 <= i <= 0x19FF]
+        for comm_index in unused:  # the drive's other PDOs would only load the bus
+            try:
+                disable_pdo(sdo, comm_index)
+            except (SdoAbortedError, SdoCommunicationError) as exc:
+                drive.notes += (f"PDO 0x{comm_index:04X} could not be disabled: {exc}",)
         return (write_pdo(sdo, od, 0x1400, 0x1600, 0x200 + n, (entry_for(od, 0x6040), entry_for(od, 0x607A))),
                 write_pdo(sdo, od, 0x1800, 0x1A00, 0x180 + n, (entry_for(od, 0x6041), entry_for(od, 0x6064))),
                 write_pdo(sdo, od, 0x1801, 0x1A01, 0x280 + n, tpdo2, transmission_type=every))
