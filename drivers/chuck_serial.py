@@ -225,6 +225,7 @@ class SerialChuck(Chuck):
             raise self._latch("port is closed")
         self._seq = proto.next_seq(self._seq)
         frame = proto.encode(proto.Message(self._seq, verb))
+        dropped_before = self.lines_dropped
         for attempt in range(self.retries + 1):
             if attempt:
                 self.retries_sent += 1
@@ -250,7 +251,9 @@ class SerialChuck(Chuck):
                 name = proto.NakCode(code).name if code in proto.NakCode._value2member_map_ else "unknown"
                 raise ChuckNak(f"chuck {self.port}: {verb} refused: NAK {code} ({name})", code)
             return reply
-        raise self._latch(f"no reply to {verb} after {self.retries + 1} attempts of {self.timeout_s:.3f} s")
+        garbled = self.lines_dropped - dropped_before
+        raise self._latch(f"no reply to {verb} after {self.retries + 1} attempts of {self.timeout_s:.3f} s"
+                          + (f" ({garbled} garbage/bad-checksum lines dropped)" if garbled else ""))
 
     def _await(self, seq: int, deadline: float) -> proto.Message | None:
         """Read lines until the reply to ``seq`` or the deadline; drop everything else."""

@@ -1,0 +1,307 @@
+"""Fault drills on the whole simulated cell: inject one fault, check the reaction, reset, go on.
+
+``open_drill_cell(config_path, state_dir)`` builds the simulated cell behind the real
+drivers and a ``CellController`` (calibrated from simulated teach points), as
+``deltacell run --sim`` does, but keeps it for many drills. ``drill(cell, spec)``
+powers on, brings the cell to the phase where the fault matters (moving, carrying
+the part, or about to capture), injects ``spec`` through the emulators' own fault
+switches, waits for the latch, measures on the simulator's truth (the emulated
+motors, not the controller's view) when the axes stood still, checks that the
+latch holds after the cause is gone and that motion is refused, then resets and
+lets the operator clear the cell (``SimCell.restore``). ``problems(result)`` lists
+what was wrong with the reaction (empty: correct). Used by tests/test_fault_injection.py
+and bench/soak.py. Times are seconds since the drill started.
+"""
+from __future__ import annotations
+
+import re
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+#: where in a cycle each fault is injected: while the axes move, while the part is carried,
+#: or before the cycle's first capture
+PHASE: dict[str, str] = {
+    "heartbeat_loss": "moving", "emcy": "moving", "following_error": "moving", "bus_off": "moving",
+    "tpdo_frozen": "moving", "chuck_timeout": "moving", "chuck_garbage": "moving",
+    "chuck_port_gone": "moving", "vacuum_loss": "carrying",
+    "camera_fail": "capture", "corrupt_frame": "capture", "stale_frame": "capture",
+}
+
+#: what the latched fault's text must name (regex, case-insensitive)
+CAUSE: dict[str, str] = {
+    "heartbeat_loss": r"heartbeat", "emcy": r"EMCY", "following_error": r"following",
+    "bus_off": r"bus.?off|heartbeat", "tpdo_frozen": r"TPDO|frozen|stale|heartbeat",
+    "chuck_timeout": r"no reply|timed out", "chuck_garbage": r"garbage|bad.checksum",
+    "chuck_port_gone": r"port gone", "vacuum_loss": r"vacuum",
+    "camera_fail": r"camera failure", "corrupt_frame": r"corrupt", "stale_frame": r"stale",
+}
+
+#: joint speed below which an axis counts as standing still (deg/s)
+STILL_DEG_S = 0.5
+
+
+@dataclass(frozen=True)
+class DrillResult:
+    """What one drill saw (times in s since the drill started; None: did not happen)."""
+
+    kind: str
+    injected_at_s: float | None
+    detected_at_s: float | None
+    stopped_at_s: float | None  # the emulated motors at rest after the detection
+    reaction: str | None  # the controller's: quick_stop | hold
+    state: str  # state reached after the injection
+    fault_kind: str | None
+    fault_text: str | None
+    chuck_commanded: str | None  # the chuck's commanded state just after the detection
+    moved_after_stop_deg: float  # joint travel while latched (from stop + 50 ms to the reset)
+    latched_after_clear: bool  # still FAULT once the cause was switched off
+    motion_refused: bool  # start and jog refused while latched
+    plans_after_injection: int
+    reset_state: str | None  # state after the operator's reset
+    heartbeat_period_s: float
+    error: str | None = None  # the drill itself could not run as meant
+
+    @property
+    def detected(self) -> bool:
+        return self.detected_at_s is not None and self.state == "FAULT"
+
+    def to_json(self) -> dict:
+        return {k: getattr(self, k) for k in self.__dataclass_fields__}
+
+
+def problems(r: DrillResult) -> list[str]:
+    """What is wrong with the reaction recorded in ``r`` (empty: the correct reaction)."""
+    out: list[str] = []
+    if r.error:
+        return [f"drill: {r.error}"]
+    if not r.detected:
+        return [f"not detected (state {r.state})"]
+    if not re.search(CAUSE[r.kind], r.fault_text or "", re.I):
+        out.append(f"fault text does not name the cause: {r.fault_kind}: {r.fault_text}")
+    if r.stopped_at_s is None:
+        out.append("axes never came to rest")
+    elif PHASE[r.kind] != "capture" and r.stopped_at_s - r.detected_at_s > 3 * r.heartbeat_period_s:
+        out.append(f"stopped {r.stopped_at_s - r.detected_at_s:.3f} s after detection "
+                   f"(> 3 heartbeat periods)")
+    if PHASE[r.kind] != "capture" and r.reaction != "quick_stop":
+        out.append(f"reaction {r.reaction}, not quick_stop")
+    if r.moved_after_stop_deg > 0.05:
+        out.append(f"moved {r.moved_after_stop_deg:.3f} deg while latched")
+    if not r.latched_after_clear:
+        out.append("latch did not hold once the cause was gone")
+    if not r.motion_refused:
+        out.append("motion accepted while latched")
+    if r.kind == "vacuum_loss" and r.chuck_commanded != "grip":
+        out.append(f"grip not kept commanded on vacuum loss (chuck {r.chuck_commanded})")
+    if PHASE[r.kind] == "capture" and r.plans_after_injection:
+        out.append(f"{r.plans_after_injection} plan(s) made from a bad frame")
+    if r.reset_state != "DISABLED":
+        out.append(f"reset reached {r.reset_state}, not DISABLED")
+    return out
+
+
+class JointTruth:
+    """Samples the emulated motors' joint angles (deg) every ``period_s`` in a thread."""
+
+    def __init__(self, sim, period_s: float = 0.005, keep_s: float = 30.0) -> None:
+        self._sim, self._period, self._keep = sim, period_s, keep_s
+        self._lock = threading.Lock()
+        self._samples: list[tuple[float, np.ndarray]] = []
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="drill-joint-truth", daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        while not self._stop.wait(self._period):
+            now = time.monotonic()
+            q = self._sim.joints_deg()
+            with self._lock:
+                self._samples.append((now, q))
+                if self._samples[0][0] < now - self._keep:  # bounded: a soak runs for hours
+                    cut = next(i for i, (t, _) in enumerate(self._samples) if t >= now - self._keep)
+                    del self._samples[:cut]
+
+    def since(self, t_mono: float) -> list[tuple[float, np.ndarray]]:
+        with self._lock:
+            return [(t, q) for t, q in self._samples if t >= t_mono]
+
+    def speed_now(self) -> float:
+        """Fastest joint's speed over the last two samples (deg/s)."""
+        with self._lock:
+            if len(self._samples) < 2:
+                return 0.0
+            (ta, qa), (tb, qb) = self._samples[-2], self._samples[-1]
+        return float(np.max(np.abs(qb - qa)) / max(tb - ta, 1e-6))
+
+    def stopped_after(self, t_mono: float, timeout_s: float = 3.0) -> float | None:
+        """First sample time after ``t_mono`` from which every joint stays slower than
+        STILL_DEG_S for three samples; None if not within ``timeout_s``."""
+        deadline = time.monotonic() + timeout_s
+        while True:
+            pts = self.since(t_mono)
+            for k in range(len(pts) - 3):
+                window = pts[k:k + 4]
+                if all(np.max(np.abs(qb - qa)) / max(tb - ta, 1e-6) < STILL_DEG_S
+                       for (ta, qa), (tb, qb) in zip(window, window[1:])):
+                    return window[0][0]
+            if time.monotonic() > deadline:
+                return None
+            time.sleep(0.02)
+
+    def travel_since(self, t_mono: float) -> float:
+        """Largest joint excursion (deg) among the samples after ``t_mono``."""
+        pts = self.since(t_mono)
+        if len(pts) < 2:
+            return 0.0
+        q = np.array([p for _, p in pts])
+        return float(np.max(q.max(axis=0) - q.min(axis=0)))
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(1.0)
+
+
+@dataclass
+class DrillCell:
+    """The simulated cell and its controller kept for many drills; ``close()`` shuts both."""
+
+    config: object
+    ctl: object  # controller.cell.CellController
+    sim: object  # sim_backend.sim_cell.SimCell
+    store: object  # controller.store.Store
+    truth: JointTruth
+    plan_times: list
+
+    def close(self) -> None:
+        self.truth.close()
+        self.ctl.shutdown()
+
+
+def open_drill_cell(config_path: Path | None, state_dir: Path | None) -> DrillCell:
+    """Build the simulated cell + controller for ``config_path`` (calibrated; DISABLED)."""
+    from controller.backend import build_backend
+    from controller.cell import CellController
+    from controller.config import load_config
+    from controller.services import default_services
+    from controller.sim_run import sim_correspondences
+    from controller.store import Store
+
+    config = load_config(config_path, sim=True)
+    store = Store.open(state_dir)
+    services = default_services(config)
+    backend = build_backend(config, sim=True)
+    ctl = CellController(config, backend, store, services=services)
+    plan_times: list[float] = []
+    ctl.plan_listeners.append(lambda motion, scene: plan_times.append(time.monotonic()))
+    try:
+        if not ctl.status()["calibrated"]:
+            ctl.calibrate(sim_correspondences(config, 0.2))
+    except BaseException:
+        ctl.shutdown()
+        raise
+    return DrillCell(config, ctl, backend.sim, store, JointTruth(backend.sim), plan_times)
+
+
+def _wait(pred, timeout_s: float, poll_s: float = 0.002) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while not pred():
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(poll_s)
+    return True
+
+
+def _phase_reached(cell: DrillCell, phase: str) -> bool:
+    st = cell.ctl.status()
+    if st["state"] != "EXECUTE":
+        return False
+    if phase == "carrying":
+        return bool(st["chuck"]["gripped"]) and st["chuck"]["commanded"] == "grip"
+    return cell.truth.speed_now() > 2.0
+
+
+def run_cycle(cell: DrillCell, timeout_s: float = 120.0) -> dict:
+    """One fault-free assembly cycle from DISABLED or IDLE on a table laid out anew; returns
+    the store's cycle log row (plus ``fault``: the latched fault's kind and text, if any)."""
+    ctl = cell.ctl
+    cell.sim.prepare_cycle(0)
+    if ctl.state.value == "DISABLED":
+        ctl.power_on()
+    cid = ctl.start(cycles=1)["cycle_id"]
+    _wait(lambda: not ctl.busy(), timeout_s, 0.02)
+    row = next(c for c in ctl.recent_cycles(5) if c["id"] == cid)
+    fault = ctl.status()["fault"]
+    return {**row, "fault": None if fault is None else f"{fault['kind']}: {fault['text']}"}
+
+
+def drill(cell: DrillCell, spec, phase_timeout_s: float = 60.0) -> DrillResult:
+    """Inject ``spec`` (sim_backend.sim_cell.FaultSpec) at its PHASE of a cycle and check the
+    reaction; leaves the cell DISABLED and cleared (see the module doc)."""
+    from controller.cell_states import StateError
+    from controller.errors import CellFault
+
+    ctl, sim = cell.ctl, cell.sim
+    hb_s = cell.config.can.heartbeat_period_ms / 1000.0
+    phase = PHASE[spec.kind]
+    sim.prepare_cycle(0)
+    if ctl.state.value == "DISABLED":
+        ctl.power_on()
+    t0 = time.monotonic()
+    error = None
+    t_inj = None
+    if phase == "capture":
+        t_inj = time.monotonic()
+        sim.inject(spec)
+        ctl.start(cycles=1)
+    else:
+        ctl.start(cycles=1)
+        if _wait(lambda: _phase_reached(cell, phase) or not ctl.busy(), phase_timeout_s) and ctl.busy():
+            t_inj = time.monotonic()
+            sim.inject(spec)
+        else:
+            error = f"phase '{phase}' not reached (state {ctl.state.value}, last error {ctl.status()['last_error']})"
+    latched = _wait(lambda: ctl.state.value in ("FAULT", "ESTOP"), 15.0) if t_inj is not None else False
+    st = ctl.status()
+    rec = ctl.fault_record() if latched else None
+    detected_mono = rec["detected_mono"] if rec else None
+    stopped_mono = cell.truth.stopped_after(detected_mono) if rec else None
+    chuck_commanded = st["chuck"]["commanded"]
+    state = st["state"]
+    plans_after = sum(1 for t in cell.plan_times if t_inj is not None and t >= t_inj)
+    # the cause goes away: the latch must hold and refuse motion
+    sim.clear_faults()
+    time.sleep(max(0.3, 3 * hb_s))
+    latched_after_clear = ctl.state.value == state == "FAULT"
+    refused = 0
+    for attempt in (lambda: ctl.start(cycles=1), lambda: ctl.jog("joint", 0, 1.0)):
+        try:
+            attempt()
+        except StateError:
+            refused += 1
+    moved = cell.truth.travel_since(stopped_mono + 0.05) if stopped_mono is not None else 0.0
+    ctl.wait(10.0)
+    sim.restore()  # the operator takes the part out of the tool, then resets
+    reset_state = None
+    if ctl.state.value in ("FAULT", "ESTOP"):
+        for _ in range(20):  # a drive's heartbeat or the chuck port may take a moment to come back
+            try:
+                reset_state = ctl.reset()["state"]
+                break
+            except CellFault:
+                time.sleep(0.1)
+    elif ctl.state.value == "IDLE":
+        ctl.power_off()
+    ctl.wait(10.0)
+    sim.restore()  # again: a chuck that was gone could release only after the reset
+    rel = (lambda m: None if m is None else round(m - t0, 4))
+    return DrillResult(kind=spec.kind, injected_at_s=rel(t_inj), detected_at_s=rel(detected_mono),
+                       stopped_at_s=rel(stopped_mono), reaction=rec.get("reaction") if rec else None,
+                       state=state, fault_kind=rec.get("kind") if rec else None,
+                       fault_text=rec.get("text") if rec else None, chuck_commanded=chuck_commanded,
+                       moved_after_stop_deg=round(moved, 4), latched_after_clear=latched_after_clear,
+                       motion_refused=refused == 2, plans_after_injection=plans_after,
+                       reset_state=reset_state, heartbeat_period_s=hb_s, error=error)
