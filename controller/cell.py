@@ -399,6 +399,8 @@ class CellController:
             q1[ax] += delta
             self._check_soft_limits(q1, "jog")
             rows = joint_jog_rows(q0, q1, self.services.fk, speed, period)
+            for r in np.vstack([rows[:: max(1, len(rows) // 50)], q1]):
+                self._check_above_table(r, "jog")
         elif mode == "cartesian":
             ax = _cart_axis(axis)
             p0 = np.asarray(self.services.fk(q0), float)
@@ -408,9 +410,11 @@ class CellController:
             if not np.all(np.isfinite(q1)):
                 raise UserError(f"jog: target {_pose_text(p1)} is outside the workspace")
             self._check_soft_limits(q1, "jog")
+            self._check_above_table(q1, "jog")
             rows = cartesian_jog_rows(p0, p1, self.services.ik, speed, period)
             for r in rows[:: max(1, len(rows) // 50)]:
                 self._check_soft_limits(r, "jog (on the way)")
+                self._check_above_table(r, "jog (on the way)")
         else:
             raise UserError(f"mode: must be 'joint' or 'cartesian', got {mode!r}")
         with self._sm.lock:
@@ -509,6 +513,7 @@ class CellController:
         if not np.all(np.isfinite(q_goal)):
             raise UserError(f"goto {name}: {_pose_text(list(goal.values()))} is outside the workspace")
         self._check_soft_limits(q_goal, f"goto {name}")
+        self._check_above_table(q_goal, f"goto {name}")
         obstacles = [p for p in (self._last_acq or {}).get("robot_parts", [])]
         self._read_devices()
         with self._sm.lock:
@@ -700,6 +705,13 @@ class CellController:
             if not lo[i] <= v <= hi[i]:
                 raise UserError(f"{what}: joint {i} would reach {v:.2f} deg, beyond the soft limits "
                                 f"[{lo[i]:g}, {hi[i]:g}]")
+
+    def _check_above_table(self, q: np.ndarray, what: str) -> None:
+        """The TCP (chuck tip) must stay at or above the table plane."""
+        z = float(self.services.fk(q)[2])
+        if not z >= self.config.cell.table_z:
+            raise UserError(f"{what}: the TCP would reach z={z:.1f} mm, below the table "
+                            f"(cell.table_z={self.config.cell.table_z:g})")
 
     def _check_motion(self, motion: Motion, what: str) -> None:
         if len(motion.q) == 0 or motion.q.shape[1] != 4 or not np.all(np.isfinite(motion.q)):
@@ -1018,12 +1030,12 @@ class CellController:
                 # decelerate in time for the soft limits
                 stop_dist = v * v / (2 * acc)
                 nxt = self._jog_step(mode, axis, q, pose, math.copysign(stop_dist + 1e-6, v) if v else 0.0)
-                if nxt is None or np.any(nxt < lo) or np.any(nxt > hi):
+                if not self._jog_ok(nxt, lo, hi):
                     want = 0.0
                 dv = want - v
                 v += max(-acc * period, min(acc * period, dv))
                 step = self._jog_step(mode, axis, q, pose, v * period)
-                if step is None or np.any(step < lo) or np.any(step > hi):
+                if not self._jog_ok(step, lo, hi):
                     v = 0.0
                     break
                 if mode == "cartesian":
@@ -1039,6 +1051,11 @@ class CellController:
             self._jog = None
             self._check_abort()
             self._sm.fire(Event.JOG_DONE, expect=CellState.JOG)
+
+    def _jog_ok(self, q: np.ndarray | None, lo: np.ndarray, hi: np.ndarray) -> bool:
+        """A hold-to-run row inside the soft limits with the TCP above the table."""
+        return q is not None and bool(np.all(q >= lo) and np.all(q <= hi)) and \
+            float(self.services.fk(q)[2]) >= self.config.cell.table_z
 
     def _tcp_gain(self, q: np.ndarray, axis: int) -> float:
         """mm of TCP travel per degree of joint ``axis`` at q (finite difference of FK)."""

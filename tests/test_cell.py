@@ -460,3 +460,23 @@ def test_calibrate_writes_config_back_and_a_new_controller_uses_it(tmp_path):
         assert again.status()["calibrated"] is True  # from the config, not the (empty) store
     finally:
         again.shutdown()
+
+
+def test_jog_below_the_table_refused_and_hold_to_run_stops_above_it(cell):
+    ctl = cell()
+    ctl.power_on()
+    rows = ctl.backend.bus.streamed_rows
+    with pytest.raises(UserError, match="below the table"):
+        ctl.jog("cartesian", "z", -350.0)  # -1500 -> -1850 (table at -1800)
+    with pytest.raises(UserError, match="below the table"):
+        ctl.jog("joint", 2, 35.0)  # toy robot: z = -1500 - 10 q2
+    assert ctl.backend.bus.streamed_rows == rows
+    ctl.jog_velocity("cartesian", "z", -200.0)
+    for _ in range(40):
+        time.sleep(0.05)
+        if ctl.state is CellState.IDLE:
+            break
+        ctl.jog_renew()
+    ctl.jog_stop()
+    z = cf.fk([a.position_deg for a in ctl.backend.bus.read().axes])[2]
+    assert -1800.0 <= z < -1700.0  # went down, stopped short of the table
