@@ -19,6 +19,7 @@ import subprocess
 import sys
 import tempfile
 import threading
+import time
 from multiprocessing.connection import Client, Listener
 from pathlib import Path
 from typing import Sequence
@@ -32,7 +33,7 @@ from drivers.interfaces import BusState, DriverError, LifecycleState, MotionBus
 
 CALL_TIMEOUT_S = 60.0
 START_TIMEOUT_S = 30.0
-GC_INTERVAL_S = 1.0  # young-generation collection in the bus process when idle this long
+GC_INTERVAL_S = 10.0  # a garbage collection in the bus process this often
 
 
 def _serve(conn) -> None:
@@ -43,14 +44,18 @@ def _serve(conn) -> None:
     # and the loop gets the GIL back within half a millisecond
     promote_current_thread(RPC_PRIORITY)
     sys.setswitchinterval(0.0005)
-    # the cyclic collector's full passes stop every thread for milliseconds: collect young
-    # objects only, from the command thread, between calls
+    # the cyclic collector would stop every thread at moments of its choosing: it runs here,
+    # from the command thread, every GC_INTERVAL_S, over what was allocated since the set-up
+    # (frozen after configure/activate, so a pass scans little)
     gc.disable()
     bus = CiA402MotionBus(axes, spec, **options)
+    last_gc = time.monotonic()
     try:
         while True:
+            if time.monotonic() - last_gc >= GC_INTERVAL_S:
+                gc.collect()
+                last_gc = time.monotonic()
             if not conn.poll(GC_INTERVAL_S):
-                gc.collect(0)
                 continue
             try:
                 method, args = conn.recv()
@@ -64,6 +69,8 @@ def _serve(conn) -> None:
                     conn.send((False, error))
                 except (OSError, BrokenPipeError):
                     break
+            if method in ("configure", "activate"):
+                gc.freeze()
             if method == "shutdown":
                 break
     finally:
