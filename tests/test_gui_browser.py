@@ -97,6 +97,12 @@ def open_page(browser, url: str) -> None:
     wait_for(browser, "window.__gui && window.__gui.ready && window.__gui.link.link === 'live'", what="page live")
 
 
+def wait_for_log(browser, line: str) -> None:
+    """Wait until the page's cycle log has a line containing ``line`` (a command it saw succeed)."""
+    wait_for(browser, f"Array.from(document.querySelectorAll('#cycle-log li')).some(l => l.textContent.includes({line!r}))",
+             what=f"log line {line!r}")
+
+
 def canvas_pixel(browser, css: str, u: float, v: float) -> list[int]:
     return browser.execute_script(
         "const c = document.querySelector(arguments[0]);"
@@ -319,3 +325,49 @@ def serve_gui_on(port: int, cell: FakeGuiCell, sessions):
     s = serve_gui(cell, port=port)
     s.sessions._sessions.update(sessions._sessions)
     return s
+
+
+def test_jog_steps_teach_goto_and_hold_to_run_from_the_page(browser, served):
+    from selenium.webdriver.common.action_chains import ActionChains
+
+    open_page(browser, served.url)
+    jog_plus_x = 'button.jog[data-axis="x"][data-sign="1"]'
+    assert "take control first" in browser.find_element("css selector", jog_plus_x).get_attribute("data-reason")
+    click(browser, "#btn-lock")
+    wait_for(browser, "!document.querySelector('#btn-power').disabled", what="power usable")
+    click(browser, "#btn-power")
+    wait_for(browser, "window.__gui.status.state === 'IDLE'", what="IDLE")
+    wait_for(browser, f"!document.querySelector('{jog_plus_x}').disabled", what="jog usable")
+    # the speed cannot be set above the reduced-speed limit
+    browser.execute_script("const s = document.querySelector('#jog-speed'); s.value = '400'; s.dispatchEvent(new Event('input'));")
+    assert browser.find_element("css selector", "#jog-speed-out").text.startswith("250 mm/s")
+    click(browser, jog_plus_x)
+    wait_for_log(browser, "jog cartesian x by 5")
+    assert ("jog", "cartesian", "x", 5.0, 250.0) in served.cell.calls
+    browser.find_element("css selector", 'input[name="jog-mode"][value="joint"]').click()
+    click(browser, 'button.jog[data-axis="1"][data-sign="-1"]')
+    wait_for_log(browser, "jog joint 1 by -5")
+    assert ("jog", "joint", 1, -5.0, 250.0) in served.cell.calls
+    # teach the pose, see it in the table, go there, delete it
+    browser.find_element("css selector", "#teach-name").send_keys("above-bracket")
+    click(browser, "#btn-teach")
+    wait_for(browser, "!!document.querySelector('tr[data-point=\"above-bracket\"]')", what="taught point listed")
+    click(browser, 'button.goto[data-point="above-bracket"]')
+    wait_for_log(browser, "go to above-bracket")
+    assert ("goto", "above-bracket") in served.cell.calls
+    click(browser, 'button.delete[data-point="above-bracket"]')
+    wait_for(browser, "!document.querySelector('tr[data-point=\"above-bracket\"]')", what="point deleted")
+    assert served.cell.points() == []
+    # hold-to-run: the jog runs while the button is held, renewed by the page, and stops on release
+    browser.find_element("css selector", "#jog-hold").click()
+    held = browser.find_element("css selector", 'button.jog[data-axis="2"][data-sign="1"]')
+    browser.execute_script("arguments[0].scrollIntoView({block: 'center'})", held)
+    ActionChains(browser).click_and_hold(held).perform()
+    wait_for(browser, "window.__gui.status.state === 'JOG' || window.__gui.errors.length > 0", what="JOG while held")
+    assert browser.execute_script("return window.__gui.errors") == []
+    time.sleep(0.6)
+    ActionChains(browser).release(held).perform()
+    wait_for(browser, "window.__gui.status.state === 'IDLE'", what="IDLE after release")
+    kinds = [c[0] for c in served.cell.calls]
+    assert ("jog_velocity", "joint", 2, 30.0) in served.cell.calls
+    assert kinds.count("jog_renew") >= 2 and kinds.index("jog_stop") > kinds.index("jog_velocity")

@@ -148,6 +148,7 @@ class FakeGuiCell:
         self._plan: FakePlan | None = None
         self._cycle_id = 0
         self._log: list[dict] = []
+        self._jogging: dict | None = None
         self._abort = threading.Event()
         self._closed = threading.Event()
         self._status_period = 1.0 / status_hz
@@ -196,7 +197,7 @@ class FakeGuiCell:
                 "joints_deg": [float(v) for v in self._joints],
                 "chuck": {"commanded": "grip" if self._gripped else "release", "gripped": self._gripped,
                           "vacuum_kpa": 62.0 if self._gripped else 0.0},
-                "jog": None, "allowed": [e.value for e in allowed_events(state)],
+                "jog": None if self._jogging is None else {**self._jogging, "lease_s": 0.3}, "allowed": [e.value for e in allowed_events(state)],
                 "counters": {"cycles_done": self._cycle_id, "steps_done": 0, "steps_failed": 0, "faults": 0},
                 "last_error": None, "seq": self._seq, "time": time.time()}
 
@@ -313,12 +314,22 @@ class FakeGuiCell:
         return {"mode": mode, "axis": axis, "delta": delta}
 
     def jog_velocity(self, mode, axis, velocity) -> dict:
-        raise UserError("hold-to-run is not simulated by this fake")
+        self._sm.fire(Event.JOG)
+        self.calls.append(("jog_velocity", mode, axis, velocity))
+        self._jogging = {"mode": mode, "axis": axis, "velocity": velocity}
+        return dict(self._jogging)
 
     def jog_renew(self) -> dict:
-        raise StateError("no hold-to-run jog is running")
+        if self._jogging is None:
+            raise StateError("no hold-to-run jog is running")
+        self.calls.append(("jog_renew",))
+        return {"renewed": True}
 
     def jog_stop(self) -> dict:
+        if self._jogging is not None:
+            self.calls.append(("jog_stop",))
+            self._jogging = None
+            self._sm.fire(Event.JOG_DONE)
         return self.status()
 
     def teach(self, name: str, pixel=None) -> dict:
@@ -341,6 +352,7 @@ class FakeGuiCell:
         if name not in self._points:
             raise UserError(f"goto {name!r}: no taught point of that name")
         self._sm.fire(Event.GOTO)
+        self.calls.append(("goto", name))
         self._sm.fire(Event.PLANNED)
         self._joints = np.array(self._points[name]["joints_deg"])
         self._sm.fire(Event.ARRIVED)

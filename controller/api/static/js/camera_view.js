@@ -87,16 +87,34 @@ export function drawPart(ctx, part) {
 
 /** The camera panel: an <img> for the frame and a <canvas> of the same size on top. */
 export class CameraView {
-  constructor(img, canvas, caption) {
+  constructor(img, canvas, caption, frameNote) {
     this.img = img;
     this.canvas = canvas;
     this.caption = caption;
+    this.frameNote = frameNote;
     this.acquisition = null;
+    this.loading = false;
     img.addEventListener("load", () => this.redraw());
-    img.addEventListener("error", () => { this.caption.textContent = "no camera image yet"; });
   }
 
-  showFrame(url) { this.img.src = url; }
+  /** Fetch a frame off-screen and show it once loaded (no flicker; the last frame stays on error). */
+  showFrame(url) {
+    if (this.loading) return;
+    this.loading = true;
+    const next = new Image();
+    next.onload = () => {
+      this.loading = false;
+      this.img.src = next.src;
+      this.img.hidden = false;
+      this.frameNote.textContent = `frame of ${new Date().toLocaleTimeString()}`;
+    };
+    next.onerror = () => {
+      this.loading = false;
+      this.img.hidden = !this.img.naturalWidth;
+      this.frameNote.textContent = "no camera frame now (the camera works while the drives are powered)";
+    };
+    next.src = url;
+  }
 
   setAcquisition(acq) {
     this.acquisition = acq;

@@ -30,8 +30,9 @@ function stateAllows(control, status) {
   const event = CONTROL_EVENT[control];
   if (event && Array.isArray(status.allowed)) {
     if (status.allowed.includes(event)) return true;
-    // stop is accepted during EXECUTE as "finish the step", outside the table
-    return control === "stop" && STATE_RULES.stop.includes(state);
+    // outside the table: stop during EXECUTE means "finish the step"; a running jog (JOG)
+    // keeps its buttons usable so that holding one renews it
+    return (control === "stop" && STATE_RULES.stop.includes(state)) || (control === "jog" && state === "JOG");
   }
   return STATE_RULES[control].includes(state);
 }

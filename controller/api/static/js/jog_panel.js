@@ -58,8 +58,14 @@ export class JogPanel {
       [-1, 1].map((sign) => {
         const b = el("button", { type: "button", class: "jog", dataset: { axis: String(a), sign: String(sign) },
           title: `${sign < 0 ? "−" : "+"}${name(a)} (${unit(a).trim()})` }, sign < 0 ? "−" : "+");
-        b.addEventListener("pointerdown", (ev) => { ev.preventDefault(); this.press(a, sign); });
-        for (const e of ["pointerup", "pointerleave", "pointercancel"]) b.addEventListener(e, () => this.release());
+        // the pointer is captured while held, so a layout shift under it does not end the jog;
+        // releasing it (or losing the capture) does
+        b.addEventListener("pointerdown", (ev) => {
+          ev.preventDefault();
+          try { b.setPointerCapture(ev.pointerId); } catch { /* a synthetic event has no pointer to capture */ }
+          this.press(a, sign);
+        });
+        for (const e of ["pointerup", "pointercancel", "lostpointercapture"]) b.addEventListener(e, () => this.release());
         return b;
       }))));
     this.applyReason(this.reason ?? null);

@@ -51,7 +51,15 @@ function showError(err) {
 
 // ------------------------------------------------------------------ panels
 const statusPanel = new StatusPanel();
-const camera = new CameraView($("#camera-img"), $("#camera-overlay"), $("#camera-caption"));
+const camera = new CameraView($("#camera-img"), $("#camera-overlay"), $("#camera-caption"), $("#camera-frame-note"));
+/** States in which the camera is active (the backend is powered). */
+const CAMERA_OFF = new Set(["DISABLED", "HOMING", "FAULT", "ESTOP"]);
+setInterval(() => {
+  const st = gui.status && gui.status.state;
+  if ($("#camera-live").checked && link.link === LINK.LIVE && st && !CAMERA_OFF.has(st) && !document.hidden) {
+    camera.showFrame(api.cameraUrl(Date.now()));
+  }
+}, 1000);
 const log = new CycleLog($("#cycle-log"));
 const library = new LibraryPanel($("#library"), api);
 const points = new PointsPanel($("#points-body"), {
@@ -59,6 +67,7 @@ const points = new PointsPanel($("#points-body"), {
   remove: (name) => act(() => api.deletePoint(name).then(loadPoints), `delete ${name}`),
 });
 const jog = new JogPanel($("#jog-panel"), { api, log: (t) => log.add(t), error: showError });
+gui.jog = jog;
 const plot = new JointPlot($("#joint-plot"), $("#joint-cursor"));
 let scene = null;
 let geom = geometryFrom(null);
