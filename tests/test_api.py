@@ -482,3 +482,4 @@ def test_commands_are_logged_with_their_outcome(api, caplog):
     assert ("INFO", "POST /api/estop -> 200") in lines
     assert ("WARNING", "POST /api/lock -> 403") in lines
     assert not any("GET" in msg for _, msg in lines)
+

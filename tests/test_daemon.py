@@ -203,3 +203,36 @@ def test_sessions_survive_a_restart_as_digests_only(short_dir):
     other, _ = third.redeem(third.issue_code("viewer"))
     assert SessionStore(3600.0, path=path).role_of(other) == "viewer"
     assert SessionStore(3600.0, path=path, clock=lambda: 1e12).role_of(other) is None  # expired by then
+
+
+def test_a_blocked_status_does_not_hold_up_an_estop(short_dir):
+    """The controller may hold its state lock for a while: the server's one event loop must keep
+    answering other clients meanwhile (here: an e-stop while a status call is stuck)."""
+    import threading
+
+    with ServedFake(short_dir) as served:
+        cell = served.cell
+        entered, release = threading.Event(), threading.Event()
+        real_status, first = cell.status, [True]
+
+        def slow_status():
+            if first[0]:
+                first[0] = False
+                entered.set()
+                release.wait(20)
+            return real_status()
+
+        cell.status = slow_status
+        slow = threading.Thread(target=lambda: DaemonClient(short_dir, timeout_s=30).status())
+        slow.start()
+        try:
+            assert entered.wait(10)
+            done = []
+            stopper = threading.Thread(target=lambda: done.append(
+                DaemonClient(short_dir, timeout_s=30).post("/api/estop")["state"]))
+            stopper.start()
+            stopper.join(15)  # a deadlock bound, not a speed check
+            assert done == ["ESTOP"] and not release.is_set()
+        finally:
+            release.set()
+            slow.join(20)

@@ -246,10 +246,10 @@ def create_app(controller: Any, tokens: TokenStore, settings: ApiSettings,
 
     # ---------------------------------------------------------------- reading
     @app.get("/api/status", response_model=m.StatusOut, responses=viewer_errors, tags=["state"])
-    async def get_status(who: Viewer) -> dict:
+    def get_status(who: Viewer) -> dict:
         """The cell's state, pose, chuck, cycle, fault and the control lock."""
-        # on the event loop, not the thread pool: status() only copies fields under a short lock,
-        # and each thread hop costs a GIL hand-over while the cell's threads are busy
+        # in the thread pool: status() takes the controller's state lock, which a command may hold
+        # for a while, and the event loop must keep serving (an e-stop from another client) meanwhile
         return api_status()
 
     @app.get("/api/events", response_class=EventSourceResponse, responses=viewer_errors, tags=["state"])

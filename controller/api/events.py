@@ -12,6 +12,7 @@ import queue
 import time
 from typing import Any, AsyncIterator, Callable, Protocol
 
+import anyio.to_thread
 from fastapi.sse import ServerSentEvent
 
 from controller.api.encode import to_json
@@ -49,7 +50,8 @@ async def event_stream(source: EventSource, status: Callable[[], dict],
             items: list[dict[str, Any]] = _drain(q)
             now = time.monotonic()
             if not any(i.get("type") == "status" for i in items) and now - last_status >= status_period:
-                items.append({"type": "status", "data": status()})
+                # in a worker thread: status() may wait for the controller's state lock
+                items.append({"type": "status", "data": await anyio.to_thread.run_sync(status)})
             for item in items:
                 kind = str(item.get("type", "message"))
                 data = item.get("data")
