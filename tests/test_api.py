@@ -432,12 +432,18 @@ def test_events_stream_delivers_transitions(api, cell):
     timer = threading.Timer(0.3, cell.estop)
     timer.start()
     try:
-        events = _read_events(c, 300, until=lambda name, d: name == "status" and d["state"] == "ESTOP")
+        seen = set()
+
+        def both_seen(name, d):
+            seen.add(name if name == "transition" else d.get("state"))
+            return {"transition", "ESTOP"} <= seen
+
+        events = _read_events(c, 300, until=both_seen)
     finally:
         timer.cancel()
     transitions = [d for name, d in events if name == "transition"]
     assert {"from": "DISABLED", "event": "estop", "to": "ESTOP"}.items() <= transitions[0].items()
-    assert events[-1][1]["state"] == "ESTOP"
+    assert any(name == "status" and d["state"] == "ESTOP" for name, d in events)
 
 
 def test_events_need_auth(api):
