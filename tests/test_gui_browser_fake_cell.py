@@ -12,7 +12,6 @@ page URL with a one-time login code.
 """
 from __future__ import annotations
 
-import queue
 import socket
 import threading
 import time
@@ -22,9 +21,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from controller.cell_states import CellState, Event, StateError, StateMachine, allowed_events
+from _fake_cell import FakeCell
+from controller.cell_states import CellState, Event, StateError, allowed_events
 from controller.config import RobotConfig
-from controller.errors import UserError
 from controller.kinematics import RotaryDelta
 
 REPO = Path(__file__).resolve().parent.parent
@@ -128,18 +127,14 @@ def make_plan(robot: RobotConfig, clearance: float = 10.0) -> FakePlan:
     return FakePlan(doc, q, grip_a, dt)
 
 
-class FakeGuiCell:
-    """The CellController API (controller/cell.py) over the real transition table, moving nothing real."""
+class FakeGuiCell(FakeCell):
+    """The API tests' stand-in cell (tests/_fake_cell.py) with what the page shows: a live pose
+    from real IK, a cycle publishing an acquisition and a plan, faults, jogs that move the pose."""
 
     def __init__(self, robot: RobotConfig | None = None, status_hz: float = 50.0) -> None:
+        super().__init__()
         self.robot = robot or RobotConfig()
         self.kin = RotaryDelta.from_config(self.robot)
-        self.calls: list[tuple] = []
-        self._subs: list[queue.Queue] = []
-        self._subs_lock = threading.Lock()
-        self._sm = StateMachine(CellState.DISABLED, listener=self._on_transition)
-        self._points: dict[str, dict] = {}
-        self._seq = 0
         self._joints = np.append(self.kin.ik(np.array([HOME]))[0], 0.0)
         self._gripped = False
         self._fault: dict | None = None
@@ -154,32 +149,10 @@ class FakeGuiCell:
         self._status_period = 1.0 / status_hz
         threading.Thread(target=self._monitor, daemon=True).start()
 
-    # -------------------------------------------------------------- helpers for tests
-    @property
-    def state(self) -> CellState:
-        return self._sm.state
-
-    def moved(self) -> bool:
-        return any(c[0] in ("power_on", "start", "jog", "jog_velocity", "goto") for c in self.calls)
-
     def inject_fault(self, kind: str, text: str) -> None:
         self._fault = {"kind": kind, "text": text, "at": time.time()}
         self._abort.set()
         self._sm.fire(Event.FAULT)
-
-    def _on_transition(self, tr) -> None:
-        self._seq += 1
-        self._publish({"type": "transition", "data": {"from": tr.source.value, "event": tr.event.value,
-                                                      "to": tr.target.value, "at": tr.at}})
-
-    def _publish(self, item: dict) -> None:
-        with self._subs_lock:
-            subs = list(self._subs)
-        for q in subs:
-            try:
-                q.put_nowait(item)
-            except queue.Full:
-                pass
 
     def _monitor(self) -> None:
         while not self._closed.wait(self._status_period):
@@ -200,28 +173,6 @@ class FakeGuiCell:
                 "jog": None if self._jogging is None else {**self._jogging, "lease_s": 0.3}, "allowed": [e.value for e in allowed_events(state)],
                 "counters": {"cycles_done": self._cycle_id, "steps_done": 0, "steps_failed": 0, "faults": 0},
                 "last_error": None, "seq": self._seq, "time": time.time()}
-
-    def subscribe(self) -> queue.Queue:
-        q: queue.Queue = queue.Queue(maxsize=512)
-        with self._subs_lock:
-            self._subs.append(q)
-        q.put_nowait({"type": "status", "data": self.status()})
-        return q
-
-    def unsubscribe(self, q: queue.Queue) -> None:
-        with self._subs_lock:
-            if q in self._subs:
-                self._subs.remove(q)
-
-    def power_on(self) -> dict:
-        self.calls.append(("power_on",))
-        self._sm.fire(Event.POWER_ON)
-        self._sm.fire(Event.HOMED)
-        return self.status()
-
-    def power_off(self) -> dict:
-        self._sm.fire(Event.POWER_OFF)
-        return self.status()
 
     def start(self, cycles: int = 1, method: str | None = None, steps: list | None = None) -> dict:
         self._sm.fire(Event.START)
@@ -273,18 +224,6 @@ class FakeGuiCell:
         except StateError:
             pass  # e-stop or fault meanwhile: the state is already latched
 
-    def stop(self) -> dict:
-        self._sm.fire(Event.STOP)
-        return self.status()
-
-    def pause(self) -> dict:
-        self._sm.fire(Event.PAUSE)
-        return self.status()
-
-    def resume(self) -> dict:
-        self._sm.fire(Event.RESUME)
-        return self.status()
-
     def estop(self, reason: str = "operator e-stop") -> dict:
         self.calls.append(("estop", reason))
         self._abort.set()
@@ -292,8 +231,7 @@ class FakeGuiCell:
         return self.status()
 
     def reset(self) -> dict:
-        self.calls.append(("reset",))
-        self._sm.fire(Event.RESET)
+        super().reset()
         self._fault = None
         return self.status()
 
@@ -341,25 +279,10 @@ class FakeGuiCell:
         self._points[name] = point
         return point
 
-    def points(self) -> list[dict]:
-        return [self._points[k] for k in sorted(self._points)]
-
-    def delete_point(self, name: str) -> None:
-        if self._points.pop(name, None) is None:
-            raise UserError(f"no taught point named {name!r}")
-
     def goto(self, name: str, wait: bool = False) -> dict:
-        if name not in self._points:
-            raise UserError(f"goto {name!r}: no taught point of that name")
-        self._sm.fire(Event.GOTO)
-        self.calls.append(("goto", name))
-        self._sm.fire(Event.PLANNED)
+        done = super().goto(name, wait)
         self._joints = np.array(self._points[name]["joints_deg"])
-        self._sm.fire(Event.ARRIVED)
-        return {"name": name, "duration_s": 0.1}
-
-    def calibrate(self, correspondences=None) -> dict:
-        raise UserError("calibrate is not simulated by this fake")
+        return done
 
     def recent_cycles(self, n: int) -> list[dict]:
         return [dict(c) for c in reversed(self._log)][:n]
