@@ -1243,14 +1243,16 @@ class CellController:
         return _StepAborted(step, reason)
 
 
-def build_cell(config: CellFileConfig, store, *, sim: bool, config_path: Path | None = None) -> CellController:
+def build_cell(config: CellFileConfig, store, *, sim: bool, config_path: Path | None = None,
+               methods: tuple[str, ...] = ()) -> CellController:
     """The controller with its devices, built in the order that keeps the bus safe: vision and
-    planning first (loading them is heavy and would starve a running bus loop past the drives'
-    heartbeat timeout), then the backend (its bus thread starts), then the controller."""
+    planning first — loading them, or an SVM model (for [cell].method, the tasks' methods and
+    ``methods``), is heavy and would starve a running bus loop past the drives' heartbeat
+    timeout — then the backend (its bus thread starts), then the controller."""
     from controller.backend import build_backend
     from controller.services import default_services
 
-    services = default_services(config)
+    services = default_services(config, methods)
     backend = build_backend(config, sim=sim)
     try:
         return CellController(config, backend, store, services=services, config_path=config_path)

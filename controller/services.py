@@ -91,11 +91,13 @@ def motion_from_plan(plan: Any, period_s: float) -> Motion:
                   summary=summary, source=plan)
 
 
-def default_services(config: CellFileConfig) -> Services:
+def default_services(config: CellFileConfig, methods: tuple[str, ...] = ()) -> Services:
     """The project's vision, planner and kinematics, bound to ``config``.
 
-    Acquirers are built once per (method, targets) and reused; the overlay draws the
-    last acquisition made (with its contours).
+    One Acquirer per recognition method, built here for [cell].method, every task's
+    method and ``methods`` (an SVM model is loaded or trained now, not in a cycle),
+    others on first use; the targets only set each part's role. The overlay draws
+    the last acquisition made (with its contours).
     """
     import threading
 
@@ -103,25 +105,31 @@ def default_services(config: CellFileConfig) -> Services:
     from controller.kinematics import RotaryDelta
     from controller.vision.library import load_library
     from controller.vision.overlay import draw_overlay
-    from controller.vision.pipeline import Acquirer
+    from controller.vision.pipeline import Acquirer, check_targets
 
     robot = config.robot
     cell = config.cell
     kin = RotaryDelta.from_config(robot)
     library = load_library(config.library_dir)
     period = robot.control_period_s
-    acquirers: dict[tuple, Acquirer] = {}
+    acquirers: dict[str, Acquirer] = {}
     last: dict[str, Any] = {}
     lock = threading.Lock()
 
-    def acquire(image: np.ndarray, targets: tuple[str, ...], method: str) -> dict:
-        key = (method, tuple(targets))
+    def acquirer(method: str) -> Acquirer:
         with lock:
-            if key not in acquirers:
-                acquirers[key] = Acquirer(library, method, cell.pose, tuple(targets))
-            acq = acquirers[key](image[..., 1] if image.ndim == 3 else image, "frame")
+            if method not in acquirers:
+                acquirers[method] = Acquirer(library, method, cell.pose)
+            return acquirers[method]
+
+    def acquire(image: np.ndarray, targets: tuple[str, ...], method: str) -> dict:
+        check_targets(targets, library)
+        acq = acquirer(method)(image[..., 1] if image.ndim == 3 else image, "frame")
         last["acq"] = acq
-        return acq.to_json("frame")
+        out = acq.to_json("frame")
+        for part in out["parts"]:
+            part["role"] = "target" if part["label"] is not None and part["label"] in targets else "obstacle"
+        return out
 
     def plan_pick_place(scene: dict) -> Motion:
         plan = planning.plan_pick_place(planning.Scene.from_json(scene), robot, interp=cell.interp,
@@ -147,6 +155,8 @@ def default_services(config: CellFileConfig) -> Services:
         gray = image[..., 1] if image.ndim == 3 else image
         return draw_overlay(gray, obj) if obj is not None else image
 
+    for method in dict.fromkeys((cell.method, *(t.method for t in cell.tasks if t.method), *methods)):
+        acquirer(method)
     heights = {p.name: float(p.height_mm) for p in library.parts}
     grips = {p.name: (float(p.grip_offset_mm[0]), float(p.grip_offset_mm[1])) for p in library.parts}
     return Services(acquire=acquire, plan_pick_place=plan_pick_place, plan_move=plan_move, fk=fk,

@@ -87,7 +87,7 @@ def run_sim(opts: RunOptions, progress: Callable[[str], None] = print) -> dict:
     if not config.cell.tasks:
         raise UserError("cell.tasks: no assembly steps configured")
     store = Store.open(opts.state_dir)
-    ctl = build_cell(config, store, sim=True)
+    ctl = build_cell(config, store, sim=True, methods=(opts.method,) if opts.method else ())
     backend = ctl.backend
     sim = backend.sim
     snapshots: list[dict] = []
