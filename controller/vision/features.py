@@ -13,6 +13,12 @@ the local background level; then
 - a few silhouette/intensity extras (radius, fill ratio, mean and spread of
   gray level inside the part).
 
+Orientation: turning the crop to the moment frame beats training an SVM on
+axis-aligned crops of rotated samples (bench/recognition.py, 20 workspaces x 14
+parts: 280/280 vs 275/280, held-out 1.000 vs 0.964, less training CPU), so it is
+the default; the SVM is still trained on rotated and mirrored samples, which
+covers parts whose moments leave the frame undetermined (k >= 3, mirror-symmetric).
+
 Standardisation is done by the model (``StandardScaler`` in controller.vision.svm).
 Units: pixels and degrees. ``FEATURE_VERSION`` changes whenever the vector changes;
 model files record it and are refused when it differs.
