@@ -101,6 +101,21 @@ def reset_from_page(page) -> None:
     wait_for(page, "window.__gui.status.state === 'DISABLED'", what="DISABLED")
 
 
+def shot_while_targets_shown(page, timeout: float = 20.0) -> None:
+    """Screenshot (for docs/) while the page shows the planning acquisition with its targets and
+    the plan; best effort: the cycle's verifying capture may replace it before the page looks."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if page.execute_script("const g = window.__gui; return !!(g.tr && g.acquisition && "
+                               "g.acquisition.parts.some(p => p.role === 'target') && g.scene);"):
+            page.execute_script("window.scrollTo(0, 0); document.querySelector('#toast').hidden = true;")
+            shot(page, "daemon-during-cycle")
+            return
+        if page.execute_script("return ['IDLE', 'FAULT', 'ESTOP'].includes(window.__gui.status.state)"):
+            return
+        time.sleep(0.05)
+
+
 def test_one_cycle_from_the_page_on_the_simulated_cell(daemon, page):
     got = deltacell("gui", "--no-browser", "--state-dir", str(daemon))
     assert got.returncode == 0, got.stderr
@@ -120,6 +135,7 @@ def test_one_cycle_from_the_page_on_the_simulated_cell(daemon, page):
             wait_for(page, "!document.querySelector('#btn-start').disabled", what="start usable")
             click(page, "#btn-start")
             wait_for(page, "window.__gui.status.state !== 'IDLE'", what="cycle started")
+            shot_while_targets_shown(page)
             if until_settled(page, "IDLE", 120) == "IDLE":
                 break
         assert page.find_element("css selector", "#fault-box").is_displayed()

@@ -24,20 +24,26 @@ function circle(ctx, u, v, r) {
   ctx.stroke();
 }
 
-/** A label on a dark box, kept inside the image (moved left/down near the edges). */
-function tag(ctx, text, u, v, colour) {
+/**
+ * A label on a dark box, kept inside the image and off the labels already `placed`
+ * (a list of [x, y, w, h] boxes it adds to): moved down in steps until it is free.
+ */
+function tag(ctx, text, u, v, colour, placed = []) {
   ctx.font = "bold 13px system-ui, sans-serif";
   const w = ctx.measureText(text).width + 8;
   const x = Math.max(0, Math.min(u, ctx.canvas.width - w));
-  const y = Math.max(16, v);
+  let y = Math.max(16, v);
+  const hits = (yy) => placed.some(([px, py, pw, ph]) => x < px + pw && px < x + w && yy - 15 < py + ph && py < yy + 3);
+  for (let k = 0; k < 12 && hits(y); k++) y += 19;
+  placed.push([x, y - 15, w, 18]);
   ctx.fillStyle = "rgba(0,0,0,0.65)";
   ctx.fillRect(x, y - 15, w, 18);
   ctx.fillStyle = colour;
   ctx.fillText(text, x + 4, y - 2);
 }
 
-/** Draw one acquisition region onto a 2D context in image pixels. */
-export function drawPart(ctx, part) {
+/** Draw one acquisition region onto a 2D context in image pixels (`placed`: label boxes so far). */
+export function drawPart(ctx, part, placed = []) {
   const kind = partKind(part);
   const colour = COLOURS[kind];
   const [u, v] = part.centroid_px;
@@ -52,7 +58,7 @@ export function drawPart(ctx, part) {
     ctx.moveTo(u - 8, v - 8); ctx.lineTo(u + 8, v + 8);
     ctx.moveTo(u + 8, v - 8); ctx.lineTo(u - 8, v + 8);
     ctx.stroke();
-    tag(ctx, "unknown", u + r * 0.7, v - r * 0.7, colour);
+    tag(ctx, "unknown", u + r * 0.7, v - r * 0.7, colour, placed);
     return;
   }
   if (kind === "obstacle") {
@@ -62,7 +68,7 @@ export function drawPart(ctx, part) {
     ctx.fillStyle = colour;
     ctx.fill();
     ctx.globalAlpha = 1;
-    tag(ctx, `${part.label} (obstacle)`, u + r * 0.7, v - r * 0.7, colour);
+    tag(ctx, `${part.label} (obstacle)`, u + r * 0.7, v - r * 0.7, colour, placed);
     return;
   }
   // target: centroid cross, the part frame's x axis at angle_deg, its label
@@ -82,7 +88,7 @@ export function drawPart(ctx, part) {
   ctx.arc(tipU, tipV, 4, 0, 2 * Math.PI);
   ctx.fillStyle = colour;
   ctx.fill();
-  tag(ctx, targetLabel(part), u + r * 0.7, v - r * 0.7, colour);
+  tag(ctx, targetLabel(part), u + r * 0.7, v - r * 0.7, colour, placed);
 }
 
 /** The camera panel: an <img> for the frame and a <canvas> of the same size on top. */
@@ -129,7 +135,11 @@ export class CameraView {
     const ctx = this.canvas.getContext("2d");
     ctx.clearRect(0, 0, w, h);
     if (!acq) { this.caption.textContent = "no acquisition yet"; return; }
-    for (const part of acq.parts) drawPart(ctx, part);
+    const placed = [];
+    // targets first: their labels get the places nearest their parts
+    for (const part of [...acq.parts].sort((a, b) => (partKind(a) === "target" ? 0 : 1) - (partKind(b) === "target" ? 0 : 1))) {
+      drawPart(ctx, part, placed);
+    }
     const n = (k) => acq.parts.filter((p) => partKind(p) === k).length;
     this.caption.textContent = `${acq.image ?? "frame"} · ${acq.method}/${acq.pose} · ${acq.elapsed_ms?.toFixed?.(1) ?? "?"} ms · `
       + `${n("target")} targets, ${n("obstacle")} obstacles, ${n("unknown")} unknown`;
