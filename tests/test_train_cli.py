@@ -201,3 +201,31 @@ def test_real_train_path_on_the_shipped_library(tmp_path, capsys):
     result = json.loads(stdout)
     assert len(result["classes"]) == 14 and result["heldout_accuracy"] >= 0.95
     assert result["library_hash"] == load_library(CONFIG_DIR / "parts").content_hash
+
+
+def test_read_only_library_caches_its_model_in_the_state_dir(tmp_path, monkeypatch):
+    import os
+
+    if os.geteuid() == 0:  # root writes into read-only folders; simulate the refusal instead
+        real_save = svm.save_model
+
+        def refuse_library_folder(model, path):
+            if path.parent == lib_dir:
+                raise PermissionError(13, "Permission denied")
+            real_save(model, path)
+
+        monkeypatch.setattr(svm, "save_model", refuse_library_folder)
+    lib_dir = make_library(tmp_path / "lib", ("bracket", "wedge"))
+    lib_dir.chmod(0o555)
+    monkeypatch.setenv("XDG_STATE_HOME", str(tmp_path / "state"))
+    monkeypatch.setattr(svm, "DEFAULT_PER_PART", 8)
+    lib = load_library(lib_dir)
+    try:
+        notes = []
+        model = svm.model_for_library(lib, notify=notes.append)
+        cached = tmp_path / "state" / "deltacell" / "models" / f"{lib.content_hash[:24]}.skops"
+        assert cached.exists() and any("cannot cache" in n for n in notes)
+        notes.clear()
+        assert svm.model_for_library(lib, notify=notes.append).info == model.info and notes == []
+    finally:
+        lib_dir.chmod(0o755)

@@ -28,7 +28,8 @@ from controller.errors import UserError
 from controller.vision.features import FEATURE_VERSION
 
 MODEL_FORMAT = "deltacell-svm/1"
-#: The library's cached model: ``<library>/.svm-model.skops`` (gitignored); see ``cached_model_path``.
+#: The library's cached model: ``<library>/.svm-model.skops`` (gitignored), or in the state dir when
+#: the library folder is read-only; see ``cache_paths``.
 CACHE_NAME = ".svm-model.skops"
 
 #: Every type a model file may contain beyond skops' defaults; anything else is refused.
@@ -333,6 +334,15 @@ def cached_model_path(library_dir: Path) -> Path:
     return Path(library_dir) / CACHE_NAME
 
 
+def cache_paths(library: Any) -> list[Path]:
+    """Where the cached model of a library is looked for and written, in order: its folder, then
+    (for a read-only library) ``<state dir>/models/<content hash>.skops``."""
+    from controller.store import default_state_dir
+
+    return [cached_model_path(library.directory),
+            default_state_dir() / "models" / f"{library.content_hash[:24]}.skops"]
+
+
 # ------------------------------------------------------------------ training samples
 @dataclass(frozen=True)
 class Augmentation:
@@ -555,20 +565,23 @@ def model_for_library(library: Any, model_path: "Path | str | SvmModel | None" =
         return model_path
     if model_path is not None:
         return load_model(Path(model_path), library_hash=library.content_hash)
-    cache = cached_model_path(library.directory)
     say = notify or (lambda _msg: None)
-    if cache.exists():
+    caches = cache_paths(library)
+    existing = [c for c in caches if c.exists()]
+    for cache in existing:
         try:
             return load_model(cache, library_hash=library.content_hash)
         except ModelError as exc:
             say(f"cached SVM model is unusable ({exc}); retraining")
-    else:
+    if not existing:
         say(f"no SVM model for {library.directory} yet; training it (once)")
     model = train_library_model(library, synthesised_set(library), seed=0)
-    try:
-        save_model(model, cache)
-    except OSError as exc:
-        say(f"cannot cache the SVM model at {cache}: {exc.strerror or exc}")
+    for cache in caches:  # the library's folder, else (read-only library) the state dir
+        try:
+            save_model(model, cache)
+            break
+        except OSError as exc:
+            say(f"cannot cache the SVM model at {cache}: {exc.strerror or exc}")
     return model
 
 
