@@ -489,3 +489,49 @@ def test_commands_are_logged_with_their_outcome(api, caplog):
     assert ("WARNING", "POST /api/lock -> 403") in lines
     assert not any("GET" in msg for _, msg in lines)
 
+
+
+def test_status_cache_serves_pushes_and_drops_what_a_transition_outdated():
+    import queue as queue_mod
+
+    from controller.api.status_cache import StatusCache
+
+    class Source:
+        def __init__(self):
+            self.q = queue_mod.Queue()
+
+        def subscribe(self):
+            return self.q
+
+        def unsubscribe(self, q):
+            pass
+
+    clock = FakeClock()
+    source = Source()
+    cache = StatusCache(source, max_age_s=0.1, clock=clock)
+    try:
+        cache.put({"state": "IDLE", "time": 100.0})
+        assert cache.latest()["state"] == "IDLE"
+        clock.t += 0.2
+        assert cache.latest() is None  # too old: read the controller
+        cache.put({"state": "IDLE", "time": 101.0})
+        source.q.put({"type": "transition", "data": {"from": "IDLE", "event": "start", "to": "CAPTURE", "at": 102.0}})
+        assert _wait_for(lambda: cache.latest() is None)
+        cache.put({"state": "IDLE", "time": 101.5})  # computed before the transition, pushed after it
+        assert cache.latest() is None
+        source.q.put({"type": "status", "data": {"state": "CAPTURE", "time": 102.5}})
+        assert _wait_for(lambda: (cache.latest() or {}).get("state") == "CAPTURE")
+        cache.invalidate()  # a command went through the API
+        assert cache.latest() is None
+    finally:
+        cache.close()
+
+
+def test_status_after_a_command_is_never_the_old_one(api, cell):
+    a = client(api)
+    lock = take_lock(a)
+    a.get("/api/status")  # fills the cache with DISABLED
+    a.post("/api/power-on", headers=lock)
+    assert a.get("/api/status").json()["state"] == "IDLE"
+    a.post("/api/start", headers=lock)
+    assert a.get("/api/status").json()["state"] == "CAPTURE"

@@ -223,6 +223,7 @@ def test_a_blocked_status_does_not_hold_up_an_estop(short_dir):
             return real_status()
 
         cell.status = slow_status
+        served.app.fastapi.state.status_cache.invalidate()  # make the next poll ask the controller
         slow = threading.Thread(target=lambda: DaemonClient(short_dir, timeout_s=30).status())
         slow.start()
         try:

@@ -24,6 +24,7 @@ from pathlib import Path
 from typing import Annotated, Any, Callable, Literal
 
 from fastapi import Depends, FastAPI, Header, Query, Request
+from fastapi.concurrency import run_in_threadpool
 from fastapi import Path as PathParam
 from fastapi.exceptions import HTTPException, RequestValidationError
 from fastapi.responses import FileResponse, JSONResponse, Response
@@ -42,6 +43,7 @@ from controller.api.guard import HostOriginGuard, SecurityHeaders
 from controller.api.library import PART_NAME_RE, list_parts, reference_png
 from controller.api.lock import ControlLock, HoldToRun, LockError
 from controller.api.logs import CommandLog, ServerTiming
+from controller.api.status_cache import InvalidateOnWrite, StatusCache
 from controller.cell import POINT_NAME_RE
 from controller.cell_states import StateError
 from controller.errors import CellFault, UserError
@@ -172,6 +174,7 @@ def create_app(controller: Any, tokens: TokenStore, settings: ApiSettings,
             log.exception("hold-to-run: stopping the jog failed")
 
     hold = HoldToRun(settings.jog_lease_s, stop_unrenewed_jog)
+    status_cache = StatusCache(controller)
 
     try:
         version = metadata.version("deltacell")
@@ -182,6 +185,7 @@ def create_app(controller: Any, tokens: TokenStore, settings: ApiSettings,
                   docs_url="/api/docs", redoc_url=None, openapi_url="/openapi.json",
                   responses=_err(400, 401, 403))  # unparsable body; no credential; Host/Origin guard
     app.state.hold_to_run = hold
+    app.state.status_cache = status_cache
     app.state.lock = lock
     app.state.sessions = sessions
     _install_error_handlers(app)
@@ -246,11 +250,15 @@ def create_app(controller: Any, tokens: TokenStore, settings: ApiSettings,
 
     # ---------------------------------------------------------------- reading
     @app.get("/api/status", response_model=m.StatusOut, responses=viewer_errors, tags=["state"])
-    def get_status(who: Viewer) -> dict:
-        """The cell's state, pose, chuck, cycle, fault and the control lock."""
-        # in the thread pool: status() takes the controller's state lock, which a command may hold
-        # for a while, and the event loop must keep serving (an e-stop from another client) meanwhile
-        return api_status()
+    async def get_status(who: Viewer) -> dict:
+        """The cell's state, pose, chuck, cycle, fault and the control lock (at most ~0.1 s old)."""
+        status = status_cache.latest()
+        if status is None:
+            # in a worker thread: status() takes the controller's state lock, which a command may
+            # hold for a while, and the event loop must keep serving (an e-stop) meanwhile
+            status = await run_in_threadpool(controller.status)
+            status_cache.put(status)
+        return {**status, "lock": lock_state(), "instance": instance}
 
     @app.get("/api/events", response_class=EventSourceResponse, responses=viewer_errors, tags=["state"])
     async def get_events(who: Viewer,
@@ -544,12 +552,14 @@ def build_api(controller: Any, tokens: TokenStore, settings: ApiSettings,
               sessions: SessionStore | None = None, lock: ControlLock | None = None) -> ASGIApp:
     """The app to serve: ``create_app`` behind the Host/Origin guard and the security headers."""
     app = create_app(controller, tokens, settings, sessions=sessions, lock=lock)
-    served = ServerTiming(SecurityHeaders(CommandLog(HostOriginGuard(app, settings.tcp_port))))
+    served = ServerTiming(SecurityHeaders(CommandLog(HostOriginGuard(
+        InvalidateOnWrite(app, app.state.status_cache), settings.tcp_port))))
     served.fastapi = app  # type: ignore[attr-defined]  # for close_api and tests
     return served
 
 
 def close_api(served: ASGIApp) -> None:
-    """Stop the background parts of an app from ``build_api`` (the hold-to-run watchdog)."""
+    """Stop the background parts of an app from ``build_api`` (hold-to-run watchdog, status cache)."""
     app = getattr(served, "fastapi", served)
     app.state.hold_to_run.close()
+    app.state.status_cache.close()
