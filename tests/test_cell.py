@@ -410,18 +410,22 @@ def test_structured_json_logs_carry_cycle_and_state(cell, capsys):
 
     from controller.api.logs import configure_logging
 
+    import logging
+
+    names = ("deltacell", "controller", "drivers", "sim_backend", "uvicorn.error")
+    saved = {n: (logging.getLogger(n).handlers[:], logging.getLogger(n).level, logging.getLogger(n).propagate)
+             for n in names}
     buf = io.StringIO()
-    handler = configure_logging(json_lines=True, level="INFO", stream=buf)
+    configure_logging(json_lines=True, level="INFO", stream=buf)
     try:
         ctl = cell()
         ctl.power_on()
         ctl.start()
         assert ctl.wait(30) is CellState.IDLE
     finally:
-        import logging
-
-        for name in ("deltacell", "controller", "drivers", "sim_backend", "uvicorn.error"):
-            logging.getLogger(name).removeHandler(handler)
+        for n, (handlers, level, propagate) in saved.items():
+            lg = logging.getLogger(n)
+            lg.handlers[:], lg.level, lg.propagate = handlers, level, propagate
     records = [_json.loads(line) for line in buf.getvalue().splitlines() if line.strip()]
     cell_recs = [r for r in records if r.get("logger") == "deltacell.cell"]
     assert any(r.get("state") == "CAPTURE" and r.get("cycle_id") is not None for r in cell_recs)
