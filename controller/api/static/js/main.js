@@ -322,7 +322,7 @@ gui.link = link;
 // ------------------------------------------------------------------ frames
 function frame(now) {
   if (playback.frame(now) && scene) gui.lastFrameAt = now;
-  if (scene) scene.renderIfNeeded();
+  if (scene) scene.renderIfNeeded(now);
   requestAnimationFrame(frame);
 }
 

@@ -108,11 +108,34 @@ export class Scene3D {
   }
 
   /** Render if anything changed; returns true when a frame was drawn. */
-  renderIfNeeded() {
+  renderIfNeeded(now = performance.now()) {
     if (!this.needsRender) return false;
     this.needsRender = false;
+    this.adaptResolution(now);
     this.renderer.render(this.scene, this.camera);
     return true;
+  }
+
+  /**
+   * Dynamic resolution while frames come back to back (an animation): software WebGL's cost
+   * grows with the pixels drawn, so when frames arrive slower than ~40 fps the view renders
+   * fewer pixels (down to half), and goes back up when they are fast again.
+   */
+  adaptResolution(now) {
+    const dt = this.lastRenderAt === undefined ? null : now - this.lastRenderAt;
+    this.lastRenderAt = now;
+    if (dt === null || dt > 200) return; // not an animation: a single redraw
+    this.frameMs = this.frameMs === undefined ? dt : 0.9 * this.frameMs + 0.1 * dt;
+    const best = Math.min(window.devicePixelRatio || 1, 2);
+    const ratio = this.renderer.getPixelRatio();
+    let next = ratio;
+    if (this.frameMs > 25 && ratio > 0.5) next = Math.max(0.5, ratio - 0.1);
+    else if (this.frameMs < 19 && ratio < best) next = Math.min(best, ratio + 0.05);
+    if (Math.abs(next - ratio) > 1e-3) {
+      this.renderer.setPixelRatio(next);
+      this.renderer.setSize(this.container.clientWidth || 400, this.container.clientHeight || 300, false);
+      this.frameMs = 20; // give the new size a few frames before judging it
+    }
   }
 
   buildRobot() {
