@@ -111,8 +111,8 @@ class DaemonClient:
                     elif line == "" and data:
                         yield name, json.loads("\n".join(data))
                         name, data = "message", []
-        except httpx.ConnectError as exc:
-            raise DaemonUnavailable(f"no daemon answers on {self.paths.socket}: {exc}") from None
+        except (httpx.ConnectError, httpx.RemoteProtocolError, httpx.ReadError) as exc:
+            raise DaemonUnavailable(f"the daemon on {self.paths.socket} went away: {exc}") from None
 
     @contextlib.contextmanager
     def control_lock(self, holder: str) -> Iterator[str]:

@@ -28,6 +28,7 @@ class FakeCell:
         self._jog: dict | None = None
         self._seq = 0
         self._mutex = threading.Lock()
+        self.cycle_s: float | None = None  # set: a started cycle ends by itself after this long
 
     # ------------------------------------------------------------ helpers for tests
     @property
@@ -82,7 +83,15 @@ class FakeCell:
     def start(self, cycles: int = 1, method: str | None = None, steps: list | None = None) -> dict:
         self._sm.fire(Event.START)
         self.calls.append(("start", cycles, method, steps))
+        if self.cycle_s is not None:  # a cycle that ends by itself: capture, acquire, give up
+            threading.Timer(self.cycle_s, self._finish_cycle).start()
         return {"cycle_id": 1, "steps": steps or [{"pick": "bracket", "place": "plate"}], "cycles": cycles}
+
+    def _finish_cycle(self) -> None:
+        with self._sm.lock:
+            if self._sm.state == CellState.CAPTURE:
+                self._sm.fire(Event.CAPTURED)
+                self._sm.fire(Event.ABORT)
 
     def stop(self) -> dict:
         self.calls.append(("stop",))

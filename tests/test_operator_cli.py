@@ -167,3 +167,13 @@ def test_viewer_only_state_dir_with_socket_symlink(daemon, tmp_path_factory, cap
     assert "operator role" in capsys.readouterr().err
     assert main(["estop", "--state-dir", str(mine)]) == 0  # e-stop is open to viewers
     assert daemon.cell.state == CellState.ESTOP
+
+
+def test_start_wait_follows_the_transitions(daemon, capsys):
+    cli(daemon, "power", "on")
+    daemon.cell.cycle_s = 0.3
+    capsys.readouterr()
+    assert cli(daemon, "start", "--wait") == 0
+    out = capsys.readouterr().out
+    assert "CAPTURE --captured--> ACQUIRE" in out  # (the start itself precedes the subscription)
+    assert "ACQUIRE --abort--> IDLE" in out and "done:" in out

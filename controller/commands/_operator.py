@@ -58,23 +58,33 @@ def format_status(s: dict) -> str:
     return "\n".join(lines)
 
 
-def wait_settled(client, timeout_s: float, poll_s: float = 0.05,
-                 on_change: Callable[[dict], None] | None = None) -> dict:
+def wait_settled(client, timeout_s: float, poll_s: float = 0.05) -> dict:
     """Poll status until the cell is in a settled state (IDLE, DISABLED, FAULT, ESTOP)."""
     from controller.errors import CellFault
 
     deadline = time.monotonic() + timeout_s
-    last = None
     while True:
         s = client.status()
-        if on_change is not None and s["state"] != last:
-            on_change(s)
-        last = s["state"]
         if s["state"] in SETTLED:
             return s
         if time.monotonic() > deadline:
             raise CellFault(f"the cell is still {s['state']} after {timeout_s:.0f} s")
         time.sleep(poll_s)
+
+
+def follow_settled(client, timeout_s: float, on_transition: Callable[[dict], None] | None = None) -> dict:
+    """Follow /api/events until a status shows a settled state; each transition to ``on_transition``."""
+    from controller.errors import CellFault
+
+    deadline = time.monotonic() + timeout_s
+    for name, data in client.events():
+        if name == "transition" and on_transition is not None:
+            on_transition(data)
+        elif name == "status" and data.get("state") in SETTLED:
+            return data
+        if time.monotonic() > deadline:
+            raise CellFault(f"the cell is still busy after {timeout_s:.0f} s")
+    raise CellFault("the daemon ended the event stream")
 
 
 def fail_if_latched(s: dict, what: str) -> None:

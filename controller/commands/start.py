@@ -1,15 +1,15 @@
 """`deltacell start [--cycles N] [--method fd|svm|fused] [--wait]`: run assembly cycles on the daemon.
 
 Returns once the cycles have started (follow them with `deltacell status` or the
-GUI); with ``--wait`` it prints each state change until the cell settles and
+GUI); with ``--wait`` it prints each state transition until the cell settles and
 exits 1 if that is FAULT or ESTOP.
 """
 from __future__ import annotations
 
 import argparse
 
-from controller.commands._operator import (add_operator_parser, connect, fail_if_latched, print_result,
-                                           wait_settled)
+from controller.commands._operator import (add_operator_parser, connect, fail_if_latched, follow_settled,
+                                           print_result)
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -38,8 +38,8 @@ def run(args: argparse.Namespace) -> int:
             if args.json:
                 print_result(args, started, "")
             return 0
-        status = wait_settled(client, args.timeout, poll_s=0.1,
-                              on_change=None if args.json else lambda s: print(f"  {s['state']}"))
+        status = follow_settled(client, args.timeout, on_transition=None if args.json else lambda t: print(
+            f"  {t['from']} --{t['event']}--> {t['to']}", flush=True))
     fail_if_latched(status, "the cycle")
     print_result(args, {"started": started, "status": status},
                  f"done: {status['counters']['cycles_done']} cycles, {status['counters']['steps_done']} steps "
