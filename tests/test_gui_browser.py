@@ -371,3 +371,18 @@ def test_jog_steps_teach_goto_and_hold_to_run_from_the_page(browser, served):
     kinds = [c[0] for c in served.cell.calls]
     assert ("jog_velocity", "joint", 2, 30.0) in served.cell.calls
     assert kinds.count("jog_renew") >= 2 and kinds.index("jog_stop") > kinds.index("jog_velocity")
+
+
+def test_a_lock_held_by_another_client_is_named_and_the_page_can_take_it_when_free(browser, served):
+    open_page(browser, served.url)
+    lock = served.server.config.app.fastapi.state.lock
+    lease = lock.acquire("cli jog")
+    wait_for(browser, "document.querySelector('#btn-lock').disabled", what="take control disabled")
+    assert browser.find_element("css selector", "#btn-lock").get_attribute("data-reason") == "the control lock is held by cli jog"
+    assert browser.find_element("css selector", "#btn-power").get_attribute("data-reason") == "the control lock is held by cli jog"
+    assert "control: cli jog" in browser.find_element("css selector", "#lock-text").text
+    lock.release(lease.lock_id)
+    wait_for(browser, "!document.querySelector('#btn-lock').disabled", what="take control usable")
+    click(browser, "#btn-lock")
+    wait_for(browser, "!document.querySelector('#btn-power').disabled", what="power-on usable")
+    assert lock.current().holder == "gui"

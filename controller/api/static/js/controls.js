@@ -62,9 +62,11 @@ export function availability(status, ctx) {
     }
     out[control] = reason;
   }
+  const holder = status && status.lock && status.lock.held ? status.lock.holder : null;
   out.take_lock = !ctx.live ? "no connection to the daemon"
     : ctx.role === "viewer" ? "this is a viewer session: the operator role is needed"
-    : ctx.haveLock ? "you hold the control lock" : null;
+    : ctx.haveLock ? "you hold the control lock"
+    : holder ? `the control lock is held by ${holder}` : null;
   out.estop = null; // always usable
   return out;
 }
