@@ -39,7 +39,7 @@ def setup(tmp_path_factory):
     library = load_library(lib_dir)
     model = small_model(library)
     svm.save_model(model, svm.cached_model_path(lib_dir))  # the library's cached model
-    svm.save_model(model, root / "model.skops")
+    svm.save_model(model, root / "model.npz")
     placements = [Placement("bracket", (90.0, 90.0), 30.0, True), Placement("tab_anodised", (250.0, 95.0), 200.0),
                   Placement("tab_knurl", (400.0, 100.0), 75.0, True), Placement("wedge", (110.0, 280.0), 300.0),
                   Placement(UNKNOWN, (330.0, 300.0), 10.0)]
@@ -84,7 +84,7 @@ def test_fused_rejects_an_unknown_object(setup, capsys):
 def test_explicit_model_file_is_used(setup, capsys):
     root, lib_dir, scene = setup
     code, out, err = acquire(capsys, root / "ws.png", "--library", lib_dir, "--method", "fused",
-                             "--model", root / "model.skops", "--json")
+                             "--model", root / "model.npz", "--json")
     assert code == 0, err
     assert {p["label"] for p in json.loads(out)["parts"]} == set(KNOWN) | {None}
 
@@ -97,19 +97,19 @@ def one_line_error(code, err, needle):
 def test_model_of_another_library_is_refused(setup, capsys, tmp_path):
     root, lib_dir, _ = setup
     other = load_library(copy_library(tmp_path / "other", ("bracket", "wedge", "hook")))
-    svm.save_model(small_model(other), tmp_path / "other.skops")
+    svm.save_model(small_model(other), tmp_path / "other.npz")
     for method in ("svm", "fused"):
         one_line_error(*acquire(capsys, root / "ws.png", "--library", lib_dir, "--method", method,
-                                "--model", tmp_path / "other.skops")[::2], "another part library")
+                                "--model", tmp_path / "other.npz")[::2], "another part library")
 
 
 @pytest.mark.parametrize("damage,needle", [("truncate", "truncated or corrupted"), ("missing", "no such model file"),
                                            ("text", "truncated or corrupted")])
 def test_damaged_model_file_is_refused(setup, capsys, tmp_path, damage, needle):
     root, lib_dir, _ = setup
-    bad = tmp_path / "bad.skops"
+    bad = tmp_path / "bad.npz"
     if damage == "truncate":
-        data = (root / "model.skops").read_bytes()
+        data = (root / "model.npz").read_bytes()
         bad.write_bytes(data[: len(data) // 3])
     elif damage == "text":
         bad.write_text("this is not a model\n")
@@ -119,9 +119,9 @@ def test_damaged_model_file_is_refused(setup, capsys, tmp_path, damage, needle):
 
 def test_fused_needs_fusion_weights(setup, capsys, tmp_path):
     root, lib_dir, _ = setup
-    svm.save_model(small_model(load_library(lib_dir), fusion=False), tmp_path / "plain.skops")
+    svm.save_model(small_model(load_library(lib_dir), fusion=False), tmp_path / "plain.npz")
     one_line_error(*acquire(capsys, root / "ws.png", "--library", lib_dir, "--method", "fused",
-                            "--model", tmp_path / "plain.skops")[::2], "no fusion weights")
+                            "--model", tmp_path / "plain.npz")[::2], "no fusion weights")
     code, _, err = acquire(capsys, root / "ws.png", "--library", lib_dir, "--method", "svm",
-                           "--model", tmp_path / "plain.skops")
+                           "--model", tmp_path / "plain.npz")
     assert code == 0, err

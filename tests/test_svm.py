@@ -2,10 +2,10 @@
 from __future__ import annotations
 
 import dataclasses
+import json
 
 import numpy as np
 import pytest
-import skops.io as sio
 
 from controller.errors import UserError
 from controller.vision import svm
@@ -75,7 +75,7 @@ def test_single_class_or_tiny_class_is_refused():
 
 
 def test_model_file_round_trip(model, tmp_path):
-    path = tmp_path / "m.skops"
+    path = tmp_path / "m.npz"
     svm.save_model(model, path)
     loaded = svm.load_model(path, library_hash="lib-1")
     x, _ = blobs(seed=2)
@@ -84,7 +84,7 @@ def test_model_file_round_trip(model, tmp_path):
 
 
 def test_model_for_another_library_is_refused(model, tmp_path):
-    path = tmp_path / "m.skops"
+    path = tmp_path / "m.npz"
     svm.save_model(model, path)
     with pytest.raises(svm.StaleModelError, match="another part library"):
         svm.load_model(path, library_hash="lib-2")
@@ -93,15 +93,15 @@ def test_model_for_another_library_is_refused(model, tmp_path):
 @pytest.mark.parametrize("field,value,match", [("feature_version", "hog-glcm-0", "feature version"),
                                                 ("sklearn_version", "0.1", "scikit-learn")])
 def test_model_from_other_code_is_refused(model, tmp_path, field, value, match):
-    path = tmp_path / "m.skops"
-    svm.save_model(svm.SvmModel(model.pipeline, dataclasses.replace(model.info, **{field: value})), path)
+    path = tmp_path / "m.npz"
+    svm.save_model(svm.SvmModel(dataclasses.replace(model.info, **{field: value}), model.fast), path)
     with pytest.raises(svm.StaleModelError, match=match):
         svm.load_model(path)
 
 
 @pytest.mark.parametrize("damage", ["truncate", "garbage", "empty"])
 def test_damaged_model_file_is_a_one_line_error(model, tmp_path, damage):
-    path = tmp_path / "m.skops"
+    path = tmp_path / "m.npz"
     svm.save_model(model, path)
     data = path.read_bytes()
     path.write_bytes({"truncate": data[: len(data) // 2], "garbage": b"\x00junk" * 100, "empty": b""}[damage])
@@ -112,30 +112,35 @@ def test_damaged_model_file_is_a_one_line_error(model, tmp_path, damage):
 
 def test_missing_model_file(tmp_path):
     with pytest.raises(svm.ModelError, match="no such model file"):
-        svm.load_model(tmp_path / "none.skops")
+        svm.load_model(tmp_path / "none.npz")
 
 
-def test_foreign_skops_file_is_refused(tmp_path):
-    from sklearn.tree import DecisionTreeClassifier
-
-    x, y = blobs()
-    path = tmp_path / "tree.skops"
-    sio.dump({"format": svm.MODEL_FORMAT, "info": "{}", "pipeline": DecisionTreeClassifier().fit(x, y)}, path)
-    with pytest.raises(svm.ModelError, match="untrusted type"):
+def test_foreign_files_are_refused(tmp_path):
+    path = tmp_path / "other.npz"
+    np.savez(path, weights=np.zeros(3))
+    with pytest.raises(svm.ModelError, match="not a deltacell SVM model"):
         svm.load_model(path)
-    sio.dump({"something": 1}, path)
+    np.savez(path, header=np.array('{"format": "someone-else/1"}'))
     with pytest.raises(svm.ModelError, match="not a deltacell SVM model"):
         svm.load_model(path)
 
 
-def test_fast_path_gives_the_pipeline_probabilities(model):
-    assert model.fast is not None
-    x, _ = blobs(n_per_class=5, seed=7)
-    x = np.vstack([x, x + np.random.default_rng(0).normal(0, 3, x.shape)])  # also between the clusters
-    assert np.allclose(model.fast.predict_proba(x), model.pipeline.predict_proba(x), atol=1e-12)
+def test_a_file_with_pickled_objects_is_not_unpickled(model, tmp_path):
+    path = tmp_path / "evil.npz"
+    arrays = model.fast.to_arrays()
+    arrays["classes"] = np.array([object()] * 3, dtype=object)  # would need pickle to load
+    header = np.array(json.dumps({"format": svm.MODEL_FORMAT, "info": json.loads(model.info.to_json())}))
+    np.savez(path, header=header, **arrays)
+    with pytest.raises(svm.ModelError, match="corrupted"):
+        svm.load_model(path)
 
 
-def test_fast_path_declines_a_pipeline_it_does_not_know():
-    x, y = blobs()
-    plain = svm.make_pipeline(10.0, 0.1, calibrated=False).fit(x, y)
-    assert svm.FastRbf.from_pipeline(plain) is None
+def test_inconsistent_arrays_are_refused(model, tmp_path):
+    path = tmp_path / "m.npz"
+    svm.save_model(model, path)
+    with np.load(path) as z:
+        arrays = dict(z)
+    arrays["support_sq"] = arrays["support_sq"][:-1]
+    np.savez(path, **arrays)
+    with pytest.raises(svm.ModelError, match="corrupted"):
+        svm.load_model(path)

@@ -50,7 +50,7 @@ def one_line_error(code, err, *needles):
 
 
 def test_train_on_synthesised_samples_writes_a_usable_model(small_lib, tmp_path, capsys):
-    out = tmp_path / "m.skops"
+    out = tmp_path / "m.npz"
     code, stdout, _ = train(capsys, "--library", small_lib, "--out", out, "--samples", 12, "--json")
     assert code == 0
     result = json.loads(stdout)
@@ -74,7 +74,7 @@ def test_training_is_deterministic_for_a_seed(small_lib, tmp_path, capsys):
 
 
 def test_train_by_warping_reference_images(small_lib, tmp_path, capsys):
-    code, stdout, _ = train(capsys, "--library", small_lib, "--out", tmp_path / "w.skops", "--samples", 8,
+    code, stdout, _ = train(capsys, "--library", small_lib, "--out", tmp_path / "w.npz", "--samples", 8,
                             "--synth", "warp", "--json")
     assert code == 0 and json.loads(stdout)["source"] == "warp"
 
@@ -93,7 +93,7 @@ def write_dataset(root, library_dir, labels, per_label=6, seed=0):
 
 def test_train_on_an_image_folder_dataset(small_lib, tmp_path, capsys):
     data = write_dataset(tmp_path / "data", small_lib, ["bracket", "wedge", "tab_knurl"])
-    code, stdout, _ = train(capsys, "--library", small_lib, "--dataset", data, "--out", tmp_path / "d.skops",
+    code, stdout, _ = train(capsys, "--library", small_lib, "--dataset", data, "--out", tmp_path / "d.npz",
                             "--json")
     assert code == 0
     result = json.loads(stdout)
@@ -156,7 +156,7 @@ def test_out_is_a_directory(small_lib, tmp_path, capsys):
 
 @pytest.fixture(scope="module")
 def small_model(small_lib, tmp_path_factory):
-    path = tmp_path_factory.mktemp("model") / "small.skops"
+    path = tmp_path_factory.mktemp("model") / "small.npz"
     lib = load_library(small_lib)
     svm.save_model(svm.train_library_model(lib, svm.synthesised_set(lib, per_part=8, show_progress=False),
                                            C=10.0, gamma=0.003), path)
@@ -195,7 +195,7 @@ def test_damaged_cached_model_is_retrained(small_lib, tmp_path, monkeypatch):
 
 @pytest.mark.slow
 def test_real_train_path_on_the_shipped_library(tmp_path, capsys):
-    out = tmp_path / "parts.skops"
+    out = tmp_path / "parts.npz"
     code, stdout, _ = train(capsys, "--out", out, "--json")
     assert code == 0
     result = json.loads(stdout)
@@ -223,7 +223,7 @@ def test_read_only_library_caches_its_model_in_the_state_dir(tmp_path, monkeypat
     try:
         notes = []
         model = svm.model_for_library(lib, notify=notes.append)
-        cached = tmp_path / "state" / "deltacell" / "models" / f"{lib.content_hash[:24]}.skops"
+        cached = tmp_path / "state" / "deltacell" / "models" / f"{lib.content_hash[:24]}.npz"
         assert cached.exists() and any("cannot cache" in n for n in notes)
         notes.clear()
         assert svm.model_for_library(lib, notify=notes.append).info == model.info and notes == []

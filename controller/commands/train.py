@@ -9,7 +9,7 @@ sim_backend.make_library), else by turning, mirroring, scaling (+-5 %),
 relighting, blurring and adding noise to the reference images. With --dataset,
 an image-folder tree DIR/LABEL/*.png (one part per image, LABEL a library
 part). Prints the held-out accuracy of the 9:1 split. The model goes to --out,
-default the library's cache ``<library>/.svm-model.skops`` that
+default the library's cache ``<library>/.svm-model.npz`` that
 `acquire --method svm|fused` uses.
 """
 from __future__ import annotations
@@ -29,7 +29,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--dataset", type=Path, default=None, metavar="DIR",
                    help="image-folder dataset DIR/LABEL/*.png (default: synthesise from the library)")
     p.add_argument("--out", type=Path, default=None, metavar="MODEL",
-                   help="model file to write (default: <library>/.svm-model.skops, the cached model)")
+                   help="model file to write (default: <library>/.svm-model.npz, the cached model)")
     p.add_argument("--seed", type=int, default=0, help="random seed (training is deterministic for a seed)")
     p.add_argument("--samples", type=int, default=None, metavar="N",
                    help="synthesised samples per part (default 80)")

@@ -6,18 +6,19 @@ other 10 % (the paper's 9:1 split); its probabilities are calibrated by
 temperature scaling (``CalibratedClassifierCV``) so the SVM score and the fused
 score are probabilities.
 
-Model file: a skops archive (never a bare pickle; loading refuses any type not
-in ``TRUSTED_TYPES``) holding the pipeline and a JSON header with the library's
-content hash, the feature version, the scikit-learn version, the classes and
-the fusion weights. A file that does not match the library or the code raises
+Model file: an npz of plain arrays (the SVM exported by ``FastRbf``, loaded
+with ``allow_pickle=False``: nothing in a file is ever executed) and a JSON
+header with the library's content hash, the feature version, the scikit-learn
+version, the classes and the fusion weights. Using a model needs numpy only. A file that does not match the library or the code raises
 ``StaleModelError``; a truncated or foreign file raises ``ModelError`` (both
 ``UserError``: one line, exit 2).
 """
 from __future__ import annotations
 
+import io
 import json
-import zipfile
 import os
+import zipfile
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any, Callable, Sequence
@@ -27,21 +28,10 @@ import numpy as np
 from controller.errors import UserError
 from controller.vision.features import FEATURE_VERSION
 
-MODEL_FORMAT = "deltacell-svm/1"
-#: The library's cached model: ``<library>/.svm-model.skops`` (gitignored), or in the state dir when
+MODEL_FORMAT = "deltacell-svm/2"
+#: The library's cached model: ``<library>/.svm-model.npz`` (gitignored), or in the state dir when
 #: the library folder is read-only; see ``cache_paths``.
-CACHE_NAME = ".svm-model.skops"
-
-#: Every type a model file may contain beyond skops' defaults; anything else is refused.
-TRUSTED_TYPES = [
-    "sklearn.pipeline.Pipeline",
-    "sklearn.preprocessing._data.StandardScaler",
-    "sklearn.svm._classes.SVC",
-    "sklearn.calibration.CalibratedClassifierCV",
-    "sklearn.calibration._CalibratedClassifier",
-    "sklearn.calibration._TemperatureScaling",
-    "sklearn.linear_model._logistic.LogisticRegression",
-]
+CACHE_NAME = ".svm-model.npz"
 
 C_GRID = (1.0, 10.0, 100.0, 1000.0)
 MIN_PER_CLASS = 5  # 9:1 split, then 3-fold searches and calibration need this many per class
@@ -86,16 +76,18 @@ class ModelInfo:
 
 @dataclass(frozen=True)
 class FastRbf:
-    """The fitted pipeline's predict_proba as plain array algebra (same numbers, no per-call overhead).
+    """A fitted pipeline's predict_proba as plain array algebra: what the model file stores.
 
-    scikit-learn spends ~2-6 ms per single-sample call on validation and its
-    Python one-vs-one -> one-vs-rest loop; a recogniser is called once per
-    region, so the same computation is precomputed here: standardise, RBF kernel
-    to the support vectors, libsvm's one-vs-one decisions, sklearn's ovr
-    transform (votes + scaled confidences), softmax(beta * ovr) of the
-    temperature calibration. ``from_pipeline`` checks it against the pipeline.
+    The arrays reproduce ``StandardScaler -> CalibratedClassifierCV(SVC(rbf),
+    temperature)`` exactly (``from_pipeline`` checks it): standardise, RBF kernel
+    to the support vectors, libsvm's one-vs-one decisions, sklearn's one-vs-rest
+    transform (votes + scaled confidences), softmax(beta * logits) of the
+    temperature calibration. Predicting needs numpy only: no per-call validation
+    overhead (scikit-learn spends 2-6 ms per single-sample call) and no
+    scikit-learn import when a model is loaded.
     """
 
+    classes: tuple[str, ...]  # column order of predict_proba
     mean: np.ndarray
     scale: np.ndarray
     support: np.ndarray  # (n_sv, d) standardised support vectors
@@ -107,45 +99,69 @@ class FastRbf:
     second: np.ndarray  # (n_pairs, k) incidence of its second class
     beta: float
 
+    ARRAYS = ("mean", "scale", "support", "support_sq", "pair_weights", "intercept", "first", "second")
+
     @classmethod
-    def from_pipeline(cls, pipeline: Any) -> "FastRbf | None":
-        """Build from StandardScaler -> CalibratedClassifierCV(SVC, temperature, ensemble=False); None when
-        the pipeline has another shape or the check against its predict_proba fails."""
-        try:
-            scaler, head = pipeline[0], pipeline[-1]
-            (calibrated,) = head.calibrated_classifiers_
-            svc, (temperature,) = calibrated.estimator, calibrated.calibrators
-            k = len(svc.classes_)
-            if head.method != "temperature" or svc.kernel != "rbf" or k < 3:
-                return None
-            start = np.concatenate([[0], np.cumsum(svc.n_support_)])
-            pairs = [(i, j) for i in range(k) for j in range(i + 1, k)]
-            weights = np.zeros((len(svc.support_vectors_), len(pairs)))
-            for q, (i, j) in enumerate(pairs):  # libsvm's layout of dual_coef_ for pair (i, j)
-                weights[start[i]:start[i + 1], q] = svc.dual_coef_[j - 1, start[i]:start[i + 1]]
-                weights[start[j]:start[j + 1], q] = svc.dual_coef_[i, start[j]:start[j + 1]]
-            rows = np.arange(len(pairs))
-            first, second = np.zeros((len(pairs), k)), np.zeros((len(pairs), k))
-            first[rows, [i for i, _ in pairs]] = 1.0
-            second[rows, [j for _, j in pairs]] = 1.0
-            sv = np.asarray(svc.support_vectors_, dtype=np.float64)
-            fast = cls(np.asarray(scaler.mean_), np.asarray(scaler.scale_), sv, (sv**2).sum(axis=1),
-                       float(svc._gamma), weights, np.asarray(svc.intercept_), first, second,
-                       float(np.ravel(temperature.beta_)[0]))
-            probe = sv[:: max(1, len(sv) // 16)] * fast.scale + fast.mean  # real samples, all classes
-            if not np.allclose(fast.predict_proba(probe), pipeline.predict_proba(probe), atol=1e-9):
-                return None
-            return fast
-        except (AttributeError, TypeError, ValueError, IndexError, KeyError):
-            return None
+    def from_pipeline(cls, pipeline: Any) -> "FastRbf":
+        """Export a fitted ``make_pipeline(calibrated=True)``; ValueError if it is another shape or the
+        exported arrays do not reproduce its predict_proba."""
+        scaler, head = pipeline[0], pipeline[-1]
+        (calibrated,) = head.calibrated_classifiers_
+        svc, (temperature,) = calibrated.estimator, calibrated.calibrators
+        k = len(svc.classes_)
+        if head.method != "temperature" or svc.kernel != "rbf":
+            raise ValueError("only temperature-calibrated RBF SVMs can be exported")
+        start = np.concatenate([[0], np.cumsum(svc.n_support_)])
+        pairs = [(i, j) for i in range(k) for j in range(i + 1, k)]
+        weights = np.zeros((len(svc.support_vectors_), len(pairs)))
+        if k == 2:  # sklearn's binary decision (positive: classes_[1]) is one row of dual_coef_
+            weights[:, 0] = svc.dual_coef_[0]
+        for q, (i, j) in enumerate(pairs if k > 2 else ()):  # libsvm's layout of dual_coef_ for pair (i, j)
+            weights[start[i]:start[i + 1], q] = svc.dual_coef_[j - 1, start[i]:start[i + 1]]
+            weights[start[j]:start[j + 1], q] = svc.dual_coef_[i, start[j]:start[j + 1]]
+        rows = np.arange(len(pairs))
+        first, second = np.zeros((len(pairs), k)), np.zeros((len(pairs), k))
+        first[rows, [i for i, _ in pairs]] = 1.0
+        second[rows, [j for _, j in pairs]] = 1.0
+        sv = np.asarray(svc.support_vectors_, dtype=np.float64)
+        fast = cls(tuple(map(str, head.classes_)), np.asarray(scaler.mean_, dtype=np.float64),
+                   np.asarray(scaler.scale_, dtype=np.float64), sv, (sv**2).sum(axis=1), float(svc._gamma),
+                   weights, np.asarray(svc.intercept_, dtype=np.float64), first, second,
+                   float(np.ravel(temperature.beta_)[0]))
+        probe = sv[:: max(1, len(sv) // 16)] * fast.scale + fast.mean  # real samples of every class
+        if not np.allclose(fast.predict_proba(probe), pipeline.predict_proba(probe), atol=1e-9):
+            raise ValueError("exported SVM does not reproduce the pipeline's probabilities")
+        return fast
+
+    def to_arrays(self) -> dict[str, np.ndarray]:
+        out = {name: getattr(self, name) for name in self.ARRAYS}
+        out.update(classes=np.array(self.classes, dtype=str), gamma=np.array(self.gamma),
+                   beta=np.array(self.beta))
+        return out
+
+    @classmethod
+    def from_arrays(cls, arrays: Any) -> "FastRbf":
+        """From ``to_arrays`` output (e.g. an npz file); KeyError/ValueError when inconsistent."""
+        fast = cls(tuple(str(c) for c in arrays["classes"]), gamma=float(arrays["gamma"]),
+                   beta=float(arrays["beta"]),
+                   **{name: np.asarray(arrays[name], dtype=np.float64) for name in cls.ARRAYS})
+        k, (n_sv, d) = len(fast.classes), fast.support.shape
+        n_pairs = k * (k - 1) // 2
+        if (k < 2 or fast.mean.shape != (d,) or fast.scale.shape != (d,) or fast.support_sq.shape != (n_sv,)
+                or fast.pair_weights.shape != (n_sv, n_pairs) or fast.intercept.shape != (n_pairs,)
+                or fast.first.shape != (n_pairs, k) or fast.second.shape != (n_pairs, k)):
+            raise ValueError("array shapes do not fit together")
+        return fast
 
     def predict_proba(self, x: np.ndarray) -> np.ndarray:
-        """(n, k) probabilities in the pipeline's ``classes_`` order."""
+        """(n, k) probabilities in ``classes`` order."""
         from scipy.special import softmax
 
         z = (x - self.mean) / self.scale
         d2 = (z**2).sum(axis=1)[:, None] + self.support_sq[None, :] - 2.0 * z @ self.support.T
         decision = np.exp(-self.gamma * np.maximum(d2, 0.0)) @ self.pair_weights + self.intercept
+        if len(self.classes) == 2:  # temperature scaling of a binary decision: logits (-d, d)
+            return softmax(self.beta * np.hstack([-decision, decision]), axis=1)
         first_wins = decision > 0
         votes = first_wins @ self.first + (~first_wins) @ self.second
         confidence = decision @ self.first - decision @ self.second
@@ -155,16 +171,17 @@ class FastRbf:
 
 @dataclass(frozen=True)
 class SvmModel:
-    """A trained pipeline and its header. ``classes`` order is the column order of proba."""
+    """A trained SVM: its header and exported arrays (``pipeline`` only right after training).
 
-    pipeline: Any
+    ``classes`` (the header's, library order) is the column order of ``proba``.
+    """
+
     info: ModelInfo
-    fast: FastRbf | None = field(default=None, compare=False, repr=False)
+    fast: FastRbf
+    pipeline: Any = field(default=None, compare=False, repr=False)
 
     def __post_init__(self) -> None:
-        if self.fast is None:
-            object.__setattr__(self, "fast", FastRbf.from_pipeline(self.pipeline))
-        order = [list(map(str, self.pipeline.classes_)).index(c) for c in self.classes]
+        order = [self.fast.classes.index(c) for c in self.classes]
         object.__setattr__(self, "_order", np.array(order))
 
     @property
@@ -176,8 +193,7 @@ class SvmModel:
         x = np.atleast_2d(np.asarray(features, dtype=np.float64))
         if len(x) == 0:
             return np.zeros((0, len(self.classes)))
-        p = self.fast.predict_proba(x) if self.fast is not None else self.pipeline.predict_proba(x)
-        return p[:, self._order]
+        return self.fast.predict_proba(x)[:, self._order]
 
     def predict(self, features: np.ndarray) -> tuple[list[str], np.ndarray]:
         """(labels, calibrated probability of each label)."""
@@ -187,9 +203,9 @@ class SvmModel:
 
 
 def _sklearn_version() -> str:
-    import sklearn
+    from importlib.metadata import version  # no scikit-learn import just to check a model file
 
-    return sklearn.__version__
+    return version("scikit-learn")
 
 
 def make_pipeline(C: float, gamma: float, *, calibrated: bool, seed: int = 0) -> Any:
@@ -267,31 +283,29 @@ def train_model(x: np.ndarray, y: Sequence[str], *, library_hash: str, seed: int
                      classes=tuple(classes) if classes is not None else tuple(sorted(set(y))),
                      C=float(C), gamma=float(gamma), heldout_accuracy=accuracy,
                      n_train=len(train), n_test=len(test), seed=seed, source=source, orient=orient)
-    model = SvmModel(pipeline, info)
+    model = SvmModel(info, FastRbf.from_pipeline(pipeline), pipeline)
     if fusion is not None:
         say("fit fusion weights")
-        model = SvmModel(pipeline, replace(info, fusion=fusion(train, test, model)))
+        model = SvmModel(replace(info, fusion=fusion(train, test, model)), model.fast, pipeline)
     return model
 
 
 def save_model(model: SvmModel, path: Path) -> None:
-    """Write the model file atomically (a skops archive; concurrent writers do not collide)."""
-    import skops.io as sio
-
+    """Write the model file atomically: an npz of plain arrays plus a JSON header."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f"{path.stem}.{os.getpid()}.skops.tmp")
-    sio.dump({"format": MODEL_FORMAT, "info": model.info.to_json(), "pipeline": model.pipeline}, tmp)
+    tmp = path.with_name(f"{path.stem}.{os.getpid()}.model.tmp")
+    header = json.dumps({"format": MODEL_FORMAT, "info": json.loads(model.info.to_json())})
+    with open(tmp, "wb") as f:  # a file object: np.savez would append .npz to a name
+        np.savez(f, header=np.array(header), **model.fast.to_arrays())
     tmp.replace(path)
 
 
 def load_model(path: Path, *, library_hash: str | None = None) -> SvmModel:
-    """Read a model file without executing code from it; check it fits this library and code.
+    """Read a model file (plain arrays: nothing in it is executed); check it fits this library and code.
 
     Raises ModelError (unreadable / not a model) or StaleModelError (mismatch), naming the file.
     """
-    import skops.io as sio
-
     path = Path(path)
     try:
         data = path.read_bytes()
@@ -300,20 +314,21 @@ def load_model(path: Path, *, library_hash: str | None = None) -> SvmModel:
     except OSError as exc:
         raise ModelError(f"{path}: cannot read model: {exc.strerror or exc}") from None
     try:
-        untrusted = [t for t in sio.get_untrusted_types(data=data) if t not in TRUSTED_TYPES]
-        if untrusted:
-            raise ModelError(f"{path}: model file contains untrusted type {untrusted[0]}; refused")
-        content = sio.loads(data, trusted=TRUSTED_TYPES)
-        if not isinstance(content, dict) or content.get("format") != MODEL_FORMAT:
-            raise ModelError(f"{path}: not a deltacell SVM model file")
-        info = ModelInfo.from_json(content["info"])
-        pipeline = content["pipeline"]
+        with np.load(io.BytesIO(data), allow_pickle=False) as arrays:
+            if "header" not in arrays.files:
+                raise ModelError(f"{path}: not a deltacell SVM model file")
+            header = json.loads(str(arrays["header"]))
+            if not isinstance(header, dict) or header.get("format") != MODEL_FORMAT:
+                raise ModelError(f"{path}: not a deltacell SVM model file (format "
+                                 f"{header.get('format') if isinstance(header, dict) else '?'})")
+            info = ModelInfo.from_json(json.dumps(header["info"]))
+            fast = FastRbf.from_arrays(arrays)
     except ModelError:
         raise
-    except zipfile.BadZipFile:
-        raise ModelError(f"{path}: model file is truncated or corrupted (not a skops archive)") from None
-    except Exception as exc:  # skops/zip/json raise many types for damaged archives
-        raise ModelError(f"{path}: model file is corrupted ({type(exc).__name__})") from None
+    except (zipfile.BadZipFile, EOFError):
+        raise ModelError(f"{path}: model file is truncated or corrupted (not an npz archive)") from None
+    except Exception as exc:  # numpy/zip/json raise many types for damaged or foreign archives
+        raise ModelError(f"{path}: model file is truncated or corrupted ({type(exc).__name__})") from None
     if info.feature_version != FEATURE_VERSION:
         raise StaleModelError(f"{path}: model uses feature version {info.feature_version}, "
                               f"this deltacell uses {FEATURE_VERSION}; retrain it with `deltacell train`")
@@ -324,23 +339,23 @@ def load_model(path: Path, *, library_hash: str | None = None) -> SvmModel:
         raise StaleModelError(f"{path}: model was trained for another part library "
                               f"(hash {info.library_hash[:12]}, this library {library_hash[:12]}); "
                               f"retrain it with `deltacell train`")
-    if not hasattr(pipeline, "predict_proba") or set(info.classes) - set(map(str, pipeline.classes_)):
+    if set(info.classes) - set(fast.classes):
         raise ModelError(f"{path}: model file is inconsistent (its classes do not match its header)")
-    return SvmModel(pipeline, info)
+    return SvmModel(info, fast)
 
 
 def cached_model_path(library_dir: Path) -> Path:
-    """Where a library keeps its own trained model: ``<library>/.svm-model.skops``."""
+    """Where a library keeps its own trained model: ``<library>/.svm-model.npz``."""
     return Path(library_dir) / CACHE_NAME
 
 
 def cache_paths(library: Any) -> list[Path]:
     """Where the cached model of a library is looked for and written, in order: its folder, then
-    (for a read-only library) ``<state dir>/models/<content hash>.skops``."""
+    (for a read-only library) ``<state dir>/models/<content hash>.npz``."""
     from controller.store import default_state_dir
 
     return [cached_model_path(library.directory),
-            default_state_dir() / "models" / f"{library.content_hash[:24]}.skops"]
+            default_state_dir() / "models" / f"{library.content_hash[:24]}.npz"]
 
 
 # ------------------------------------------------------------------ training samples
