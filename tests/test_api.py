@@ -535,3 +535,14 @@ def test_status_after_a_command_is_never_the_old_one(api, cell):
     assert a.get("/api/status").json()["state"] == "IDLE"
     a.post("/api/start", headers=lock)
     assert a.get("/api/status").json()["state"] == "CAPTURE"
+
+
+def test_camera_that_cannot_capture_now_is_409_not_5xx(api, cell):
+    from controller.errors import CellFault
+
+    def inactive(overlay=True):
+        raise CellFault("camera: sim camera: cannot capture in state inactive")
+
+    cell.camera_png = inactive
+    r = client(api, VIEW).get("/api/camera.png")
+    assert r.status_code == 409 and "cannot capture" in r.json()["error"]

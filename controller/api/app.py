@@ -335,10 +335,13 @@ def create_app(controller: Any, tokens: TokenStore, settings: ApiSettings,
 
     @app.get("/api/camera.png", response_class=Response,
              responses={200: {"content": {"image/png": {}}, "description": "the latest frame"},
-                        **_err(401, 403, 404, 503)}, tags=["state"])
+                        **_err(401, 403, 404, 409)}, tags=["state"])
     def get_camera(who: Viewer, overlay: bool = True) -> Response:
         """The latest camera frame as PNG (the last acquisition drawn over it unless overlay=false)."""
-        png = controller.camera_png(overlay=overlay)
+        try:
+            png = controller.camera_png(overlay=overlay)
+        except CellFault as exc:  # e.g. the camera is not active while DISABLED: a state, not a fault
+            raise HTTPException(409, f"no camera frame now: {_one_line(exc)}") from None
         if not png:
             raise HTTPException(404, "no camera frame yet")
         return Response(png, media_type="image/png")
