@@ -25,13 +25,17 @@ export class LibraryPanel {
     this.onChange = () => {};
   }
 
-  /** Show the library; keep the current choice when its parts still exist. */
-  setLibrary(doc, defaults, unavailable = null) {
+  /**
+   * Show the library; keep the current choice when its parts still exist. With no choice,
+   * Start runs the configured assembly (`doc.tasks`, [cell].tasks) with the chosen method.
+   */
+  setLibrary(doc, unavailable = null) {
     const parts = libraryParts(doc);
     const names = new Set(parts.map((p) => p.name));
-    if (!names.has(this.pick)) this.pick = defaults?.pick && names.has(defaults.pick) ? defaults.pick : null;
-    if (!names.has(this.place)) this.place = defaults?.place && names.has(defaults.place) ? defaults.place : null;
-    if (defaults?.method && !this.methodChosen) this.method = defaults.method;
+    if (!names.has(this.pick)) this.pick = null;
+    if (!names.has(this.place)) this.place = null;
+    this.tasks = (doc && Array.isArray(doc.tasks) ? doc.tasks : []).filter((t) => t && t.pick && t.place);
+    if (doc && doc.default_method && !this.methodChosen) this.method = doc.default_method;
     const row = (role) => el("div", { class: "thumbs", dataset: { role } },
       parts.map((p) => el("button", {
         class: "thumb", type: "button", dataset: { part: p.name, role },
@@ -43,13 +47,35 @@ export class LibraryPanel {
         onchange: () => { this.method = m.id; this.methodChosen = true; this.renderHint(); this.onChange(); } }),
       ` ${m.name}`)));
     this.hint = el("p", { class: "hint", id: "method-hint" });
+    this.plan = el("p", { class: "hint", id: "step-summary" });
+    const clear = el("button", { type: "button", class: "small", id: "btn-clear-step", onclick: () => this.clear() }, "use the configured assembly");
     this.root.replaceChildren(
+      el("div", { class: "row" }, this.plan, clear),
       el("h3", {}, "Pick part A"), row("pick"),
       el("h3", {}, "Place on part B"), row("place"),
       el("h3", {}, "Recognition method"), radios, this.hint,
       el("p", { class: "hint" }, "Rule of thumb (paper §4): FD for parts with similar textures, SVM for parts with similar contours."));
     if (!parts.length) this.root.prepend(el("p", { class: "muted", id: "library-note" }, unavailable || "the part library is empty"));
     this.renderHint();
+    this.renderSummary();
+  }
+
+  clear() {
+    this.pick = null;
+    this.place = null;
+    for (const b of this.root.querySelectorAll(".thumb")) b.setAttribute("aria-pressed", "false");
+    this.renderSummary();
+    this.onChange();
+  }
+
+  /** What Start will run, in words. */
+  renderSummary() {
+    if (!this.plan) return;
+    const step = this.step();
+    const configured = this.tasks && this.tasks.length
+      ? this.tasks.map((t) => `${t.pick} → ${t.place}`).join(", ") : "the configured [cell].tasks";
+    this.plan.textContent = !this.pick && !this.place ? `Start runs the configured assembly: ${configured}.`
+      : step.error ? `Choose the other part (${step.error}).` : `Start runs one step: ${step.pick} → ${step.place}.`;
   }
 
   renderHint() {
@@ -60,6 +86,7 @@ export class LibraryPanel {
   choose(role, name) {
     if (role === "pick") this.pick = name; else this.place = name;
     for (const b of this.root.querySelectorAll(`.thumb[data-role="${role}"]`)) b.setAttribute("aria-pressed", String(b.dataset.part === name));
+    this.renderSummary();
     this.onChange();
   }
 

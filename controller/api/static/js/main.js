@@ -141,9 +141,7 @@ async function loadCycles() {
 }
 async function loadLibrary() {
   const doc = await optional(api.library());
-  const task = doc && Array.isArray(doc.tasks) && doc.tasks[0];
-  const defaults = task ? { pick: task.pick, place: task.place, method: task.method || doc.default_method } : null;
-  library.setLibrary(doc, defaults, doc ? null : "this daemon does not serve the part library (GET /api/library): "
+  library.setLibrary(doc, doc ? null : "this daemon does not serve the part library (GET /api/library): "
     + "Start runs the configured assembly tasks");
 }
 
