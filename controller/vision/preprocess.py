@@ -35,6 +35,7 @@ UNIFORM_SPREAD = 8.0  # an image whose 0.5..99.5 % gray spread is below this is 
 SPLIT_RADIUS_PX = 3  # erosion radius of the touching-parts neck test
 CONTOUR_UPSAMPLE = 4
 _K3 = np.ones((3, 3), np.uint8)
+_K_SPLIT = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * SPLIT_RADIUS_PX + 1, 2 * SPLIT_RADIUS_PX + 1))
 
 
 @dataclass(frozen=True, eq=False)
@@ -176,29 +177,31 @@ def foreground_mask(gray: np.ndarray, name: str = "image") -> tuple[np.ndarray, 
     return fg, background
 
 
-def _soft_coverage(gray: np.ndarray, fg: np.ndarray, filled: np.ndarray, bg_level: np.ndarray,
-                   light: bool) -> np.ndarray:
+def _soft_coverage(gray: np.ndarray, fg: np.ndarray, filled: np.ndarray, x0: int, y0: int,
+                   background: Background) -> np.ndarray:
     """Fraction of each pixel covered by the part, from the raw gray between local part and background levels.
 
     1 well inside the filled silhouette, 0 well outside; in the 4-px band along the edge
     (g - background) / (part level - background), the part level being the local mean of the
     part's own pixels nearby. (A skewed texture, bright speckles on dark rubber, biases that mean:
     clipping the texture to its quantiles first fixed the area but cost angle accuracy, measured.)
+    The crop lies at (x0, y0) in the image; the background level is needed on the band only.
     """
     inner = cv2.erode(filled, _K3, iterations=2)
     outer = cv2.dilate(filled, _K3, iterations=2)
     alpha = inner.astype(np.float32)
-    band = np.nonzero(outer > inner)
-    solid_mask = (inner & fg) > 0  # part material (holes excluded) well inside the edge
-    g_level = gray.astype(np.float32)
-    solid = solid_mask.astype(np.float32)
-    num = cv2.GaussianBlur(g_level * solid, (0, 0), 2.5)[band]
-    den = cv2.GaussianBlur(solid, (0, 0), 2.5)[band]
-    bg = bg_level[band]
-    fallback = bg - 60.0 if light else bg + 60.0
+    # flat indices: gathering with them is several times cheaper than with a tuple of index arrays
+    band = np.flatnonzero(outer > inner)
+    solid = cv2.bitwise_and(inner, fg).astype(np.float32)  # part material (holes excluded) well inside the edge
+    num = cv2.GaussianBlur(gray.astype(np.float32) * solid, (0, 0), 2.5).take(band)
+    den = cv2.GaussianBlur(solid, (0, 0), 2.5).take(band)
+    ys, xs = np.divmod(band, filled.shape[1])
+    a, b, c = background.plane
+    bg = c * (ys + y0).astype(np.float32) + (a + b * (xs + x0).astype(np.float32))  # float32 like the image plane
+    fallback = bg - 60.0 if background.light else bg + 60.0
     span = np.where(den > 1e-3, num / np.maximum(den, 1e-3), fallback) - bg
     span = np.where(np.abs(span) < MIN_CONTRAST, np.where(span < 0, -MIN_CONTRAST, MIN_CONTRAST), span)
-    alpha[band] = np.clip((gray[band] - bg) / span, 0.0, 1.0)
+    alpha.ravel()[band] = np.clip((gray.take(band) - bg) / span, 0.0, 1.0)
     return alpha
 
 
@@ -211,7 +214,7 @@ def _subpixel_contour(coverage: np.ndarray) -> np.ndarray:
     u = CONTOUR_UPSAMPLE
     h, w = coverage.shape
     up = cv2.resize(coverage, (w * u, h * u), interpolation=cv2.INTER_LINEAR)
-    contours, _ = cv2.findContours((up >= 0.5).astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    contours, _ = cv2.findContours(cv2.compare(up, 0.5, cv2.CMP_GE), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
     line = max(contours, key=len).reshape(-1, 2).astype(np.float64)
     line = (line + 0.5) / u - 0.5  # fine pixel centres -> crop px
     signed = shoelace(line)
@@ -221,11 +224,9 @@ def _subpixel_contour(coverage: np.ndarray) -> np.ndarray:
 
 def _looks_merged(mask_u8: np.ndarray, area: float) -> bool:
     """True when a narrow neck splits the silhouette into two or more substantial blobs."""
-    k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * SPLIT_RADIUS_PX + 1, 2 * SPLIT_RADIUS_PX + 1))
-    eroded = cv2.erode(mask_u8, k)
-    n, _, stats, _ = cv2.connectedComponentsWithStats(eroded, connectivity=8)
-    big = [s for s in stats[1:, cv2.CC_STAT_AREA] if s >= max(120.0, 0.15 * area)]
-    return len(big) >= 2
+    eroded = cv2.erode(mask_u8, _K_SPLIT)
+    _, _, stats, _ = cv2.connectedComponentsWithStats(eroded, connectivity=8)
+    return int(np.count_nonzero(stats[1:, cv2.CC_STAT_AREA] >= max(120.0, 0.15 * area))) >= 2
 
 
 def _silhouettes(component: np.ndarray, min_area_px: float) -> list[np.ndarray]:
@@ -246,10 +247,7 @@ def _measure(gray: np.ndarray, fg: np.ndarray, filled: np.ndarray, x0: int, y0: 
     """A Region from one filled silhouette (crop at x0, y0), or None when its soft area is too small."""
     h, w = image_shape
     ch, cw = filled.shape
-    a, b, c = background.plane
-    level = np.add.outer(c * np.arange(y0, y0 + ch, dtype=np.float32),
-                         a + b * np.arange(x0, x0 + cw, dtype=np.float32))
-    cov = _soft_coverage(gray, fg & filled, filled, level, background.light)
+    cov = _soft_coverage(gray, fg, filled, x0, y0, background)
     m = cv2.moments(cov)
     area = float(m["m00"])
     if area < min_area_px:
@@ -260,8 +258,8 @@ def _measure(gray: np.ndarray, fg: np.ndarray, filled: np.ndarray, x0: int, y0: 
     contour = _subpixel_contour(cov) + (x0, y0)
     radius = float(np.hypot(contour[:, 0] - cx, contour[:, 1] - cy).max())
     flags = []
-    rows, cols = np.nonzero(filled.any(axis=1))[0], np.nonzero(filled.any(axis=0))[0]
-    if y0 + rows[0] == 0 or x0 + cols[0] == 0 or y0 + rows[-1] == h - 1 or x0 + cols[-1] == w - 1:
+    bx, by, bw, bh = cv2.boundingRect(filled)
+    if y0 + by == 0 or x0 + bx == 0 or y0 + by + bh == h or x0 + bx + bw == w:
         flags.append("touches_border")
     if _looks_merged(filled, area):
         flags.append("touching_parts")
