@@ -371,6 +371,10 @@ def test_jog_steps_teach_goto_and_hold_to_run_from_the_page(browser, served):
     kinds = [c[0] for c in served.cell.calls]
     assert ("jog_velocity", "joint", 2, 30.0) in served.cell.calls
     assert kinds.count("jog_renew") >= 2 and kinds.index("jog_stop") > kinds.index("jog_velocity")
+    wait_for(browser, "!document.querySelector('#btn-power-off').disabled", what="power off usable")
+    click(browser, "#btn-power-off")
+    wait_for(browser, "window.__gui.status.state === 'DISABLED'", what="DISABLED after power off")
+    assert "needs state IDLE" in browser.find_element("css selector", "#btn-power-off").get_attribute("data-reason")
 
 
 def test_a_lock_held_by_another_client_is_named_and_the_page_can_take_it_when_free(browser, served):

@@ -5,6 +5,7 @@
 /** Control -> the states in which the cell accepts it (from the transition table). */
 export const STATE_RULES = Object.freeze({
   power_on: ["DISABLED"],
+  power_off: ["IDLE"],
   start: ["IDLE"],
   stop: ["CAPTURE", "ACQUIRE", "PLAN", "EXECUTE", "GRIP", "RELEASE", "VERIFY", "PAUSED"],
   pause: ["EXECUTE"],
@@ -17,7 +18,7 @@ export const STATE_RULES = Object.freeze({
 
 /** The event of the state machine that each control fires (looked up in `allowed`). */
 const CONTROL_EVENT = Object.freeze({
-  power_on: "power_on", start: "start", stop: "stop", pause: "pause", resume: "resume",
+  power_on: "power_on", power_off: "power_off", start: "start", stop: "stop", pause: "pause", resume: "resume",
   reset: "reset", jog: "jog", teach: null, goto: "goto",
 });
 

@@ -19,9 +19,9 @@ const api = new Api("");
 const gui = { status: null, role: null, info: null, acquisition: null, plan: null, tr: null, errors: [] };
 window.__gui = gui; // read by the browser tests and bench/gui.py
 
-const BUTTONS = { power_on: "#btn-power", start: "#btn-start", pause: "#btn-pause", resume: "#btn-resume",
+const BUTTONS = { power_on: "#btn-power", power_off: "#btn-power-off", start: "#btn-start", pause: "#btn-pause", resume: "#btn-resume",
   stop: "#btn-stop", reset: "#btn-reset", take_lock: "#btn-lock", teach: "#btn-teach" };
-const LABELS = { power_on: "Power on", start: "Start", pause: "Pause", resume: "Resume", stop: "Stop",
+const LABELS = { power_on: "Power on", power_off: "Power off", start: "Start", pause: "Pause", resume: "Resume", stop: "Stop",
   reset: "Reset", take_lock: "Take control", teach: "Teach", jog: "Jog", goto: "Go to" };
 
 // ------------------------------------------------------------------ messages
@@ -233,6 +233,7 @@ $("#btn-estop").addEventListener("click", () => act(() => api.estop(), "E-STOP")
 $("#btn-lock").addEventListener("click", () => act(takeLock, "took control"));
 $("#btn-unlock").addEventListener("click", () => act(releaseLock, "released control"));
 $("#btn-power").addEventListener("click", () => act(() => api.powerOn(), "power on"));
+$("#btn-power-off").addEventListener("click", () => act(() => api.powerOff(), "power off"));
 $("#btn-start").addEventListener("click", () => act(() => api.start(startBody()), "start"));
 $("#btn-pause").addEventListener("click", () => act(() => api.pause(), "pause"));
 $("#btn-resume").addEventListener("click", () => act(() => api.resume(), "resume"));
