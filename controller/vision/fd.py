@@ -24,7 +24,6 @@ from typing import TYPE_CHECKING, Callable
 
 import numpy as np
 
-from controller.vision.preprocess import shoelace
 from controller.vision.recognition import Recognition
 
 if TYPE_CHECKING:
@@ -40,29 +39,40 @@ FD_REJECT_DISTANCE = 0.002
 
 def resample_closed(contour: np.ndarray, n: int) -> np.ndarray:
     """``n`` points equally spaced by arc length along a closed polyline (N, 2)."""
+    z = resample_closed_complex(contour, n)
+    return np.stack([z.real, z.imag], axis=1)
+
+
+def resample_closed_complex(contour: np.ndarray, n: int) -> np.ndarray:
+    """``resample_closed`` as complex numbers x + j*y (np.interp interpolates both parts at once)."""
     p = np.asarray(contour, float)
-    closed = np.vstack([p, p[:1]])
-    d = np.diff(closed, axis=0)
-    s = np.concatenate([[0.0], np.cumsum(np.sqrt((d * d).sum(axis=1)))])
+    closed = np.empty(len(p) + 1, complex)
+    closed.real[:-1], closed.imag[:-1] = p[:, 0], p[:, 1]
+    closed[-1] = closed[0]
+    s = np.zeros(len(closed))
+    np.cumsum(np.abs(np.diff(closed)), out=s[1:])
     t = np.linspace(0.0, s[-1], n, endpoint=False)
-    return np.stack([np.interp(t, s, closed[:, 0]), np.interp(t, s, closed[:, 1])], axis=1)
+    return np.interp(t, s, closed)
 
 
 def fourier_descriptor(contour_px: np.ndarray, harmonics: int = FD_HARMONICS, points: int = FD_POINTS) -> np.ndarray:
     """Normalised FD magnitudes |F(k)|/|F(1)| for k = 2..K and -K..-1 (length 2K - 1)."""
-    p = resample_closed(contour_px, points)
-    if shoelace(p) < 0:
-        p = p[::-1]  # y down: positive shoelace = increasing phase = F(1) dominant
-    f = np.fft.fft(p[:, 0] + 1j * p[:, 1])
+    z = resample_closed_complex(contour_px, points)
+    # y down: positive shoelace = increasing phase = F(1) dominant; shoelace = Im(sum conj(z_i) z_i+1) / 2
+    if np.vdot(z, np.roll(z, -1)).imag < 0:
+        z = z[::-1]
+    f = np.fft.fft(z)
     f[0] = 0.0
     mag = np.abs(f) / max(abs(f[1]), 1e-12)
     return np.concatenate([mag[2:harmonics + 1], mag[-harmonics:]])
 
 
-def fd_distances(descriptor: np.ndarray, library: "Library") -> dict[str, float]:
-    """Least-squares FD distance to every library part."""
-    d = ((library.fd_matrix - descriptor[None, :]) ** 2).sum(axis=1)
-    return {name: float(v) for name, v in zip(library.names, d)}
+def fd_distances(descriptor: np.ndarray, library: "Library", fd_matrix: np.ndarray | None = None
+                 ) -> dict[str, float]:
+    """Least-squares FD distance to every library part (``fd_matrix``: ``library.fd_matrix``, if at hand)."""
+    m = library.fd_matrix if fd_matrix is None else fd_matrix
+    d = ((m - descriptor[None, :]) ** 2).sum(axis=1)
+    return {name: float(v) for name, v in zip(library.names, d.tolist())}
 
 
 def score_of(distance: float) -> float:
@@ -70,9 +80,9 @@ def score_of(distance: float) -> float:
     return float(2.0 ** (-distance / FD_REJECT_DISTANCE))
 
 
-def recognise_fd(region: "Region", library: "Library") -> Recognition:
+def recognise_fd(region: "Region", library: "Library", fd_matrix: np.ndarray | None = None) -> Recognition:
     """(label | None, score, per-part distances) for one region."""
-    dist = fd_distances(fourier_descriptor(region.contour_px), library)
+    dist = fd_distances(fourier_descriptor(region.contour_px), library, fd_matrix)
     best = min(dist, key=dist.get)
     score = score_of(dist[best])
     label = best if dist[best] <= FD_REJECT_DISTANCE else None
@@ -81,4 +91,5 @@ def recognise_fd(region: "Region", library: "Library") -> Recognition:
 
 def make_recogniser(library: "Library", **_options) -> Callable[["Region", np.ndarray], Recognition]:
     """The FD recogniser bound to a library (the gray image is not needed)."""
-    return lambda region, gray: recognise_fd(region, library)
+    fd_matrix = library.fd_matrix  # stacked once, not per region
+    return lambda region, gray: recognise_fd(region, library, fd_matrix)
