@@ -35,6 +35,8 @@ UNIFORM_SPREAD = 8.0  # an image whose 0.5..99.5 % gray spread is below this is 
 SPLIT_RADIUS_PX = 3  # erosion radius of the touching-parts neck test
 CONTOUR_UPSAMPLE = 4
 _K3 = np.ones((3, 3), np.uint8)
+#: gray level -> bin of the log contrast histogram
+_LOG_BIN = np.rint(np.log1p(np.arange(256.0)) * (255.0 / np.log1p(255.0))).astype(int)
 _K_SPLIT = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * SPLIT_RADIUS_PX + 1, 2 * SPLIT_RADIUS_PX + 1))
 
 
@@ -151,7 +153,15 @@ def estimate_background(med: np.ndarray, otsu: int) -> tuple[Background, np.ndar
         plane = (float(np.median(border)), 0.0, 0.0)
     else:
         a = np.stack([np.ones_like(xs), xs * step, ys * step], axis=1).astype(np.float64)
-        plane = tuple(float(v) for v in np.linalg.lstsq(a, small[ys, xs].astype(np.float64), rcond=None)[0])
+        g = small[ys, xs].astype(np.float64)
+        # least squares by the 3x3 normal equations (a quarter of lstsq's cost); lstsq when the
+        # background points are (nearly) collinear, e.g. one row of them
+        gram = a.T @ a
+        if np.linalg.cond(gram) < 1e10:
+            coef = np.linalg.solve(gram, a.T @ g)
+        else:
+            coef = np.linalg.lstsq(a, g, rcond=None)[0]
+        plane = tuple(float(v) for v in coef)
     background = Background(light, plane)
     level = plane_image(plane, w, h)
     diff = cv2.subtract(level, med) if light else cv2.subtract(med, level)
@@ -170,8 +180,7 @@ def foreground_mask(gray: np.ndarray, name: str = "image") -> tuple[np.ndarray, 
     # Otsu on log contrast: a dark part on a dark table is split from the background as
     # well as a bright one (on linear contrast the bright parts would pull the threshold up)
     dh = _hist(diff[::2, ::2])
-    log_bin = np.rint(np.log1p(np.arange(256.0)) * (255.0 / np.log1p(255.0))).astype(int)
-    t_log = otsu_threshold(np.bincount(log_bin, weights=dh, minlength=256))
+    t_log = otsu_threshold(np.bincount(_LOG_BIN, weights=dh, minlength=256))
     t_gray = float(np.expm1(t_log * np.log1p(255.0) / 255.0))
     _, fg = cv2.threshold(diff, max(t_gray, MIN_CONTRAST), 1, cv2.THRESH_BINARY)
     return fg, background
