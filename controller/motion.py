@@ -53,7 +53,7 @@ def line_profile(distance: float, speed: float, period_s: float) -> np.ndarray:
     traj = Trajectory(1)
     if otg.calculate(inp, traj) not in (Result.Working, Result.Finished):
         raise UserError(f"jog: no motion profile for {distance:.3f} at {speed:.1f}/s")
-    t = np.arange(1, int(math.ceil(traj.duration / period_s)) + 1) * period_s
+    t = np.arange(1, max(1, int(math.ceil(traj.duration / period_s))) + 1) * period_s
     s = np.array([traj.at_time(min(tt, traj.duration))[0][0] for tt in t])
     s[-1] = distance
     return s

@@ -484,3 +484,12 @@ def test_jog_below_the_table_refused_and_hold_to_run_stops_above_it(cell):
     ctl.jog_stop()
     z = cf.fk([a.position_deg for a in ctl.backend.bus.read().axes])[2]
     assert -1800.0 <= z < -1700.0  # went down, stopped short of the table
+
+
+def test_tiny_jog_steps_move_exactly(cell):
+    ctl = cell()
+    ctl.power_on()
+    for delta in (1e-9, 1e-4, -1e-4):
+        ctl.jog("joint", 0, delta)
+        assert ctl.state is CellState.IDLE
+    assert ctl.backend.bus.read().axes[0].position_deg == pytest.approx(1e-9, abs=1e-12)
