@@ -15,6 +15,7 @@ other side up) explains the region almost as well as the best one.
 """
 from __future__ import annotations
 
+import cmath
 import math
 
 import numpy as np
@@ -40,22 +41,32 @@ def _normalised(s: np.ndarray) -> np.ndarray:
     return d / n if n > 0 else d
 
 
+def _phasors(omega: float, tau: float, m: int) -> np.ndarray:
+    """exp(j * omega * k * tau) for k = 0..m-1 as powers of one phasor (a cumulative product costs
+    half as much as m complex exponentials; its error stays ~m ulp)."""
+    z = np.full(m, cmath.exp(1j * omega * tau))
+    z[0] = 1.0
+    return np.cumprod(z)
+
+
 def _refine(spec: np.ndarray, n: int, tau0: float) -> tuple[float, float]:
     """Maximise c(tau) = irfft(spec)(tau) near tau0 by Newton steps; returns (tau, c(tau)).
 
     c(tau) = (1/n) sum_m w_m Re(spec_m exp(j omega m tau)), w = 1 for DC (and Nyquist), else 2.
     """
     spec = spec[:REFINE_HARMONICS + 1]
-    w = np.full(len(spec), 2.0)
+    m = len(spec)
+    w = np.full(m, 2.0)
     w[0] = 1.0
-    if n % 2 == 0 and len(spec) == n // 2 + 1:
+    if n % 2 == 0 and m == n // 2 + 1:
         w[-1] = 1.0
     a = spec * w
-    om = (2.0 * math.pi / n) * np.arange(len(spec), dtype=np.float64)
+    omega = 2.0 * math.pi / n
+    om = omega * np.arange(m, dtype=np.float64)
     om2 = om * om
     tau = tau0
     for _ in range(NEWTON_STEPS):
-        e = a * np.exp(1j * om * tau)
+        e = a * _phasors(omega, tau, m)
         d1 = -float(np.dot(om, e.imag))  # d/dtau Re(a e^{j om tau}) = -om Im(...)
         d2 = -float(np.dot(om2, e.real))
         if d2 >= 0:
@@ -64,7 +75,7 @@ def _refine(spec: np.ndarray, n: int, tau0: float) -> tuple[float, float]:
         tau += step
         if abs(step) < 1e-7:
             break
-    value = float((a * np.exp(1j * om * tau)).real.sum()) / n
+    value = float(np.dot(a, _phasors(omega, tau, m)).real) / n
     return tau, value
 
 
