@@ -1,6 +1,7 @@
 // The operator page: wires the daemon's API and live events to the panels.
 import { Api } from "./api.js";
 import { CameraView } from "./camera_view.js";
+import { ControlLock } from "./control_lock.js";
 import { availability } from "./controls.js";
 import { CycleLog } from "./cycle_log.js";
 import { $, el, setUsable } from "./dom.js";
@@ -162,7 +163,11 @@ async function loadAll() {
 }
 
 // ------------------------------------------------------------------ controls
-function haveLock() { return !!api.lockId; }
+const control = new ControlLock(api, (err) => {
+  if (!err.unreachable) showError(new Error(`lost the control lock: ${err.message}`));
+  refreshControls();
+});
+function haveLock() { return control.held; }
 
 let shownControls = "";
 function refreshControls() {
@@ -200,29 +205,6 @@ async function act(fn, what) {
   }
 }
 
-let lockTimer = null;
-async function takeLock() {
-  const lease = await api.takeLock("gui");
-  clearInterval(lockTimer);
-  lockTimer = setInterval(async () => {
-    try {
-      await api.renewLock();
-    } catch (err) {
-      clearInterval(lockTimer);
-      api.lockId = null;
-      if (!err.unreachable) showError(new Error(`lost the control lock: ${err.message}`));
-      refreshControls();
-    }
-  }, Math.max(200, (lease.lease_s || 5) * 1000 / 3));
-  refreshControls();
-}
-
-async function releaseLock() {
-  clearInterval(lockTimer);
-  await api.releaseLock();
-  refreshControls();
-}
-
 function startBody() {
   const step = library.step();
   if (step.error) return { cycles: 1, method: library.method }; // the configured tasks
@@ -230,8 +212,8 @@ function startBody() {
 }
 
 $("#btn-estop").addEventListener("click", () => act(() => api.estop(), "E-STOP"));
-$("#btn-lock").addEventListener("click", () => act(takeLock, "took control"));
-$("#btn-unlock").addEventListener("click", () => act(releaseLock, "released control"));
+$("#btn-lock").addEventListener("click", () => act(() => control.take("gui").then(refreshControls), "took control"));
+$("#btn-unlock").addEventListener("click", () => act(() => control.release().then(refreshControls), "released control"));
 $("#btn-power").addEventListener("click", () => act(() => api.powerOn(), "power on"));
 $("#btn-power-off").addEventListener("click", () => act(() => api.powerOff(), "power off"));
 $("#btn-start").addEventListener("click", () => act(() => api.start(startBody()), "start"));
@@ -265,7 +247,7 @@ const link = new LiveLink(api, {
     const before = gui.status;
     gui.status = status;
     if (before && before.state !== status.state) log.add(`${before.state} → ${status.state}`);
-    if (api.lockId && status.lock && !status.lock.held) { api.lockId = null; clearInterval(lockTimer); }
+    if (control.held && status.lock && !status.lock.held) control.forget();
     statusPanel.render(status, link.rateHz());
     if (gui.liveAt === undefined) gui.liveAt = performance.now(); // ms since navigation: bench/gui.py
     if (scene && !playback.playing && $("#follow-live").checked && status.joints_deg) {
@@ -299,8 +281,7 @@ const link = new LiveLink(api, {
   },
   onRestart() {
     gui.restarted = true;
-    api.lockId = null; // a new daemon run knows no old lock
-    clearInterval(lockTimer);
+    control.forget(); // a new daemon run knows no old lock
     if (link.link === LINK.LIVE) recovered(); // noticed without a broken stream
   },
 });
