@@ -227,15 +227,46 @@ def _phase_reached(cell: DrillCell, phase: str) -> bool:
 def run_cycle(cell: DrillCell, timeout_s: float = 120.0) -> dict:
     """One fault-free assembly cycle from DISABLED or IDLE on a table laid out anew; returns
     the store's cycle log row (plus ``fault``: the latched fault's kind and text, if any)."""
+    from controller.errors import CellFault
+
     ctl = cell.ctl
+    if ctl.state.value in ("FAULT", "ESTOP"):
+        recover(cell)
     cell.sim.prepare_cycle(0)
     if ctl.state.value == "DISABLED":
-        ctl.power_on()
+        try:
+            ctl.power_on()
+        except CellFault as exc:  # latched FAULT: the next cycle's recover() clears it
+            return {"id": None, "outcome": "power_on_failed", "ok": False, "fault": str(exc)}
     cid = ctl.start(cycles=1)["cycle_id"]
     _wait(lambda: not ctl.busy(), timeout_s, 0.02)
     row = next(c for c in ctl.recent_cycles(5) if c["id"] == cid)
     fault = ctl.status()["fault"]
     return {**row, "fault": None if fault is None else f"{fault['kind']}: {fault['text']}"}
+
+
+def recover(cell: DrillCell) -> str | None:
+    """The operator clears a latched cell: faults off, part out of the tool, reset, table laid
+    out again (DISABLED after). Returns the state the reset reached (None: nothing was latched)."""
+    from controller.errors import CellFault
+
+    ctl, sim = cell.ctl, cell.sim
+    ctl.wait(10.0)
+    sim.clear_faults()
+    sim.restore()  # the operator takes the part out of the tool, then resets
+    reset_state = None
+    if ctl.state.value in ("FAULT", "ESTOP"):
+        for _ in range(20):  # a drive's heartbeat or the chuck port may take a moment to come back
+            try:
+                reset_state = ctl.reset()["state"]
+                break
+            except CellFault:
+                time.sleep(0.1)
+    elif ctl.state.value == "IDLE":
+        ctl.power_off()
+    ctl.wait(10.0)
+    sim.restore()  # again: a chuck that was gone could release only after the reset
+    return reset_state
 
 
 def drill(cell: DrillCell, spec, phase_timeout_s: float = 60.0) -> DrillResult:
@@ -247,26 +278,36 @@ def drill(cell: DrillCell, spec, phase_timeout_s: float = 60.0) -> DrillResult:
     ctl, sim = cell.ctl, cell.sim
     hb_s = cell.config.can.heartbeat_period_ms / 1000.0
     phase = PHASE[spec.kind]
+    if ctl.state.value in ("FAULT", "ESTOP"):
+        recover(cell)
     sim.prepare_cycle(0)
-    if ctl.state.value == "DISABLED":
-        ctl.power_on()
     t0 = time.monotonic()
     error = None
     t_inj = None
-    if phase == "capture":
-        t_inj = time.monotonic()
-        sim.inject(spec)
-        ctl.start(cycles=1)
-    else:
-        ctl.start(cycles=1)
-        if _wait(lambda: _phase_reached(cell, phase) or not ctl.busy(), phase_timeout_s) and ctl.busy():
+    try:
+        if ctl.state.value == "DISABLED":
+            ctl.power_on()
+        if phase == "capture":
             t_inj = time.monotonic()
             sim.inject(spec)
+            ctl.start(cycles=1)
         else:
-            error = f"phase '{phase}' not reached (state {ctl.state.value}, last error {ctl.status()['last_error']})"
+            ctl.start(cycles=1)
+            if _wait(lambda: _phase_reached(cell, phase) or not ctl.busy(), phase_timeout_s) and ctl.busy():
+                t_inj = time.monotonic()
+                sim.inject(spec)
+            else:
+                error = f"phase '{phase}' not reached (state {ctl.state.value}, last error " \
+                        f"{ctl.status()['last_error']})"
+    except (CellFault, StateError) as exc:  # the cell latched before the injection could begin
+        fault = ctl.status()["fault"] or {}
+        error = f"could not begin: {exc} ({fault.get('kind')}: {fault.get('text')})"
+        t_inj = None
     latched = _wait(lambda: ctl.state.value in ("FAULT", "ESTOP"), 15.0) if t_inj is not None else False
     st = ctl.status()
     rec = ctl.fault_record() if latched else None
+    if rec is not None and rec["detected_mono"] < t_inj - 1e-3:
+        error = f"a fault latched before the injection: {rec['kind']}: {rec['text']}"
     detected_mono = rec["detected_mono"] if rec else None
     stopped_mono = cell.truth.stopped_after(detected_mono) if rec else None
     chuck_commanded = st["chuck"]["commanded"]
@@ -283,20 +324,7 @@ def drill(cell: DrillCell, spec, phase_timeout_s: float = 60.0) -> DrillResult:
         except StateError:
             refused += 1
     moved = cell.truth.travel_since(stopped_mono + 0.05) if stopped_mono is not None else 0.0
-    ctl.wait(10.0)
-    sim.restore()  # the operator takes the part out of the tool, then resets
-    reset_state = None
-    if ctl.state.value in ("FAULT", "ESTOP"):
-        for _ in range(20):  # a drive's heartbeat or the chuck port may take a moment to come back
-            try:
-                reset_state = ctl.reset()["state"]
-                break
-            except CellFault:
-                time.sleep(0.1)
-    elif ctl.state.value == "IDLE":
-        ctl.power_off()
-    ctl.wait(10.0)
-    sim.restore()  # again: a chuck that was gone could release only after the reset
+    reset_state = recover(cell)
     rel = (lambda m: None if m is None else round(m - t0, 4))
     return DrillResult(kind=spec.kind, injected_at_s=rel(t_inj), detected_at_s=rel(detected_mono),
                        stopped_at_s=rel(stopped_mono), reaction=rec.get("reaction") if rec else None,
