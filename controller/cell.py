@@ -362,9 +362,17 @@ class CellController:
                     dev.recover()
         except DriverError as exc:
             raise CellFault(f"reset: the cause persists: {exc}") from None
-        fault = bus.read().fault
-        if fault:
-            raise CellFault(f"reset: the bus fault persists: {fault}")
+        # a watchdog (heartbeat consumer, TPDO freshness) re-latches only after its timeout:
+        # the fault must stay away that long before the latch is cleared
+        can = self.config.can
+        deadline = time.monotonic() + can.heartbeat_period_ms * can.heartbeat_timeout_factor / 1000.0 + 0.1
+        while True:
+            fault = bus.read().fault
+            if fault:
+                raise CellFault(f"reset: the bus fault persists: {fault}")
+            if time.monotonic() >= deadline:
+                break
+            time.sleep(0.02)
         try:  # the operator may have taken the part out of the tool meanwhile
             if not self.backend.chuck.read().gripped:
                 self._holding.clear()
@@ -879,6 +887,7 @@ class CellController:
             if st.queued == 0:
                 q = np.array([a.position_deg for a in st.axes][:4])
                 if q.size == 4 and np.max(np.abs(q - target)) <= tol:
+                    self._read_devices()  # status() shows where the robot came to rest
                     return
             if time.monotonic() > deadline:
                 self._latch_fault("following_error", f"axes did not settle at the target within "

@@ -425,7 +425,8 @@ def test_structured_json_logs_carry_cycle_and_state(cell, capsys):
     finally:
         for n, (handlers, level, propagate) in saved.items():
             lg = logging.getLogger(n)
-            lg.handlers[:], lg.level, lg.propagate = handlers, level, propagate
+            lg.handlers[:], lg.propagate = handlers, propagate
+            lg.setLevel(level)
     records = [_json.loads(line) for line in buf.getvalue().splitlines() if line.strip()]
     cell_recs = [r for r in records if r.get("logger") == "deltacell.cell"]
     assert any(r.get("state") == "CAPTURE" and r.get("cycle_id") is not None for r in cell_recs)

@@ -22,7 +22,8 @@ def _restore_logging():
     yield
     for n, (handlers, level, propagate) in saved.items():
         lg = logging.getLogger(n)
-        lg.handlers[:], lg.level, lg.propagate = handlers, level, propagate
+        lg.handlers[:], lg.propagate = handlers, propagate
+        lg.setLevel(level)
 
 
 @pytest.fixture(scope="module")
