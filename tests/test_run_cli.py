@@ -4,8 +4,11 @@ import shutil
 
 import pytest
 
-from controller.cli import main
 from controller import CONFIG_DIR
+from controller.api.spawn import portable_config
+from controller.cli import main
+
+LENIENT_CAN = {"can": {"heartbeat_period_ms": 200, "heartbeat_timeout_factor": 10.0}}
 
 pytestmark = pytest.mark.slow
 
@@ -31,8 +34,11 @@ def sim_run(tmp_path_factory):
     """One full cycle of the default sim config (shared by the tests that read its outputs)."""
     tmp = tmp_path_factory.mktemp("run")
     report = tmp / "report.json"
-    rc = main(["run", "--sim", "--cycles", "1", "--report", str(report), "--plots", str(tmp / "plots"),
-               "--state-dir", str(tmp / "state")])
+    # the assembly is under test, not the heartbeat timing: a consumer time that rides out a
+    # starved thread on a loaded machine (the drill tests check the heartbeat watchdogs)
+    cfg = portable_config(tmp / "sim.toml", overrides=LENIENT_CAN)
+    rc = main(["run", "--sim", "--config", str(cfg), "--cycles", "1", "--report", str(report),
+               "--plots", str(tmp / "plots"), "--state-dir", str(tmp / "state")])
     return rc, json.loads(report.read_text()), tmp
 
 
@@ -68,7 +74,8 @@ def test_log_shows_the_run(sim_run, capsys):
 
 def test_injected_heartbeat_loss_is_detected_and_stops(tmp_path):
     report = tmp_path / "r.json"
-    rc = main(["run", "--sim", "--report", str(report), "--state-dir", str(tmp_path / "s"),
+    cfg = portable_config(tmp_path / "sim.toml", overrides={"can": {"heartbeat_timeout_factor": 5.0}})
+    rc = main(["run", "--sim", "--config", str(cfg), "--report", str(report), "--state-dir", str(tmp_path / "s"),
                "--inject", "heartbeat_loss:axis=1,at=0.3"])
     rep = json.loads(report.read_text())
     assert rc == 1 and rep["ok"] is False
