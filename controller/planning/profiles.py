@@ -35,11 +35,18 @@ class Profile1D:
 
     def position(self, t: np.ndarray) -> np.ndarray:
         """Position at times t (clamped to [0, duration])."""
-        t = np.minimum(np.maximum(t, 0.0), self.duration)
-        k = self.t0.searchsorted(t, side="right") - 1  # t0[0] = 0 <= t: k >= 0
+        t = np.clip(t, 0.0, self.duration)
+        k = self.t0[1:].searchsorted(t, side="right")  # the last phase starting at or before t
         tau = t - self.t0[k]
         c = self.coef[:, k]
         return c[0] + tau * (c[1] + tau * (c[2] + tau * c[3]))
+
+    def then(self, other: "Profile1D", start: float) -> "Profile1D":
+        """This profile, held at its end, then ``other`` from time ``start`` (>= duration) on: one
+        profile, so that a chain is evaluated in one pass."""
+        hold = np.array([[self.end], [0.0], [0.0], [0.0]])
+        return Profile1D(np.concatenate([self.t0, [self.duration], start + other.t0]),
+                         np.concatenate([self.coef, hold, other.coef], axis=1), start + other.duration, other.end)
 
 
 class ProfileMaker:

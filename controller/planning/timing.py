@@ -74,19 +74,16 @@ class Limits:
 def derivative_peaks(xyz: np.ndarray, q: np.ndarray, dt: float) -> dict[str, np.ndarray | float]:
     """Peak |joint velocity|, |acceleration|, |jerk| (4,) and TCP speed / acceleration norms by
     finite differences of samples spaced dt."""
-    out: dict[str, np.ndarray | float] = {}
-    n = len(q)
-    dq = np.diff(q, axis=0) if n > 1 else np.zeros((0, q.shape[1]))
-    out["q_vel"] = np.abs(dq).max(axis=0) / dt if len(dq) else np.zeros(q.shape[1])
-    ddq = np.diff(dq, axis=0) if len(dq) > 1 else np.zeros((0, q.shape[1]))
-    out["q_acc"] = np.abs(ddq).max(axis=0) / dt ** 2 if len(ddq) else np.zeros(q.shape[1])
-    dddq = np.diff(ddq, axis=0) if len(ddq) > 1 else np.zeros((0, q.shape[1]))
-    out["q_jerk"] = np.abs(dddq).max(axis=0) / dt ** 3 if len(dddq) else np.zeros(q.shape[1])
-    dx = np.diff(xyz, axis=0)
-    out["tcp_speed"] = float(np.sqrt((dx * dx).sum(axis=1)).max()) / dt if len(dx) else 0.0
-    ddx = np.diff(dx, axis=0)
-    out["tcp_acc"] = float(np.sqrt((ddx * ddx).sum(axis=1)).max()) / dt ** 2 if len(ddx) else 0.0
-    return out
+    # differences by slicing (what np.diff does, without its per-call overhead on short arrays)
+    d1 = q[1:] - q[:-1]
+    d2 = d1[1:] - d1[:-1]
+    d3 = d2[1:] - d2[:-1]
+    x1 = xyz[1:] - xyz[:-1]
+    x2 = x1[1:] - x1[:-1]
+    joint = lambda d, p: np.abs(d).max(axis=0) / dt ** p if len(d) else np.zeros(q.shape[1])  # noqa: E731
+    norm = lambda d, p: float(np.sqrt((d * d).sum(axis=1)).max()) / dt ** p if len(d) else 0.0  # noqa: E731
+    return {"q_vel": joint(d1, 1), "q_acc": joint(d2, 2), "q_jerk": joint(d3, 3),
+            "tcp_speed": norm(x1, 1), "tcp_acc": norm(x2, 2)}
 
 
 def limit_ratio(xyz: np.ndarray, q: np.ndarray, lim: Limits) -> float:
@@ -232,9 +229,10 @@ class ArchTimer:
         overlaps = t_across < up.duration - 1e-12 or t_down < t_across + across.duration - 1e-12
         x0, y0 = geom.start.x, geom.start.y
         ux, uy = geom.direction
+        vertical = up.then(down, t_down)
 
         def evaluate(t: np.ndarray) -> np.ndarray:
-            z = np.where(t < t_down, up.position(t), down.position(t - t_down))
+            z = vertical.position(t)
             s = across.position(t - t_across)
             return np.column_stack([x0 + s * ux, y0 + s * uy, z])
 

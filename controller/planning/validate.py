@@ -52,23 +52,21 @@ class World:
     def union(self) -> tuple[Solids, Movers, np.ndarray, np.ndarray]:
         """All solids and envelopes of every phase (by label), which pairs apply in each phase
         (phases, solids, envelopes), and each phase's lowest envelope dz."""
-        solids: dict[str, int] = {}
-        movers: dict[str, int] = {}
-        s_rows, m_rows = [], []
+        solids: dict[str, tuple] = {}  # label -> row, first seen first (plain floats: cheaper rows)
+        movers: dict[str, tuple] = {}
         for s, m in self.phases:
-            for k, label in enumerate(s.labels):
-                if label not in solids:
-                    solids[label] = len(s_rows)
-                    s_rows.append((label, s.x[k], s.y[k], s.radius[k], s.z_lo[k], s.z_hi[k], s.margin_z[k]))
-            for k, label in enumerate(m.labels):
-                if label not in movers:
-                    movers[label] = len(m_rows)
-                    m_rows.append((label, m.radius[k], m.dz_lo[k], m.dz_hi[k]))
-        mask = np.zeros((len(self.phases), len(s_rows), len(m_rows)), dtype=bool)
+            for row in zip(s.labels, s.x.tolist(), s.y.tolist(), s.radius.tolist(), s.z_lo.tolist(),
+                           s.z_hi.tolist(), s.margin_z.tolist()):
+                solids.setdefault(row[0], row)
+            for row in zip(m.labels, m.radius.tolist(), m.dz_lo.tolist(), m.dz_hi.tolist()):
+                movers.setdefault(row[0], row)
+        s_index = {label: i for i, label in enumerate(solids)}
+        m_index = {label: i for i, label in enumerate(movers)}
+        mask = np.zeros((len(self.phases), len(solids), len(movers)), dtype=bool)
         for p, (s, m) in enumerate(self.phases):
-            rows = [solids[x] for x in s.labels]
-            cols = [movers[x] for x in m.labels]
-            mask[p][np.ix_(rows, cols)] = True
+            rows = np.array([s_index[x] for x in s.labels], dtype=int)
+            mask[p, rows[:, None], [m_index[x] for x in m.labels]] = True
+        s_rows, m_rows = list(solids.values()), list(movers.values())
         lowest = np.array([float(m.dz_lo.min()) for _, m in self.phases])
         return Solids.of(s_rows), Movers.of(m_rows), mask, lowest
 
