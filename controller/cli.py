@@ -39,16 +39,21 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _one_line(exc: Exception) -> str:
+    """The message on one line even when it quotes user input with line breaks (a file name)."""
+    return str(exc).replace("\r", "\\r").replace("\n", "\\n")
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
         return int(args.func(args) or 0)
     except UserError as exc:
-        print(f"deltacell {args.command}: error: {exc}", file=sys.stderr)
+        print(f"deltacell {args.command}: error: {_one_line(exc)}", file=sys.stderr)
         return 2
     except CellFault as exc:
-        print(f"deltacell {args.command}: fault: {exc}", file=sys.stderr)
+        print(f"deltacell {args.command}: fault: {_one_line(exc)}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:
         print(f"deltacell {args.command}: interrupted", file=sys.stderr)
