@@ -153,11 +153,23 @@ class RotaryDelta:
         return self.condition_number_at(self.fk(q), q)
 
     def condition_number_at(self, xyz: np.ndarray, q_deg: np.ndarray) -> np.ndarray:
-        """As ``condition_number`` when the TCP positions (n,3) belonging to q (n,3) are known already."""
-        adj, b, det = self._jacobian_parts(xyz, q_deg)
-        # J^T J up to the factor 1/det^2 (the condition number does not depend on scale)
-        g = lambda i, j: b[i] * b[j] * (adj[i, 0] * adj[j, 0] + adj[i, 1] * adj[j, 1] + adj[i, 2] * adj[j, 2])
-        cond = _sym3_cond(g(0, 0), g(1, 1), g(2, 2), g(0, 1), g(0, 2), g(1, 2))
+        """As ``condition_number`` when the TCP positions (n,3) belonging to q (n,3) are known already.
+
+        From the inverse Jacobian, whose rows are s_i / b_i (see ``_jacobian_parts``): cond(J) =
+        cond(J^-1), and J^-1 needs no adjugate.
+        """
+        p = _as_rows(xyz, 3, "xyz")
+        cx, cy, cz, q = self._centres(q_deg)
+        sx, sy, sz = p[:, 0][None] - cx, p[:, 1][None] - cy, (p[:, 2] + self.tool_length)[None] - cz
+        sq, cq = np.sin(q), np.cos(q)
+        b = -self.upper_arm * (sx * sq * _COS[:, None] + sy * sq * _SIN[:, None] + sz * cq) * (np.pi / 180.0)
+        det = (sx[0] * (sy[1] * sz[2] - sz[1] * sy[2]) + sy[0] * (sz[1] * sx[2] - sx[1] * sz[2])
+               + sz[0] * (sx[1] * sy[2] - sy[1] * sx[2]))
+        with np.errstate(invalid="ignore", divide="ignore"):
+            ux, uy, uz = sx / b, sy / b, sz / b
+            # J^-1 J^-T: its eigenvalues are 1 / those of J^T J
+            g = lambda i, j: ux[i] * ux[j] + uy[i] * uy[j] + uz[i] * uz[j]  # noqa: E731
+            cond = _sym3_cond(g(0, 0), g(1, 1), g(2, 2), g(0, 1), g(0, 2), g(1, 2))
         return np.where(np.abs(det) > 1e-9, cond, np.inf)
 
     # ------------------------------------------------------------------ workspace

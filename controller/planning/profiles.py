@@ -35,7 +35,7 @@ class Profile1D:
 
     def position(self, t: np.ndarray) -> np.ndarray:
         """Position at times t (clamped to [0, duration])."""
-        t = np.clip(t, 0.0, self.duration)
+        t = np.minimum(np.maximum(t, 0.0), self.duration)
         k = self.t0[1:].searchsorted(t, side="right")  # the last phase starting at or before t
         tau = t - self.t0[k]
         c = self.coef[:, k]
