@@ -339,7 +339,8 @@ def serve_gui(cell: FakeGuiCell, port: int = 0, session_ttl_s: float = 3600.0) -
                            robot={k: robot[k] for k in ("base_radius", "platform_radius", "upper_arm", "forearm",
                                                         "tool_length")})
     app = build_api(cell, tokens, settings, sessions=sessions)
-    server = uvicorn.Server(uvicorn.Config(app, log_level="warning", lifespan="off", timeout_graceful_shutdown=1))
+    server = uvicorn.Server(uvicorn.Config(app, log_level="warning", log_config=None, lifespan="off",
+                                           timeout_graceful_shutdown=1))  # log_config=None: leave logging alone
     thread = threading.Thread(target=server.run, kwargs={"sockets": [sock]}, daemon=True)
     thread.start()
     deadline = time.monotonic() + 10
