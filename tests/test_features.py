@@ -119,3 +119,17 @@ def test_glcm_props_match_skimage_graycoprops():
     p = graycomatrix(img, [1, 2], [0, np.pi / 4, np.pi / 2, 3 * np.pi / 4], levels=8, symmetric=True, normed=True)
     expected = np.concatenate([graycoprops(p, prop).ravel() for prop in F.GLCM_PROPS])
     assert np.allclose(F.glcm_props(p), expected, atol=1e-12)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_hog_vector_matches_skimage_hog(seed):
+    from skimage.feature import hog
+
+    rng = np.random.default_rng(seed)
+    crop = cv2.GaussianBlur(rng.integers(0, 256, (F.HOG_CROP_PX, F.HOG_CROP_PX)).astype(np.uint8), (5, 5), 1.0)
+    crop[:, :4] = 200  # flat margins: zero gradients, like the background around a part
+    expected = hog(crop, orientations=F.HOG_ORIENTATIONS, pixels_per_cell=(F.HOG_CELL_PX, F.HOG_CELL_PX),
+                   cells_per_block=(F.HOG_BLOCK_CELLS, F.HOG_BLOCK_CELLS), block_norm="L2-Hys")
+    got = F.hog_vector(crop)
+    assert got.shape == expected.shape
+    assert np.allclose(got, expected, atol=1e-6)  # skimage sums its cells in float32

@@ -6,7 +6,7 @@ silhouette, sign fixed by the third-order moments, so a rotated or mirrored
 part gives nearly the same crop), pixels outside the silhouette filled with
 the local background level; then
 
-- HOG of the crop (``skimage.feature.hog``),
+- HOG of the crop (``skimage.feature.hog``'s vector, computed in whole-array steps),
 - GLCM at distance 1 and the paper's offsets [0,1], [-1,1], [-1,0], [-1,-1]
   (0, 45, 90, 135 deg), restricted to silhouette pixels, summarised by
   contrast, correlation, energy and homogeneity (``skimage.feature``),
@@ -31,7 +31,7 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
-from skimage.feature import graycomatrix, hog
+from skimage.feature import graycomatrix
 
 #: Bump when anything below changes the feature vector (model files record it).
 FEATURE_VERSION = "hog-glcm-5"
@@ -156,10 +156,34 @@ def normalised_crops(gray: np.ndarray, view: PartView, *, orient: bool = True
 
 
 def hog_vector(crop: np.ndarray) -> np.ndarray:
-    """HOG of a HOG_CROP_PX square crop (L2-Hys blocks), float64."""
-    return hog(crop, orientations=HOG_ORIENTATIONS, pixels_per_cell=(HOG_CELL_PX, HOG_CELL_PX),
-               cells_per_block=(HOG_BLOCK_CELLS, HOG_BLOCK_CELLS), block_norm="L2-Hys",
-               feature_vector=True)
+    """HOG of a HOG_CROP_PX square crop (L2-Hys blocks), float64.
+
+    The same vector as ``skimage.feature.hog(crop, HOG_ORIENTATIONS, (HOG_CELL_PX,) * 2,
+    (HOG_BLOCK_CELLS,) * 2, "L2-Hys")`` (tests check it; skimage sums cells in float32, so the
+    two differ by ~1e-8) in whole-array steps: on a 32 px crop skimage spends half its time
+    in a Python loop normalising one block at a time.
+    """
+    image = crop.astype(np.float64)
+    g_row, g_col = np.zeros_like(image), np.zeros_like(image)
+    g_row[1:-1, :] = image[2:, :] - image[:-2, :]
+    g_col[:, 1:-1] = image[:, 2:] - image[:, :-2]
+    magnitude = np.hypot(g_row, g_col)
+    orientation = np.rad2deg(np.arctan2(g_row, g_col)) % 180.0
+    # skimage's bin b holds orientations in [b, b + 1) * 180 / n deg
+    bins = np.minimum((orientation * (HOG_ORIENTATIONS / 180.0)).astype(np.intp), HOG_ORIENTATIONS - 1)
+    n_cells = crop.shape[0] // HOG_CELL_PX
+    side = n_cells * HOG_CELL_PX
+    cell = (np.arange(side) // HOG_CELL_PX)
+    index = (cell[:, None] * n_cells + cell[None, :]) * HOG_ORIENTATIONS + bins[:side, :side]
+    hist = np.bincount(index.ravel(), magnitude[:side, :side].ravel(), n_cells * n_cells * HOG_ORIENTATIONS)
+    hist = hist.reshape(n_cells, n_cells, HOG_ORIENTATIONS) / HOG_CELL_PX**2
+    n_blocks, b = n_cells - HOG_BLOCK_CELLS + 1, HOG_BLOCK_CELLS
+    blocks = np.stack([hist[r:r + n_blocks, c:c + n_blocks] for r in range(b) for c in range(b)], axis=2)
+    blocks = blocks.reshape(n_blocks, n_blocks, b, b, HOG_ORIENTATIONS)  # (block r, block c, cell r, cell c, bin)
+    eps2 = 1e-10  # skimage's eps = 1e-5, squared
+    blocks = np.minimum(blocks / np.sqrt((blocks**2).sum(axis=(2, 3, 4), keepdims=True) + eps2), 0.2)
+    blocks = blocks / np.sqrt((blocks**2).sum(axis=(2, 3, 4), keepdims=True) + eps2)
+    return blocks.ravel()
 
 
 @functools.lru_cache(maxsize=4)
