@@ -80,6 +80,7 @@ def run_sim(opts: RunOptions, progress: Callable[[str], None] = print) -> dict:
     from controller.cell import build_cell
     from controller.config import load_config
     from controller.store import Store
+    from sim_backend.fault_drill import JointTruth
 
     config = load_config(opts.config_path, sim=True)
     if config.sim is None:
@@ -115,7 +116,7 @@ def run_sim(opts: RunOptions, progress: Callable[[str], None] = print) -> dict:
                  f"{len(config.cell.tasks)} steps x {opts.cycles} cycles")
         events = ctl.subscribe()
         t0 = time.monotonic()
-        truth = _JointRecorder(sim)
+        truth = JointTruth(sim, period_s=0.01)  # the emulated motors, not the controller's view
         injected = _schedule_faults(sim, opts.faults, t0, progress)
         first_id = ctl.start(cycles=opts.cycles, method=opts.method)["cycle_id"]
         _follow(ctl, events, t0, opts.timeout_s, progress)
@@ -137,36 +138,6 @@ def run_sim(opts: RunOptions, progress: Callable[[str], None] = print) -> dict:
         return report
     finally:
         ctl.shutdown()
-
-
-class _JointRecorder:
-    """Samples the emulated motors' joint angles (the simulator's truth) every few ms."""
-
-    def __init__(self, sim, period_s: float = 0.01) -> None:
-        self._sim, self._period = sim, period_s
-        self.samples: list[tuple[float, np.ndarray]] = []
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, name="run-joint-truth", daemon=True)
-        self._thread.start()
-
-    def _run(self) -> None:
-        while not self._stop.wait(self._period):
-            self.samples.append((time.monotonic(), self._sim.joints_deg()))
-
-    def stopped_after(self, t_mono: float, timeout_s: float, still_deg_s: float = 0.5) -> float | None:
-        """First time after ``t_mono`` when every joint moves slower than ``still_deg_s``."""
-        deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
-            pts = [(t, q) for t, q in list(self.samples) if t >= t_mono]
-            for (ta, qa), (tb, qb) in zip(pts, pts[1:]):
-                if np.max(np.abs(qb - qa)) / max(tb - ta, 1e-6) < still_deg_s:
-                    return ta
-            time.sleep(0.02)
-        return None
-
-    def close(self) -> None:
-        self._stop.set()
-        self._thread.join(1.0)
 
 
 def _schedule_faults(sim, faults, t0: float, progress) -> list[dict]:

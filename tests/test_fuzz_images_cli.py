@@ -30,7 +30,13 @@ def acquirer():
     return Acquirer(load_library(CONFIG_DIR / "parts"), "fd", "fft")
 
 
-def _check(acq):
+def _acquired_or_refused(acquirer, image, name):
+    """The pipeline's answer: an acquisition with finite numbers, or an ImageError naming ``name``."""
+    try:
+        acq = acquirer(image, name)
+    except UserError as exc:
+        assert name in str(exc) and "\n" not in str(exc)
+        return
     for p in acq.parts:
         d = p.to_json()
         for key in ("centroid_px", "angle_deg", "score", "radius_px", "area_px"):
@@ -50,12 +56,7 @@ arrays = st.one_of(
 @SETTINGS
 @given(arrays)
 def test_any_array_is_acquired_or_refused(acquirer, image):
-    try:
-        acq = acquirer(image, "fuzz.png")
-    except UserError as exc:
-        assert "fuzz.png" in str(exc) and "\n" not in str(exc)
-        return
-    _check(acq)
+    _acquired_or_refused(acquirer, image, "fuzz.png")
 
 
 @SETTINGS
@@ -80,12 +81,7 @@ def test_a_damaged_workspace_gives_finite_poses(acquirer, data):
         img[:] = np.where(img > data.draw(st.integers(0, 255)), 255, 0)
     else:
         img[:] = data.draw(st.integers(0, 255))
-    try:
-        acq = acquirer(img, "damaged.png")
-    except UserError as exc:
-        assert "damaged.png" in str(exc) and "\n" not in str(exc)
-        return
-    _check(acq)
+    _acquired_or_refused(acquirer, img, "damaged.png")
 
 
 @settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow,
