@@ -11,10 +11,13 @@ from __future__ import annotations
 import json
 import shutil
 import signal
+import socket
 import subprocess
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Callable
 
 import pytest
 
@@ -33,6 +36,12 @@ def deltacell(*args: str, timeout: float = 30) -> subprocess.CompletedProcess:
                           timeout=timeout, cwd=REPO)
 
 
+@dataclass(frozen=True)
+class Daemon:
+    state: Path
+    restart: Callable[[], None]  # SIGTERM, then start again on the same state dir and port
+
+
 @pytest.fixture
 def daemon(tmp_path):
     config_dir = tmp_path / "config"
@@ -40,24 +49,36 @@ def daemon(tmp_path):
     state = tmp_path / "state"
     state.mkdir()
     log = open(tmp_path / "daemon.log", "w")
-    proc = subprocess.Popen([sys.executable, "-m", "controller.cli", "daemon", "--sim",
-                             "--config", str(config_dir / "sim.toml"), "--state-dir", str(state), "--tcp-port", "0"],
-                            stdout=log, stderr=subprocess.STDOUT, cwd=REPO)
-    try:
+    with socket.socket() as probe:  # a fixed port, so that a restarted daemon serves the same page origin
+        probe.bind(("127.0.0.1", 0))
+        port = probe.getsockname()[1]
+    procs = []
+
+    def start() -> None:
+        procs.append(subprocess.Popen([sys.executable, "-m", "controller.cli", "daemon", "--sim", "--config",
+                                       str(config_dir / "sim.toml"), "--state-dir", str(state), "--tcp-port", str(port)],
+                                      stdout=log, stderr=subprocess.STDOUT, cwd=REPO))
         deadline = time.monotonic() + 60
         while not (state / "daemon.sock").exists():
-            if proc.poll() is not None or time.monotonic() > deadline:
+            if procs[-1].poll() is not None or time.monotonic() > deadline:
                 raise AssertionError(f"the daemon did not come up: {(tmp_path / 'daemon.log').read_text()[-2000:]}")
             time.sleep(0.1)
-        calibrate_from_sim_truth(config_dir / "sim.toml", state)
-        yield state
-    finally:
+
+    def stop() -> None:
+        proc = procs[-1]
         proc.send_signal(signal.SIGTERM)
         try:
             proc.wait(timeout=20)
         except subprocess.TimeoutExpired:
             proc.kill()
             proc.wait()
+
+    try:
+        start()
+        calibrate_from_sim_truth(config_dir / "sim.toml", state)
+        yield Daemon(state, lambda: (stop(), start()))
+    finally:
+        stop()
         log.close()
         ARTIFACTS.mkdir(exist_ok=True)
         shutil.copy(tmp_path / "daemon.log", ARTIFACTS / "daemon.log")
@@ -117,7 +138,7 @@ def shot_while_targets_shown(page, timeout: float = 20.0) -> None:
 
 
 def test_one_cycle_from_the_page_on_the_simulated_cell(daemon, page):
-    got = deltacell("gui", "--no-browser", "--state-dir", str(daemon))
+    got = deltacell("gui", "--no-browser", "--state-dir", str(daemon.state))
     assert got.returncode == 0, got.stderr
     url = got.stdout.strip().splitlines()[-1]
     assert url.startswith("http://127.0.0.1:") and "?code=" in url
@@ -167,3 +188,11 @@ def test_one_cycle_from_the_page_on_the_simulated_cell(daemon, page):
     wait_for(page, "window.__gui.status.state === 'ESTOP'", what="ESTOP")
     assert page.find_element("css selector", "#fault-box").is_displayed()
     shot(page, "daemon-estop")
+    # the daemon restarts: the page says so and comes back by itself (same session, new run)
+    recoveries = page.execute_script("return window.__gui.recoveries || 0")
+    daemon.restart()
+    wait_for(page, f"window.__gui.link.link === 'live' && (window.__gui.recoveries || 0) > {recoveries}",
+             timeout=60, what="recovered after the restart")
+    assert "The daemon restarted" in page.find_element("css selector", "#banner").text
+    assert page.execute_script("return window.__gui.status.state") == "DISABLED"  # it never resumes by itself
+    shot(page, "daemon-restarted")
