@@ -12,23 +12,6 @@ LENIENT_CAN = {"can": {"heartbeat_period_ms": 200, "heartbeat_timeout_factor": 1
 
 pytestmark = pytest.mark.slow
 
-_LOGGERS = ("deltacell", "controller", "drivers", "sim_backend", "uvicorn.error")
-
-
-@pytest.fixture(autouse=True, scope="module")
-def _restore_logging():
-    """`run` configures the process's loggers (as a CLI may); give them back to pytest after."""
-    import logging
-
-    saved = {n: (logging.getLogger(n).handlers[:], logging.getLogger(n).level, logging.getLogger(n).propagate)
-             for n in _LOGGERS}
-    yield
-    for n, (handlers, level, propagate) in saved.items():
-        lg = logging.getLogger(n)
-        lg.handlers[:], lg.propagate = handlers, propagate
-        lg.setLevel(level)
-
-
 @pytest.fixture(scope="module")
 def sim_run(tmp_path_factory):
     """One full cycle of the default sim config (shared by the tests that read its outputs)."""

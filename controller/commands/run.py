@@ -11,6 +11,7 @@ placement. Exit 0 when every step of every cycle was placed within tolerance,
 from __future__ import annotations
 
 import argparse
+import contextlib
 import sys
 from pathlib import Path
 
@@ -41,6 +42,27 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
+@contextlib.contextmanager
+def _run_logging(json_lines: bool):
+    """The daemon's log set-up for the run, undone afterwards (``main(["run", ...])`` called
+    in-process leaves the loggers as it found them)."""
+    import logging
+
+    from controller.api.logs import configure_logging
+
+    names = ("deltacell", "controller", "drivers", "sim_backend", "uvicorn.error")
+    saved = {n: (logging.getLogger(n).handlers[:], logging.getLogger(n).level, logging.getLogger(n).propagate)
+             for n in names}
+    configure_logging(json_lines=json_lines, level="INFO" if json_lines else "WARNING")
+    try:
+        yield
+    finally:
+        for n, (handlers, level, propagate) in saved.items():
+            lg = logging.getLogger(n)
+            lg.handlers[:], lg.propagate = handlers, propagate
+            lg.setLevel(level)
+
+
 def run(args: argparse.Namespace) -> int:
     from controller.errors import UserError
 
@@ -61,14 +83,12 @@ def run(args: argparse.Namespace) -> int:
                 folder.mkdir(parents=True, exist_ok=True)
             except OSError as exc:
                 raise UserError(f"{what}: cannot create folder {folder}: {exc.strerror}") from None
-    from controller.api.logs import configure_logging
-
-    configure_logging(json_lines=args.log_json, level="WARNING" if not args.log_json else "INFO")
     out = sys.stderr if args.json else sys.stdout
-    report = run_sim(RunOptions(config_path=args.config, cycles=args.cycles, faults=tuple(faults),
-                                plots_dir=args.plots, method=args.method, state_dir=args.state_dir,
-                                timeout_s=args.timeout, teach_noise_mm=SIM_TEACH_NOISE_MM),
-                     progress=lambda line: print(line, file=out, flush=True))
+    with _run_logging(args.log_json):
+        report = run_sim(RunOptions(config_path=args.config, cycles=args.cycles, faults=tuple(faults),
+                                    plots_dir=args.plots, method=args.method, state_dir=args.state_dir,
+                                    timeout_s=args.timeout, teach_noise_mm=SIM_TEACH_NOISE_MM),
+                         progress=lambda line: print(line, file=out, flush=True))
     if args.report is not None:
         import json
 
