@@ -144,3 +144,17 @@ def test_inconsistent_arrays_are_refused(model, tmp_path):
     np.savez(path, **arrays)
     with pytest.raises(svm.ModelError, match="corrupted"):
         svm.load_model(path)
+
+
+def test_grid_search_agrees_with_sklearn_gridsearchcv():
+    from sklearn.model_selection import GridSearchCV, StratifiedKFold
+
+    x, y = blobs(n_per_class=15, seed=7)
+    x = x + np.random.default_rng(7).normal(0.0, 5.0, x.shape)  # overlapping classes (CV ~0.8): the grid matters
+    base = 1.0 / x.shape[1]
+    reference = GridSearchCV(svm.make_pipeline(1.0, base, calibrated=False),
+                             {"svm__C": list(svm.C_GRID), "svm__gamma": [f * base for f in svm.GAMMA_FACTORS]},
+                             cv=StratifiedKFold(3, shuffle=True, random_state=3), refit=False).fit(x, y)
+    c, gamma, cv = svm.search_hyperparameters(x, y, seed=3)
+    assert (c, gamma) == (reference.best_params_["svm__C"], reference.best_params_["svm__gamma"])
+    assert np.isclose(cv, reference.best_score_)

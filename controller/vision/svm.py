@@ -223,17 +223,33 @@ def make_pipeline(C: float, gamma: float, *, calibrated: bool, seed: int = 0) ->
 
 def search_hyperparameters(x: np.ndarray, y: np.ndarray, *, seed: int = 0, n_jobs: int = 1
                            ) -> tuple[float, float, float]:
-    """(C, gamma, mean CV accuracy) from a 3-fold stratified grid search over C_GRID x GAMMA_FACTORS."""
-    from sklearn.model_selection import GridSearchCV, StratifiedKFold
+    """(C, gamma, mean CV accuracy) from a 3-fold stratified grid search over C_GRID x GAMMA_FACTORS.
 
-    base_gamma = 1.0 / x.shape[1]
-    grid = {"svm__C": list(C_GRID), "svm__gamma": [f * base_gamma for f in GAMMA_FACTORS]}
-    search = GridSearchCV(make_pipeline(1.0, base_gamma, calibrated=False, seed=seed), grid,
-                          cv=StratifiedKFold(3, shuffle=True, random_state=seed), n_jobs=n_jobs,
-                          refit=False)
-    search.fit(x, y)
-    best = search.best_params_
-    return float(best["svm__C"]), float(best["svm__gamma"]), float(search.best_score_)
+    The same search as ``GridSearchCV(make_pipeline(...), cv=StratifiedKFold(3, shuffle=True))``
+    (scaler fitted per fold, first best in C-major grid order), but each fold's RBF kernel is
+    computed once per gamma and shared by every C (``SVC(kernel="precomputed")``): the grid's
+    16 x 3 fits otherwise recompute the same kernel rows inside libsvm. ``n_jobs`` is unused
+    (kept for callers); the search is one process.
+    """
+    from sklearn.metrics.pairwise import rbf_kernel
+    from sklearn.model_selection import StratifiedKFold
+    from sklearn.preprocessing import StandardScaler
+    from sklearn.svm import SVC
+
+    del n_jobs
+    gammas = [f / x.shape[1] for f in GAMMA_FACTORS]
+    fold_scores = np.zeros((len(C_GRID), len(gammas), 3))
+    for k, (fit, test) in enumerate(StratifiedKFold(3, shuffle=True, random_state=seed).split(x, y)):
+        scaler = StandardScaler().fit(x[fit])
+        a, b = scaler.transform(x[fit]), scaler.transform(x[test])
+        for j, gamma in enumerate(gammas):
+            k_fit, k_test = rbf_kernel(a, a, gamma=gamma), rbf_kernel(b, a, gamma=gamma)
+            for i, c in enumerate(C_GRID):
+                svc = SVC(kernel="precomputed", C=c, random_state=seed).fit(k_fit, y[fit])
+                fold_scores[i, j, k] = np.mean(svc.predict(k_test) == y[test])
+    mean = fold_scores.mean(axis=2)
+    i, j = np.unravel_index(int(np.argmax(mean)), mean.shape)
+    return float(C_GRID[i]), float(gammas[j]), float(mean[i, j])
 
 
 def check_training_set(y: Sequence[str]) -> None:
