@@ -207,13 +207,19 @@ def test_plan_failure_aborts_without_motion(cell):
     assert "no clearance" in ctl.status()["last_error"]
 
 
-def test_pause_resume_completes_on_path(cell):
+def _paused_cell(cell):
+    """A cell paused in the middle of its first motion."""
     ctl = cell()
     ctl.power_on()
     ctl.start()
     _wait_state(ctl, {CellState.EXECUTE})
     ctl.pause()
     _wait_state(ctl, {CellState.PAUSED})
+    return ctl
+
+
+def test_pause_resume_completes_on_path(cell):
+    ctl = _paused_cell(cell)
     q1 = ctl.backend.bus.read().axes
     time.sleep(0.1)
     q2 = ctl.backend.bus.read().axes
@@ -224,12 +230,7 @@ def test_pause_resume_completes_on_path(cell):
 
 
 def test_stop_while_paused_goes_idle(cell):
-    ctl = cell()
-    ctl.power_on()
-    ctl.start()
-    _wait_state(ctl, {CellState.EXECUTE})
-    ctl.pause()
-    _wait_state(ctl, {CellState.PAUSED})
+    ctl = _paused_cell(cell)
     ctl.stop()
     assert ctl.wait(10) is CellState.IDLE
     assert ctl.recent_cycles(1)[0]["outcome"] == "stopped"
