@@ -36,8 +36,7 @@ def run(args: argparse.Namespace) -> int:
     from controller.api.logs import configure_logging
     from controller.api.paths import state_paths
     from controller.api.server import bind_loopback, bind_unix, serve
-    from controller.backend import build_backend
-    from controller.cell import CellController
+    from controller.cell import METHODS, build_cell
     from controller.config import default_config_path, load_config
     from controller.errors import CellFault, UserError
     from controller.store import Store, resolve_state_dir
@@ -52,15 +51,17 @@ def run(args: argparse.Namespace) -> int:
     tokens = TokenStore.load_or_create(paths.tokens)
 
     sockets = [bind_unix(paths.socket)]
-    controller = store = served = backend = None
+    controller = store = served = None
     try:
         if tcp_port is not None:
             sockets.append(bind_loopback(config.daemon.tcp_host, tcp_port))
         bound_port = sockets[1].getsockname()[1] if len(sockets) > 1 else None
         store = Store(paths.database)
         try:
-            backend = build_backend(config, sim=args.sim)
-            controller = CellController(config, backend, store, config_path=config_path.resolve())
+            # every method the API offers is loaded before the bus starts: an SVM model loaded
+            # (or trained) later, with the bus thread running, starves it past the heartbeat timeout
+            controller = build_cell(config, store, sim=args.sim, config_path=config_path.resolve(),
+                                    methods=METHODS)
         except UserError:
             raise
         except Exception as exc:  # a device that fails to come up: a runtime fault, one line
@@ -91,8 +92,6 @@ def run(args: argparse.Namespace) -> int:
         if controller is not None:
             log.info("shutting down: drives disabled, chuck keeps its state")
             controller.shutdown()
-        elif backend is not None:
-            backend.close()
         if store is not None:
             store.close()
         for sock in sockets:
