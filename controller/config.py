@@ -136,12 +136,23 @@ class ChuckConfig(Section):
     retries: int = Field(3, ge=0)
     grip_vacuum_kpa: float = Field(40.0, gt=0)  # a grip is confirmed above this vacuum
     release_vacuum_kpa: float = Field(5.0, ge=0)  # a release is confirmed below this vacuum
+    # a confirmed grip is lost below this vacuum (hysteresis: a held reading hovers near the
+    # grip threshold); None: 0.75 x grip_vacuum_kpa
+    hold_vacuum_kpa: float | None = Field(None, gt=0)
     modbus_unit: int = Field(1, ge=1, le=247)
+
+    @property
+    def hold_threshold_kpa(self) -> float:
+        """The vacuum (kPa) below which a held part counts as lost."""
+        return self.hold_vacuum_kpa if self.hold_vacuum_kpa is not None else 0.75 * self.grip_vacuum_kpa
 
     @model_validator(mode="after")
     def _thresholds(self) -> "ChuckConfig":
         if not self.release_vacuum_kpa < self.grip_vacuum_kpa:
             raise ValueError("release_vacuum_kpa must be below grip_vacuum_kpa")
+        if not self.release_vacuum_kpa < self.hold_threshold_kpa <= self.grip_vacuum_kpa:
+            raise ValueError(f"hold_vacuum_kpa ({self.hold_threshold_kpa:g}) must be above release_vacuum_kpa "
+                             f"and at most grip_vacuum_kpa")
         return self
 
 

@@ -46,6 +46,7 @@ class SerialChuck(Chuck):
         self.retries = config.retries
         self.grip_vacuum_kpa = config.grip_vacuum_kpa
         self.release_vacuum_kpa = config.release_vacuum_kpa
+        self.hold_vacuum_kpa = config.hold_threshold_kpa
         self.protocol = config.protocol
         self._serial: serial.Serial | None = None
         self._rx = proto.LineBuffer()
@@ -146,7 +147,7 @@ class SerialChuck(Chuck):
         return state
 
     def read(self) -> ChuckState:
-        """Poll the chuck. A held part whose vacuum falls below the grip threshold latches 'vacuum lost'."""
+        """Poll the chuck. A held part whose vacuum falls below the hold threshold latches 'vacuum lost'."""
         with self._lock:
             self._require(LifecycleState.INACTIVE, LifecycleState.ACTIVE, LifecycleState.ERROR)
             return self._to_state(self._status())
@@ -162,10 +163,13 @@ class SerialChuck(Chuck):
         self._require(LifecycleState.ACTIVE)
 
     def _to_state(self, status: proto.Status) -> ChuckState:
-        gripped = status.valve == "GRIP" and status.vacuum_kpa >= self.grip_vacuum_kpa
+        # a confirmed grip holds down to the lower hold threshold, so a reading hovering
+        # at the grip threshold does not latch a loss
+        threshold = self.hold_vacuum_kpa if self._holding else self.grip_vacuum_kpa
+        gripped = status.valve == "GRIP" and status.vacuum_kpa >= threshold
         if self._holding and self._commanded == "grip" and not gripped and self._fault is None:
             self._latch(f"vacuum lost while holding a part: {status.vacuum_kpa:.1f} kPa "
-                        f"below {self.grip_vacuum_kpa:.1f} kPa")
+                        f"below {self.hold_vacuum_kpa:.1f} kPa")
             self._holding = False
         return ChuckState(self._commanded, gripped, status.vacuum_kpa, self._fault)
 

@@ -161,6 +161,42 @@ def test_vacuum_lost_mid_transfer_latches(bench, chuck):
     assert chuck.lifecycle_state is LifecycleState.ERROR
 
 
+def held_vacuum_after_a_seal_break(open_kpa: float, **chuck_kw):
+    """Grip (confirmed at 40 kPa), then the seal breaks and the vacuum settles at ``open_kpa``:
+    the chuck's reading once settled (or the first fault)."""
+    b = Bench()
+    b.emu = ChuckEmulator(lambda: True, b.events.append, model=VacuumModel(open_kpa=open_kpa, noise_kpa=0.05))
+    b.emu.start()
+    chuck = make_chuck(b, **chuck_kw)
+    try:
+        assert chuck.grip().gripped
+        b.emu.inject(ChuckFault.VACUUM_LOSS)
+        assert b.events == ["grip", "vacuum_lost"]
+        deadline = time.monotonic() + 2.0
+        state = chuck.read()
+        while state.fault is None and state.vacuum_kpa > open_kpa + 0.5 and time.monotonic() < deadline:
+            state = chuck.read()
+        for _ in range(5):  # settled: a few more polls
+            state = chuck.read() if state.fault is None else state
+        return state
+    finally:
+        chuck.shutdown()
+        b.emu.stop()
+
+
+def test_held_part_just_under_the_grip_threshold_stays_gripped():
+    state = held_vacuum_after_a_seal_break(36.0)  # grip 40, hold 0.75 x 40 = 30
+    assert 35.0 < state.vacuum_kpa < 40.0
+    assert state.fault is None and state.gripped
+
+
+def test_held_part_well_under_the_hold_threshold_latches():
+    state = held_vacuum_after_a_seal_break(36.0, hold_vacuum_kpa=38.0)
+    assert not state.gripped and "vacuum lost" in state.fault and "below 38.0 kPa" in state.fault
+    state = held_vacuum_after_a_seal_break(20.0)
+    assert not state.gripped and "below 30.0 kPa" in state.fault
+
+
 def test_vacuum_loss_armed_before_the_grip_breaks_mid_transfer(bench, chuck):
     bench.emu.vacuum_loss_after_s = 0.5  # long enough for the grip to be confirmed first on a busy machine
     bench.emu.inject(ChuckFault.VACUUM_LOSS)
@@ -262,6 +298,11 @@ def test_chuck_config_thresholds_consistent():
     cfg = parse_config({"chuck": {"port": "/dev/ttyACM0", "retries": 1}}).chuck
     chuck = SerialChuck(cfg)
     assert (chuck.port, chuck.retries, chuck.grip_vacuum_kpa) == ("/dev/ttyACM0", 1, 40.0)
+    assert chuck.hold_vacuum_kpa == 30.0  # default: 0.75 x grip
+    for hold in (5.0, 40.5):  # at/below release, above grip
+        with pytest.raises(ConfigError, match="hold_vacuum_kpa"):
+            parse_config({"chuck": {"hold_vacuum_kpa": hold}})
+    assert parse_config({"chuck": {"hold_vacuum_kpa": 40.0}}).chuck.hold_threshold_kpa == 40.0
 
 
 def test_other_protocol_refused_at_configure(bench):
