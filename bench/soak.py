@@ -32,7 +32,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from sim_backend.fault_drill import PHASE, drill, open_drill_cell, problems, run_cycle  # noqa: E402
+from sim_backend.fault_drill import CAMERA_KINDS, PHASE, drill, open_drill_cell, problems, run_cycle  # noqa: E402
 from sim_backend.sim_cell import FaultSpec  # noqa: E402
 
 #: the injected fault of each kind (axis chosen at random where one applies)
@@ -135,7 +135,8 @@ def soak(cycles: int, fault_rate: float, seed: int, config_path: Path | None, st
                     api_errors.append(f"cycle {i}: GET {path}: {exc}")
             rss.append(rss_mb())
             traced.append(tracemalloc.get_traced_memory()[0] / 1e6)
-        collisions = int(cell.sim.world.to_json()["collisions"])
+        world = cell.sim.world.to_json()
+        collisions, collision_log = int(world["collisions"]), world["collision_log"]
         final_state = cell.ctl.state.value
     finally:
         api.close()
@@ -168,8 +169,8 @@ def soak(cycles: int, fault_rate: float, seed: int, config_path: Path | None, st
         "wrong_reactions": [f"{r.kind}: {'; '.join(p)}" for r, p in bad],
         "detect_latency_s": stats(r.detected_at_s - r.injected_at_s for r in ran if r.detected),
         "stop_after_detect_s": stats(r.stopped_at_s - r.detected_at_s for r in ran
-                                     if r.detected and r.stopped_at_s is not None and PHASE[r.kind] != "capture"),
-        "collisions": collisions,
+                                     if r.detected and r.stopped_at_s is not None and r.kind not in CAMERA_KINDS),
+        "collisions": collisions, "collision_log": collision_log[:10],  # what moved into what, where, when
         "api_requests": 3 * cycles, "api_errors": len(api_errors), "api_error_samples": api_errors[:5],
         "teach_points": len(taught), "teach_points_lost": len(set(taught) - points),
         "log_rows_expected": len(begun), "log_rows_lost": sum(1 for i in begun if i not in on_disk),

@@ -28,8 +28,12 @@ PHASE: dict[str, str] = {
     "heartbeat_loss": "moving", "emcy": "moving", "following_error": "moving", "bus_off": "moving",
     "tpdo_frozen": "moving", "chuck_timeout": "moving", "chuck_garbage": "moving",
     "chuck_port_gone": "moving", "vacuum_loss": "carrying",
-    "camera_fail": "capture", "corrupt_frame": "capture", "stale_frame": "capture",
+    "camera_fail": "capture", "corrupt_frame": "capture",
+    "stale_frame": "moving",  # the next capture (verify) repeats the frame the controller just saw
 }
+
+#: faults found at a capture, when nothing moves: the reaction is to hold, and nothing may be planned
+CAMERA_KINDS = frozenset({"camera_fail", "corrupt_frame", "stale_frame"})
 
 #: what the latched fault's text must name (regex, case-insensitive)
 CAUSE: dict[str, str] = {
@@ -84,11 +88,12 @@ def problems(r: DrillResult) -> list[str]:
         out.append(f"fault text does not name the cause: {r.fault_kind}: {r.fault_text}")
     if r.stopped_at_s is None:
         out.append("axes never came to rest")
-    elif PHASE[r.kind] != "capture" and r.stopped_at_s - r.detected_at_s > 3 * r.heartbeat_period_s:
+    elif r.kind not in CAMERA_KINDS and r.stopped_at_s - r.detected_at_s > 3 * r.heartbeat_period_s:
         out.append(f"stopped {r.stopped_at_s - r.detected_at_s:.3f} s after detection "
                    f"(> 3 heartbeat periods)")
-    if PHASE[r.kind] != "capture" and r.reaction != "quick_stop":
-        out.append(f"reaction {r.reaction}, not quick_stop")
+    expected = "hold" if r.kind in CAMERA_KINDS else "quick_stop"
+    if r.reaction != expected:
+        out.append(f"reaction {r.reaction}, not {expected}")
     if r.moved_after_stop_deg > 0.05:
         out.append(f"moved {r.moved_after_stop_deg:.3f} deg while latched")
     if not r.latched_after_clear:
@@ -97,7 +102,7 @@ def problems(r: DrillResult) -> list[str]:
         out.append("motion accepted while latched")
     if r.kind == "vacuum_loss" and r.chuck_commanded != "grip":
         out.append(f"grip not kept commanded on vacuum loss (chuck {r.chuck_commanded})")
-    if PHASE[r.kind] == "capture" and r.plans_after_injection:
+    if r.kind in CAMERA_KINDS and r.plans_after_injection:
         out.append(f"{r.plans_after_injection} plan(s) made from a bad frame")
     if r.reset_state != "DISABLED":
         out.append(f"reset reached {r.reset_state}, not DISABLED")

@@ -14,7 +14,7 @@ import pytest
 
 from controller.api.spawn import portable_config
 from controller.errors import CellFault
-from sim_backend.fault_drill import PHASE, drill, open_drill_cell, problems, run_cycle
+from sim_backend.fault_drill import CAMERA_KINDS, PHASE, drill, open_drill_cell, problems, run_cycle
 from sim_backend.sim_cell import FAULT_KINDS, parse_inject
 
 pytestmark = pytest.mark.slow
@@ -59,7 +59,7 @@ def test_fault_gets_the_correct_reaction(cell, kind):
     expected_kind = {"vacuum_loss": "vacuum_loss", "camera_fail": "camera", "corrupt_frame": "camera",
                      "stale_frame": "camera"}.get(kind, "chuck" if kind.startswith("chuck") else "bus")
     assert r.fault_kind == expected_kind
-    if PHASE[kind] == "capture":
+    if kind in CAMERA_KINDS:
         assert r.plans_after_injection == 0 and r.reaction == "hold"
     else:
         assert r.reaction == "quick_stop"
