@@ -11,7 +11,7 @@ import pytest
 
 from _fake_cell import ServedFake, listening_addresses
 from controller.api.auth import TokenStore, read_token
-from controller.api.logs import configure_logging
+from controller.api.logs import configure_logging, logging_configured
 from controller.api.server import bind_loopback, bind_unix
 from controller.cell_states import CellState
 from controller.cli import main
@@ -135,6 +135,7 @@ def test_daemon_bad_arguments_exit_2_one_line(argv, message, short_dir, capsys):
     logger_state = _save_loggers()
     try:
         assert main(argv + ["--state-dir", str(short_dir)]) == 2
+        assert _save_loggers() == logger_state  # the daemon's log set-up is undone on return
     finally:
         _restore_loggers(logger_state)
     err = capsys.readouterr().err.strip()
@@ -167,6 +168,17 @@ def _restore_loggers(saved):
         logger.handlers[:] = handlers
         logger.propagate = propagate
         logger.setLevel(level)
+
+
+def test_default_log_stream_is_the_current_stderr(monkeypatch):
+    first, second = io.StringIO(), io.StringIO()
+    with logging_configured(level="INFO"):
+        monkeypatch.setattr("sys.stderr", first)
+        logging.getLogger("deltacell.daemon").info("one")
+        first.close()  # a finished test's captured stream
+        monkeypatch.setattr("sys.stderr", second)
+        logging.getLogger("deltacell.daemon").info("two")
+    assert "INFO deltacell.daemon: two" in second.getvalue() and "Logging error" not in second.getvalue()
 
 
 def test_json_lines_logs_carry_cycle_and_state():

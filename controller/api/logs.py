@@ -5,9 +5,11 @@ forms: as JSON keys, or appended as ``key=value`` to the readable line.
 """
 from __future__ import annotations
 
+import contextlib
 import logging
 import sys
 import time
+from collections.abc import Iterator
 from typing import TextIO
 
 from pythonjsonlogger.json import JsonFormatter
@@ -28,22 +30,58 @@ class ReadableFormatter(logging.Formatter):
         return line + "".join(f" {k}={v}" for k, v in extras.items())
 
 
+#: the loggers configure_logging sets up
+LOGGER_NAMES = ("deltacell", "controller", "drivers", "sim_backend", "uvicorn.error")
+
+
+class _CurrentStderr(logging.StreamHandler):
+    """A StreamHandler writing to whatever ``sys.stderr`` is at emit time (a replaced or closed
+    captured stream is never kept)."""
+
+    def __init__(self) -> None:
+        super().__init__(sys.stderr)
+
+    @property
+    def stream(self) -> TextIO:
+        return sys.stderr
+
+    @stream.setter
+    def stream(self, _value) -> None:
+        pass
+
+
 def configure_logging(json_lines: bool = False, level: str = "INFO",
                       stream: TextIO | None = None) -> logging.Handler:
-    """Send the ``deltacell`` loggers (and uvicorn's errors) to ``stream`` (stderr by default)."""
-    handler = logging.StreamHandler(stream or sys.stderr)
+    """Send the ``deltacell`` loggers (and uvicorn's errors) to ``stream`` (the current
+    ``sys.stderr`` by default)."""
+    handler = logging.StreamHandler(stream) if stream is not None else _CurrentStderr()
     if json_lines:
         handler.setFormatter(JsonFormatter("%(asctime)s %(levelname)s %(name)s %(message)s",
                                            rename_fields={"levelname": "level", "name": "logger",
                                                           "asctime": "time"}))
     else:
         handler.setFormatter(ReadableFormatter())
-    for name in ("deltacell", "controller", "drivers", "sim_backend", "uvicorn.error"):
+    for name in LOGGER_NAMES:
         logger = logging.getLogger(name)
         logger.handlers[:] = [handler]
         logger.setLevel(level)
         logger.propagate = False
     return handler
+
+
+@contextlib.contextmanager
+def logging_configured(json_lines: bool = False, level: str = "INFO",
+                       stream: TextIO | None = None) -> Iterator[logging.Handler]:
+    """configure_logging for the ``with`` block, then the loggers as they were (a command run
+    in-process, ``main(["daemon", ...])``, leaves no handler or propagation change behind)."""
+    loggers = [logging.getLogger(n) for n in LOGGER_NAMES]
+    saved = [(lg.handlers[:], lg.level, lg.propagate) for lg in loggers]
+    try:
+        yield configure_logging(json_lines, level, stream)
+    finally:
+        for lg, (handlers, lvl, propagate) in zip(loggers, saved):
+            lg.handlers[:], lg.propagate = handlers, propagate
+            lg.setLevel(lvl)
 
 
 class CommandLog:

@@ -31,9 +31,16 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from controller.api.logs import logging_configured
+
+    # the log set-up is undone on return: an in-process main(["daemon", ...]) leaves no handler behind
+    with logging_configured(json_lines=args.log_json, level=args.log_level):
+        return _serve(args)
+
+
+def _serve(args: argparse.Namespace) -> int:
     from controller.api.app import ApiSettings, build_api, close_api
     from controller.api.auth import SessionStore, TokenStore
-    from controller.api.logs import configure_logging
     from controller.api.paths import state_paths
     from controller.api.server import bind_loopback, bind_unix, serve
     from controller.cell import METHODS, build_cell
@@ -41,7 +48,6 @@ def run(args: argparse.Namespace) -> int:
     from controller.errors import CellFault, UserError
     from controller.store import Store, resolve_state_dir
 
-    configure_logging(json_lines=args.log_json, level=args.log_level)
     config_path = Path(args.config) if args.config is not None else default_config_path(args.sim)
     config = load_config(config_path)
     tcp_port = args.tcp_port if args.tcp_port is not None else config.daemon.tcp_port

@@ -11,7 +11,6 @@ placement. Exit 0 when every step of every cycle was placed within tolerance,
 from __future__ import annotations
 
 import argparse
-import contextlib
 import sys
 from pathlib import Path
 
@@ -42,27 +41,6 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
-@contextlib.contextmanager
-def _run_logging(json_lines: bool):
-    """The daemon's log set-up for the run, undone afterwards (``main(["run", ...])`` called
-    in-process leaves the loggers as it found them)."""
-    import logging
-
-    from controller.api.logs import configure_logging
-
-    names = ("deltacell", "controller", "drivers", "sim_backend", "uvicorn.error")
-    saved = {n: (logging.getLogger(n).handlers[:], logging.getLogger(n).level, logging.getLogger(n).propagate)
-             for n in names}
-    configure_logging(json_lines=json_lines, level="INFO" if json_lines else "WARNING")
-    try:
-        yield
-    finally:
-        for n, (handlers, level, propagate) in saved.items():
-            lg = logging.getLogger(n)
-            lg.handlers[:], lg.propagate = handlers, propagate
-            lg.setLevel(level)
-
-
 def run(args: argparse.Namespace) -> int:
     from controller.errors import UserError
 
@@ -72,6 +50,7 @@ def run(args: argparse.Namespace) -> int:
         raise UserError(f"--cycles {args.cycles}: must be in 1..10000")
     if not args.timeout > 0:
         raise UserError(f"--timeout {args.timeout}: must be positive")
+    from controller.api.logs import logging_configured
     from controller.sim_run import RunOptions, run_sim
     from sim_backend.sim_cell import parse_inject
 
@@ -84,7 +63,7 @@ def run(args: argparse.Namespace) -> int:
             except OSError as exc:
                 raise UserError(f"{what}: cannot create folder {folder}: {exc.strerror}") from None
     out = sys.stderr if args.json else sys.stdout
-    with _run_logging(args.log_json):
+    with logging_configured(json_lines=args.log_json, level="INFO" if args.log_json else "WARNING"):
         report = run_sim(RunOptions(config_path=args.config, cycles=args.cycles, faults=tuple(faults),
                                     plots_dir=args.plots, method=args.method, state_dir=args.state_dir,
                                     timeout_s=args.timeout, teach_noise_mm=SIM_TEACH_NOISE_MM),
