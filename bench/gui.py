@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 
 REPO = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(REPO / "tests"))  # the browser tests' launcher and stand-in cell
 
 OUT = REPO / "bench" / "out"
@@ -119,15 +120,80 @@ def run_cycle(page) -> list[float]:
     raise SystemExit("the simulated cell faulted three times in a row")
 
 
-def measure_animation(page, seconds: float) -> list[float]:
+#: Installed in the page before the animation: long tasks, long animation frames (with the
+#: scripts that ran in them) and the time the page spends handling each live message.
+OBSERVE_JS = """
+const P = window.__perf = {longtasks: [], loaf: [], handled: []};
+const keep = (type, push) => { try { new PerformanceObserver((l) => l.getEntries().forEach(push)).observe({type}); }
+                               catch (e) { P[type + '_error'] = String(e); } };
+keep('longtask', (e) => P.longtasks.push({start: e.startTime, dur: e.duration}));
+keep('long-animation-frame', (e) => P.loaf.push({start: e.startTime, dur: e.duration, blocking: e.blockingDuration,
+  render: e.renderStart, style: e.styleAndLayoutStart,
+  scripts: e.scripts.map((x) => ({what: (x.invoker || x.invokerType) + ' ' + (x.sourceFunctionName || '')
+    + ' ' + (x.sourceURL || '').split('/').pop() + ':' + x.sourceCharPosition, start: x.startTime, dur: x.duration,
+    layout: x.forcedStyleAndLayoutDuration}))}));
+const wrap = (obj, key, kind) => { const f = obj[key]; obj[key] = function (...a) {
+  const t = performance.now(); try { return f.apply(this, a); } finally {
+    P.handled.push({kind: kind === 'event' ? 'event ' + a[0] : kind, start: t, dur: performance.now() - t}); } }; };
+wrap(window.__gui.link.h, 'onStatus', 'status');
+wrap(window.__gui.link.h, 'onEvent', 'event');
+"""
+
+
+def measure_animation(page, seconds: float) -> dict:
+    """Play the plan's animation for ``seconds``; the rAF intervals and what ran meanwhile."""
     from test_gui_browser import click, wait_for
 
     wait_for(page, "!!(window.__gui.tr && window.__gui.scene)", what="plan shown")
+    page.execute_script(OBSERVE_JS)
     page.execute_script("window.__gui.playback.frames.reset()")
     click(page, "#btn-play")
     time.sleep(seconds)
     click(page, "#btn-play")
-    return page.execute_script("return window.__gui.playback.frames.intervals")
+    time.sleep(0.3)  # let the observers deliver the last entries
+    return page.execute_script(
+        "const f = window.__gui.playback.frames; const s = window.__gui.scene;"
+        "return {intervals: f.intervals, at: f.at, work: f.work, perf: window.__perf,"
+        " pixels: s ? s.renderer.domElement.width * s.renderer.domElement.height : null};")
+
+
+def long_frames(anim: dict, limit_ms: float = 50.0) -> list[dict]:
+    """Every frame interval over ``limit_ms``: when it ended, the page's own frame work, and the
+    long animation frames / live messages / long tasks that overlapped it."""
+    out = []
+    perf = anim["perf"]
+    for k, (dt, end) in enumerate(zip(anim["intervals"], anim["at"])):
+        if dt <= limit_ms:
+            continue
+        begin = end - dt
+        over = lambda e: e["start"] < end and e["start"] + e["dur"] > begin  # noqa: E731
+        scripts = [x for lf in perf["loaf"] if over(lf) for x in lf["scripts"] if x["dur"] >= 1]
+        handled = [h for h in perf["handled"] if over(h)]
+        out.append({"frame": k, "interval_ms": dt, "own_work_ms": anim["work"][k - 1] if k >= 1 else None,
+                    "long_tasks_ms": [round(t["dur"]) for t in perf["longtasks"] if over(t)],
+                    "loaf_ms": [round(lf["dur"]) for lf in perf["loaf"] if over(lf)],
+                    "scripts": [f"{x['what']} {x['dur']:.0f} ms" for x in scripts],
+                    "messages": len(handled), "messages_ms": sum(h["dur"] for h in handled)})
+    return out
+
+
+def report_long_frames(anim: dict) -> None:
+    perf = anim["perf"]
+    work = np.asarray(anim["work"], float)
+    handled = np.asarray([h["dur"] for h in perf["handled"]], float)
+    print(f"render target {anim['pixels']} px; " + figures("page's own work per frame", work, "ms"))
+    print(figures("live message handling", handled, "ms") + f" ({handled.size} messages)")
+    print(f"long tasks (> 50 ms on the main thread): {len(perf['longtasks'])}"
+          + (f", durations {sorted(round(t['dur']) for t in perf['longtasks'])}" if perf["longtasks"] else "")
+          + f"; long animation frames: {len(perf['loaf'])}")
+    for e in ("longtask_error", "long-animation-frame_error"):
+        if e in perf:
+            print(f"  observer {e}: {perf[e]}")
+    for lf in long_frames(anim):
+        print(f"  long frame #{lf['frame']}: {lf['interval_ms']:.1f} ms, page's work in the frame ending it "
+              f"{lf['own_work_ms'] or 0:.1f} ms, {lf['messages']} live messages ({lf['messages_ms']:.1f} ms), "
+              f"long tasks {lf['long_tasks_ms']}, long animation frames {lf['loaf_ms']}"
+              + (f", scripts: {'; '.join(lf['scripts'][:6])}" if lf["scripts"] else ", no script >= 1 ms ran"))
 
 
 def plot(load_ms, live_ms, gaps_ms, frames_ms, path: Path) -> None:
@@ -180,7 +246,8 @@ def main() -> int:
         page.set_script_timeout(30)
         load_ms, live_ms = measure_loads(page, lambda: login_url(state, served), args.loads)
         gaps = run_cycle(page)
-        frames = measure_animation(page, args.seconds)
+        anim = measure_animation(page, args.seconds)
+        frames = anim["intervals"]
     finally:
         page.quit()
         if served is not None:
@@ -197,6 +264,7 @@ def main() -> int:
     print(f"live status rate during a cycle: {rate:.1f} updates/s  target >= 10")
     print(figures("animation frame interval", frames, "ms", "every frame <= 50 ms"))
     print(f"animation frames over 50 ms: {int(np.sum(np.asarray(frames) > 50))} of {len(frames)}")
+    report_long_frames(anim)
     plot(load_ms, live_ms, gaps, frames, OUT / "gui.png")
     print(f"wrote {OUT / 'gui.png'}")
     return 0

@@ -46,9 +46,18 @@ def px_to_table(u: float, v: float) -> tuple[float, float]:
     return (u - 250.0) * MM_PER_PX, (250.0 - v) * MM_PER_PX
 
 
-def make_acquisition() -> dict:
+def scene_parts(placed: bool = False) -> list[tuple]:
+    """SCENE_PARTS, or after the cycle (``placed``) with the bracket lying on plate2."""
+    if not placed:
+        return list(SCENE_PARTS)
+    plate = SCENE_PARTS[1]
+    return [p for p in SCENE_PARTS if p[0] != "bracket"] + [("bracket", "target", plate[2], plate[3], 30.0, 36.0, 12.0)]
+
+
+def make_acquisition(placed: bool = False) -> dict:
+    """The fake's acquisition; ``placed``: the verify capture (the bracket on plate2)."""
     parts, robot_parts = [], []
-    for label, role, u, v, a, r, h in SCENE_PARTS:
+    for label, role, u, v, a, r, h in scene_parts(placed):
         x, y = px_to_table(u, v)
         parts.append({"label": label, "score": 0.97 if label else 0.31, "centroid_px": [u, v],
                       "angle_deg": a, "symmetry": 1, "scale": 1.0, "radius_px": r,
@@ -59,9 +68,9 @@ def make_acquisition() -> dict:
             "elapsed_ms": 3.2, "parts": parts, "robot_parts": robot_parts}
 
 
-def render_frame() -> bytes:
+def render_frame(placed: bool = False) -> bytes:
     img = np.full((500, 500, 3), 205, np.uint8)
-    for label, _role, u, v, a, r, _h in SCENE_PARTS:
+    for label, _role, u, v, a, r, _h in scene_parts(placed):
         colour = (90, 90, 90) if label else (60, 40, 140)
         box = cv2.boxPoints(((u, v), (1.6 * r, 0.9 * r), -a))
         cv2.fillPoly(img, [box.astype(np.int32)], colour)
@@ -147,6 +156,8 @@ class FakeGuiCell(FakeCell):
         self._abort = threading.Event()
         self._closed = threading.Event()
         self._status_period = 1.0 / status_hz
+        self._placed = False  # the bracket sits on plate2 (after a cycle)
+        self.verify_s = 0.15  # the VERIFY state lasts this long (the page fetches the verify frame meanwhile)
         threading.Thread(target=self._monitor, daemon=True).start()
 
     def inject_fault(self, kind: str, text: str) -> None:
@@ -182,6 +193,7 @@ class FakeGuiCell(FakeCell):
         self._cycle = {"id": self._cycle_id, "index": 0, "of": cycles, "step_index": 0, "steps": len(steps),
                        "pick": steps[0]["pick"], "place": steps[0]["place"], "started_at": time.time()}
         self._abort.clear()
+        self._placed = False
         threading.Thread(target=self._run_cycle, args=(method or "fd",), daemon=True).start()
         return {"cycle_id": self._cycle_id, "steps": steps, "cycles": cycles}
 
@@ -190,7 +202,8 @@ class FakeGuiCell(FakeCell):
             time.sleep(0.1)
             self._sm.fire(Event.CAPTURED, expect=CellState.CAPTURE)
             self._acq = make_acquisition() | {"method": method}
-            self._publish({"type": "acquisition", "data": self._acq})
+            self._publish({"type": "acquisition", "data": {"parts": len(self._acq["parts"]), "method": method,
+                                                           "for": "acquire"}})
             self._sm.fire(Event.ACQUIRED, expect=CellState.ACQUIRE)
             self._plan = make_plan(self.robot)
             self._publish({"type": "plan", "data": {"duration_s": self._plan.json["duration_s"]}})
@@ -212,6 +225,11 @@ class FakeGuiCell(FakeCell):
                     break
                 time.sleep(0.005)
             self._sm.fire(Event.EXECUTED, expect=CellState.EXECUTE)
+            self._placed = True
+            self._acq = make_acquisition(placed=True) | {"method": method, "image": "frame-0002.png"}
+            self._publish({"type": "acquisition", "data": {"parts": len(self._acq["parts"]), "method": method,
+                                                           "for": "verify"}})
+            time.sleep(self.verify_s)
             self._sm.fire(Event.DONE, expect=CellState.VERIFY)
             self._log.append({"id": self._cycle_id, "started_at": self._cycle["started_at"], "ended_at": time.time(),
                               "outcome": "done", "ok": True,
@@ -294,7 +312,7 @@ class FakeGuiCell(FakeCell):
         return self._plan.json if self._plan else None
 
     def camera_png(self, overlay: bool = True) -> bytes:
-        return render_frame()
+        return render_frame(placed=self._placed)
 
     def shutdown(self) -> None:
         self._closed.set()

@@ -90,6 +90,15 @@ export class Api {
   library() { return this.get("/api/library"); }
   points() { return this.get("/api/points"); }
   cycles(n = 20) { return this.get(`/api/log?n=${n}`); }
+  /** The latest camera frame as a Blob (PNG), or null when there is none now. */
+  async cameraFrame() {
+    try {
+      const res = await fetch(this.cameraUrl(Date.now()), { credentials: "same-origin", cache: "no-store" });
+      return res.ok ? await res.blob() : null;
+    } catch {
+      return null;
+    }
+  }
   cameraUrl(stamp) { return this.url(`/api/camera.png?overlay=0&t=${encodeURIComponent(stamp)}`); }
   thumbnailUrl(part) { return this.url(part.thumbnail || `/api/library/${encodeURIComponent(part.name)}.png`); }
 

@@ -91,58 +91,180 @@ export function drawPart(ctx, part, placed = []) {
   tag(ctx, targetLabel(part), u + r * 0.7, v - r * 0.7, colour, placed);
 }
 
-/** The camera panel: an <img> for the frame and a <canvas> of the same size on top. */
+/** What the camera panel can show: a step's acquisition, the verify capture, or the live frame. */
+export const VIEWS = Object.freeze(["acquire", "verify", "live"]);
+
+/** The badge text naming the frame on screen and the acquisition drawn on it. */
+export function snapshotLabel(kind, snap) {
+  const time = snap && snap.at ? new Date(snap.at).toLocaleTimeString() : "";
+  const st = snap && snap.step;
+  const where = st ? `cycle #${st.cycle} step ${st.index}/${st.of} (${st.pick} → ${st.place})` : "";
+  if (kind === "live") return `LIVE frame ${time} · no overlay (the acquisitions belong to their own frames)`;
+  if (!snap || !snap.acq) return kind === "verify" ? "no verify capture yet" : "no acquisition yet";
+  if (kind === "verify") return `VERIFY capture after ${where || "the last step"} · ${time}`;
+  if (snap.origin === "last") return `LAST acquisition of the daemon (made before this page opened) · latest frame ${time}`;
+  return `ACQUISITION for ${where || "the last step"} · ${time}`;
+}
+
+/**
+ * Image px of a click on an element showing a w x h image with `object-fit: contain`
+ * (letterboxed); null outside the image. rect: the element's bounding box (CSS px).
+ */
+export function imagePoint(rect, w, h, clientX, clientY) {
+  const scale = Math.min(rect.width / w, rect.height / h);
+  const x0 = rect.left + (rect.width - w * scale) / 2;
+  const y0 = rect.top + (rect.height - h * scale) / 2;
+  // image frame: origin at the centre of the top-left pixel
+  const u = (clientX - x0) / scale - 0.5;
+  const v = (clientY - y0) / scale - 0.5;
+  return u < -0.5 || v < -0.5 || u > w - 0.5 || v > h - 0.5 ? null : [u, v];
+}
+
+/**
+ * The camera panel: an <img> for the frame, a <canvas> on top with the acquisition made from
+ * that frame, and a second canvas with the calibration marks. It keeps a snapshot (the
+ * acquisition and the PNG of its frame) of the last step acquisition and the last verify
+ * capture, so the overlay is always drawn on the frame it was made from, and says which.
+ */
 export class CameraView {
-  constructor(img, canvas, caption, frameNote) {
+  constructor({ img, overlay, marks, caption, badge, frameNote }) {
     this.img = img;
-    this.canvas = canvas;
+    this.canvas = overlay;
+    this.marks = marks;
     this.caption = caption;
+    this.badge = badge;
     this.frameNote = frameNote;
-    this.acquisition = null;
+    this.view = "acquire";
+    this.snaps = { acquire: null, verify: null }; // {acq, frame (object URL), step, at, origin}
+    this.live = null; // {url, at}
     this.loading = false;
-    img.addEventListener("load", () => this.redraw());
+    this.markList = [];
+    this.onPick = null; // (u_px, v_px) => void, set while the calibration panel picks a point
+    marks.addEventListener("click", (ev) => this.click(ev)); // the top layer
   }
 
-  /** Fetch a frame off-screen and show it once loaded (no flicker; the last frame stays on error). */
+  /** The acquisition on screen (the step's one while the live frame is shown). */
+  get acquisition() {
+    const snap = this.snaps[this.view] || (this.view === "live" ? this.snaps.acquire : null);
+    return snap ? snap.acq : null;
+  }
+
+  size() {
+    const acq = this.acquisition;
+    return acq?.size_px || [this.img.naturalWidth || 500, this.img.naturalHeight || 500];
+  }
+
+  /** Keep an acquisition and (a Blob of) the frame it was made from; kind "acquire" | "verify". */
+  setSnapshot(kind, { acq, frame, step = null, origin = "event" }) {
+    const old = this.snaps[kind];
+    if (old && old.frame) URL.revokeObjectURL(old.frame);
+    this.snaps[kind] = acq ? { acq, frame: frame ? URL.createObjectURL(frame) : null, step, at: Date.now(), origin } : null;
+    if (kind === this.view || (kind === "acquire" && this.view === "live")) this.show(this.view);
+  }
+
+  /** Show "acquire", "verify" or "live". */
+  show(view) {
+    this.view = view;
+    const url = view === "live" ? this.live?.url : this.snaps[view]?.frame;
+    if (url && this.img.src !== url) this.swapImage(url); // redraws once decoded
+    else {
+      if (!url && view !== "live") this.img.hidden = true; // a snapshot without its frame: no other frame under it
+      this.redraw();
+    }
+  }
+
+  /** Decode off the main thread, then show: the <img> never shows a half-decoded frame. */
+  swapImage(url) {
+    const next = new Image();
+    next.src = url;
+    next.decode().then(() => {
+      if ((this.view === "live" ? this.live?.url : this.snaps[this.view]?.frame) !== url) return;
+      this.img.src = url; // decoded already: the swap costs no decode on the main thread
+      this.img.hidden = false;
+      this.redraw();
+    }).catch(() => {});
+  }
+
+  /** Fetch a live frame off-screen (no flicker; the last frame stays on error). */
   showFrame(url) {
     if (this.loading) return;
     this.loading = true;
     const next = new Image();
-    next.onload = () => {
-      this.loading = false;
-      this.img.src = next.src;
-      this.img.hidden = false;
-      this.frameNote.textContent = `frame of ${new Date().toLocaleTimeString()}`;
-    };
-    next.onerror = () => {
-      this.loading = false;
-      this.img.hidden = !this.img.naturalWidth;
-      this.frameNote.textContent = "no camera frame now (the camera works while the drives are powered)";
-    };
     next.src = url;
+    next.decode().then(() => {
+      this.loading = false;
+      this.live = { url, at: Date.now() };
+      if (this.view === "live") {
+        this.img.src = url;
+        this.img.hidden = false;
+        this.redraw();
+      }
+      this.frameNote.textContent = `live frame of ${new Date().toLocaleTimeString()}`;
+    }).catch(() => {
+      this.loading = false;
+      this.frameNote.textContent = "no camera frame now (the camera works while the drives are powered)";
+    });
   }
 
-  setAcquisition(acq) {
-    this.acquisition = acq;
-    this.redraw();
+  click(ev) {
+    if (!this.onPick) return;
+    const [w, h] = this.size();
+    const p = imagePoint(this.marks.getBoundingClientRect(), w, h, ev.clientX, ev.clientY);
+    if (p) this.onPick(p[0], p[1]);
+  }
+
+  /** Calibration marks: [{u, v, label, pending}] in image px. */
+  setMarks(list) {
+    this.markList = list;
+    this.drawMarks();
+  }
+
+  drawMarks() {
+    const [w, h] = this.size();
+    const c = this.marks;
+    if (c.width !== w) c.width = w;
+    if (c.height !== h) c.height = h;
+    const ctx = c.getContext("2d");
+    ctx.clearRect(0, 0, w, h);
+    for (const m of this.markList) {
+      ctx.strokeStyle = m.pending ? "#ffeb3b" : "#00e5ff";
+      ctx.lineWidth = 2;
+      ctx.beginPath();
+      ctx.moveTo(m.u - 10, m.v); ctx.lineTo(m.u + 10, m.v);
+      ctx.moveTo(m.u, m.v - 10); ctx.lineTo(m.u, m.v + 10);
+      ctx.stroke();
+      ctx.beginPath();
+      ctx.arc(m.u, m.v, 6, 0, 2 * Math.PI);
+      ctx.stroke();
+      tag(ctx, m.label, m.u + 8, m.v - 8, ctx.strokeStyle);
+    }
+    c.dataset.marks = String(this.markList.length);
   }
 
   redraw() {
-    const acq = this.acquisition;
-    const [w, h] = acq?.size_px || [this.img.naturalWidth || 500, this.img.naturalHeight || 500];
+    const acq = this.view === "live" ? null : this.acquisition;
+    const snap = this.snaps[this.view];
+    const [w, h] = this.size();
     if (this.canvas.width !== w) this.canvas.width = w;
     if (this.canvas.height !== h) this.canvas.height = h;
     const ctx = this.canvas.getContext("2d");
     ctx.clearRect(0, 0, w, h);
-    if (!acq) { this.caption.textContent = "no acquisition yet"; return; }
+    const label = snapshotLabel(this.view, this.view === "live" ? this.live : snap);
+    if (this.badge.textContent !== label) this.badge.textContent = label;
+    this.badge.dataset.view = this.view;
+    this.canvas.dataset.view = this.view;
+    this.drawMarks();
+    const shown = this.acquisition;
+    if (!shown) { this.caption.textContent = "no acquisition yet"; this.canvas.dataset.parts = "0"; return; }
+    const n = (k) => shown.parts.filter((p) => partKind(p) === k).length;
+    this.caption.textContent = `${shown.image ?? "frame"} · ${shown.method}/${shown.pose} · ${shown.elapsed_ms?.toFixed?.(1) ?? "?"} ms · `
+      + `${n("target")} targets, ${n("obstacle")} obstacles, ${n("unknown")} unknown`;
+    if (!acq) { this.canvas.dataset.parts = "0"; return; }
     const placed = [];
     // targets first: their labels get the places nearest their parts
     for (const part of [...acq.parts].sort((a, b) => (partKind(a) === "target" ? 0 : 1) - (partKind(b) === "target" ? 0 : 1))) {
       drawPart(ctx, part, placed);
     }
-    const n = (k) => acq.parts.filter((p) => partKind(p) === k).length;
-    this.caption.textContent = `${acq.image ?? "frame"} · ${acq.method}/${acq.pose} · ${acq.elapsed_ms?.toFixed?.(1) ?? "?"} ms · `
-      + `${n("target")} targets, ${n("obstacle")} obstacles, ${n("unknown")} unknown`;
     this.canvas.dataset.parts = String(acq.parts.length);
   }
 }

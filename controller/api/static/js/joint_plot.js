@@ -127,10 +127,13 @@ export class JointPlot {
     if (!this.cursor) return;
     if (t === null || !this.tr) { this.cursor.hidden = true; return; }
     const r = this.ratio || 1;
-    this.cursor.hidden = false;
-    this.cursor.style.top = `${this.margin.t}px`;
-    this.cursor.style.height = `${this.plotH / r}px`;
-    this.cursor.style.transform = `translateX(${this.xOf(t) / r - 1}px)`;
+    if (this.cursor.hidden) this.cursor.hidden = false;
+    const height = `${this.plotH / r}px`;
+    if (this.cursor.style.height !== height) { // per plot layout; per frame only the transform (no layout)
+      this.cursor.style.top = `${this.margin.t}px`;
+      this.cursor.style.height = height;
+    }
+    this.cursor.style.transform = `translateX(${(this.xOf(t) / r - 1).toFixed(1)}px)`;
   }
 
 }

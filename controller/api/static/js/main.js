@@ -4,7 +4,7 @@ import { CameraView } from "./camera_view.js";
 import { ControlLock } from "./control_lock.js";
 import { availability } from "./controls.js";
 import { CycleLog } from "./cycle_log.js";
-import { $, el, setUsable } from "./dom.js";
+import { $, el, fmt, setUsable } from "./dom.js";
 import { JogPanel } from "./jog_panel.js";
 import { JointPlot } from "./joint_plot.js";
 import { forward, geometryFrom } from "./kinematics.js";
@@ -52,15 +52,24 @@ function showError(err) {
 
 // ------------------------------------------------------------------ panels
 const statusPanel = new StatusPanel();
-const camera = new CameraView($("#camera-img"), $("#camera-overlay"), $("#camera-caption"), $("#camera-frame-note"));
+const camera = new CameraView({ img: $("#camera-img"), overlay: $("#camera-overlay"), marks: $("#camera-marks"),
+  caption: $("#camera-caption"), badge: $("#camera-badge"), frameNote: $("#camera-frame-note") });
+gui.camera = camera;
 /** States in which the camera is active (the backend is powered). */
 const CAMERA_OFF = new Set(["DISABLED", "HOMING", "FAULT", "ESTOP"]);
-setInterval(() => {
+let liveFrameAt = 0;
+setInterval(() => { // live frames only when shown: once a second, every 3 s while the animation plays
   const st = gui.status && gui.status.state;
-  if ($("#camera-live").checked && link.link === LINK.LIVE && st && !CAMERA_OFF.has(st) && !document.hidden) {
+  const now = performance.now();
+  if (camera.view === "live" && link.link === LINK.LIVE && st && !CAMERA_OFF.has(st) && !document.hidden
+      && now - liveFrameAt >= (playback.playing ? 2950 : 950)) {
+    liveFrameAt = now;
     camera.showFrame(api.cameraUrl(Date.now()));
   }
-}, 1000);
+}, 250);
+for (const r of document.querySelectorAll('input[name="camera-view"]')) {
+  r.addEventListener("change", () => { camera.show(r.value); liveFrameAt = 0; showParts(); });
+}
 const log = new CycleLog($("#cycle-log"));
 const library = new LibraryPanel($("#library"), api);
 const points = new PointsPanel($("#points-body"), {
@@ -105,11 +114,38 @@ const playback = new Playback((i, t) => {
 gui.playback = playback;
 
 // ------------------------------------------------------------------ data
-async function loadAcquisition() {
-  gui.acquisition = await optional(api.acquisition());
-  camera.setAcquisition(gui.acquisition);
+/**
+ * The daemon's last acquisition with the frame it was made from: ``kind`` "acquire" (a step's
+ * acquisition), "verify" (the capture after the step) or null (on page load: origin unknown).
+ * While the cycle runs the daemon serves the frame it last captured, which is this one.
+ */
+async function loadAcquisition(kind = null) {
+  const step = gui.status && gui.status.cycle ? { cycle: gui.status.cycle.id, index: gui.status.cycle.step_index + 1,
+    of: gui.status.cycle.steps, pick: gui.status.cycle.pick, place: gui.status.cycle.place } : null;
+  const acq = await optional(api.acquisition());
+  const frame = acq ? await api.cameraFrame() : null;
+  camera.setSnapshot(kind || "acquire", { acq, frame, step, origin: kind ? "event" : "last" });
+  showParts();
+}
+
+/** The parts table and gui.acquisition follow the acquisition on screen. */
+function showParts() {
+  gui.acquisition = camera.acquisition;
   renderPartsTable($("#parts-body"), $("#parts-unit"), gui.acquisition);
-  camera.showFrame(api.cameraUrl(Date.now()));
+}
+
+/** The verify result of the newest cycle as one line under the camera. */
+function showVerify(cycles) {
+  const c = Array.isArray(cycles) ? cycles[0] : cycles && (cycles.cycles || [])[0];
+  const box = $("#camera-verify");
+  if (!c || !c.steps || !c.steps.length) { box.hidden = true; return; }
+  box.hidden = false;
+  box.textContent = `verify, cycle #${c.id}: ` + c.steps.map((s, i) => {
+    const mm = s.vision_error_mm ?? s.placement_error_mm;
+    const deg = s.vision_error_deg ?? s.placement_error_deg;
+    const err = typeof mm === "number" ? ` ${mm.toFixed(2)} mm, ${fmt(deg, 2)}°` : "";
+    return `step ${i + 1} ${s.pick} → ${s.place} ${s.ok ? "placed" : "NOT placed"}${err}`;
+  }).join("; ") + (c.outcome && c.outcome !== "done" ? ` (${c.outcome})` : "");
 }
 
 async function loadPlan() {
@@ -138,7 +174,7 @@ async function optional(promise) {
 async function loadPoints() { points.render(await api.points()); }
 async function loadCycles() {
   const doc = await optional(api.cycles(20));
-  if (doc) log.setCycles(doc);
+  if (doc) { log.setCycles(doc); showVerify(doc); }
 }
 async function loadLibrary() {
   const doc = await optional(api.library());
@@ -248,19 +284,14 @@ const link = new LiveLink(api, {
     gui.status = status;
     if (before && before.state !== status.state) log.add(`${before.state} → ${status.state}`);
     if (control.held && status.lock && !status.lock.held) control.forget();
-    statusPanel.render(status, link.rateHz());
     if (gui.liveAt === undefined) gui.liveAt = performance.now(); // ms since navigation: bench/gui.py
-    if (scene && !playback.playing && $("#follow-live").checked && status.joints_deg) {
-      const pose = JSON.stringify([status.joints_deg, status.chuck && status.chuck.gripped]);
-      if (pose !== gui.shownPose) {
-        gui.shownPose = pose;
-        scene.setJoints(status.joints_deg, status.chuck && status.chuck.gripped);
-      }
-    }
-    refreshControls();
+    // 20-50 messages a second, several at once after a stall: the panels follow the latest
+    // one, once per animation frame (and at least every 250 ms should frames stop)
+    statusDirty = true;
+    if (!statusTimer) statusTimer = setTimeout(applyStatus, 250);
   },
   onEvent(kind, data) {
-    if (kind === "acquisition") loadAcquisition().catch(showError);
+    if (kind === "acquisition") loadAcquisition(data && data.for === "verify" ? "verify" : "acquire").catch(showError);
     else if (kind === "plan") loadPlan().catch(showError);
     else if (kind === "cycle") loadCycles().catch(showError);
     else if (kind === "points") loadPoints().catch(showError);
@@ -300,9 +331,37 @@ function recovered() {
 gui.link = link;
 
 // ------------------------------------------------------------------ frames
+let statusDirty = false;
+let statusTimer = null;
+let rateShownAt = 0;
+
+/** Show the latest status on the panels, the 3D pose and the controls (DOM writes only here). */
+function applyStatus() {
+  clearTimeout(statusTimer);
+  statusTimer = null;
+  if (!statusDirty) return;
+  statusDirty = false;
+  const status = gui.status;
+  const now = performance.now();
+  if (now - rateShownAt > 500) rateShownAt = now; // the rate readout at 2 Hz: its text changes every message
+  statusPanel.render(status, rateShownAt === now ? link.rateHz(now) : null);
+  if (scene && !playback.playing && $("#follow-live").checked && status.joints_deg) {
+    const pose = JSON.stringify([status.joints_deg, status.chuck && status.chuck.gripped]);
+    if (pose !== gui.shownPose) {
+      gui.shownPose = pose;
+      scene.setJoints(status.joints_deg, status.chuck && status.chuck.gripped);
+    }
+  }
+  refreshControls();
+}
+
 function frame(now) {
-  if (playback.frame(now) && scene) gui.lastFrameAt = now;
+  const began = performance.now();
+  applyStatus();
+  const playing = playback.frame(now);
+  if (playing && scene) gui.lastFrameAt = now;
   if (scene) scene.renderIfNeeded(now);
+  if (playing) playback.frames.worked(performance.now() - began);
   requestAnimationFrame(frame);
 }
 

@@ -3,17 +3,22 @@
 // the time between animation frames (for bench/gui.py).
 import { indexAt } from "./trajectory.js";
 
-/** Frame intervals (ms) kept for the smoothness figures. */
+/** Frame intervals (ms) kept for the smoothness figures, with each frame's rAF time and the
+ * page's own work in it (ms spent in the frame callback), so bench/gui.py can tell a long
+ * frame the page caused from one the browser or the machine did. */
 export class FrameStats {
-  constructor(size = 2000) { this.size = size; this.intervals = []; this.last = null; }
+  constructor(size = 4000) { this.size = size; this.reset(); }
   tick(now) {
     if (this.last !== null) {
       this.intervals.push(now - this.last);
-      if (this.intervals.length > this.size) this.intervals.shift();
+      this.at.push(now);
+      if (this.intervals.length > this.size) { this.intervals.shift(); this.at.shift(); this.work.shift(); }
     }
     this.last = now;
   }
-  reset() { this.intervals = []; this.last = null; }
+  /** The page's work (ms) in the frame last ticked. */
+  worked(ms) { if (this.at.length > this.work.length) this.work.push(ms); }
+  reset() { this.intervals = []; this.at = []; this.work = []; this.last = null; }
 }
 
 export class Playback {

@@ -17,9 +17,9 @@ export class StatusPanel {
     this.strip = $("#state-strip");
     this.strip.replaceChildren(...STATES.map((s) => el("li", { dataset: { state: s } }, s)));
     this.faultBox = $("#fault-box");
-    this.faultText = $("#fault-text");
   }
 
+  /** @param rateHz live updates per second, or null to leave that readout as it is */
   render(status, rateHz) {
     const state = status ? status.state : "—";
     if (this.badge.dataset.state !== state) {
@@ -28,8 +28,9 @@ export class StatusPanel {
       for (const li of this.strip.children) li.classList.toggle("current", li.dataset.state === state);
     }
     const fault = status && status.fault;
-    this.faultBox.hidden = !fault && !(status && status.state === "ESTOP");
-    this.faultText.textContent = fault ? `${fault.kind}: ${fault.text}` : status && status.state === "ESTOP" ? "emergency stop latched" : "";
+    const hidden = !fault && !(status && status.state === "ESTOP");
+    if (this.faultBox.hidden !== hidden) this.faultBox.hidden = hidden;
+    put("#fault-text", fault ? `${fault.kind}: ${fault.text}` : status && status.state === "ESTOP" ? "emergency stop latched" : "");
     if (!status) return;
     const t = status.tcp || {};
     put("#ro-tcp", `x ${fmt(t.x)}  y ${fmt(t.y)}  z ${fmt(t.z)} mm  yaw ${fmt(t.yaw_deg)}°`);
@@ -39,6 +40,6 @@ export class StatusPanel {
     const cy = status.cycle;
     put("#ro-cycle", cy ? `#${cy.id} step ${cy.step_index + 1}/${cy.steps}: ${cy.pick} → ${cy.place}` : "–");
     put("#ro-error", status.last_error || "–");
-    put("#ro-rate", `${rateHz.toFixed(1)} updates/s`);
+    if (rateHz !== null) put("#ro-rate", `${rateHz.toFixed(1)} updates/s`);
   }
 }
