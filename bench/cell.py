@@ -32,6 +32,13 @@ sys.path.insert(0, str(ROOT))
 from controller.sim_run import RunOptions, run_sim  # noqa: E402
 
 
+#: the phases of image -> motion the controller records (controller.cell _StepClock)
+PHASES = (("captured", "frame checks + CAPTURED"), ("acquire", "vision + robot-frame parts"),
+          ("scene", "targets, scene, ACQUIRED"), ("plan", "the planner"),
+          ("checks", "resample, limits, approach"), ("planned", "last plan kept, PLANNED"),
+          ("to_setpoint", "to the first setpoints streamed"))
+
+
 def stats(values) -> str:
     v = np.asarray([x for x in values if x is not None], float)
     if v.size == 0:
@@ -73,6 +80,10 @@ def main() -> int:
     print(f"  acquired -> motion  {stats(t.get('acquired_to_motion') for t in timing)}")
     print(f"  vision acquire_ms   {stats(s.get('acquire_ms') for s in steps)}")
     print(f"  planner plan_ms     {stats(s.get('plan_ms') for s in steps)}")
+    print("  the split per phase, wall (the cell thread's own CPU; the rest waited for the GIL / a core):")
+    for phase, what in PHASES:
+        cpu = f"   cpu {stats(t.get(phase + '_cpu') for t in timing)}" if phase != "to_setpoint" else ""
+        print(f"    {phase:11s} {stats(t.get(phase) for t in timing)}{cpu}   {what}")
     print("\nplacement of A on B as the world measures it (targets <= 1 mm, <= 0.5 deg):")
     pairs = sorted({(s["pick"], s["place"]) for s in steps})
     for pick, place in pairs:

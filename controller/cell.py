@@ -133,6 +133,7 @@ class CellController:
         self._last_plan: tuple | None = None  # (Motion, scene)
         self._last_plan_json: tuple | None = None  # (the _last_plan it was made from, JSON)
         self._jog: _JogLease | None = None
+        self._first_setpoint_at: float | None = None  # monotonic s: the current step's motion start
         self._holding = threading.Event()  # the chuck holds a part (vacuum must stay up)
         #: called with (Motion, scene dict) for every plan made (run --plots, benches)
         self.plan_listeners: list = []
@@ -468,10 +469,12 @@ class CellController:
         return {"lease_s": self.config.daemon.jog_lease_s}
 
     def jog_stop(self) -> dict:
-        """End a hold-to-run jog now (decelerates, then IDLE)."""
+        """End a jog now, hold-to-run or step (decelerates along its path, then IDLE)."""
         with self._sm.lock:
             if self._jog is not None:
                 self._jog.expires = 0.0
+            elif self._sm.state is CellState.JOG:
+                self._stop_req.set()  # a step jog: cut short (the API's hold-to-run lease lapsed)
         self.wait(10.0)
         return self.status()
 
@@ -846,6 +849,8 @@ class CellController:
                     f"motion refused in state {self._sm.state.value}")
             try:
                 self.backend.bus.stream(np.ascontiguousarray(rows, dtype=float))
+                if self._first_setpoint_at is None:
+                    self._first_setpoint_at = time.monotonic()
             except DriverError as exc:
                 fault = str(exc)
         if "fault" in locals():
@@ -895,12 +900,14 @@ class CellController:
                 raise _Aborted()
             time.sleep(bus.cycle_period_s * 2)
 
-    def _play(self, q: np.ndarray, pausable: bool = True) -> None:
-        """Stream ``q`` rows in short chunks (pause decelerates along the path), then settle."""
+    def _play(self, q: np.ndarray, pausable: bool = True, stoppable: bool = False,
+              lookahead_s: float = _LOOKAHEAD_S) -> None:
+        """Stream ``q`` rows in short chunks (pause decelerates along the path), then settle.
+        ``stoppable``: a stop request decelerates along the path and ends the playback there."""
         bus = self.backend.bus
         period = bus.cycle_period_s
         chunk = max(1, int(round(_CHUNK_S / period)))
-        lookahead = max(2 * chunk, int(round(_LOOKAHEAD_S / period)))
+        lookahead = max(2 * chunk, int(round(lookahead_s / period)))
         n = len(q)
         i = -1.0  # fractional index of the last row streamed
         while i < n - 1 - 1e-9:
@@ -908,6 +915,11 @@ class CellController:
             if pausable and self._pause_req.is_set():
                 i = self._pause_here(q, i, period)
                 continue
+            if stoppable and self._stop_req.is_set():
+                rows, _ = ramp(q, max(i, 0.0), 1.0, 0.0, _PAUSE_RAMP_S, period)
+                self._stream(rows)
+                self._settle(rows[-1])
+                return
             st = bus.read()
             if st.fault:
                 self._latch_fault("bus", st.fault)
@@ -999,7 +1011,8 @@ class CellController:
     # ---------------------------------------------------------- workers
     def _run_jog_rows(self, rows: np.ndarray) -> None:
         if len(rows):
-            self._play(rows, pausable=False)
+            # a short lookahead, as for hold-to-run: a cut (jog_stop) takes effect within ~0.1 s
+            self._play(rows, pausable=False, stoppable=True, lookahead_s=2 * _CHUNK_S)
         with self._sm.lock:
             self._check_abort()
             self._sm.fire(Event.JOG_DONE, expect=CellState.JOG)
@@ -1155,9 +1168,11 @@ class CellController:
         pick_label, place_label = step["pick"], step["place"]
         cfg = self.config.cell
         frame = self._capture()
+        clock = _StepClock(frame.timestamp_s)
         self._checkpoint(Event.CAPTURED, step)
-        t_image = frame.timestamp_s
+        clock.mark("captured")
         acq, parts = self._see(frame, step, method, ctx, "acquire")
+        clock.mark("acquire")
         try:
             a = find_part(parts, pick_label, "pick", ctx)
             b = find_part(parts, place_label, "place", ctx, exclude=a)
@@ -1167,25 +1182,28 @@ class CellController:
         scene = build_scene(a, b, others, home=cfg.home.model_dump(), table_z=cfg.table_z,
                             clearance_mm=cfg.clearance_mm)
         self._checkpoint(Event.ACQUIRED, step)
-        t_acquired = time.monotonic()
+        clock.mark("scene")
         try:
             motion = self.services.plan_pick_place(scene)
+            clock.mark("plan")
             motion = motion.resampled(self.backend.bus.cycle_period_s)
             self._check_motion(motion, "plan")
             approach = self._approach_motion(motion, [p.to_json() for p in parts])
         except UserError as exc:
             raise self._step_abort(step, f"plan: {exc}")
+        clock.mark("checks")
         with self._sm.lock:
             self._set_last_plan(motion, scene)
             self._check_abort()
             self._sm.fire(Event.PLANNED, expect=CellState.PLAN)
+        clock.mark("planned")
         t_exec = time.monotonic()
         self._tool_errors = {}
-        timing_ms = {"image_to_motion": (t_exec - t_image) * 1e3, "capture_to_acquired": (t_acquired - t_image) * 1e3,
-                     "acquired_to_motion": (t_exec - t_acquired) * 1e3}
+        self._first_setpoint_at = None
         if approach is not None:
             self._play(approach.q)
         self._execute(motion)
+        timing_ms = clock.timing_ms(self._first_setpoint_at or t_exec)
         with self._sm.lock:
             self._check_abort()
             self._sm.fire(Event.EXECUTED, expect=CellState.EXECUTE)
@@ -1293,6 +1311,32 @@ def draw_acquisition(image: np.ndarray, acq: dict) -> np.ndarray:
 def _cycle_info(cycle_id: int, index: int, of: int, steps: list[dict]) -> dict:
     return {"id": cycle_id, "index": index, "of": of, "step_index": 0, "steps": len(steps),
             "pick": steps[0]["pick"], "place": steps[0]["place"], "started_at": time.time()}
+
+
+class _StepClock:
+    """Where a cycle step's image -> motion time goes: monotonic and this thread's CPU time at
+    named points, from the frame's timestamp (capture) to the first setpoint streamed."""
+
+    def __init__(self, t_image: float) -> None:
+        self.t_image = t_image
+        self._marks = [("", t_image, time.thread_time())]  # CPU before the capture returned is not ours
+
+    def mark(self, name: str) -> None:
+        self._marks.append((name, time.monotonic(), time.thread_time()))
+
+    def timing_ms(self, t_motion: float) -> dict[str, float]:
+        """image_to_motion, capture_to_acquired, acquired_to_motion, and per phase (the time since
+        the previous mark) NAME and NAME_cpu; the last phase, 'to_setpoint', ends at ``t_motion``."""
+        marks = self._marks + [("to_setpoint", t_motion, self._marks[-1][2])]
+        at = {name: t for name, t, _ in marks}
+        out = {"image_to_motion": (t_motion - self.t_image) * 1e3,
+               "capture_to_acquired": (at.get("scene", t_motion) - self.t_image) * 1e3,
+               "acquired_to_motion": (t_motion - at.get("scene", t_motion)) * 1e3}
+        for (_, t0, c0), (name, t1, c1) in zip(marks, marks[1:]):
+            out[name] = (t1 - t0) * 1e3
+            if name != "to_setpoint":
+                out[name + "_cpu"] = (c1 - c0) * 1e3
+        return out
 
 
 class _Stopped(Exception):

@@ -491,7 +491,8 @@ def test_commands_are_logged_with_their_outcome(api, caplog):
 
 
 
-def test_status_cache_serves_pushes_and_drops_what_a_transition_outdated():
+def test_status_cache_serves_snapshots_that_never_go_back():
+    import json
     import queue as queue_mod
 
     from controller.api.status_cache import StatusCache
@@ -499,6 +500,7 @@ def test_status_cache_serves_pushes_and_drops_what_a_transition_outdated():
     class Source:
         def __init__(self):
             self.q = queue_mod.Queue()
+            self.now = {"state": "IDLE", "seq": 1, "time": 100.0}
 
         def subscribe(self):
             return self.q
@@ -506,22 +508,30 @@ def test_status_cache_serves_pushes_and_drops_what_a_transition_outdated():
         def unsubscribe(self, q):
             pass
 
+        def status(self):
+            return dict(self.now)
+
     clock = FakeClock()
     source = Source()
     cache = StatusCache(source, max_age_s=0.1, clock=clock)
     try:
-        cache.put({"state": "IDLE", "time": 100.0})
-        assert cache.latest()["state"] == "IDLE"
+        cache.put({"state": "IDLE", "seq": 1, "time": 100.0})
+        snap = cache.latest()
+        assert snap.status["state"] == "IDLE"
+        assert json.loads(snap.body(b',"lock":null')) == {"state": "IDLE", "seq": 1, "time": 100.0, "lock": None}
         clock.t += 0.2
-        assert cache.latest() is None  # too old: read the controller
-        cache.put({"state": "IDLE", "time": 101.0})
+        assert cache.latest() is None  # too old (the controller stopped pushing): read the controller
+        cache.put({"state": "IDLE", "seq": 1, "time": 101.0})
+        source.now = {"state": "CAPTURE", "seq": 2, "time": 102.1}
         source.q.put({"type": "transition", "data": {"from": "IDLE", "event": "start", "to": "CAPTURE", "at": 102.0}})
-        assert _wait_for(lambda: cache.latest() is None)
-        cache.put({"state": "IDLE", "time": 101.5})  # computed before the transition, pushed after it
-        assert cache.latest() is None
-        source.q.put({"type": "status", "data": {"state": "CAPTURE", "time": 102.5}})
-        assert _wait_for(lambda: (cache.latest() or {}).get("state") == "CAPTURE")
-        cache.invalidate()  # a command went through the API
+        # the transition makes the cache read the controller at once (until then: the last snapshot)
+        assert _wait_for(lambda: cache.latest().status["state"] == "CAPTURE")
+        cache.put({"state": "IDLE", "seq": 1, "time": 101.5})  # computed before the transition, pushed after it
+        cache.put({"state": "CAPTURE", "seq": 2, "time": 102.05})  # older than the kept one
+        assert cache.latest().status == {"state": "CAPTURE", "seq": 2, "time": 102.1}
+        source.q.put({"type": "status", "data": {"state": "CAPTURE", "seq": 2, "time": 102.5}})
+        assert _wait_for(lambda: cache.latest().status["time"] == 102.5)
+        cache.invalidate()
         assert cache.latest() is None
     finally:
         cache.close()

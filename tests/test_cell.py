@@ -285,6 +285,22 @@ def test_jog_tcp_speed_stays_under_limit(cell):
     assert ctl.backend.bus.read().axes[0].position_deg == pytest.approx(10.0)
 
 
+def test_a_step_jog_cut_by_jog_stop_decelerates_along_its_path_and_stops_short(cell):
+    ctl = cell()
+    ctl.power_on()
+    res = ctl.jog("cartesian", "x", 300.0, speed=50.0, wait=False)  # ~6 s of motion
+    assert res["duration_s"] > 5.0 and ctl.state is CellState.JOG
+    time.sleep(0.3)
+    ctl.jog_stop()  # what the API does when the holder stops renewing the hold-to-run lease
+    assert ctl.state is CellState.IDLE
+    x = ctl.backend.bus.read().axes[0].position_deg * 10
+    assert 0 < x < 290.0
+    history = np.array(ctl.backend.bus.history)
+    assert np.allclose(history[:, 1:], 0.0)  # still on the step's line
+    speeds = _tcp_speeds(history)
+    assert speeds.max() <= 50.0 + 1e-6 and speeds[-1] < 2.0  # no jump: it ramps down to rest
+
+
 def test_hold_to_run_stops_without_renewal(cell):
     ctl = cell()
     ctl.power_on()

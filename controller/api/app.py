@@ -37,13 +37,14 @@ from starlette.types import ASGIApp
 from controller.api import models as m
 from controller.api.auth import (CREDENTIAL_QUERY_KEYS, SESSION_COOKIE, Role, SessionStore, TokenStore,
                                  role_allows)
+from controller.api.calibration_routes import calibration_router
 from controller.api.encode import to_json
 from controller.api.events import event_stream
 from controller.api.guard import HostOriginGuard, SecurityHeaders
 from controller.api.library import PART_NAME_RE, list_parts, reference_png
 from controller.api.lock import ControlLock, HoldToRun, LockError
 from controller.api.logs import CommandLog, ServerTiming
-from controller.api.status_cache import InvalidateOnWrite, StatusCache
+from controller.api.status_cache import RefreshOnWrite, StatusCache
 from controller.cell import POINT_NAME_RE
 from controller.cell_states import StateError
 from controller.errors import CellFault, UserError
@@ -164,11 +165,9 @@ def create_app(controller: Any, tokens: TokenStore, settings: ApiSettings,
             status = controller.status()
             if status["state"] != "JOG":
                 return
-            if status.get("jog") is None:
-                # a step jog: the controller plays a step to its end (it is short and slow)
-                log.warning("hold-to-run lease of a jog step expired; the step completes")
-                return
-            log.warning("hold-to-run lease expired: stopping the jog")
+            # a step jog too: one longer than the lease stops when its holder stops renewing
+            log.warning("hold-to-run lease expired: stopping the %s", "jog step" if status.get("jog") is None
+                        else "jog")
             controller.jog_stop()
         except Exception:  # noqa: BLE001 - the watchdog must keep running
             log.exception("hold-to-run: stopping the jog failed")
@@ -240,6 +239,7 @@ def create_app(controller: Any, tokens: TokenStore, settings: ApiSettings,
                 "expires_in_s": round(lease.remaining_s(lock.now()), 3)}
 
     instance = secrets.token_hex(8)  # new per daemon run: lets a client tell a restart from a reconnect
+    instance_json = f',"instance":"{instance}"'.encode()
 
     def api_status() -> dict:
         return {**controller.status(), "lock": lock_state(), "instance": instance}
@@ -250,15 +250,17 @@ def create_app(controller: Any, tokens: TokenStore, settings: ApiSettings,
 
     # ---------------------------------------------------------------- reading
     @app.get("/api/status", response_model=m.StatusOut, responses=viewer_errors, tags=["state"])
-    async def get_status(who: Viewer) -> dict:
-        """The cell's state, pose, chuck, cycle, fault and the control lock (at most ~0.1 s old)."""
-        status = status_cache.latest()
-        if status is None:
+    async def get_status(who: Viewer) -> Response:
+        """The cell's state, pose, chuck, cycle, fault and the control lock (the controller's
+        latest snapshot: ~40 ms old at most while it pushes, never older than a command's answer)."""
+        snap = status_cache.latest()
+        if snap is None:
             # in a worker thread: status() takes the controller's state lock, which a command may
             # hold for a while, and the event loop must keep serving (an e-stop) meanwhile
-            status = await run_in_threadpool(controller.status)
-            status_cache.put(status)
-        return {**status, "lock": lock_state(), "instance": instance}
+            snap = await run_in_threadpool(status_cache.refresh)
+        # pre-serialised: no model validation or encoding per poll (the body is StatusOut's shape)
+        return Response(snap.body(b',"lock":' + to_json(lock_state()).encode() + instance_json),
+                        media_type="application/json")
 
     @app.get("/api/events", response_class=EventSourceResponse, responses=viewer_errors, tags=["state"])
     async def get_events(who: Viewer,
@@ -485,6 +487,8 @@ def create_app(controller: Any, tokens: TokenStore, settings: ApiSettings,
         rows = body.correspondences if body is not None else None
         return controller.calibrate([tuple(r) for r in rows] if rows else None)
 
+    app.include_router(calibration_router(controller, requires("viewer")), responses=viewer_errors)
+
     # ---------------------------------------------------------------- browser login
     @app.post("/api/gui-code", response_model=m.GuiCodeOut, responses=_err(401, 403), tags=["auth"])
     def gui_code(who: Viewer) -> dict:
@@ -556,7 +560,7 @@ def build_api(controller: Any, tokens: TokenStore, settings: ApiSettings,
     """The app to serve: ``create_app`` behind the Host/Origin guard and the security headers."""
     app = create_app(controller, tokens, settings, sessions=sessions, lock=lock)
     served = ServerTiming(SecurityHeaders(CommandLog(HostOriginGuard(
-        InvalidateOnWrite(app, app.state.status_cache), settings.tcp_port))))
+        RefreshOnWrite(app, app.state.status_cache), settings.tcp_port))))
     served.fastapi = app  # type: ignore[attr-defined]  # for close_api and tests
     return served
 

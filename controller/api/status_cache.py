@@ -1,29 +1,64 @@
-"""The controller's latest status, kept from its own pushes, so that polls need neither its state
-lock nor a worker thread (a thread hop waits for the GIL while the cell's threads are busy).
+"""The controller's latest status as an immutable, pre-serialised snapshot, so that a poll of
+``GET /api/status`` needs neither the controller's state lock, nor a worker thread (a thread hop
+waits for the GIL while the cell's threads are busy), nor a JSON encoding of its own.
 
-The controller pushes ``status`` events (~20/s) and a ``transition`` event on every state change.
-A cached status is served while it is younger than ``max_age_s`` and nothing has happened since:
-a transition, or a state-changing API request (``invalidate``), makes the next poll read the
-controller afresh. A status computed before the latest such event (its ``time``, seconds since
-the epoch, is older) is never cached, so a late push cannot bring back a state already left.
+The snapshot is refreshed off the request path: from the controller's own ``status`` pushes
+(~25/s), by this module's thread right after every ``transition`` event (it asks the controller
+for a fresh status), and, before the answer of every state-changing API request leaves
+(``RefreshOnWrite``), so that a client never reads a state older than its own command's outcome.
+Snapshots never go backwards: one is kept only if its (``seq``, ``time``) is not older than the
+kept one's, and a status computed before the latest transition is refused. A snapshot older than
+``max_age_s`` (the controller stopped pushing) is not served: the poll then reads the controller.
 """
 from __future__ import annotations
 
 import queue
 import threading
 import time
-from typing import Callable
+from dataclasses import dataclass
+from typing import Callable, Protocol
 
-from controller.api.events import EventSource
+from controller.api.encode import to_json
+
+
+class StatusSource(Protocol):
+    def subscribe(self) -> queue.Queue: ...
+
+    def unsubscribe(self, q: queue.Queue) -> None: ...
+
+    def status(self) -> dict: ...
+
+
+@dataclass(frozen=True)
+class StatusSnapshot:
+    """One status as the controller computed it: the dict (read-only by convention) and its JSON
+    without the closing brace (``json_open``), so that the API appends its own keys cheaply."""
+
+    status: dict
+    json_open: bytes
+    stored_at: float  # the cache's clock when kept
+
+    @property
+    def order(self) -> tuple[int, float]:
+        return _order(self.status)
+
+    def body(self, extra_json: bytes) -> bytes:
+        """The JSON object with ``extra_json`` (``,"key":value...``) appended."""
+        return self.json_open + extra_json + b"}"
+
+
+def _order(status: dict) -> tuple[int, float]:
+    seq, at = status.get("seq"), status.get("time")
+    return (seq if isinstance(seq, int) else -1, float(at) if isinstance(at, (int, float)) else 0.0)
 
 
 class StatusCache:
-    def __init__(self, source: EventSource, max_age_s: float = 0.1,
+    def __init__(self, source: StatusSource, max_age_s: float = 0.5,
                  clock: Callable[[], float] = time.monotonic):
         self.max_age_s = max_age_s
         self._source = source
         self._clock = clock
-        self._latest: tuple[float, dict] | None = None  # (clock() when stored, status)
+        self._latest: StatusSnapshot | None = None
         self._invalid_before = 0.0  # epoch s: statuses computed earlier are out of date
         self._mutex = threading.Lock()
         self._closed = threading.Event()
@@ -31,25 +66,35 @@ class StatusCache:
         self._thread = threading.Thread(target=self._drain, name="status-cache", daemon=True)
         self._thread.start()
 
-    def put(self, status: dict) -> None:
-        """Keep ``status`` unless it was computed before the latest invalidation."""
+    def put(self, status: dict) -> StatusSnapshot | None:
+        """Keep ``status`` unless it is older than the kept one or than the latest transition;
+        returns the snapshot kept now (None if there is none)."""
         at = status.get("time")
+        if not isinstance(at, (int, float)):
+            return self._latest
+        snap = StatusSnapshot(status, to_json(status)[:-1].encode(), self._clock())
         with self._mutex:
-            if isinstance(at, (int, float)) and at >= self._invalid_before:
-                self._latest = (self._clock(), status)
+            kept = self._latest
+            if at >= self._invalid_before and (kept is None or snap.order >= kept.order):
+                self._latest = kept = snap
+            return kept
+
+    def refresh(self) -> StatusSnapshot | None:
+        """Read the controller now and keep its status (blocks while its state lock is held)."""
+        return self.put(self._source.status())
 
     def invalidate(self, since: float | None = None) -> None:
-        """Forget the kept status; statuses computed before ``since`` (default now) stay out."""
+        """Forget the kept snapshot; statuses computed before ``since`` (default now) stay out."""
         with self._mutex:
             self._latest = None
             self._invalid_before = max(self._invalid_before, time.time() if since is None else since)
 
-    def latest(self) -> dict | None:
-        """The kept status if it is fresh enough, else None (then read the controller)."""
-        with self._mutex:
-            if self._latest is not None and self._clock() - self._latest[0] <= self.max_age_s:
-                return self._latest[1]
-            return None
+    def latest(self) -> StatusSnapshot | None:
+        """The kept snapshot if it is fresh enough, else None (then read the controller)."""
+        snap = self._latest
+        if snap is not None and self._clock() - snap.stored_at <= self.max_age_s:
+            return snap
+        return None
 
     def _drain(self) -> None:
         while not self._closed.is_set():
@@ -62,7 +107,13 @@ class StatusCache:
                 self.put(data)
             elif item.get("type") == "transition":
                 at = data.get("at") if isinstance(data, dict) else None
-                self.invalidate(at if isinstance(at, (int, float)) else None)
+                with self._mutex:
+                    if isinstance(at, (int, float)):
+                        self._invalid_before = max(self._invalid_before, at)
+                try:
+                    self.refresh()
+                except Exception:  # noqa: BLE001 - a poll falls back to reading the controller
+                    pass
 
     def close(self) -> None:
         self._closed.set()
@@ -70,17 +121,27 @@ class StatusCache:
         self._thread.join(1.0)
 
 
-class InvalidateOnWrite:
-    """ASGI middleware: after every state-changing ``/api/`` request, ``cache.invalidate()``."""
+class RefreshOnWrite:
+    """ASGI middleware: a state-changing ``/api/`` request's answer starts only once the status
+    snapshot has been read afresh (in a worker thread), so a poll after it sees its effect."""
 
     def __init__(self, app, cache: StatusCache):
         self.app = app
         self.cache = cache
 
     async def __call__(self, scope, receive, send) -> None:
-        try:
+        if scope["type"] != "http" or scope.get("method") in ("GET", "HEAD", "OPTIONS") \
+                or not scope.get("path", "").startswith("/api/"):
             await self.app(scope, receive, send)
-        finally:
-            if scope["type"] == "http" and scope.get("method") not in ("GET", "HEAD", "OPTIONS") \
-                    and scope.get("path", "").startswith("/api/"):
-                self.cache.invalidate()
+            return
+        from starlette.concurrency import run_in_threadpool
+
+        async def refreshed(message: dict) -> None:
+            if message["type"] == "http.response.start":
+                try:
+                    await run_in_threadpool(self.cache.refresh)
+                except Exception:  # noqa: BLE001 - the command's answer must go out regardless
+                    self.cache.invalidate()
+            await send(message)
+
+        await self.app(scope, receive, refreshed)

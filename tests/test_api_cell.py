@@ -1,0 +1,95 @@
+"""The daemon API over the real CellController (on the fake devices of cellfakes): hold-to-run of
+jog steps, and the status snapshots the API serves while a cycle runs."""
+import time
+
+import numpy as np
+import pytest
+from fastapi.testclient import TestClient
+
+import cellfakes as cf
+from controller.api.app import ApiSettings, build_api, close_api
+from controller.api.auth import TokenStore
+from controller.cell import CellController, CellState
+from controller.cell_states import allowed_events
+from controller.config import parse_config
+from controller.store import Store
+
+OP = "operator-token-0123456789abcdef"
+BASE = "http://127.0.0.1:8765"
+
+
+@pytest.fixture
+def served(tmp_path):
+    world = cf.World({"a": (-300.0, 100.0, 10.0), "b": (300.0, -100.0, 40.0), "c": (0.0, 0.0, 0.0)})
+    config = parse_config({"cell": {"tasks": [{"pick": "a", "place": "b"}]},
+                           "robot": {"control_period_s": cf.PERIOD}})
+    ctl = CellController(config, cf.fake_backend(world), Store(tmp_path / "s.db"),
+                         services=cf.fake_services(world))
+    ctl.calibrate(cf.identity_calibration_rows())
+    app = build_api(ctl, TokenStore({OP: "operator"}),
+                    ApiSettings(jog_lease_s=0.3, tcp_host="127.0.0.1", tcp_port=8765))
+    client = TestClient(app, base_url=BASE, headers={"Authorization": f"Bearer {OP}"})
+    lock = {"X-Deltacell-Lock": client.post("/api/lock", json={"holder": "test"}).json()["lock_id"]}
+    assert client.post("/api/power-on", headers=lock).json()["state"] == "IDLE"
+    yield ctl, client, lock
+    close_api(app)
+    ctl.shutdown()
+
+
+def _x_mm(ctl) -> float:
+    return ctl.backend.bus.read().axes[0].position_deg * 10  # cellfakes: x = 10 q0
+
+
+def _wait_idle(ctl, timeout_s=20.0) -> None:
+    deadline = time.monotonic() + timeout_s
+    while ctl.state is not CellState.IDLE and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert ctl.state is CellState.IDLE, ctl.status()
+
+
+def test_a_jog_step_stops_short_when_its_holder_stops_renewing(served):
+    ctl, client, lock = served
+    r = client.post("/api/jog", json={"mode": "cartesian", "axis": "x", "delta": 300.0, "speed": 50.0},
+                    headers=lock)  # ~6 s of motion, the lease is 0.3 s
+    assert r.status_code == 200 and r.json()["result"]["duration_s"] > 5.0
+    _wait_idle(ctl)  # nobody renews: the hold-to-run watchdog cuts the step
+    x = _x_mm(ctl)
+    assert 0.0 < x < 290.0
+    speeds = np.linalg.norm(np.diff(np.array(ctl.backend.bus.history)[:, :3], axis=0), axis=1) * 10 / cf.PERIOD
+    assert speeds[-1] < 2.0  # it decelerated to rest, no jump
+
+
+def test_a_renewed_jog_step_runs_to_its_end(served):
+    ctl, client, lock = served
+    r = client.post("/api/jog", json={"mode": "cartesian", "axis": "x", "delta": 30.0, "speed": 50.0},
+                    headers=lock)  # ~0.7 s, longer than the lease
+    jog_id = r.json()["jog_id"]
+    while ctl.state is CellState.JOG:
+        client.post("/api/jog/renew", json={"jog_id": jog_id}, headers=lock)
+        time.sleep(0.05)
+    _wait_idle(ctl)
+    assert _x_mm(ctl) == pytest.approx(30.0, abs=1e-6)
+
+
+def test_status_snapshots_are_consistent_and_never_go_back_during_a_cycle(served):
+    ctl, client, lock = served
+    assert client.post("/api/start", headers=lock).status_code == 200
+    # a poll after a command's answer never shows the state from before it (the cycle takes seconds)
+    assert client.get("/api/status").json()["state"] != "IDLE"
+    seen, last = set(), (-1, 0.0)
+    deadline = time.monotonic() + 30.0
+    while time.monotonic() < deadline:
+        body = client.get("/api/status").json()
+        state = CellState(body["state"])
+        seen.add(state)
+        assert body["allowed"] == [e.value for e in allowed_events(state)]  # one consistent moment
+        assert body["lock"]["held"] is True and body["instance"]
+        assert (body["seq"], body["time"]) >= last  # never an older snapshot after a newer one
+        last = (body["seq"], body["time"])
+        if state is CellState.IDLE and not ctl.busy():
+            break
+    assert ctl.wait(30) is CellState.IDLE
+    assert {CellState.EXECUTE, CellState.IDLE} <= seen
+    final = client.get("/api/status").json()
+    assert final["state"] == "IDLE" and final["counters"] == ctl.status()["counters"]
+    assert final["counters"]["cycles_done"] == 1
