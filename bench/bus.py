@@ -1,7 +1,7 @@
 """CANopen bus loop timing: four CiA 402 axes at a 2 ms SYNC while vision and planning run.
 
     python bench/bus.py [--seconds 60] [--axes 4] [--period-ms 2] [--drives process|thread]
-                        [--load vision,planning | none] [--out bench/out]
+                        [--load vision,planning | none] [--probes python,c | none] [--out bench/out]
 
 The real driver (drivers.cia402) streams a triangle wave to every axis for
 --seconds. The emulated drives run in their own process (`deltacell sim-cell`
@@ -16,6 +16,17 @@ SYNC-to-SYNC interval error, missed cycles, setpoint-to-feedback latency (from
 the cycle that sends a setpoint to the TPDO in which the drive reports it as its
 demand: one SYNC to apply it plus transport), the worst-case bus load of the
 cycle at 1 Mbit/s, and the work the load threads got done. PNG: bus_timing.png.
+
+A missed cycle is a SYNC not sent within one period of its due time
+(drivers.cia402.realtime.CycleTimer): a wake-up 15 ms late at 2 ms misses 7.
+Also printed: the stall episodes (wake-ups a period or more late) and the
+bus process's timed garbage collections. To separate what the bus path adds
+from what the machine does, --probes runs, over the same seconds, bare
+periodic loops with no CAN on them in processes of their own at the bus loop's
+priority: "python" (the same CycleTimer, gc off, memory locked) and "c"
+(bench/periodic_probe.c, clock_nanosleep to absolute deadlines; built with cc
+when one is installed). Their missed cycles are the platform's (kernel,
+hypervisor, other real-time work), not the bus loop's.
 """
 from __future__ import annotations
 
@@ -23,6 +34,7 @@ import argparse
 import json
 import os
 import random
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -95,6 +107,60 @@ def planning_load(stop: threading.Event, counter: list[int]) -> None:
 LOADS = {"vision": vision_load, "planning": planning_load}
 
 
+# ----------------------------------------------------------------- platform probes
+def bare_loop(seconds: float, period_s: float) -> dict:
+    """The bus loop's timer alone (no CAN, no GIL sharing): SCHED_FIFO, gc off, memory locked."""
+    import gc
+
+    from drivers.cia402.realtime import BUS_LOOP_PRIORITY, CycleTimer, lock_memory, promote_current_thread
+
+    gc.disable()
+    realtime = promote_current_thread(BUS_LOOP_PRIORITY)
+    locked = lock_memory()
+    n = int(seconds / period_s)
+    late = np.zeros(n)
+    timer = CycleTimer(period_s, spin_s=0.0)  # no spin: only stalls of a period or more are of interest here
+    stalls = []
+    for i in range(n):
+        late[i] = timer.wait()
+        if late[i] >= period_s:
+            stalls.append((timer.due, float(late[i])))
+    ms = late * 1000.0
+    return {"cycles": n, "missed": timer.missed, "median_ms": float(np.median(ms)),
+            "p99_ms": float(np.percentile(ms, 99)), "max_ms": float(ms.max()), "fifo": realtime, "mlock": locked,
+            "stalls": stalls}
+
+
+def start_probes(names: list[str], seconds: float, period_s: float, out: Path) -> dict[str, subprocess.Popen]:
+    procs = {}
+    for name in names:
+        if name == "python":
+            cmd = [sys.executable, str(Path(__file__).resolve()), "--bare-loop", "--seconds", str(seconds),
+                   "--period-ms", str(period_s * 1000.0)]
+        elif name == "c":
+            binary = out / "periodic_probe"
+            source = ROOT / "bench" / "periodic_probe.c"
+            cc = shutil.which("cc") or shutil.which("gcc")
+            if cc is None:
+                print("probe 'c': no C compiler, skipped")
+                continue
+            out.mkdir(parents=True, exist_ok=True)
+            subprocess.run([cc, "-O2", "-o", str(binary), str(source)], check=True)
+            from drivers.cia402.realtime import BUS_LOOP_PRIORITY
+
+            cmd = [str(binary), str(seconds), str(BUS_LOOP_PRIORITY), "0", str(int(period_s * 1e9))]
+        else:
+            raise SystemExit(f"--probes: unknown probe {name!r} (python, c)")
+        procs[name] = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, text=True)
+    return procs
+
+
+def coinciding(stalls: list, reference: list, slack_s: float) -> int:
+    """How many of ``stalls`` (due time s, lateness s) overlap a stall in ``reference`` (within ``slack_s``)."""
+    spans = [(t - slack_s, t + late + slack_s) for t, late in reference]
+    return sum(any(a <= t + late and t <= b for a, b in spans) for t, late in stalls)
+
+
 # ----------------------------------------------------------------- drives
 def start_drive_process(config_path: Path) -> tuple[subprocess.Popen, dict]:
     proc = subprocess.Popen([sys.executable, "-m", "controller.cli", "sim-cell", "--no-chuck", "--json",
@@ -129,8 +195,13 @@ def main() -> int:
     ap.add_argument("--loop", choices=("process", "thread"), default="process",
                     help="the driver's bus loop in its own process or in a thread of this one")
     ap.add_argument("--load", default="vision,planning", help="comma list of vision, planning; or none")
+    ap.add_argument("--probes", default="python,c", help="comma list of python, c (bare periodic loops); or none")
     ap.add_argument("--out", type=Path, default=ROOT / "bench" / "out")
+    ap.add_argument("--bare-loop", action="store_true", help=argparse.SUPPRESS)  # the python probe's process
     args = ap.parse_args()
+    if args.bare_loop:
+        print(json.dumps(bare_loop(args.seconds, args.period_ms / 1000.0)))
+        return 0
     from tqdm import tqdm
 
     from drivers.cia402 import open_motion_bus
@@ -165,6 +236,9 @@ def main() -> int:
         time.sleep(1.0)  # let the load threads reach their steady state
         before = bus.timing()
         bus.start_latency_probe(0)
+        probe_names = [name for name in args.probes.split(",") if name and name != "none"]
+        window_start = time.monotonic()
+        probes = start_probes(probe_names, args.seconds, period, args.out)
         chunk = int(1.0 / period)
         wave = triangle(int(args.seconds / period) + 2 * chunk, args.axes, period)
         position = 0
@@ -181,6 +255,7 @@ def main() -> int:
                 time.sleep(0.1)
                 bar.update(int(time.monotonic() - t0) - bar.n)
         after = bus.timing()
+        probe_results = {name: json.loads(p.communicate(timeout=120)[0] or "{}") for name, p in probes.items()}
         cycles = after.cycles - before.cycles
         lateness = after.lateness_s[before.cycles:after.cycles] * 1000.0
         missed = after.missed - before.missed
@@ -197,11 +272,23 @@ def main() -> int:
             proc.terminate()
             proc.wait(timeout=10)
     intervals = np.abs(np.diff(lateness)) if len(lateness) > 1 else np.array([])
-    print(f"\n{args.axes} axes, SYNC {args.period_ms:g} ms, {cycles} cycles in {args.seconds:g} s, "
+    print(f"\n{args.axes} axes, SYNC {args.period_ms:g} ms, {cycles} cycles ({cycles * period:.1f} s), "
           f"drives: {args.drives}, bus loop: {args.loop}, load: {', '.join(loads) or 'none'}")
     print(f"SYNC lateness vs ideal grid (ms):   {percentiles(lateness)}")
     print(f"SYNC interval error |dt - T| (ms):  {percentiles(intervals)}")
-    print(f"missed cycles:                      {missed}")
+    print(f"missed cycles:                      {missed}  (a SYNC not sent within one period of its due time)")
+    stalls = [s for s in after.stalls if s[0] >= window_start]
+    print(f"stall episodes (>= 1 period late):  {len(stalls)}"
+          + (": " + ", ".join(f"{t - window_start:.1f} s {late * 1e3:.1f} ms" for t, late in stalls[:12]) if stalls else "")
+          + (" ..." if len(stalls) > 12 else ""))
+    gc_ms = after.gc_pauses_s * 1000.0
+    print(f"bus process gc pauses (ms):         {percentiles(gc_ms)}  ({len(gc_ms)} collections)")
+    for name, r in probe_results.items():
+        if r:
+            shared = coinciding(stalls, r["stalls"], period)
+            print(f"bare loop '{name}' (same {args.seconds:g} s):   lateness median {r['median_ms']:.3f}  "
+                  f"p99 {r['p99_ms']:.3f}  max {r['max_ms']:.3f} ms, missed {r['missed']} of {r['cycles']}, "
+                  f"{len(r['stalls'])} stall episodes; {shared} of the bus loop's {len(stalls)} coincide with one")
     print(f"setpoint-to-feedback latency (ms):  {percentiles(latency)}  ({len(latency)} matched)")
     print(f"worst-case bus load at 1 Mbit/s:    {load * 100:.1f} %")
     for name in loads:

@@ -2,7 +2,7 @@
 
 A concrete camera implements ``_open`` (raise DriverConfigError when the
 camera cannot be used: nothing moves), ``_grab`` (one image, or DriverError)
-and ``_close``. ``capture`` checks each image with ``frame_problem``: a
+and ``_close``; the lifecycle is ``drivers.lifecycle.LatchedLifecycle``. ``capture`` checks each image with ``frame_problem``: a
 malformed or torn frame raises ``CorruptFrame`` (transient, not latched);
 any other DriverError from ``_grab`` latches the camera's fault until
 ``recover()``.
@@ -10,12 +10,12 @@ any other DriverError from ``_grab`` latches the camera's fault until
 from __future__ import annotations
 
 import abc
-import threading
 import time
 
 import numpy as np
 
-from drivers.interfaces import Camera, DriverError, Frame, LifecycleState
+from drivers.interfaces import Camera, DriverError, Frame
+from drivers.lifecycle import LatchedLifecycle
 
 #: exactly-zero rows at the bottom, at least this fraction of the height: a torn transfer (zero-filled buffer)
 TORN_ROWS_FRACTION = 0.05
@@ -44,7 +44,7 @@ def frame_problem(image: object, size_px: tuple[int, int] | None = None) -> str 
     return None
 
 
-class CameraBase(Camera):
+class CameraBase(LatchedLifecycle, Camera):
     """Lifecycle, fault latch and frame numbering for a camera; subclasses open, grab and close."""
 
     #: names the camera in messages, e.g. "camera.device '0'"
@@ -53,79 +53,22 @@ class CameraBase(Camera):
     size_px: tuple[int, int] | None = None
 
     def __init__(self) -> None:
-        self._state = LifecycleState.UNCONFIGURED
-        self._fault: str | None = None
+        super().__init__()
         self._sequence = 0
-        self._lock = threading.Lock()
-
-    @abc.abstractmethod
-    def _open(self) -> None:
-        """Open and check the source; DriverConfigError when it cannot be used."""
 
     @abc.abstractmethod
     def _grab(self) -> np.ndarray | Frame:
         """One image; DriverError when the source fails. A Frame keeps its own sequence and timestamp."""
 
-    def _close(self) -> None:
-        """Release the source (default: nothing to release)."""
-
-    @property
-    def lifecycle_state(self) -> LifecycleState:
-        return self._state
-
-    def configure(self) -> None:
-        with self._lock:
-            if self._state in (LifecycleState.UNCONFIGURED, LifecycleState.FINALIZED):
-                self._open()
-                self._fault = None
-                self._state = LifecycleState.INACTIVE
-
-    def activate(self) -> None:
-        with self._lock:
-            if self._state is not LifecycleState.INACTIVE and self._state is not LifecycleState.ACTIVE:
-                raise DriverError(f"{self.name}: cannot activate in state {self._state.value}")
-            self._state = LifecycleState.ACTIVE
-
-    def deactivate(self) -> None:
-        with self._lock:
-            if self._state is LifecycleState.ACTIVE:
-                self._state = LifecycleState.INACTIVE
-
-    def shutdown(self) -> None:
-        with self._lock:
-            self._close()
-            self._state = LifecycleState.FINALIZED
-
-    def error(self) -> str | None:
-        return self._fault
-
-    def recover(self) -> None:
-        """Reopen the source and clear the fault; DriverError while it still cannot be opened."""
-        with self._lock:
-            if self._state in (LifecycleState.UNCONFIGURED, LifecycleState.FINALIZED):
-                raise DriverError(f"{self.name}: not configured")
-            if self._fault is not None:
-                self._close()
-                try:
-                    self._open()
-                except DriverError as exc:
-                    raise DriverError(str(exc)) from None
-            self._fault = None
-            self._state = LifecycleState.INACTIVE
-
     def capture(self) -> Frame:
         with self._lock:
-            if self._fault is not None:
-                raise DriverError(f"{self.name}: fault latched ({self._fault}); recover() first")
-            if self._state is not LifecycleState.ACTIVE:
-                raise DriverError(f"{self.name}: cannot capture in state {self._state.value}")
+            self._require_ready("capture")
             try:
                 image = self._grab()
             except CorruptFrame:
                 raise
             except DriverError as exc:
-                self._fault = str(exc)
-                self._state = LifecycleState.ERROR
+                self._latch(str(exc))
                 raise
             stamp = time.monotonic()
             given = image if isinstance(image, Frame) else None

@@ -12,7 +12,6 @@ reopens the port and says HELLO again.
 from __future__ import annotations
 
 import termios
-import threading
 import time
 
 import serial
@@ -20,6 +19,7 @@ import serial
 from controller.config import ChuckConfig
 from drivers import chuck_protocol as proto
 from drivers.interfaces import Chuck, ChuckState, DriverConfigError, DriverError, LifecycleState
+from drivers.lifecycle import LatchedLifecycle
 
 #: what pyserial raises when a tty vanishes under it (termios.error is no OSError)
 _PORT_ERRORS = (serial.SerialException, OSError, termios.error)
@@ -35,12 +35,14 @@ class ChuckNak(DriverError):
         self.code = code
 
 
-class SerialChuck(Chuck):
+class SerialChuck(LatchedLifecycle, Chuck):
     """``drivers.interfaces.Chuck`` over the line protocol on a tty (pyserial)."""
 
     def __init__(self, config: ChuckConfig, port: str | None = None) -> None:
         """From ``[chuck]``; ``port`` overrides ``config.port`` (e.g. the emulator's tty)."""
+        super().__init__()
         self.port = port or config.port
+        self.name = f"chuck {self.port}"
         self.baudrate = config.baudrate
         self.timeout_s = config.timeout_s  # per attempt
         self.retries = config.retries
@@ -50,10 +52,7 @@ class SerialChuck(Chuck):
         self.protocol = config.protocol
         self._serial: serial.Serial | None = None
         self._rx = proto.LineBuffer()
-        self._lock = threading.RLock()
         self._seq = 0
-        self._state = LifecycleState.UNCONFIGURED
-        self._fault: str | None = None
         self._commanded = "none"
         self._holding = False  # a grip was confirmed and not released since
         self.device_name = ""
@@ -61,61 +60,23 @@ class SerialChuck(Chuck):
         self.retries_sent = 0
         self.lines_dropped = 0
 
-    # ------------------------------------------------------------ lifecycle
-    @property
-    def lifecycle_state(self) -> LifecycleState:
-        return self._state
+    # ------------------------------------------------------------ lifecycle (LatchedLifecycle)
+    def _open(self) -> None:
+        """Open the port and check the device answers HELLO."""
+        if self.protocol != "line":
+            raise DriverConfigError(f"chuck.protocol {self.protocol!r}: SerialChuck speaks the 'line' protocol only")
+        try:
+            self._serial = serial.Serial(self.port, self.baudrate, timeout=_READ_SLICE_S, write_timeout=1.0)
+        except (*_PORT_ERRORS, ValueError) as exc:
+            raise DriverConfigError(f"chuck.port {self.port!r}: cannot open: {exc}") from None
+        self._rx.clear()
+        self._hello()
 
-    def configure(self) -> None:
-        """Open the port and check the device answers HELLO; DriverConfigError otherwise."""
-        with self._lock:
-            if self._state not in (LifecycleState.UNCONFIGURED, LifecycleState.FINALIZED):
-                return
-            if self.protocol != "line":
-                raise DriverConfigError(f"chuck.protocol {self.protocol!r}: SerialChuck speaks the 'line' protocol only")
-            self._fault = None
-            try:
-                self._open()
-                self._hello()
-            except DriverError as exc:
-                self._close()
-                raise DriverConfigError(str(exc)) from None
-            self._state = LifecycleState.INACTIVE
+    def _on_activate(self) -> None:
+        self._status()  # the device answers and its reading parses
 
-    def activate(self) -> None:
-        with self._lock:
-            self._require(LifecycleState.INACTIVE, LifecycleState.ACTIVE)
-            self._status()  # the device answers and its reading parses
-            self._state = LifecycleState.ACTIVE
-
-    def deactivate(self) -> None:
-        with self._lock:
-            if self._state is LifecycleState.ACTIVE:
-                self._state = LifecycleState.INACTIVE
-
-    def shutdown(self) -> None:
-        with self._lock:
-            self._close()
-            self._state = LifecycleState.FINALIZED
-
-    def error(self) -> str | None:
-        return self._fault
-
-    def recover(self) -> None:
-        """Reopen the port, HELLO again and clear the latched fault; DriverError while the cause persists."""
-        with self._lock:
-            if self._state in (LifecycleState.UNCONFIGURED, LifecycleState.FINALIZED):
-                raise DriverError(f"chuck {self.port}: not configured")
-            self._close()
-            try:
-                self._open()
-                self._hello()
-            except DriverError as exc:
-                self._close()
-                raise DriverError(str(exc)) from None  # a runtime fault now, not a configuration error
-            self._fault = None
-            self._holding = False
-            self._state = LifecycleState.INACTIVE
+    def _on_recover(self) -> None:
+        self._holding = False
 
     # ------------------------------------------------------------ commands
     def grip(self, timeout_s: float = 0.5) -> ChuckState:
@@ -127,7 +88,7 @@ class SerialChuck(Chuck):
             self._holding = False
         done, state = self._wait(lambda s: s.vacuum_kpa >= self.grip_vacuum_kpa, timeout_s)
         if not done:
-            raise DriverError(f"chuck {self.port}: grip not confirmed: vacuum {state.vacuum_kpa:.1f} kPa "
+            raise DriverError(f"{self.name}: grip not confirmed: vacuum {state.vacuum_kpa:.1f} kPa "
                               f"below {self.grip_vacuum_kpa:.1f} kPa after {timeout_s:.2f} s (no part?)")
         with self._lock:
             self._holding = self._commanded == "grip"
@@ -142,7 +103,7 @@ class SerialChuck(Chuck):
             self._holding = False
         done, state = self._wait(lambda s: s.vacuum_kpa < self.release_vacuum_kpa, timeout_s)
         if not done:
-            raise DriverError(f"chuck {self.port}: release not confirmed: vacuum still {state.vacuum_kpa:.1f} kPa "
+            raise DriverError(f"{self.name}: release not confirmed: vacuum still {state.vacuum_kpa:.1f} kPa "
                               f"after {timeout_s:.2f} s")
         return state
 
@@ -153,15 +114,6 @@ class SerialChuck(Chuck):
             return self._to_state(self._status())
 
     # ------------------------------------------------------------ internals
-    def _require(self, *states: LifecycleState) -> None:
-        if self._state not in states:
-            raise DriverError(f"chuck {self.port}: not possible in state {self._state.value}")
-
-    def _require_ready(self) -> None:
-        if self._fault is not None:
-            raise DriverError(f"chuck {self.port}: fault latched ({self._fault}); recover() first")
-        self._require(LifecycleState.ACTIVE)
-
     def _to_state(self, status: proto.Status) -> ChuckState:
         # a confirmed grip holds down to the lower hold threshold, so a reading hovering
         # at the grip threshold does not latch a loss
@@ -198,22 +150,9 @@ class SerialChuck(Chuck):
         if len(reply.fields) != 3 or reply.fields[0] != proto.HELLO:
             raise self._latch(f"unexpected HELLO reply {reply.fields}")
         if reply.fields[2] != str(proto.PROTOCOL_VERSION):
-            raise DriverError(f"chuck {self.port}: device {reply.fields[1]!r} speaks protocol version "
+            raise DriverError(f"{self.name}: device {reply.fields[1]!r} speaks protocol version "
                               f"{reply.fields[2]}, expected {proto.PROTOCOL_VERSION}")
         self.device_name = reply.fields[1]
-
-    def _latch(self, cause: str) -> DriverError:
-        self._fault = cause
-        if self._state is not LifecycleState.UNCONFIGURED:
-            self._state = LifecycleState.ERROR
-        return DriverError(f"chuck {self.port}: {cause}")
-
-    def _open(self) -> None:
-        try:
-            self._serial = serial.Serial(self.port, self.baudrate, timeout=_READ_SLICE_S, write_timeout=1.0)
-        except (*_PORT_ERRORS, ValueError) as exc:
-            raise DriverConfigError(f"chuck.port {self.port!r}: cannot open: {exc}") from None
-        self._rx.clear()
 
     def _close(self) -> None:
         if self._serial is not None:
@@ -253,7 +192,7 @@ class SerialChuck(Chuck):
                 if code == proto.NakCode.BAD_CHECKSUM:
                     continue  # our frame was corrupted on the line: send it again
                 name = proto.NakCode(code).name if code in proto.NakCode._value2member_map_ else "unknown"
-                raise ChuckNak(f"chuck {self.port}: {verb} refused: NAK {code} ({name})", code)
+                raise ChuckNak(f"{self.name}: {verb} refused: NAK {code} ({name})", code)
             return reply
         garbled = self.lines_dropped - dropped_before
         raise self._latch(f"no reply to {verb} after {self.retries + 1} attempts of {self.timeout_s:.3f} s"

@@ -12,6 +12,8 @@ if even that fails).
 """
 from __future__ import annotations
 
+import collections
+import dataclasses
 import gc
 import os
 import secrets
@@ -28,7 +30,7 @@ import numpy as np
 
 from drivers.cia402.cyclic import LatencyProbe, LoopStats
 from drivers.cia402.motion_bus import AxisSpec, BusSpec, CiA402MotionBus
-from drivers.cia402.realtime import RPC_PRIORITY, promote_current_thread
+from drivers.cia402.realtime import RPC_PRIORITY, lock_memory, promote_current_thread
 from drivers.interfaces import BusState, DriverError, LifecycleState, MotionBus
 
 CALL_TIMEOUT_S = 60.0
@@ -48,12 +50,16 @@ def _serve(conn) -> None:
     # from the command thread, every GC_INTERVAL_S, over what was allocated since the set-up
     # (frozen after configure/activate, so a pass scans little)
     gc.disable()
+    lock_memory()  # no page faults on the bus path (best effort: needs CAP_IPC_LOCK)
     bus = CiA402MotionBus(axes, spec, **options)
+    gc_pauses = collections.deque(maxlen=1024)  # seconds each timed collection held the GIL
     last_gc = time.monotonic()
     try:
         while True:
             if time.monotonic() - last_gc >= GC_INTERVAL_S:
+                t = time.perf_counter()
                 gc.collect()
+                gc_pauses.append(time.perf_counter() - t)
                 last_gc = time.monotonic()
             if not conn.poll(GC_INTERVAL_S):
                 continue
@@ -62,7 +68,7 @@ def _serve(conn) -> None:
             except (EOFError, OSError):
                 break  # the controller is gone
             try:
-                conn.send((True, _dispatch(bus, method, args)))
+                conn.send((True, _dispatch(bus, method, args, gc_pauses)))
             except Exception as exc:  # noqa: BLE001 - every failure goes back to the caller
                 error = exc if isinstance(exc, DriverError) else DriverError(f"motion bus {method}: {exc}")
                 try:
@@ -77,11 +83,12 @@ def _serve(conn) -> None:
         bus.shutdown()
 
 
-def _dispatch(bus: CiA402MotionBus, method: str, args: tuple):
+def _dispatch(bus: CiA402MotionBus, method: str, args: tuple, gc_pauses: Sequence[float] = ()):
     if method == "lifecycle_state":
         return bus.lifecycle_state
     if method == "timing":
-        return bus.loop.stats() if bus.loop is not None else LoopStats()
+        stats = bus.loop.stats() if bus.loop is not None else LoopStats()
+        return dataclasses.replace(stats, gc_pauses_s=np.array(gc_pauses, dtype=float))
     if method == "probe":
         if bus.loop is not None:
             bus.loop.probe = LatencyProbe(*args)

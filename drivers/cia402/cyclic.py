@@ -8,8 +8,9 @@ and checks the watchdogs (heartbeat consumer, TPDO freshness, following error,
 drive faults). Any fault latches: every axis gets a quick-stop controlword on
 the next cycle and the queue empties.
 
-Timing: sleep until shortly before the deadline, then spin on
-``time.perf_counter``; a late wake-up by more than a period counts missed cycles.
+Timing: ``realtime.CycleTimer`` sleeps to an absolute deadline shortly before
+the SYNC is due, then spins to it; a SYNC not sent within one period of its due
+time is a missed cycle (counted, skipped; the grid is kept).
 """
 from __future__ import annotations
 
@@ -24,7 +25,8 @@ import numpy as np
 
 from drivers.cia402 import state_machine as sm
 from drivers.cia402.boot import HeartbeatMonitor
-from drivers.cia402.realtime import BUS_LOOP_PRIORITY, CAN_RECEIVE_PRIORITY, PromoteOnce, promote_current_thread
+from drivers.cia402.realtime import (BUS_LOOP_PRIORITY, CAN_RECEIVE_PRIORITY, CycleTimer, PromoteOnce,
+                                     promote_current_thread)
 from drivers.cia402.sdo_config import PositionScale
 from drivers.interfaces import DriveState
 
@@ -73,6 +75,8 @@ class LoopStats:
     missed: int = 0
     lateness_s: np.ndarray = field(default_factory=lambda: np.zeros(0))  # wake-up after each SYNC deadline
     latency_s: np.ndarray = field(default_factory=lambda: np.zeros(0))  # setpoint-to-feedback (LatencyProbe)
+    gc_pauses_s: np.ndarray = field(default_factory=lambda: np.zeros(0))  # the bus process's timed collections
+    stalls: tuple[tuple[float, float], ...] = ()  # (due time, time.monotonic; lateness) of wake-ups >= 1 period late
 
 
 class LatencyProbe:
@@ -133,6 +137,7 @@ class CyclicLoop:
         self.monitor_states = False  # axes are expected to be OPERATION ENABLED
         self.expect_operational = False  # nodes are expected in NMT OPERATIONAL (after NMT start)
         self._lateness = np.zeros(history)
+        self._stalls: collections.deque[tuple[float, float]] = collections.deque(maxlen=1024)
         self._queue: collections.deque[np.ndarray] = collections.deque()
         self._head = 0
         self.queued = 0
@@ -168,7 +173,7 @@ class CyclicLoop:
     def stats(self) -> LoopStats:
         n = min(self.cycle, len(self._lateness))
         latency = np.array(self.probe.samples) if self.probe is not None else np.zeros(0)
-        return LoopStats(self.cycle, self.missed, self._lateness[:n].copy(), latency)
+        return LoopStats(self.cycle, self.missed, self._lateness[:n].copy(), latency, stalls=tuple(self._stalls))
 
 
     def _send(self, msg: can.Message) -> None:
@@ -183,26 +188,17 @@ class CyclicLoop:
     def _run(self) -> None:
         if self.realtime_priority is not None:
             promote_current_thread(self.realtime_priority)
-        period, spin = self.period_s, self.spin_s
-        clock, sleep = time.perf_counter, time.sleep
-        deadline = clock()
+        timer = CycleTimer(self.period_s, self.spin_s)
+        missed_before = self.missed  # counted over every run of the loop
         history = len(self._lateness)
         while not self._stop.is_set():
-            deadline += period
-            remaining = deadline - clock()
-            if remaining > spin:
-                sleep(remaining - spin)
-            while clock() < deadline:
-                pass
-            now = clock()
-            late = now - deadline
-            if late >= period:
-                skipped = int(late // period)
-                self.missed += skipped
-                deadline += skipped * period
+            late = timer.wait()
+            t_sync = time.perf_counter()
+            if late >= timer.period_s:
+                self._stalls.append((timer.due, late))
+                self.missed = missed_before + timer.missed
             self._lateness[self.cycle % history] = late
             self._send(self._sync)
-            t_sync = now
             self._send_setpoints()
             if self.cycle % self._hb_every == 0:
                 self._send(self._heartbeat)

@@ -1,13 +1,20 @@
-"""Real-time scheduling for the threads on the bus path (Linux SCHED_FIFO; a no-op without the right)."""
+"""Real-time scheduling for the threads on the bus path (Linux SCHED_FIFO; a no-op without the right),
+memory locking, and the bus loop's absolute-deadline cycle timer."""
 from __future__ import annotations
 
+import ctypes
+import ctypes.util
 import os
 import threading
+import time
 
 BUS_LOOP_PRIORITY = 50
 CAN_RECEIVE_PRIORITY = 45
 EMULATOR_PRIORITY = 40
 RPC_PRIORITY = 30  # the bus process's command thread
+
+_MCL_CURRENT, _MCL_FUTURE = 1, 2
+_CLOCK_MONOTONIC, _TIMER_ABSTIME = 1, 1
 
 
 def promote_current_thread(priority: int) -> bool:
@@ -23,6 +30,24 @@ def promote_current_thread(priority: int) -> bool:
         return False
 
 
+def _libc() -> ctypes.CDLL | None:
+    name = ctypes.util.find_library("c")
+    try:
+        return ctypes.CDLL(name, use_errno=True) if name else None
+    except OSError:
+        return None
+
+
+def lock_memory() -> bool:
+    """mlockall(MCL_CURRENT | MCL_FUTURE): no page of this process is paged out or faulted in
+    lazily later (a page fault on the bus path costs a trip through the kernel). False where not
+    permitted (needs CAP_IPC_LOCK or a large enough RLIMIT_MEMLOCK) or not Linux."""
+    libc = _libc()
+    if libc is None or not hasattr(libc, "mlockall"):
+        return False
+    return libc.mlockall(_MCL_CURRENT | _MCL_FUTURE) == 0
+
+
 class PromoteOnce:
     """A CAN callback that promotes the thread it first runs in (a python-can Notifier's thread)."""
 
@@ -35,3 +60,63 @@ class PromoteOnce:
         if ident not in self._done:
             self._done.add(ident)
             promote_current_thread(self.priority)
+
+
+class _Timespec(ctypes.Structure):
+    _fields_ = [("tv_sec", ctypes.c_long), ("tv_nsec", ctypes.c_long)]
+
+
+class CycleTimer:
+    """Wakes on the absolute grid ``start + k * period_s`` (seconds, ``time.monotonic`` clock).
+
+    ``wait()`` sleeps until ``spin_s`` before the next due time, then spins on the clock to it.
+    The sleep is libc's ``clock_nanosleep(CLOCK_MONOTONIC, TIMER_ABSTIME)`` where available
+    (a preemption between reading the clock and going to sleep does not lengthen the sleep,
+    as it would with ``time.sleep``'s relative timeout), ``time.sleep`` otherwise; ctypes
+    releases the GIL for the call.
+
+    A missed cycle is a due time that passed by a whole period or more before the loop woke:
+    its SYNC was not sent within one period of when it was due. Those cycles are skipped
+    (counted in ``missed``, the grid kept), and the loop goes on with the next due time.
+    """
+
+    def __init__(self, period_s: float, spin_s: float = 0.0004, absolute_sleep: bool = True) -> None:
+        self.period_s, self.spin_s = period_s, spin_s
+        self.missed = 0
+        self.deadline = time.monotonic()  # the grid: the next wait() is due one period after it
+        self.due = self.deadline  # the due time of the last wait(), before any skip
+        libc = _libc() if absolute_sleep else None
+        self._nanosleep = getattr(libc, "clock_nanosleep", None) if libc is not None else None
+        self._ts = _Timespec()
+        self._ts_ref = ctypes.byref(self._ts)
+
+    @property
+    def absolute(self) -> bool:
+        """True when the sleep goes to an absolute deadline (clock_nanosleep)."""
+        return self._nanosleep is not None
+
+    def wait(self) -> float:
+        """Block until the next due time; how late the wake-up was (s, raw, before any skip)."""
+        period, clock = self.period_s, time.monotonic
+        self.deadline += period
+        deadline = self.due = self.deadline
+        wake = deadline - self.spin_s
+        if self._nanosleep is not None:
+            if wake > clock():
+                ts = self._ts
+                ts.tv_sec = int(wake)
+                ts.tv_nsec = int((wake - ts.tv_sec) * 1e9)
+                self._nanosleep(_CLOCK_MONOTONIC, _TIMER_ABSTIME, self._ts_ref, None)
+        else:
+            remaining = wake - clock()
+            if remaining > 0:
+                time.sleep(remaining)
+        now = clock()
+        while now < deadline:
+            now = clock()
+        late = now - deadline
+        if late >= period:
+            skipped = int(late // period)
+            self.missed += skipped
+            self.deadline += skipped * period
+        return late
