@@ -133,3 +133,65 @@ def test_hog_vector_matches_skimage_hog(seed):
     got = F.hog_vector(crop)
     assert got.shape == expected.shape
     assert np.allclose(got, expected, atol=1e-6)  # skimage sums its cells in float32
+
+
+def test_features_of_several_parts_equal_each_part_alone():
+    img, view = draw_part(L_SHAPE, 20.0, size=300)
+    img2, view2 = draw_part(T_SHAPE, 140.0, True, stripes=False, seed=4, size=300)
+    # both parts on one background (darker parts on the same light table): the T moved 90 px right
+    both = np.minimum(img, np.roll(img2, 90, axis=1))
+    shifted = F.PartView((view2.centroid_px[0] + 90, view2.centroid_px[1]), view2.radius_px,
+                         view2.contour_px + [90, 0], np.roll(view2.mask, 90, axis=1))
+    batch = F.features_of(both, [view, shifted, view])
+    assert batch.shape == (3, F.feature_length())
+    for row, v in zip(batch, (view, shifted, view)):
+        assert np.array_equal(row, F.part_features(both, v))
+    assert not np.allclose(batch[0], batch[1])
+    assert F.features_of(both, []).shape == (0, F.feature_length())
+
+
+def test_glcm_vector_is_skimage_graycomatrix_over_the_material():
+    from skimage.feature import graycomatrix
+
+    rng = np.random.default_rng(3)
+    crop = cv2.GaussianBlur(rng.integers(0, 256, (F.GLCM_CROP_PX,) * 2).astype(np.uint8), (3, 3), 0.8)
+    inside = np.zeros(crop.shape, bool)
+    inside[5:40, 8:44] = True
+    inside[20:25, 20:30] = False  # a hole
+    levels = (crop.astype(np.uint16) * F.GLCM_LEVELS // 256).astype(np.uint8) + 1
+    levels[~inside] = 0
+    p = graycomatrix(levels, list(F.GLCM_DISTANCES), [math.radians(a) for a in F.GLCM_ANGLES_DEG],
+                     levels=F.GLCM_LEVELS + 1, symmetric=True)[1:, 1:].astype(float)
+    p /= p.sum(axis=(0, 1), keepdims=True)
+    assert np.allclose(F.glcm_vector(crop, inside), F.glcm_props(p), rtol=1e-12, atol=1e-14)
+    batch = F.glcm_vectors(np.stack([crop, crop[::-1]]), np.stack([inside, inside[::-1]]))
+    assert np.array_equal(batch[0], F.glcm_vector(crop, inside))
+    assert np.array_equal(batch[1], F.glcm_vector(crop[::-1], inside[::-1]))
+
+
+def test_hog_vectors_of_several_crops_equal_one_at_a_time():
+    rng = np.random.default_rng(7)
+    crops = rng.integers(0, 256, (4, F.HOG_CROP_PX, F.HOG_CROP_PX)).astype(np.uint8)
+    batch = F.hog_vectors(crops)
+    for row, crop in zip(batch, crops):
+        assert np.array_equal(row, F.hog_vector(crop))
+    assert not np.allclose(batch[0], batch[1])
+
+
+@pytest.mark.parametrize("n", [1, 2, 7, 300, 301])
+def test_histogram_median_equals_numpy_median(n):
+    rng = np.random.default_rng(n)
+    image = rng.integers(0, 256, (20, 20)).astype(np.uint8)
+    where = np.zeros(image.shape, bool)
+    where.ravel()[rng.permutation(image.size)[:n]] = True
+    assert F._median_u8(image, where) == np.uint8(np.median(image[where]))
+
+
+def test_extras_mean_and_spread_are_those_of_the_part_pixels():
+    img, view = draw_part(L_SHAPE, 10.0)
+    _, _, crop, inside = F.normalised_crops(img, view)
+    extras = F.extras_vector(view, crop, inside)
+    values = crop[inside].astype(float)
+    assert extras[0] == view.radius_px
+    assert extras[1] == pytest.approx(view.mask.sum() / (math.pi * view.radius_px**2))
+    assert extras[2:] == pytest.approx([values.mean(), values.std()], rel=1e-12)

@@ -125,3 +125,22 @@ def test_fused_needs_fusion_weights(setup, capsys, tmp_path):
     code, _, err = acquire(capsys, root / "ws.png", "--library", lib_dir, "--method", "svm",
                            "--model", tmp_path / "plain.npz")
     assert code == 0, err
+
+
+@pytest.mark.parametrize("method", ["fused", "svm"])
+def test_batch_recogniser_answers_like_the_per_region_one(setup, method):
+    from controller.vision.preprocess import segment
+    from controller.vision.recognition import get_batch_recogniser, get_recogniser
+
+    root, lib_dir, scene = setup
+    library = load_library(lib_dir)
+    regions = segment(scene.image)
+    batch = get_batch_recogniser(method, library, model=root / "model.npz")(regions, scene.image)
+    one = get_recogniser(method, library, model=root / "model.npz")
+    singles = [one(r, scene.image) for r in regions]
+    assert len(batch) == len(regions) == 5
+    for b, s in zip(batch, singles):
+        assert b.label == s.label
+        assert b.score == pytest.approx(s.score, rel=1e-9)
+        assert b.distances == pytest.approx(s.distances, rel=1e-9, abs=1e-12)
+    assert {b.label for b in batch} == set(KNOWN) | ({None} if method == "fused" else set())

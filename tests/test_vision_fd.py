@@ -91,3 +91,17 @@ def test_recogniser_registry(library):
     assert fd(region, None).label == "hook"
     with pytest.raises(UserError, match="unknown recognition method"):
         get_recogniser("magic", library)
+
+
+def test_batch_recogniser_answers_like_the_per_region_one(library):
+    from controller.vision.recognition import get_batch_recogniser
+
+    placements = [Placement(n, (80.0 + 110 * i, 100.0 + 20 * (i % 2)), 40.0 * i, i % 2 == 1)
+                  for i, n in enumerate(("bracket", "gear6", "wedge", "tab_knurl"))]
+    scene = render_scene(placements, (480, 220), seed=3)
+    regions = segment(scene.image)
+    one = get_recogniser("fd", library)
+    batch = get_batch_recogniser("fd", library)(regions, scene.image)
+    assert len(batch) == len(regions) == 4
+    assert batch == [one(r, scene.image) for r in regions]
+    assert get_batch_recogniser("fd", library)([], scene.image) == []

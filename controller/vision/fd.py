@@ -20,7 +20,7 @@ label None (an unknown object, still an obstacle).
 """
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Callable
+from typing import TYPE_CHECKING, Callable, Sequence
 
 import numpy as np
 
@@ -75,21 +75,43 @@ def fd_distances(descriptor: np.ndarray, library: "Library", fd_matrix: np.ndarr
     return {name: float(v) for name, v in zip(library.names, d.tolist())}
 
 
+def fd_distance_matrix(regions: "Sequence[Region]", fd_matrix: np.ndarray) -> np.ndarray:
+    """(n regions, n parts) least-squares FD distances of the regions' contours to the rows of ``fd_matrix``."""
+    if not regions:
+        return np.zeros((0, len(fd_matrix)))
+    desc = np.array([fourier_descriptor(r.contour_px) for r in regions])
+    return ((desc[:, None, :] - fd_matrix[None, :, :]) ** 2).sum(axis=2)
+
+
 def score_of(distance: float) -> float:
     """Calibrated score in [0, 1]: 1 for a perfect match, 0.5 at the rejection threshold."""
     return float(2.0 ** (-distance / FD_REJECT_DISTANCE))
 
 
+def _recognition(dist: dict[str, float]) -> Recognition:
+    best = min(dist, key=dist.get)
+    label = best if dist[best] <= FD_REJECT_DISTANCE else None
+    return Recognition(label, score_of(dist[best]), dist)
+
+
 def recognise_fd(region: "Region", library: "Library", fd_matrix: np.ndarray | None = None) -> Recognition:
     """(label | None, score, per-part distances) for one region."""
-    dist = fd_distances(fourier_descriptor(region.contour_px), library, fd_matrix)
-    best = min(dist, key=dist.get)
-    score = score_of(dist[best])
-    label = best if dist[best] <= FD_REJECT_DISTANCE else None
-    return Recognition(label, score, dist)
+    return _recognition(fd_distances(fourier_descriptor(region.contour_px), library, fd_matrix))
 
 
 def make_recogniser(library: "Library", **_options) -> Callable[["Region", np.ndarray], Recognition]:
     """The FD recogniser bound to a library (the gray image is not needed)."""
     fd_matrix = library.fd_matrix  # stacked once, not per region
     return lambda region, gray: recognise_fd(region, library, fd_matrix)
+
+
+def make_batch_recogniser(library: "Library", **_options
+                          ) -> Callable[["Sequence[Region]", np.ndarray], list[Recognition]]:
+    """``make_recogniser`` for all regions of an image at once (one distance matrix)."""
+    fd_matrix, names = library.fd_matrix, library.names
+
+    def recognise_all(regions, gray):
+        d = fd_distance_matrix(regions, fd_matrix)
+        return [_recognition(dict(zip(names, row))) for row in d.tolist()]
+
+    return recognise_all

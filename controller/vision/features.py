@@ -41,7 +41,7 @@ HOG_CELL_PX = 8
 HOG_BLOCK_CELLS = 2
 HOG_ORIENTATIONS = 9
 GLCM_CROP_PX = 48  # native-scale square (texture keeps its pixel frequency)
-GLCM_LEVELS = 16
+GLCM_LEVELS = 16  # a divisor of 256
 GLCM_DISTANCES = (1, 2)
 GLCM_ANGLES_DEG = (0.0, 45.0, 90.0, 135.0)  # paper offsets [0,1], [-1,1], [-1,0], [-1,-1]
 GLCM_PROPS = ("contrast", "correlation", "energy", "homogeneity")
@@ -141,7 +141,7 @@ def normalised_crops(gray: np.ndarray, view: PartView, *, orient: bool = True
         crop, inside = both[:, :, 0].copy(), both[:, :, 1] >= 128
         outside = ~inside
         if background is None and outside.any() and inside.any():
-            background = np.uint8(np.median(crop[outside]))
+            background = _median_u8(crop, outside)
         if background is not None:
             crop[outside] = background
         crops += [crop, inside]
@@ -155,35 +155,54 @@ def normalised_crops(gray: np.ndarray, view: PartView, *, orient: bool = True
     return crops[0], crops[1], glcm_crop, material.astype(bool) if material.sum() >= 16 else glcm_inside
 
 
-def hog_vector(crop: np.ndarray) -> np.ndarray:
-    """HOG of a HOG_CROP_PX square crop (L2-Hys blocks), float64.
+def _median_u8(image: np.ndarray, where: np.ndarray) -> np.uint8:
+    """``np.uint8(np.median(image[where]))`` of a uint8 image, from its histogram (no sort)."""
+    counts = np.cumsum(cv2.calcHist([image], [0], where.view(np.uint8), [256], [0, 256]).ravel())
+    n = int(counts[-1])
+    upper = int(np.searchsorted(counts, n // 2, side="right"))  # sorted value at index n // 2
+    if n % 2:
+        return np.uint8(upper)
+    lower = int(np.searchsorted(counts, n // 2 - 1, side="right"))
+    return np.uint8((lower + upper) / 2.0)
 
-    The same vector as ``skimage.feature.hog(crop, HOG_ORIENTATIONS, (HOG_CELL_PX,) * 2,
+
+def hog_vectors(crops: np.ndarray) -> np.ndarray:
+    """HOG of n HOG_CROP_PX square crops (n, side, side) (L2-Hys blocks), float64 (n, n_hog).
+
+    Each row is ``skimage.feature.hog(crop, HOG_ORIENTATIONS, (HOG_CELL_PX,) * 2,
     (HOG_BLOCK_CELLS,) * 2, "L2-Hys")`` (tests check it; skimage sums cells in float32, so the
-    two differ by ~1e-8) in whole-array steps: on a 32 px crop skimage spends half its time
-    in a Python loop normalising one block at a time.
+    two differ by ~1e-8), computed for all crops in whole-array steps: on a 32 px crop skimage
+    spends half its time in a Python loop normalising one block at a time.
     """
-    image = crop.astype(np.float64)
+    image = np.asarray(crops, dtype=np.float64)
+    n = image.shape[0]
     g_row, g_col = np.zeros_like(image), np.zeros_like(image)
-    g_row[1:-1, :] = image[2:, :] - image[:-2, :]
-    g_col[:, 1:-1] = image[:, 2:] - image[:, :-2]
+    g_row[:, 1:-1, :] = image[:, 2:, :] - image[:, :-2, :]
+    g_col[:, :, 1:-1] = image[:, :, 2:] - image[:, :, :-2]
     magnitude = np.hypot(g_row, g_col)
     orientation = np.rad2deg(np.arctan2(g_row, g_col)) % 180.0
     # skimage's bin b holds orientations in [b, b + 1) * 180 / n deg
     bins = np.minimum((orientation * (HOG_ORIENTATIONS / 180.0)).astype(np.intp), HOG_ORIENTATIONS - 1)
-    n_cells = crop.shape[0] // HOG_CELL_PX
+    n_cells = image.shape[1] // HOG_CELL_PX
     side = n_cells * HOG_CELL_PX
+    per_crop = n_cells * n_cells * HOG_ORIENTATIONS
     cell = (np.arange(side) // HOG_CELL_PX)
-    index = (cell[:, None] * n_cells + cell[None, :]) * HOG_ORIENTATIONS + bins[:side, :side]
-    hist = np.bincount(index.ravel(), magnitude[:side, :side].ravel(), n_cells * n_cells * HOG_ORIENTATIONS)
-    hist = hist.reshape(n_cells, n_cells, HOG_ORIENTATIONS) / HOG_CELL_PX**2
+    index = ((cell[:, None] * n_cells + cell[None, :]) * HOG_ORIENTATIONS)[None] + bins[:, :side, :side]
+    index += (np.arange(n) * per_crop)[:, None, None]
+    hist = np.bincount(index.ravel(), magnitude[:, :side, :side].ravel(), n * per_crop)
+    hist = hist.reshape(n, n_cells, n_cells, HOG_ORIENTATIONS) / HOG_CELL_PX**2
     n_blocks, b = n_cells - HOG_BLOCK_CELLS + 1, HOG_BLOCK_CELLS
-    blocks = np.stack([hist[r:r + n_blocks, c:c + n_blocks] for r in range(b) for c in range(b)], axis=2)
-    blocks = blocks.reshape(n_blocks, n_blocks, b, b, HOG_ORIENTATIONS)  # (block r, block c, cell r, cell c, bin)
+    blocks = np.stack([hist[:, r:r + n_blocks, c:c + n_blocks] for r in range(b) for c in range(b)], axis=3)
+    blocks = blocks.reshape(n, n_blocks, n_blocks, b, b, HOG_ORIENTATIONS)  # (crop, block r, block c, cell r, cell c, bin)
     eps2 = 1e-10  # skimage's eps = 1e-5, squared
-    blocks = np.minimum(blocks / np.sqrt((blocks**2).sum(axis=(2, 3, 4), keepdims=True) + eps2), 0.2)
-    blocks = blocks / np.sqrt((blocks**2).sum(axis=(2, 3, 4), keepdims=True) + eps2)
-    return blocks.ravel()
+    blocks = np.minimum(blocks / np.sqrt((blocks**2).sum(axis=(3, 4, 5), keepdims=True) + eps2), 0.2)
+    blocks = blocks / np.sqrt((blocks**2).sum(axis=(3, 4, 5), keepdims=True) + eps2)
+    return blocks.reshape(n, -1)
+
+
+def hog_vector(crop: np.ndarray) -> np.ndarray:
+    """HOG of one HOG_CROP_PX square crop (``hog_vectors`` of one)."""
+    return hog_vectors(np.asarray(crop)[None])[0]
 
 
 @functools.lru_cache(maxsize=4)
@@ -194,14 +213,10 @@ def _glcm_weights(levels: int) -> np.ndarray:
     return np.stack([d2, 1.0 / (1.0 + d2), i, j, i * i, j * j, i * j]).reshape(7, -1)
 
 
-def glcm_props(p: np.ndarray) -> np.ndarray:
-    """GLCM_PROPS of normalised co-occurrence matrices p (L, L, n_dist, n_angle), props-major.
-
-    The same formulas as ``skimage.feature.graycoprops`` (tests check it) as a few
-    matrix-vector products: its per-property calls cost 4x its work on 48 px crops.
-    """
-    flat = p.reshape(p.shape[0] * p.shape[1], -1)
-    contrast, homogeneity, mu_i, mu_j, ii, jj, ij = _glcm_weights(p.shape[0]) @ flat
+def _glcm_prop_rows(flat: np.ndarray) -> np.ndarray:
+    """(len(GLCM_PROPS), m) props of m normalised co-occurrence matrices, the columns of ``flat`` (L*L, m)."""
+    levels = math.isqrt(flat.shape[0])
+    contrast, homogeneity, mu_i, mu_j, ii, jj, ij = _glcm_weights(levels) @ flat
     energy = np.sqrt((flat * flat).sum(axis=0))
     sd_i = np.sqrt(np.maximum(ii - mu_i**2, 0.0))
     sd_j = np.sqrt(np.maximum(jj - mu_j**2, 0.0))
@@ -209,33 +224,65 @@ def glcm_props(p: np.ndarray) -> np.ndarray:
     uniform = (sd_i < 1e-7) | (sd_j < 1e-7)  # a uniform patch: skimage defines correlation 1
     correlation = np.where(uniform, 1.0, cov / np.where(uniform, 1.0, sd_i * sd_j))
     by_name = {"contrast": contrast, "correlation": correlation, "energy": energy, "homogeneity": homogeneity}
-    return np.concatenate([by_name[name] for name in GLCM_PROPS])
+    return np.stack([by_name[name] for name in GLCM_PROPS])
+
+
+def glcm_props(p: np.ndarray) -> np.ndarray:
+    """GLCM_PROPS of normalised co-occurrence matrices p (L, L, n_dist, n_angle), props-major.
+
+    The same formulas as ``skimage.feature.graycoprops`` (tests check it) as a few
+    matrix-vector products: its per-property calls cost 4x its work on 48 px crops.
+    """
+    return _glcm_prop_rows(p.reshape(p.shape[0] * p.shape[1], -1)).ravel()
+
+
+def glcm_vectors(crops: np.ndarray, insides: np.ndarray) -> np.ndarray:
+    """GLCM props (GLCM_PROPS x distances x angles) of n crops (n, s, s) over pixel pairs both inside the part."""
+    levels = np.asarray(crops, dtype=np.uint8) // (256 // GLCM_LEVELS) + 1  # = gray * GLCM_LEVELS // 256 + 1
+    levels[~np.asarray(insides)] = 0  # level 0 = not part of the silhouette; its pairs are dropped below
+    # skimage's Cython loop per crop beats one np.bincount over all crops' pairs (cache, measured)
+    p = np.stack([graycomatrix(lv, distances=list(GLCM_DISTANCES), angles=_GLCM_ANGLES_RAD,
+                               levels=GLCM_LEVELS + 1, symmetric=True, normed=False) for lv in levels])
+    p = p[:, 1:, 1:].astype(np.float64)
+    n = len(p)
+    flat = p.transpose(1, 2, 0, 3, 4).reshape(GLCM_LEVELS * GLCM_LEVELS, -1)  # columns: (crop, distance, angle)
+    totals = flat.sum(axis=0)
+    flat /= np.where(totals > 0, totals, 1.0)
+    return _glcm_prop_rows(flat).reshape(len(GLCM_PROPS), n, -1).transpose(1, 0, 2).reshape(n, -1)
 
 
 def glcm_vector(crop: np.ndarray, inside: np.ndarray) -> np.ndarray:
-    """GLCM props (GLCM_PROPS x distances x angles) over pixel pairs both inside the part."""
-    levels = (crop.astype(np.uint16) * GLCM_LEVELS // 256).astype(np.uint8) + 1
-    levels[~inside] = 0  # level 0 = not part of the silhouette; its pairs are dropped below
-    p = graycomatrix(levels, distances=list(GLCM_DISTANCES), angles=_GLCM_ANGLES_RAD,
-                     levels=GLCM_LEVELS + 1, symmetric=True, normed=False)[1:, 1:].astype(np.float64)
-    totals = p.sum(axis=(0, 1), keepdims=True)
-    p /= np.where(totals > 0, totals, 1.0)
-    return glcm_props(p)
+    """GLCM props of one crop (``glcm_vectors`` of one)."""
+    return glcm_vectors(np.asarray(crop)[None], np.asarray(inside)[None])[0]
 
 
 def extras_vector(view: PartView, crop: np.ndarray, inside: np.ndarray) -> np.ndarray:
     """[radius_px, fill ratio (area / pi r^2), mean and std of gray inside the part]."""
-    area = float(view.mask.sum())
-    values = crop[inside] if inside.any() else crop.ravel()
+    area = float(np.count_nonzero(view.mask))
+    # cv2 sums in float64 like np.mean/np.std (they agree to ~1e-13), in a fifth of the time
+    mean, std = cv2.meanStdDev(crop, mask=inside.view(np.uint8) if inside.any() else None)
     return np.array([view.radius_px, area / (math.pi * max(view.radius_px, 1.0) ** 2),
-                     float(values.mean()), float(values.std())])
+                     float(mean[0, 0]), float(std[0, 0])])
+
+
+def features_of(gray: np.ndarray, views: "list[PartView] | tuple[PartView, ...]", *, orient: bool = True
+                ) -> np.ndarray:
+    """The raw (unstandardised) feature vectors HOG | GLCM | extras of several parts, (n, feature_length()).
+
+    Row k is ``part_features(gray, views[k])``; the crops are cut per part, HOG and GLCM
+    props computed for all of them at once.
+    """
+    if not views:
+        return np.zeros((0, feature_length()))
+    crops = [normalised_crops(gray, view, orient=orient) for view in views]
+    hog_crops, _, glcm_crops, glcm_insides = (np.stack(c) for c in zip(*crops))
+    extras = np.array([extras_vector(v, c[2], c[3]) for v, c in zip(views, crops)])
+    return np.hstack([hog_vectors(hog_crops), glcm_vectors(glcm_crops, glcm_insides), extras])
 
 
 def part_features(gray: np.ndarray, view: PartView, *, orient: bool = True) -> np.ndarray:
     """The raw (unstandardised) feature vector of one part: HOG | GLCM | extras."""
-    hog_crop, _, glcm_crop, glcm_inside = normalised_crops(gray, view, orient=orient)
-    return np.concatenate([hog_vector(hog_crop), glcm_vector(glcm_crop, glcm_inside),
-                           extras_vector(view, glcm_crop, glcm_inside)])
+    return features_of(gray, [view], orient=orient)[0]
 
 
 def feature_length() -> int:

@@ -96,25 +96,26 @@ def fuse(fd_dist: np.ndarray, svm_proba: np.ndarray, weights: FusionWeights,
 
 def fd_distance_row(region, library) -> np.ndarray:
     """FD least-squares distance of a region's contour to every library part, in ``library.names`` order."""
-    from controller.vision.fd import fd_distances, fourier_descriptor
+    from controller.vision.fd import fd_distance_matrix
 
-    dist = fd_distances(fourier_descriptor(region.contour_px), library)
-    return np.array([dist[n] for n in library.names])
+    return fd_distance_matrix([region], library.fd_matrix)[0]
 
 
 #: FD vetoes a fused label when the best contour distance exceeds this many FD rejection distances
 FD_VETO_FACTOR = 4.0
 
 
-def make_recogniser(library, *, model=None, **_options):
-    """Fused recognition for ``acquire --method fused`` (controller.vision.recognition registry).
+def make_batch_recogniser(library, *, model=None, **_options):
+    """Fused recognition of all regions of an image (``acquire --method fused``; the
+    controller.vision.recognition registry): one FD distance matrix, one SVM call.
 
     Uses the SVM model (``model`` path, else the library's cached one) and its fusion weights;
-    ``distances`` of the answer are 1 - q(c). A region flagged touching_parts gets no label.
+    ``distances`` of the answer are 1 - q(c). A region flagged touching_parts gets no label
+    (and no appearance features: its SVM probabilities are taken as 0).
     """
     from controller.errors import UserError
-    from controller.vision.fd import FD_REJECT_DISTANCE
-    from controller.vision.features import part_features, view_of
+    from controller.vision.fd import FD_REJECT_DISTANCE, fd_distance_matrix
+    from controller.vision.features import features_of, view_of
     from controller.vision.recognition import Recognition
     from controller.vision.svm import _notify_stderr, model_for_library
 
@@ -124,18 +125,29 @@ def make_recogniser(library, *, model=None, **_options):
                         f"distances); retrain it with `deltacell train`")
     weights = FusionWeights.from_dict(svm_model.info.fusion)
     names = library.names
+    fd_matrix = library.fd_matrix
     columns = np.array([names.index(c) for c in svm_model.classes])
     orient = svm_model.info.orient
     veto = FD_VETO_FACTOR * FD_REJECT_DISTANCE
 
-    def recognise(region, gray: np.ndarray) -> Recognition:
-        d = fd_distance_row(region, library)
-        p = np.zeros(len(names))
-        p[columns] = svm_model.proba(part_features(gray, view_of(region), orient=orient))[0]
-        rejected = np.array([d.min() > veto or "touching_parts" in region.flags])
-        q = fused_proba(d[None], p[None], weights)
+    def recognise_all(regions, gray: np.ndarray) -> list[Recognition]:
+        d = fd_distance_matrix(regions, fd_matrix)
+        touching = np.array(["touching_parts" in r.flags for r in regions], dtype=bool)
+        p = np.zeros((len(regions), len(names)))
+        seen = np.flatnonzero(~touching)
+        if seen.size:
+            views = [view_of(regions[i]) for i in seen]
+            p[np.ix_(seen, columns)] = svm_model.proba(features_of(gray, views, orient=orient))
+        rejected = touching | (d.min(axis=1) > veto)
+        q = fused_proba(d, p, weights)
         idx, score = decide(q, weights, fd_rejected=rejected)
-        label = names[int(idx[0])] if idx[0] >= 0 else None
-        return Recognition(label, float(score[0]), {n: float(1.0 - v) for n, v in zip(names, q[0])})
+        return [Recognition(names[i] if i >= 0 else None, s, dict(zip(names, (1.0 - row).tolist())))
+                for i, s, row in zip(idx.tolist(), score.tolist(), q)]
 
-    return recognise
+    return recognise_all
+
+
+def make_recogniser(library, *, model=None, **options):
+    """``make_batch_recogniser`` for one region at a time."""
+    recognise_all = make_batch_recogniser(library, model=model, **options)
+    return lambda region, gray: recognise_all([region], gray)[0]

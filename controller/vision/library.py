@@ -88,23 +88,26 @@ class Library:
     content_hash: str
     mm_per_px: float | None = None
 
-    @property
+    @functools.cached_property
     def names(self) -> tuple[str, ...]:
         return tuple(p.name for p in self.parts)
 
-    @property
+    @functools.cached_property
     def fd_matrix(self) -> np.ndarray:
-        """(n_parts, len(fd)) descriptors in ``names`` order."""
-        return np.stack([p.fd for p in self.parts])
+        """(n_parts, len(fd)) descriptors in ``names`` order (read-only)."""
+        m = np.stack([p.fd for p in self.parts])
+        m.flags.writeable = False
+        return m
+
+    @functools.cached_property
+    def _by_name(self) -> dict[str, LibraryPart]:
+        return {p.name: p for p in self.parts}
 
     def __getitem__(self, name: str) -> LibraryPart:
-        for p in self.parts:
-            if p.name == name:
-                return p
-        raise KeyError(name)
+        return self._by_name[name]
 
     def __contains__(self, name: object) -> bool:
-        return name in self.names
+        return isinstance(name, str) and name in self._by_name
 
 
 def region_signature(region: Region) -> np.ndarray:

@@ -4,7 +4,8 @@
     Acquirer(library, method="fd", pose="fft", targets=(), **options)(image) -> Acquisition
 
 ``Acquirer`` builds the recogniser once (the SVM model loads once) and is
-then called per image. ``options`` go to the recogniser's
+then called per image; the recogniser answers for all regions of the image
+in one call (controller.vision.recognition.get_batch_recogniser). ``options`` go to the recogniser's
 ``make_recogniser`` (e.g. ``model`` = an SVM model path for svm/fused).
 
 A region becomes an unknown obstacle (label None, no pose) when the
@@ -26,7 +27,7 @@ from controller.vision import pose_fft, pose_msm
 from controller.vision.library import Library
 from controller.vision.pose import PoseEstimate
 from controller.vision.preprocess import Region, check_image, neck_ratio, segment
-from controller.vision.recognition import Recogniser, get_recogniser
+from controller.vision.recognition import BatchRecogniser, Recognition, get_batch_recogniser
 
 POSE_METHODS: dict[str, Callable] = {"fft": pose_fft.estimate_pose, "msm": pose_msm.estimate_pose}
 #: a region larger than this times the largest library part is taken for several touching parts
@@ -103,11 +104,11 @@ class Acquirer:
         self.method = method
         self.pose = pose
         self.targets = check_targets(targets, library)
-        self._recognise: Recogniser = get_recogniser(method, library, **options)
+        self._recognise_all: BatchRecogniser = get_batch_recogniser(method, library, **options)
         self._estimate = POSE_METHODS[pose]
         self._max_area = max(p.area_px for p in library.parts)
 
-    def _looks_like_several(self, region: Region, rec) -> bool:
+    def _looks_like_several(self, region: Region, rec: Recognition) -> bool:
         """Much larger than any part; or rejected and either much larger than the part it resembles
         most or made of two blobs joined by a narrow neck."""
         if region.area_px > MERGED_AREA_FACTOR * self._max_area:
@@ -120,8 +121,7 @@ class Acquirer:
             return neck_ratio(region) < NECK_RATIO
         return False
 
-    def _part(self, region: Region, gray: np.ndarray) -> AcquiredPart:
-        rec = self._recognise(region, gray)
+    def _part(self, region: Region, rec: Recognition) -> AcquiredPart:
         flags = list(region.flags)
         if "touching_parts" not in flags and self._looks_like_several(region, rec):
             flags.append("touching_parts")
@@ -143,7 +143,8 @@ class Acquirer:
     def __call__(self, image: np.ndarray, name: str = "image") -> Acquisition:
         t0 = time.perf_counter()
         gray = check_image(image, name)
-        parts = tuple(self._part(region, gray) for region in segment(gray, name=name))
+        regions = segment(gray, name=name)
+        parts = tuple(self._part(region, rec) for region, rec in zip(regions, self._recognise_all(regions, gray)))
         elapsed = (time.perf_counter() - t0) * 1e3
         h, w = gray.shape
         return Acquisition((w, h), self.method, self.pose, elapsed, parts)

@@ -617,25 +617,35 @@ def model_for_library(library: Any, model_path: "Path | str | SvmModel | None" =
 
 
 # ------------------------------------------------------------------ recogniser (method "svm")
-def make_recogniser(library: Any, *, model: "Path | str | SvmModel | None" = None, **_options: Any):
-    """SVM-MSM recognition: the SVM label and its calibrated probability; ``distances`` are 1 - p.
+def make_batch_recogniser(library: Any, *, model: "Path | str | SvmModel | None" = None, **_options: Any):
+    """SVM-MSM recognition of all regions of an image (one SVM call): the SVM label and its
+    calibrated probability; ``distances`` are 1 - p.
 
     A region flagged touching_parts is never given a label (it is several parts).
     """
-    from controller.vision.features import part_features, view_of
+    from controller.vision.features import features_of, view_of
     from controller.vision.recognition import Recognition
 
     svm_model = model_for_library(library, model, notify=_notify_stderr)
     classes = svm_model.classes
     orient = svm_model.info.orient
 
-    def recognise(region: Any, gray: np.ndarray) -> Recognition:
-        p = svm_model.proba(part_features(gray, view_of(region), orient=orient))[0]
-        best = int(p.argmax())
-        label = None if "touching_parts" in region.flags else classes[best]
-        return Recognition(label, float(p[best]), {c: float(1.0 - v) for c, v in zip(classes, p)})
+    def recognise_all(regions: Sequence[Any], gray: np.ndarray) -> list[Recognition]:
+        p = svm_model.proba(features_of(gray, [view_of(r) for r in regions], orient=orient))
+        out = []
+        for region, row in zip(regions, p):
+            best = int(row.argmax())
+            label = None if "touching_parts" in region.flags else classes[best]
+            out.append(Recognition(label, float(row[best]), dict(zip(classes, (1.0 - row).tolist()))))
+        return out
 
-    return recognise
+    return recognise_all
+
+
+def make_recogniser(library: Any, *, model: "Path | str | SvmModel | None" = None, **options: Any):
+    """``make_batch_recogniser`` for one region at a time."""
+    recognise_all = make_batch_recogniser(library, model=model, **options)
+    return lambda region, gray: recognise_all([region], gray)[0]
 
 
 def _notify_stderr(message: str) -> None:
