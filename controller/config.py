@@ -131,7 +131,7 @@ class CanConfig(Section):
 class ChuckConfig(Section):
     port: str = "sim"  # a tty path, or "sim" for the pty emulator
     baudrate: int = Field(115200, gt=0)
-    protocol: Literal["line", "modbus"] = "line"
+    protocol: Literal["line", "modbus"] = "line"  # docs/chuck_protocol.md: the line protocol, or Modbus RTU
     timeout_s: float = Field(0.2, gt=0)
     retries: int = Field(3, ge=0)
     grip_vacuum_kpa: float = Field(40.0, gt=0)  # a grip is confirmed above this vacuum
@@ -139,7 +139,8 @@ class ChuckConfig(Section):
     # a confirmed grip is lost below this vacuum (hysteresis: a held reading hovers near the
     # grip threshold); None: 0.75 x grip_vacuum_kpa
     hold_vacuum_kpa: float | None = Field(None, gt=0)
-    modbus_unit: int = Field(1, ge=1, le=247)
+    # protocol "modbus": the gripper's Modbus RTU device id (Robotiq's factory default 9), 8N1 at baudrate
+    modbus_unit: int = Field(9, ge=1, le=247)
 
     @property
     def hold_threshold_kpa(self) -> float:

@@ -210,3 +210,13 @@ class SerialChuck(LatchedLifecycle, Chuck):
                 if msg is not None or line.strip():
                     self.lines_dropped += 1
         return None
+
+
+def open_chuck(config: ChuckConfig, port: str | None = None) -> Chuck:
+    """The chuck driver ``[chuck] protocol`` names: SerialChuck ("line") or ModbusChuck ("modbus").
+    ``port`` overrides ``config.port`` (e.g. an emulator's tty). Nothing is opened yet."""
+    if config.protocol == "modbus":
+        from drivers.chuck_modbus import ModbusChuck
+
+        return ModbusChuck(config, port=port)
+    return SerialChuck(config, port=port)

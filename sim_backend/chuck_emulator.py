@@ -17,6 +17,7 @@ Faults for the reliability work are switched with ``inject`` / ``clear``;
 """
 from __future__ import annotations
 
+import abc
 import enum
 import logging
 import math
@@ -31,6 +32,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
+from controller.config import ChuckConfig
 from drivers import chuck_protocol as proto
 from sim_backend.fault_switches import FaultSwitches
 
@@ -65,10 +67,11 @@ def vacuum_at(v0_kpa: float, target_kpa: float, tau_s: float, dt_s: float) -> fl
     return target_kpa + (v0_kpa - target_kpa) * math.exp(-max(dt_s, 0.0) / tau_s)
 
 
-class ChuckEmulator:
-    """The device side of the chuck protocol on a pty, in a thread."""
-
-    DEVICE_NAME = "deltacell-chuck-emu"
+class PtyChuck(abc.ABC):
+    """A vacuum chuck's device side on a pty, in a thread: the pty and its link, the cup's vacuum
+    physics, the world's hooks and the fault switches. A protocol subclass parses the bytes the
+    host sends (``_on_bytes``) and answers through ``_write``; it grips and releases the cup with
+    ``_cup_grip`` / ``_cup_release`` (lock held) and applies the reply faults to its frames."""
 
     def __init__(self, has_part_under_tool: Callable[[], bool] | None = None,
                  on_event: Callable[[str], None] | None = None,
@@ -87,7 +90,6 @@ class ChuckEmulator:
         self._slave: int | None = None
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
-        self._rx = proto.LineBuffer()
         self._faults: FaultSwitches[ChuckFault] = FaultSwitches()
         # device state (guarded by _lock)
         self._valve = "NONE"
@@ -97,11 +99,17 @@ class ChuckEmulator:
         self._t0 = time.monotonic()
         self._target = 0.0
         self._tau = model.fall_tau_s
-        self._last: tuple[bytes, list[bytes]] | None = None  # (request body, reply frames) for dedup
-        #: every command executed, in order (verbs); retries answered from the dedup cache are not in it
+        #: every command executed, in order (names); retries answered from a dedup cache are not in it
         self.executed: list[str] = []
         #: frames received and dropped (bad checksum, malformed)
         self.rejected = 0
+
+    @abc.abstractmethod
+    def _on_bytes(self, data: bytes) -> None:
+        """Bytes from the host (device thread; ``data`` may be empty: a poll tick)."""
+
+    def _on_new_port(self) -> None:
+        """A new pty came up: drop what the old one left half-received."""
 
     # ------------------------------------------------------------ lifecycle
     def start(self) -> str:
@@ -127,7 +135,7 @@ class ChuckEmulator:
             except OSError:
                 pass
 
-    def __enter__(self) -> "ChuckEmulator":
+    def __enter__(self) -> "PtyChuck":
         self.start()
         return self
 
@@ -181,7 +189,7 @@ class ChuckEmulator:
         master, slave = os.openpty()
         tty.setraw(slave)  # no echo, no newline translation, before anyone opens it
         self._master, self._slave = master, slave
-        self._rx.clear()
+        self._on_new_port()
         tmp = self._dir / "chuck-tty.new"
         if tmp.is_symlink():
             tmp.unlink()
@@ -211,8 +219,7 @@ class ChuckEmulator:
             except (OSError, ValueError):  # closed under us by port_gone()
                 time.sleep(0.005)
                 continue
-            for line in self._rx.feed(data):
-                self._handle(line)
+            self._on_bytes(data)
             self._tick()
 
     def _tick(self) -> None:
@@ -225,6 +232,84 @@ class ChuckEmulator:
             self._sealed = False
             self._retarget(self._model.open_kpa, self._model.rise_tau_s)
         self._notify("vacuum_lost")
+
+    def _write(self, out: bytes) -> None:
+        """Send ``out`` to the host (device thread; lost if the port is gone)."""
+        master = self._master
+        if out and master is not None:
+            try:
+                os.write(master, out)
+            except OSError:
+                pass
+
+    def _noise(self) -> bytes:
+        """4..39 random bytes without a newline, sometimes followed by one (GARBAGE)."""
+        noise = bytes(self._rng.randrange(256) for _ in range(self._rng.randrange(4, 40)))
+        return noise.replace(b"\n", b"") + (b"\n" if self._rng.random() < 0.5 else b"")
+
+    def _noisy_vacuum_kpa(self) -> float:
+        """What the vacuum sensor reads now (lock held): the true vacuum plus noise, never negative."""
+        return max(self._vacuum_now() + self._rng.gauss(0.0, self._model.noise_kpa), 0.0)
+
+    def _cup_grip(self, events: list[str]) -> None:
+        """Vacuum on (lock held): the cup seals if a part is under it and no leak is switched on."""
+        if self._valve != "GRIP":
+            self._valve = "GRIP"
+            self._sealed = self._part_under_tool() and ChuckFault.LEAK not in self._faults
+            if self._sealed and self._break_at is not None:
+                self._break_at = time.monotonic() + self.vacuum_loss_after_s
+            m = self._model
+            self._retarget(m.sealed_kpa if self._sealed else m.open_kpa, m.rise_tau_s)
+            events.append("grip")
+
+    def _cup_release(self, events: list[str], blow_off: bool = True) -> None:
+        """Vacuum off (lock held), with a blow-off pulse or (``blow_off`` False) passively, 3x slower."""
+        if self._valve != "RELEASE":
+            self._valve = "RELEASE"
+            self._sealed = False
+            tau = self._model.fall_tau_s * (1.0 if blow_off else 3.0)
+            self._retarget(0.0, tau)
+            events.append("release")
+
+    def _part_under_tool(self) -> bool:
+        try:
+            return bool(self._has_part())
+        except Exception:  # noqa: BLE001 - a failing hook means no seal, not a dead device
+            log.exception("chuck emulator: has_part_under_tool failed")
+            return False
+
+    def _notify(self, name: str) -> None:
+        """Tell the listener; a failing listener is logged, it must not stop the device thread."""
+        try:
+            self._on_event(name)
+        except Exception:  # noqa: BLE001
+            log.exception("chuck emulator: the %r listener failed", name)
+
+    def _vacuum_now(self) -> float:
+        return vacuum_at(self._v0, self._target, self._tau, time.monotonic() - self._t0)
+
+    def _retarget(self, target_kpa: float, tau_s: float) -> None:
+        now = time.monotonic()
+        self._v0 = vacuum_at(self._v0, self._target, self._tau, now - self._t0)
+        self._t0, self._target, self._tau = now, target_kpa, tau_s
+
+
+class ChuckEmulator(PtyChuck):
+    """The device side of the line protocol (docs/chuck_protocol.md) on a pty, in a thread."""
+
+    DEVICE_NAME = "deltacell-chuck-emu"
+
+    def __init__(self, *args, **kwargs) -> None:
+        super().__init__(*args, **kwargs)
+        self._rx = proto.LineBuffer()
+        self._last: tuple[bytes, list[bytes]] | None = None  # (request body, reply frames) for dedup
+
+    def _on_new_port(self) -> None:
+        self._rx.clear()
+
+    def _on_bytes(self, data: bytes) -> None:
+        for line in self._rx.feed(data):
+            self._handle(line)
 
     def _handle(self, line: bytes) -> None:
         msg = proto.decode_line(line)
@@ -250,14 +335,9 @@ class ChuckEmulator:
                 out = b""
             else:
                 out = b"".join(self._corrupt(r) for r in replies)
-            master = self._master
         for name in events:
             self._notify(name)
-        if out and master is not None:
-            try:
-                os.write(master, out)
-            except OSError:
-                pass
+        self._write(out)
 
     def _corrupt(self, frame: bytes) -> bytes:
         """Apply the reply faults that are switched on to one outgoing frame."""
@@ -269,8 +349,7 @@ class ChuckEmulator:
         if self._faults.take(ChuckFault.PARTIAL_LINE):
             out = out[: max(2, len(out) // 2)]  # no newline: the host must resync on the next frame
         if self._faults.take(ChuckFault.GARBAGE):
-            noise = bytes(self._rng.randrange(256) for _ in range(self._rng.randrange(4, 40)))
-            out = noise.replace(b"\n", b"") + (b"\n" if self._rng.random() < 0.5 else b"") + out
+            out = self._noise() + out
         if self._faults.take(ChuckFault.DUPLICATE_REPLY):
             out = out + out
         return out
@@ -286,46 +365,21 @@ class ChuckEmulator:
             self._last = None
             return proto.Message(msg.seq, proto.ACK, (proto.HELLO, self.DEVICE_NAME, str(proto.PROTOCOL_VERSION)))
         if msg.verb == proto.STATUS:
-            noisy = self._vacuum_now() + self._rng.gauss(0.0, self._model.noise_kpa)
-            return proto.status_reply(msg.seq, self._valve, max(noisy, 0.0))
+            return proto.status_reply(msg.seq, self._valve, self._noisy_vacuum_kpa())
         if msg.verb == proto.GRIP:
             if ChuckFault.SUPPLY_LOST in self._faults:
                 return proto.Message(msg.seq, proto.NAK, (str(int(proto.NakCode.DEVICE_FAULT)),))
-            if self._valve != "GRIP":
-                self._valve = "GRIP"
-                self._sealed = self._part_under_tool() and ChuckFault.LEAK not in self._faults
-                if self._sealed and self._break_at is not None:
-                    self._break_at = time.monotonic() + self.vacuum_loss_after_s
-                m = self._model
-                self._retarget(m.sealed_kpa if self._sealed else m.open_kpa, m.rise_tau_s)
-                events.append("grip")
+            self._cup_grip(events)
             return proto.Message(msg.seq, proto.ACK, (proto.GRIP,))
-        # RELEASE
-        if self._valve != "RELEASE":
-            self._valve = "RELEASE"
-            self._sealed = False
-            self._retarget(0.0, self._model.fall_tau_s)
-            events.append("release")
+        self._cup_release(events)
         return proto.Message(msg.seq, proto.ACK, (proto.RELEASE,))
 
-    def _part_under_tool(self) -> bool:
-        try:
-            return bool(self._has_part())
-        except Exception:  # noqa: BLE001 - a failing hook means no seal, not a dead device
-            log.exception("chuck emulator: has_part_under_tool failed")
-            return False
 
-    def _notify(self, name: str) -> None:
-        """Tell the listener; a failing listener is logged, it must not stop the device thread."""
-        try:
-            self._on_event(name)
-        except Exception:  # noqa: BLE001
-            log.exception("chuck emulator: the %r listener failed", name)
+def emulator_for(config: ChuckConfig, **hooks) -> PtyChuck:
+    """The emulated chuck for ``[chuck]``: the line protocol's, or the Modbus RTU gripper for
+    ``protocol = "modbus"`` (answering as ``modbus_unit``). ``hooks``: ChuckEmulator's keyword arguments."""
+    if config.protocol == "modbus":
+        from sim_backend.chuck_modbus_emulator import ModbusChuckEmulator
 
-    def _vacuum_now(self) -> float:
-        return vacuum_at(self._v0, self._target, self._tau, time.monotonic() - self._t0)
-
-    def _retarget(self, target_kpa: float, tau_s: float) -> None:
-        now = time.monotonic()
-        self._v0 = vacuum_at(self._v0, self._target, self._tau, now - self._t0)
-        self._t0, self._target, self._tau = now, target_kpa, tau_s
+        return ModbusChuckEmulator(device_id=config.modbus_unit, **hooks)
+    return ChuckEmulator(**hooks)
