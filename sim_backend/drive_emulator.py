@@ -45,6 +45,22 @@ EMCY_HEARTBEAT = 0x8130  # life guard error or heartbeat error
 _DYNAMIC = (0x6040, 0x6041, 0x6060, 0x6061, 0x6062, 0x6064, 0x606C, 0x607A, 0x60F4, 0x60FC, 0x603F, 0x1001)
 
 
+#: NMT commands (CiA 301) -> the state they put a node in
+_NMT_COMMAND_STATE = {0x01: 5, 0x02: 4, 0x80: 127}
+_NMT_STATE_NAMES = {0: "INITIALISING", 4: "STOPPED", 5: "OPERATIONAL", 127: "PRE-OPERATIONAL"}
+
+
+class _DriveNode(canopen.LocalNode):
+    """A LocalNode whose NMT state and heartbeat the emulator keeps itself: canopen's NmtSlave
+    would produce the heartbeat from a python-can periodic thread (started on every 0x1017
+    write) that a loaded machine starves, with a state of its own."""
+
+    def add_write_callback(self, callback) -> None:
+        if callback == self.nmt.on_write:  # LocalNode registers its NmtSlave's 0x1017 handler
+            return
+        super().add_write_callback(callback)
+
+
 class DriveEmulator:
     """One emulated drive on ``network`` (a canopen Network shared by the emulated nodes)."""
 
@@ -58,7 +74,7 @@ class DriveEmulator:
         self._default_period = sync_period_s
         self._lock = threading.RLock()
         self._faults: dict[str, dict] = {}
-        self.node = canopen.LocalNode(node_id, self.od)
+        self.node = _DriveNode(node_id, self.od)
         network.add_node(self.node)
         # gate the SDO server and NMT slave so that a silent node (never_boots, bus_off) stays silent
         network.unsubscribe(self.node.sdo.rx_cobid, self.node.sdo.on_request)
@@ -68,10 +84,9 @@ class DriveEmulator:
         self._sync_cob = self._get_value(0x1005, 0) & 0x7FF if 0x1005 in self.od else 0x80
         network.subscribe(self._sync_cob, self._on_sync)
         self.node.add_read_callback(self._on_read)
-        # the heartbeat is produced by tick() (one high-priority thread for every emulator), not by
-        # python-can periodic threads that a loaded machine starves
-        self.node._write_callbacks.remove(self.node.nmt.on_write)
+        # the heartbeat is produced by tick() (one high-priority thread for every emulator)
         self.node.add_write_callback(self._on_write)
+        self._nmt = 0  # NMT state (CiA 301 code): INITIALISING until the boot
         self._next_heartbeat: float | None = None
         self._promote = PromoteOnce(EMULATOR_PRIORITY)
         self._consumers: dict[int, float] = {}  # watched node id -> consumer time (s)
@@ -111,7 +126,7 @@ class DriveEmulator:
 
     @property
     def nmt_state(self) -> str:
-        return self.node.nmt.state
+        return _NMT_STATE_NAMES.get(self._nmt, f"0x{self._nmt:02X}")
 
     @property
     def position_counts(self) -> float:
@@ -127,6 +142,12 @@ class DriveEmulator:
     @property
     def position_user(self) -> int:
         return round((self._motor.position + self._offset) / self._factor())
+
+    @property
+    def active_faults(self) -> frozenset[str]:
+        """The injected faults switched on now (``FAULT_KINDS``)."""
+        with self._lock:
+            return frozenset(self._faults)
 
     def _silent(self) -> bool:
         return "bus_off" in self._faults or "never_boots" in self._faults
@@ -182,9 +203,9 @@ class DriveEmulator:
             self._boot()
 
     def _boot(self) -> None:
-        self.node.nmt._state = 0  # INITIALISING
+        self._nmt = 0  # INITIALISING
         self._network.send_message(0x700 + self.node_id, b"\x00")  # boot-up message
-        self.node.nmt._state = 127  # PRE-OPERATIONAL
+        self._nmt = 127  # PRE-OPERATIONAL
         self._next_heartbeat = time.monotonic()
         self.booted = True
 
@@ -198,7 +219,7 @@ class DriveEmulator:
         if self._next_heartbeat is None or now - self._next_heartbeat > period:
             self._next_heartbeat = now  # first one, or far behind: restart the schedule
         if now >= self._next_heartbeat:
-            self._network.send_message(0x700 + self.node_id, bytes([self.node.nmt._state]))
+            self._network.send_message(0x700 + self.node_id, bytes([self._nmt]))
             self._next_heartbeat += period
 
     def _on_nmt(self, can_id: int, data: bytes, timestamp: float) -> None:
@@ -218,8 +239,9 @@ class DriveEmulator:
                 self._pdo_dirty = True
                 self._boot()
                 return
-            self.node.nmt.on_command(can_id, data, timestamp)
-            if self.node.nmt.state == "OPERATIONAL":
+            if command in _NMT_COMMAND_STATE:
+                self._nmt = _NMT_COMMAND_STATE[command]
+            if self._nmt == 5:
                 self._rebuild_pdos()
 
     def _on_sdo(self, can_id: int, data: bytes, timestamp: float) -> None:
@@ -339,7 +361,7 @@ class DriveEmulator:
 
     def _on_rpdo(self, can_id: int, data: bytes, timestamp: float) -> None:
         with self._lock:
-            if self._silent() or self.node.nmt.state != "OPERATIONAL":
+            if self._silent() or self._nmt != 5:
                 return
             for cob, entries, fmt, trans in self._rpdos:
                 if cob == can_id and len(data) >= struct.calcsize(fmt):
@@ -460,7 +482,7 @@ class DriveEmulator:
     def _on_sync(self, can_id: int, data: bytes, timestamp: float) -> None:
         self._promote()
         with self._lock:
-            if self._silent() or self.node.nmt.state != "OPERATIONAL":
+            if self._silent() or self._nmt != 5:
                 return
             if self._pdo_dirty:
                 self._rebuild_pdos()

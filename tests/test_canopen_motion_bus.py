@@ -245,8 +245,7 @@ def test_inverted_axis_and_gear_scale():
         time.sleep(0.05)
         assert bus.read().axes[0].position_deg == pytest.approx(2.0, abs=0.01)
         assert sim["a0"].position_user == pytest.approx(-2000, abs=5)  # the drive turns the other way
-        emulator = sim["a0"]
-        counts = emulator._motor.position + emulator._offset
+        counts = sim["a0"].position_counts
         assert counts == pytest.approx(-2.0 * 4096 * 7.5 / 360.0, abs=3)
 
 
@@ -297,9 +296,9 @@ def test_sim_drives_fault_switches_are_checked():
         with pytest.raises(ValueError, match="unknown fault kind"):
             sim.inject("meteor", axis=0)
         sim.inject("tpdo_frozen")  # every axis
-        assert all("tpdo_frozen" in sim[a]._faults for a in ("a0", "a1"))
+        assert all("tpdo_frozen" in sim[a].active_faults for a in ("a0", "a1"))
         sim.clear("tpdo_frozen", axis="a1")
-        assert "tpdo_frozen" in sim["a0"]._faults and "tpdo_frozen" not in sim["a1"]._faults
+        assert "tpdo_frozen" in sim["a0"].active_faults and "tpdo_frozen" not in sim["a1"].active_faults
 
 
 def test_velocity_is_reported_while_moving_and_zero_at_rest(cell):

@@ -38,6 +38,7 @@ from drivers.interfaces import (AxisState, BusState, DriverConfigError, DriverEr
 S = DriveState
 FOLLOWING_ERROR_PERIOD_S = 0.02  # TPDO2 (0x60F4) every this often
 SDO_TIMEOUT_S = 1.0
+STALL_TIMEOUT_FACTOR = 10.0  # a confirmation wait gives up after this many timeouts even if the loop stalls
 #: (from, controlword, to): up to OPERATION ENABLED and back, one CiA 402 transition each
 PATH_UP = ((S.QUICK_STOP_ACTIVE, sm.CW_DISABLE_VOLTAGE, S.SWITCH_ON_DISABLED),
            (S.SWITCH_ON_DISABLED, sm.CW_SHUTDOWN, S.READY_TO_SWITCH_ON),
@@ -328,11 +329,20 @@ class CiA402MotionBus(MotionBus):
         return self._loop
 
     def _wait(self, predicate: Callable[[], bool], timeout_s: float) -> bool:
-        deadline = time.monotonic() + timeout_s
+        """Poll ``predicate`` until true; False once ``timeout_s`` have passed AND the bus loop has run
+        that many seconds' worth of cycles since the call (a drive cannot confirm a controlword
+        that a stalled process never sent: a stall of this process must not time out the drive),
+        or after STALL_TIMEOUT_FACTOR times ``timeout_s`` whatever the loop did."""
+        loop = self._loop
+        t0 = time.monotonic()
+        c0 = loop.cycle if loop is not None else 0
+        cycles = timeout_s / self.cycle_period_s
         while True:
             if predicate():
                 return True
-            if time.monotonic() >= deadline:
+            elapsed = time.monotonic() - t0
+            ran = loop.cycle - c0 if loop is not None and loop.running else cycles
+            if (elapsed >= timeout_s and ran >= cycles) or elapsed >= STALL_TIMEOUT_FACTOR * timeout_s:
                 return False
             time.sleep(self.cycle_period_s)
 
