@@ -20,6 +20,9 @@ EXAMPLE = {"home": {"x": 0, "y": 0, "z": -1500, "yaw_deg": 0},
            "obstacles": [{"x": 20, "y": 40, "radius_mm": 60, "height_mm": 120}],
            "table_z": -1800, "clearance_mm": 10}
 PLATFORM = (ROBOT.platform_radius + 25.0, ROBOT.tool_length, ROBOT.tool_length + 40.0)
+#: touching a boundary within this (mm) is not a collision: FK(IK(p)) puts a pose that touches one
+#: ~1e-13 mm inside
+TOUCH_MM = 1e-6
 
 
 def scene_with(**changes) -> dict:
@@ -41,7 +44,7 @@ def scene_with(**changes) -> dict:
 # ------------------------------------------------------------------ the oracle
 def oracle_collisions(plan, scene: Scene, substeps: int = 4) -> list[str]:
     """Brute force, independent of controller.planning.collision: every sample and the straight
-    pieces between them, every envelope against every cylinder, with the clearance."""
+    pieces between them, every envelope against every cylinder, with the clearance (less TOUCH_MM)."""
     tr = plan.trajectory
     f = np.linspace(0.0, 1.0, substeps + 1)[:-1]
     xyz = KIN.fk(tr.q[:, :3])
@@ -59,18 +62,19 @@ def oracle_collisions(plan, scene: Scene, substeps: int = 4) -> list[str]:
                   ("platform", PLATFORM[0], p[2] + PLATFORM[1], p[2] + PLATFORM[2])]
         if grip[i]:
             movers.append(("carried part", pk.radius_mm, p[2] - pk.height_mm, p[2]))
-        solids = [(f"obstacle {k}", o.x, o.y, o.radius_mm, tz + o.height_mm, c) for k, o in enumerate(scene.obstacles)]
+        solids = [(f"obstacle {k}", o.x, o.y, o.radius_mm, tz + o.height_mm, c - TOUCH_MM)
+                  for k, o in enumerate(scene.obstacles)]
         if not grip[i] and not seen_grip[i]:
-            solids.append(("pick part", pk.x, pk.y, pk.radius_mm, tz + pk.height_mm, -1e-6))
+            solids.append(("pick part", pk.x, pk.y, pk.radius_mm, tz + pk.height_mm, -TOUCH_MM))
         if not grip[i] and seen_grip[i]:
-            solids.append(("placed part", pl.x, pl.y, pk.radius_mm, tz + pl.height_mm + pk.height_mm, -1e-6))
+            solids.append(("placed part", pl.x, pl.y, pk.radius_mm, tz + pl.height_mm + pk.height_mm, -TOUCH_MM))
         if pl.radius_mm > 0:
-            solids.append(("support", pl.x, pl.y, pl.radius_mm, tz + pl.height_mm, -1e-6))
+            solids.append(("support", pl.x, pl.y, pl.radius_mm, tz + pl.height_mm, -TOUCH_MM))
         for name, r, lo, hi in movers:
-            if lo < tz - 1e-6:
+            if lo < tz - TOUCH_MM:
                 problems.append(f"{name} below the table at {p}")
             for sname, x, y, sr, top, vgap in solids:
-                if math.hypot(p[0] - x, p[1] - y) < sr + r + c and lo < top + vgap:
+                if math.hypot(p[0] - x, p[1] - y) < sr + r + c - TOUCH_MM and lo < top + vgap:
                     problems.append(f"{name} hits {sname} at {np.round(p, 2)}")
     return problems
 
@@ -273,11 +277,13 @@ def _required_cruise(a, b, z_a, z_b, scene, carrying, strategy, lift_a, lift_b):
     return need
 
 
-def _polyline_reachable(a, b, z_a, z_b, z_top):
-    pts = [np.array([a[0], a[1], z]) for z in np.linspace(z_a, z_top, 20)]
-    pts += [np.array([a[0] + f * (b[0] - a[0]), a[1] + f * (b[1] - a[1]), z_top]) for f in np.linspace(0, 1, 60)]
-    pts += [np.array([b[0], b[1], z]) for z in np.linspace(z_top, z_b, 20)]
-    return bool(KIN.reachable(np.array(pts)).all())
+def _polyline_reachable(a, b, z_a, z_b, z_top, step_mm=2.0):
+    """Every point of the P0 P1 P2 P3 polyline, sampled every step_mm (denser than the planner's own
+    check), is reachable and well conditioned."""
+    via = np.array([[a[0], a[1], z_a], [a[0], a[1], z_top], [b[0], b[1], z_top], [b[0], b[1], z_b]])
+    pts = [p + np.linspace(0, 1, max(2, int(np.linalg.norm(q - p) / step_mm) + 2))[:, None] * (q - p)
+           for p, q in zip(via[:-1], via[1:])]
+    return bool(KIN.reachable(np.vstack(pts)).all())
 
 
 def check_refusal_is_real(scene: Scene, strategy: str, message: str) -> None:
@@ -301,8 +307,9 @@ def check_refusal_is_real(scene: Scene, strategy: str, message: str) -> None:
                  "pick->place": (pick, place, True, scene.lift_mm, scene.lift_mm),
                  "place->home": (place, home, False, scene.lift_mm, 0.0)}
         a, b, carrying, la, lb = steps[message.split(":")[0]]
-        z_need = _required_cruise((a.x, a.y), (b.x, b.y), a.z, b.z, scene, carrying, strategy, la, lb)
-        for z_top in np.arange(z_need, z_need + 400, 10):
+        # the planner keeps 1 um above the least height (FK round-off, spline sampling): so does the check
+        z_need = _required_cruise((a.x, a.y), (b.x, b.y), a.z, b.z, scene, carrying, strategy, la, lb) + 1e-3
+        for z_top in [z_need + 1.0, *np.arange(z_need, z_need + 400, 10)]:
             assert not _polyline_reachable((a.x, a.y), (b.x, b.y), a.z, b.z, z_top), \
                 f"a lift to {z_top} would have worked"
     else:

@@ -11,7 +11,9 @@ A mover at TCP p collides with a solid when
 (movers are always above the table, so the other side of the z overlap cannot
 fail). ``margin_z`` is the clearance for obstacles and 0 for the parts being
 handled (the chuck touches the part it grips; the carried part touches its
-support). Units mm.
+support). Both inequalities hold with ``CONTACT_TOL_MM`` to spare before they
+count: a TCP exactly on a boundary (a pose touching a clearance cylinder) stays
+clear when FK(IK(p)) brings it back 1e-13 mm off. Units mm.
 """
 from __future__ import annotations
 
@@ -22,7 +24,8 @@ import numpy as np
 #: the platform's joint housings reach this far beyond the joint circle; its plate is this thick
 PLATFORM_RIM_MM = 25.0
 PLATFORM_THICKNESS_MM = 40.0
-#: tolerance for contact with the parts being handled (touching is not a collision)
+#: touching a boundary (a part being handled, or an obstacle's clearance cylinder) is not a collision
+#: within this much (mm): FK round-off is ~1e-12 mm
 CONTACT_TOL_MM = 1e-6
 
 
@@ -88,10 +91,9 @@ def collision_matrix(xyz: np.ndarray, solids: Solids, movers: Movers, clearance:
     dx = xyz[:, 0:1] - solids.x[None, :]
     dy = xyz[:, 1:2] - solids.y[None, :]
     d = np.hypot(dx, dy)[:, :, None]  # (n,k,1)
-    reach = (solids.radius[:, None] + movers.radius[None, :] + clearance)[None]  # (1,k,m)
-    top = (solids.z_hi + solids.margin_z)[:, None] - movers.dz_lo[None, :]  # TCP z needed (k,m)
-    tol = np.where(solids.margin_z > 0, 0.0, CONTACT_TOL_MM)[:, None]
-    return (d < reach) & (xyz[:, 2, None, None] < top[None] - tol[None])
+    reach = (solids.radius[:, None] + movers.radius[None, :] + (clearance - CONTACT_TOL_MM))[None]  # (1,k,m)
+    top = (solids.z_hi + solids.margin_z - CONTACT_TOL_MM)[:, None] - movers.dz_lo[None, :]  # TCP z needed (k,m)
+    return (d < reach) & (xyz[:, 2, None, None] < top[None])
 
 
 def first_collision(xyz: np.ndarray, solids: Solids, movers: Movers, clearance: float) -> tuple[int, str] | None:
@@ -127,5 +129,8 @@ def path_intervals(a: np.ndarray, b: np.ndarray, solids: Solids, movers: Movers,
     s_lo = np.clip(along[:, None] - half, 0.0, length)
     s_hi = np.clip(along[:, None] + half, 0.0, length)
     z_min = (solids.z_hi + solids.margin_z)[:, None] - movers.dz_lo[None, :]
-    keep = hit & (s_hi > s_lo) | (hit & (length <= 1e-9))
+    if length <= 1e-9:  # a point: the solids it lies within reach of
+        keep = hit & (np.abs(along)[:, None] < half)
+    else:
+        keep = hit & (s_hi > s_lo)
     return s_lo[keep], s_hi[keep], z_min[keep]

@@ -43,6 +43,7 @@ class StepGeometry:
     length: float  # horizontal distance start -> goal
     depart_mm: float = 0.0  # rise at least this much (at >= 45 deg) before moving away from the start
     approach_mm: float = 0.0  # likewise onto the goal
+    z_floor: float = -np.inf  # the least cruise height the rules and the solids allow (no planning margin)
 
     @property
     def direction(self) -> np.ndarray:
@@ -83,19 +84,20 @@ def step_geometry(name: str, start: Pose, goal: Pose, solids: Solids, movers: Mo
     b = np.array([goal.x, goal.y])
     length = float(np.hypot(*(b - a)))
     s_lo, s_hi, z_min = path_intervals(a, b, solids, movers, clearance)
-    floor = min(start.z, goal.z)
-    keep = z_min > floor  # constraints below both ends hold anyway: the arch never dips below them
+    keep = z_min > min(start.z, goal.z)  # constraints below both ends hold anyway: the arch never dips below them
     s_lo, s_hi, z_min = s_lo[keep], s_hi[keep], z_min[keep]
     z_table_clear = table_z + clearance - lowest_point(movers)
-    top = max(start.z, goal.z, start.z + lift_start, goal.z + lift_goal)
-    if strategy == "liftover":
-        every = (solids.z_hi + solids.margin_z)[:, None] - movers.dz_lo[None, :]
-        top = max(top, z_table_clear + PLAN_MARGIN_MM, float(every.max()) + PLAN_MARGIN_MM if every.size else top)
-    elif length > 1e-9:
-        top = max(top, min(z_table_clear, (start.z + goal.z + length) / 2.0))
-    if len(z_min):
-        top = max(top, float(z_min.max()) + PLAN_MARGIN_MM)
     depart = min(clearance, lift_start)
     approach = min(clearance, lift_goal)
-    top = max(top, start.z + depart, goal.z + approach)
-    return StepGeometry(name, start, goal, top, s_lo, s_hi, z_min, z_table_clear, length, depart, approach)
+    # the rules (hard) and what the solids need, which gets the planning margin on top
+    floor = max(start.z, goal.z, start.z + lift_start, goal.z + lift_goal, start.z + depart, goal.z + approach)
+    if length > 1e-9:
+        floor = max(floor, min(z_table_clear, (start.z + goal.z + length) / 2.0))
+    solid = float(z_min.max()) if len(z_min) else -np.inf
+    if strategy == "liftover" and len(solids):
+        solid = max(solid, float(((solids.z_hi + solids.margin_z)[:, None] - movers.dz_lo[None, :]).max()))
+    top = max(floor, solid + PLAN_MARGIN_MM)
+    if strategy == "liftover":  # (preferred, not a rule: the fallback may cruise lower)
+        top = max(top, z_table_clear + PLAN_MARGIN_MM)
+    return StepGeometry(name, start, goal, top, s_lo, s_hi, z_min, z_table_clear, length, depart, approach,
+                        max(floor, solid))

@@ -7,7 +7,7 @@ from __future__ import annotations
 import csv
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Iterable, Mapping
 
@@ -30,8 +30,14 @@ STRATEGIES = ("smart", "liftover")
 #: limit keys a scene may override (``limits`` in the scene JSON)
 LIMIT_KEYS = ("joint_min_deg", "joint_max_deg", "joint_vel_max_deg_s", "joint_acc_max_deg_s2",
               "joint_jerk_max_deg_s3", "tcp_speed_max", "tcp_acc_max", "tcp_jerk_max", "max_condition_number")
-#: path reachability is checked this densely along each step before timing, mm
-REACH_STEP_MM = 20.0
+#: when a step's planned path cannot be timed, its polyline's reachability is checked this densely (mm) ...
+REACH_STEP_MM = 5.0
+#: ... at the least height allowed (plus this, mm: above FK round-off and sampling) and at higher lifts
+LOWEST_MARGIN_MM = 1e-3
+LIFT_SEARCH_MM = 10.0
+LIFT_SEARCH_RANGE_MM = 400.0
+#: at most this many reachable cruise heights are timed and validated before a step is refused
+MAX_HEIGHTS_TRIED = 6
 
 
 class PlanningError(UserError):
@@ -138,18 +144,28 @@ def _check_clear(pose: Pose, solids: Solids, movers: Movers, clearance: float, w
                             f"(clearance {clearance:g} mm)")
 
 
-def _check_path_reachable(kin: RotaryDelta, geom: StepGeometry, solids: Solids, movers: Movers) -> None:
-    """Refuse a step whose cruise height leaves the workspace, naming what forced the height."""
-    via = geom.via_points()[:, :3]
-    pts = [via[0]]
-    for a, b in zip(via[:-1], via[1:]):
-        n = max(1, int(math.ceil(np.linalg.norm(b - a) / REACH_STEP_MM)))
-        pts.append(a + np.linspace(0.0, 1.0, n + 1)[1:, None] * (b - a))
-    pts = np.vstack(pts)
-    ok = kin.reachable(pts)
-    if ok.all():
-        return
-    p = pts[int(np.argmin(ok))]
+def _cruise_heights(kin: RotaryDelta, geom: StepGeometry, solids: Solids, movers: Movers) -> list[float]:
+    """Cruise heights whose P0 P1 P2 P3 polyline stays in the workspace, best first: the planned one,
+    the least the rules and solids allow (without the planning margin), then higher lifts in
+    ``LIFT_SEARCH_MM`` steps up to ``LIFT_SEARCH_RANGE_MM``. Raises PlanningError naming what forced
+    the height when none does."""
+    lowest = geom.z_floor + LOWEST_MARGIN_MM
+    heights = [geom.z_top] + ([lowest] if lowest < geom.z_top - 1e-9 else []) + \
+        [geom.z_top + d for d in np.arange(LIFT_SEARCH_MM, LIFT_SEARCH_RANGE_MM + 1e-9, LIFT_SEARCH_MM)]
+    s, g = geom.start, geom.goal
+    pieces = []
+    for z in heights:
+        via = np.array([[s.x, s.y, s.z], [s.x, s.y, z], [g.x, g.y, z], [g.x, g.y, g.z]])
+        for a, b in zip(via[:-1], via[1:]):
+            n = max(1, int(math.ceil(np.linalg.norm(b - a) / REACH_STEP_MM)))
+            pieces.append(a + np.linspace(0.0, 1.0, n + 1)[:, None] * (b - a))
+    counts = [len(p) for p in pieces]
+    ok = np.logical_and.reduceat(kin.reachable(np.vstack(pieces)), np.cumsum([0] + counts[:-1]))
+    ok = ok.reshape(len(heights), 3).all(axis=1)
+    if ok.any():
+        return [z for z, good in zip(heights, ok) if good]
+    pts = np.vstack(pieces[:3])
+    p = pts[int(np.argmin(kin.reachable(pts)))]
     cause = ""
     if len(geom.z_min) and geom.z_top <= float(geom.z_min.max()) + 1.0 + 1e-6:
         every = (solids.z_hi + solids.margin_z)[:, None] - movers.dz_lo[None, :]
@@ -181,21 +197,21 @@ class _StepPlanner:
 
         return sample_within_limits(evaluate, duration, self.lim, geom.name, k0)
 
-    def _variants(self, geom: StepGeometry):
+    def _variants(self, geom: StepGeometry, blend: bool):
         if self.interp == "ruckig":
-            yield lambda: self._ruckig(geom, self.blend)
-            if self.blend:
+            yield lambda: self._ruckig(geom, blend)
+            if blend:
                 yield lambda: self._ruckig(geom, False)
         else:
             for spacing in (30.0, 10.0):
                 self.bspline.spacing = spacing
-                yield lambda: self.bspline.time(geom, self.blend, geom.name)
-            if self.blend:
+                yield lambda: self.bspline.time(geom, blend, geom.name)
+            if blend:
                 yield lambda: self.bspline.time(geom, False, geom.name)
 
     def first(self, geom: StepGeometry) -> Sampled:
         """The preferred variant, not yet validated."""
-        return next(self._variants(geom))()
+        return next(self._variants(geom, self.blend))()
 
     def first_all(self, steps: list[StepGeometry]) -> list[Sampled]:
         """``first`` for every step; for ruckig the steps share one IK and one limit check."""
@@ -233,10 +249,11 @@ class _StepPlanner:
             out.append(sample_within_limits(evaluate, duration, self.lim, geom.name, ks[i] * max(1.0, ratios[i])))
         return out
 
-    def plan(self, geom: StepGeometry, world: World, grip: bool) -> Sampled:
-        """The first variant that passes validation on its own (PlanningError with the last problem)."""
+    def plan(self, geom: StepGeometry, world: World, grip: bool, blend: bool = True) -> Sampled:
+        """The first variant that passes validation on its own (PlanningError with the last problem);
+        ``blend=False``: only the variants that stop at P1 and P2 (whose path is the polyline)."""
         problem = "no variant tried"
-        for make in self._variants(geom):
+        for make in self._variants(geom, self.blend and blend):
             try:
                 s = make()
             except TimingError as exc:
@@ -252,28 +269,42 @@ class _StepPlanner:
 
 
 def _time_steps(planner: _StepPlanner, steps: list[StepGeometry], world: World, grips: tuple[bool, ...],
-                build, poses: tuple[tuple[Pose, str], ...]) -> tuple[list[Sampled], Trajectory, tuple[Segment, ...]]:
+                build, poses: tuple[tuple[Pose, str], ...]
+                ) -> tuple[list[StepGeometry], list[Sampled], Trajectory, tuple[Segment, ...]]:
     """Time every step with its preferred variant and validate the whole; if that fails, say why:
-    an end pose out of reach, a lift out of the workspace, or replan step by step (each validated
-    on its own, falling back to gentler variants)."""
+    an end pose out of reach, no cruise height whose path stays in the workspace, or replan step by
+    step (each validated on its own, falling back to gentler variants and other cruise heights).
+    Returns the step geometries used (their cruise heights may differ from ``steps``')."""
     try:
         timed = planner.first_all(steps)
         trajectory, segments = build(timed)
         if not check_trajectory(trajectory, world, planner.robot):
-            return timed, trajectory, segments
+            return steps, timed, trajectory, segments
     except TimingError:
         pass
     for pose, what in poses:
         _check_pose(planner.kin, planner.lim, pose, what)
-    for geom, (solids, movers) in zip(steps, world.phases):  # one phase per step
-        _check_path_reachable(planner.kin, geom, solids, movers)
-    timed = [planner.plan(g, World((phase,), world.table_z, world.clearance), grip)
-             for g, phase, grip in zip(steps, world.phases, grips)]
+    heights = [_cruise_heights(planner.kin, geom, *phase) for geom, phase in zip(steps, world.phases)]
+    used, timed = [], []
+    for geom, phase, grip, zs in zip(steps, world.phases, grips, heights):  # one phase per step
+        refusal = None
+        for z in zs[:MAX_HEIGHTS_TRIED]:
+            try:
+                g = replace(geom, z_top=z)
+                # below the planning margin only the polyline itself is exact enough
+                timed.append(planner.plan(g, World((phase,), world.table_z, world.clearance), grip,
+                                          blend=z >= geom.z_top))
+                used.append(g)
+                break
+            except PlanningError as exc:
+                refusal = refusal or exc
+        else:
+            raise refusal
     trajectory, segments = build(timed)
     problems = check_trajectory(trajectory, world, planner.robot)
     if problems:
         raise PlanningError(f"the plan failed validation: {problems[0]}")
-    return timed, trajectory, segments
+    return used, timed, trajectory, segments
 
 
 def _assemble(pieces: list[tuple[str, np.ndarray, np.ndarray, np.ndarray, bool]], dt: float
@@ -347,7 +378,7 @@ def plan_pick_place(scene: Scene, robot: RobotConfig, *, interp: str = "ruckig",
                           ("release", *_dwell(place, timed[1].q[-1], release_s, dt), False),
                           ("place->home", timed[2].xyz, timed[2].yaw, timed[2].q, False)], dt)
 
-    timed, trajectory, segments = _time_steps(planner, steps, world, (False, True, False), build, poses)
+    steps, timed, trajectory, segments = _time_steps(planner, steps, world, (False, True, False), build, poses)
     infos = tuple(StepInfo(g.name, g.via_points(), g.z_top, float(s.time_scale)) for g, s in zip(steps, timed))
     return Plan(trajectory, segments, float(trajectory.t[-1]), (time.perf_counter() - t0) * 1e3,
                 lim.to_json(), True, interp, strategy, blend, infos)
@@ -381,8 +412,8 @@ def plan_move(start: Any, goal: Any, obstacles: Iterable[Any], robot: RobotConfi
     geom = step_geometry("move", start, goal, solids, movers, clearance=clearance_mm, table_z=table_z,
                          lift_start=0.0, lift_goal=0.0, strategy=strategy)
     build = lambda timed: _assemble([("move", timed[0].xyz, timed[0].yaw, timed[0].q, False)], planner.lim.period_s)
-    (s,), trajectory, segments = _time_steps(planner, [geom], world, (False,), build,
-                                             ((start, "start"), (goal, "goal")))
+    (geom,), (s,), trajectory, segments = _time_steps(planner, [geom], world, (False,), build,
+                                                      ((start, "start"), (goal, "goal")))
     return Plan(trajectory, segments, float(trajectory.t[-1]), (time.perf_counter() - t0) * 1e3,
                 planner.lim.to_json(), True, interp, strategy, blend,
                 (StepInfo("move", geom.via_points(), geom.z_top, float(s.time_scale)),))

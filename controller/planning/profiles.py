@@ -7,6 +7,7 @@ one ``at_time`` call each. Units follow the caller (mm or deg, seconds).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from itertools import accumulate
 
 import numpy as np
 from ruckig import InputParameter, Result, Ruckig, Trajectory
@@ -29,9 +30,13 @@ class Profile1D:
     end: float
 
     @classmethod
-    def of(cls, t0: np.ndarray, p: np.ndarray, v: np.ndarray, a: np.ndarray, j: np.ndarray,
+    def of(cls, t: list[float], p: list[float], v: list[float], a: list[float], j: list[float],
            duration: float) -> "Profile1D":
-        return cls(t0, np.stack([p[:7], v[:7], a[:7] / 2.0, j / 6.0]), float(duration), float(p[-1]))
+        """From ruckig's phase durations t (7,) and the position, velocity, acceleration at each phase
+        start (8,: the last is the end) and jerk (7,): plain lists, two small arrays built once."""
+        t0 = np.array(list(accumulate(t[:6], initial=0.0)))
+        coef = np.array([p[:7], v[:7], [x * 0.5 for x in a[:7]], [x / 6.0 for x in j]])
+        return cls(t0, coef, float(duration), float(p[7]))
 
     def position(self, t: np.ndarray) -> np.ndarray:
         """Position at times t (clamped to [0, duration])."""
@@ -72,8 +77,8 @@ class ProfileMaker:
         """Time-optimal jerk-limited move from (start, v_start) to (goal, v_goal), zero acceleration at
         both ends: one segment of a chain joined by via velocities."""
         if abs(goal - start) < 1e-12 and not min_duration and v_start == v_goal == 0.0:
-            z = np.zeros(8)
-            return Profile1D.of(np.zeros(7), np.full(8, float(goal)), z, z, np.zeros(7), 0.0)
+            z = [0.0] * 8
+            return Profile1D.of(z[:7], [float(goal)] * 8, z, z, z[:7], 0.0)
         inp = self._inp
         inp.current_position = [float(start)]
         inp.target_position = [float(goal)]
@@ -94,8 +99,4 @@ class ProfileMaker:
         if result not in (Result.Working, Result.Finished):
             raise ProfileError(f"ruckig could not time a move from {start:g} to {goal:g}: {result.name}")
         prof = self._traj.profiles[0][0]
-        t = np.asarray(prof.t, dtype=float)
-        t0 = np.concatenate([[0.0], np.cumsum(t)[:-1]])
-        return Profile1D.of(t0, np.asarray(prof.p, dtype=float), np.asarray(prof.v, dtype=float),
-                            np.asarray(prof.a, dtype=float), np.asarray(prof.j, dtype=float),
-                            float(self._traj.duration))
+        return Profile1D.of(prof.t, prof.p, prof.v, prof.a, prof.j, self._traj.duration)
