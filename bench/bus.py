@@ -155,6 +155,14 @@ def start_probes(names: list[str], seconds: float, period_s: float, out: Path) -
     return procs
 
 
+def pin_process(pid: int, cpu: int) -> int:
+    """Pin every thread of ``pid`` to ``cpu``; how many threads were pinned."""
+    tasks = os.listdir(f"/proc/{pid}/task")
+    for tid in tasks:
+        os.sched_setaffinity(int(tid), {cpu})
+    return len(tasks)
+
+
 def coinciding(stalls: list, reference: list, slack_s: float) -> int:
     """How many of ``stalls`` (due time s, lateness s) overlap a stall in ``reference`` (within ``slack_s``)."""
     spans = [(t - slack_s, t + late + slack_s) for t, late in reference]
@@ -196,6 +204,8 @@ def main() -> int:
                     help="the driver's bus loop in its own process or in a thread of this one")
     ap.add_argument("--load", default="vision,planning", help="comma list of vision, planning; or none")
     ap.add_argument("--probes", default="python,c", help="comma list of python, c (bare periodic loops); or none")
+    ap.add_argument("--pin-bus", type=int, default=None, metavar="CPU",
+                    help="pin every thread of the bus process to this CPU (an experiment: sched_setaffinity)")
     ap.add_argument("--out", type=Path, default=ROOT / "bench" / "out")
     ap.add_argument("--bare-loop", action="store_true", help=argparse.SUPPRESS)  # the python probe's process
     args = ap.parse_args()
@@ -225,6 +235,8 @@ def main() -> int:
         print(f"drives: in this process on {config.can.interface} {config.can.channel}")
     bus = open_motion_bus(config)
     print(f"bus loop: {type(bus).__name__} ({'its own process' if args.loop == 'process' else 'a thread here'})")
+    if args.pin_bus is not None:
+        print(f"bus process threads pinned to CPU {args.pin_bus}: {pin_process(bus._proc.pid, args.pin_bus)}")
     loads = [name for name in args.load.split(",") if name and name != "none"]
     stop = threading.Event()
     counters = {name: [0] for name in loads}

@@ -1,14 +1,15 @@
 """Chuck over a real pty: transaction round trip, grip/release confirmation, recovery under line faults.
 
-    python bench/chuck.py [--transactions 2000] [--grips 200] [--out bench/out]
+    python bench/chuck.py [--transactions 2000] [--grips 200] [--protocols line,modbus] [--out bench/out]
 
-The real SerialChuck talks to the ChuckEmulator on a pseudo-terminal (the
-default [chuck] settings: 0.2 s timeout, 3 retries, 40 kPa grip threshold).
-Printed (median, p95, max): STATUS round trip; GRIP -> vacuum confirmed;
-RELEASE -> vacuum below the release threshold; STATUS round trip while a
-fault hits every 5th reply (garbage / partial line / bad checksum / lost
-reply), with the retries needed and whether any transaction failed.
-Written: bench/out/chuck_latency.png (histograms).
+For each protocol the real driver talks to its emulator on a pseudo-terminal
+(SerialChuck + ChuckEmulator for "line", ModbusChuck + ModbusChuckEmulator
+for "modbus"; the default [chuck] settings: 0.2 s timeout, 3 retries, 40 kPa
+grip threshold, 115200 baud). Printed (median, p95, max): a status read's
+round trip; grip -> vacuum confirmed; release -> vacuum below the release
+threshold; the status read while a fault hits every 5th reply (garbage /
+partial frame / bad checksum / lost reply), with the retries needed and
+whether any transaction failed. Written: bench/out/chuck_latency.png.
 """
 from __future__ import annotations
 
@@ -24,9 +25,8 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from controller.config import ChuckConfig  # noqa: E402
-from drivers import chuck_protocol as proto  # noqa: E402
-from drivers.chuck_serial import SerialChuck  # noqa: E402
-from sim_backend.chuck_emulator import ChuckEmulator, ChuckFault  # noqa: E402
+from drivers.chuck_serial import open_chuck  # noqa: E402
+from sim_backend.chuck_emulator import ChuckFault, emulator_for  # noqa: E402
 
 
 def figures(values_ms) -> str:
@@ -43,50 +43,63 @@ def timed(fn, n: int, label: str) -> list[float]:
     return out
 
 
-def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--transactions", type=int, default=2000)
-    ap.add_argument("--grips", type=int, default=200)
-    ap.add_argument("--out", type=Path, default=ROOT / "bench" / "out")
-    args = ap.parse_args(argv)
-
+def suite(protocol: str, args) -> tuple[dict[str, list[float]], str]:
+    """The round trips of one protocol's driver against its emulator: (figures by name, fault summary)."""
+    config = ChuckConfig(protocol=protocol)
     results: dict[str, list[float]] = {}
-    with ChuckEmulator(has_part_under_tool=lambda: True) as emu:
-        chuck = SerialChuck(ChuckConfig(), port=str(emu.link_path))
+    with emulator_for(config, has_part_under_tool=lambda: True) as emu:
+        chuck = open_chuck(config, port=str(emu.link_path))
         chuck.configure()
         chuck.activate()
-        results["STATUS round trip"] = timed(chuck.read, args.transactions, "status")
+        results["status round trip"] = timed(chuck.read, args.transactions, f"{protocol} status")
         grips, releases = [], []
-        for _ in tqdm(range(args.grips), desc="grip/release", leave=False):
+        for _ in tqdm(range(args.grips), desc=f"{protocol} grip/release", leave=False):
             t = time.perf_counter()
             chuck.grip()
             grips.append((time.perf_counter() - t) * 1e3)
             t = time.perf_counter()
             chuck.release()
             releases.append((time.perf_counter() - t) * 1e3)
-        results["GRIP -> confirmed"] = grips
-        results["RELEASE -> confirmed"] = releases
+        results["grip -> confirmed"] = grips
+        results["release -> confirmed"] = releases
         faults = (ChuckFault.GARBAGE, ChuckFault.PARTIAL_LINE, ChuckFault.BAD_CHECKSUM, ChuckFault.DROP_REPLY)
         faulty, failed = [], 0
         retries0 = chuck.retries_sent
-        for i in tqdm(range(args.transactions), desc="status under faults", leave=False):
+        for i in tqdm(range(args.transactions), desc=f"{protocol} status under faults", leave=False):
             if i % 5 == 0:
                 emu.inject(faults[(i // 5) % len(faults)], count=1)
             t = time.perf_counter()
             try:
-                chuck._transact(proto.STATUS)
+                chuck.read()
             except Exception:  # noqa: BLE001 - counted
                 failed += 1
                 chuck.recover()
                 chuck.activate()
             faulty.append((time.perf_counter() - t) * 1e3)
-        results["STATUS, 1 in 5 replies faulty"] = faulty
+        results["status, 1 in 5 replies faulty"] = faulty
         chuck.shutdown()
+    dropped = f", {chuck.lines_dropped} lines dropped in all" if hasattr(chuck, "lines_dropped") else ""
+    summary = (f"under faults: {chuck.retries_sent - retries0} retries for {args.transactions // 5} faulty replies, "
+               f"{failed} transactions failed{dropped}")
+    return results, summary
 
-    for name, values in results.items():
-        print(f"{name:32s} {figures(values)}")
-    print(f"under faults: {chuck.retries_sent - retries0} retries for {args.transactions // 5} faulty replies, "
-          f"{failed} transactions failed, {chuck.lines_dropped} lines dropped in all")
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--transactions", type=int, default=2000)
+    ap.add_argument("--grips", type=int, default=200)
+    ap.add_argument("--protocols", default="line,modbus", help="comma list of line, modbus")
+    ap.add_argument("--out", type=Path, default=ROOT / "bench" / "out")
+    args = ap.parse_args(argv)
+
+    results: dict[str, list[float]] = {}
+    for protocol in args.protocols.split(","):
+        figures_of, summary = suite(protocol, args)
+        print(f"[{protocol}]")
+        for name, values in figures_of.items():
+            print(f"  {name:32s} {figures(values)}")
+            results[f"{protocol}: {name}"] = values
+        print(f"  {summary}")
 
     import matplotlib
 
@@ -94,8 +107,10 @@ def main(argv: list[str] | None = None) -> int:
     import matplotlib.pyplot as plt
 
     args.out.mkdir(parents=True, exist_ok=True)
-    fig, axes = plt.subplots(1, len(results), figsize=(4 * len(results), 3.2))
-    for ax, (name, values) in zip(axes, results.items()):
+    cols = 4
+    rows = (len(results) + cols - 1) // cols
+    fig, axes = plt.subplots(rows, cols, figsize=(4 * cols, 3.2 * rows), squeeze=False)
+    for ax, (name, values) in zip(axes.ravel(), results.items()):
         ax.hist(values, bins=50)
         ax.set_title(name, fontsize=9)
         ax.set_xlabel("ms")

@@ -83,7 +83,7 @@ def _real_backend(config: CellFileConfig) -> Backend:
         raise UserError("chuck.port: 'sim' needs --sim (or a tty path for a real chuck)")
     if config.camera.driver == "sim":
         raise UserError("camera.driver: 'sim' needs --sim (use 'opencv' or 'folder')")
-    from drivers.chuck_serial import SerialChuck
+    from drivers.chuck_serial import open_chuck
     from drivers.cia402 import open_motion_bus
 
     try:
@@ -95,7 +95,7 @@ def _real_backend(config: CellFileConfig) -> Backend:
             from drivers.camera_folder import FolderCamera
 
             camera = FolderCamera(config.camera, folder=config.resolve(config.camera.folder))
-        chuck = SerialChuck(config.chuck)
+        chuck = open_chuck(config.chuck)  # [chuck] protocol: line (SerialChuck) or modbus (ModbusChuck)
         bus = open_motion_bus(config)
     except DriverConfigError as exc:
         raise UserError(str(exc)) from None
