@@ -94,7 +94,9 @@ def click(browser, css: str) -> None:
 
 def open_page(browser, url: str) -> None:
     browser.get(url)
-    wait_for(browser, "window.__gui && window.__gui.ready && window.__gui.link.link === 'live'", what="page live")
+    # 30 s: parsing three.js (2 MB) takes seconds when the shared machine is loaded (load ~30)
+    wait_for(browser, "window.__gui && window.__gui.ready && window.__gui.link.link === 'live'", timeout=30,
+             what="page live")
 
 
 def wait_for_log(browser, line: str) -> None:
@@ -140,7 +142,7 @@ def test_one_cycle_from_the_page_shows_overlay_path_and_estop_latches(browser, s
     assert "similar contours" in text(browser, "#method-hint")
     wait_for(browser, "!document.querySelector('#btn-start').disabled", what="start usable")
     click(browser, "#btn-start")
-    wait_for(browser, "window.__gui.status.state === 'EXECUTE'", what="EXECUTE")
+    wait_for(browser, "window.__gui.seen.has('EXECUTE')", what="EXECUTE")  # it lasts 1.6 s: seen, not polled
     wait_for(browser, "window.__gui.tr && window.__gui.acquisition", what="plan and acquisition loaded")
     wait_for(browser, "window.__gui.status.state === 'IDLE'", timeout=15, what="cycle done")
     start_calls = [c for c in served.cell.calls if c[0] == "start"]

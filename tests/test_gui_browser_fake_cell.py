@@ -16,14 +16,16 @@ import socket
 import threading
 import time
 from dataclasses import dataclass
+from types import SimpleNamespace
 from pathlib import Path
 
 import cv2
 import numpy as np
 
 from _fake_cell import FakeCell
-from controller.cell_states import CellState, Event, StateError, allowed_events
-from controller.config import RobotConfig
+from controller import calibration
+from controller.cell_states import BUSY_STATES, CellState, Event, StateError, allowed_events
+from controller.config import CalibrationConfig, CameraConfig, RobotConfig
 from controller.kinematics import RotaryDelta
 
 REPO = Path(__file__).resolve().parent.parent
@@ -82,6 +84,24 @@ def render_frame(placed: bool = False) -> bytes:
 def _ease(n: int) -> np.ndarray:
     s = np.linspace(0.0, 1.0, n)
     return 0.5 - 0.5 * np.cos(np.pi * s)
+
+
+class CalibrationRecords:
+    """The store's calibration table as the calibration route reads it (latest_calibration)."""
+
+    def __init__(self) -> None:
+        self.rows: list[dict] = []
+
+    def put_calibration(self, result: dict, created_at: float | None = None) -> None:
+        self.rows.append({**result, "id": len(self.rows) + 1, "created_at": created_at or time.time()})
+
+    def latest_calibration(self) -> dict | None:
+        return dict(self.rows[-1]) if self.rows else None
+
+
+def fake_calibration_rows() -> list[tuple[float, float, float, float]]:
+    """Nine marks over the image with their table position under the fake's calibration."""
+    return [(u, v, *px_to_table(u, v)) for u in (60.0, 250.0, 440.0) for v in (60.0, 250.0, 440.0)]
 
 
 @dataclass(frozen=True)
@@ -158,6 +178,12 @@ class FakeGuiCell(FakeCell):
         self._status_period = 1.0 / status_hz
         self._placed = False  # the bracket sits on plate2 (after a cycle)
         self.verify_s = 0.15  # the VERIFY state lasts this long (the page fetches the verify frame meanwhile)
+        # what GET /api/calibration reads: the config's sections and the store's records (one
+        # calibration from before this run)
+        self.config = SimpleNamespace(calibration=CalibrationConfig(), camera=CameraConfig())
+        self.store = CalibrationRecords()
+        self.store.put_calibration(calibration.fit(fake_calibration_rows(), (500, 500)).to_json(),
+                                   created_at=time.time() - 3600)
         threading.Thread(target=self._monitor, daemon=True).start()
 
     def inject_fault(self, kind: str, text: str) -> None:
@@ -296,6 +322,16 @@ class FakeGuiCell(FakeCell):
                  "joints_deg": st["joints_deg"], "pixel": list(pixel) if pixel else None, "taught_at": time.time()}
         self._points[name] = point
         return point
+
+    def calibrate(self, correspondences=None) -> dict:
+        """The real fit (controller.calibration) and its refusals; nothing moves."""
+        if self._sm.state in BUSY_STATES:
+            raise StateError(f"calibrate: not while the cell is busy ({self._sm.state.value})")
+        rows = correspondences or [(*p["pixel"], p["x"], p["y"]) for p in self._points.values() if p["pixel"]]
+        cal = calibration.fit(rows, (500, 500))
+        self.calls.append(("calibrate", len(rows)))
+        self.store.put_calibration(cal.to_json())
+        return {**cal.to_json(), "written_to": None}
 
     def goto(self, name: str, wait: bool = False) -> dict:
         done = super().goto(name, wait)

@@ -118,6 +118,10 @@ export class Api {
   jogRenew(jogId) { return this.post("/api/jog/renew", { jog_id: jogId }, { lock: true, timeoutMs: 1000 }); }
   jogStop() { return this.request("DELETE", "/api/jog"); }
   info() { return this.get("/api/info"); }
+  /** The calibration in effect: {calibrated, source, created_at, rms_residual_mm, points, ...}. */
+  calibration() { return this.get("/api/calibration"); }
+  /** Fit the camera -> table homography to rows [u_px, v_px, x_mm, y_mm] (refusal: ApiError with the reason). */
+  calibrate(rows) { return this.post("/api/calibrate", { correspondences: rows }, { lock: true, timeoutMs: 10000 }); }
   whoami() { return this.get("/api/whoami"); }
   teach(name) { return this.post("/api/teach", { name }, { lock: true }); }
   goto(name) { return this.post("/api/goto", { name }, { lock: true }); }

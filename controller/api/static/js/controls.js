@@ -14,17 +14,18 @@ export const STATE_RULES = Object.freeze({
   jog: ["IDLE", "JOG"],
   teach: ["IDLE"],
   goto: ["IDLE"],
+  calibrate: ["DISABLED", "IDLE", "FAULT", "ESTOP"], // not while the cell is busy (cell.calibrate)
 });
 
 /** The event of the state machine that each control fires (looked up in `allowed`). */
 const CONTROL_EVENT = Object.freeze({
   power_on: "power_on", power_off: "power_off", start: "start", stop: "stop", pause: "pause", resume: "resume",
-  reset: "reset", jog: "jog", teach: null, goto: "goto",
+  reset: "reset", jog: "jog", teach: null, goto: "goto", calibrate: null,
 });
 
 /** Controls that need the control lock (docs/api.md: the ones that can move the robot or change
  * its data; stop, pause and e-stop never wait for it). */
-const NEEDS_LOCK = new Set(["power_on", "start", "resume", "reset", "jog", "teach", "goto"]);
+const NEEDS_LOCK = new Set(["power_on", "start", "resume", "reset", "jog", "teach", "goto", "calibrate"]);
 
 function stateAllows(control, status) {
   const state = status.state;

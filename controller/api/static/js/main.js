@@ -1,5 +1,6 @@
 // The operator page: wires the daemon's API and live events to the panels.
 import { Api } from "./api.js";
+import { CalibrationPanel } from "./calibration_panel.js";
 import { CameraView } from "./camera_view.js";
 import { ControlLock } from "./control_lock.js";
 import { availability } from "./controls.js";
@@ -17,7 +18,7 @@ import { StatusPanel } from "./status_panel.js";
 import { planScene, samples } from "./trajectory.js";
 
 const api = new Api("");
-const gui = { status: null, role: null, info: null, acquisition: null, plan: null, tr: null, errors: [] };
+const gui = { status: null, seen: new Set(), role: null, info: null, acquisition: null, plan: null, tr: null, errors: [] };
 window.__gui = gui; // read by the browser tests and bench/gui.py
 
 const BUTTONS = { power_on: "#btn-power", power_off: "#btn-power-off", start: "#btn-start", pause: "#btn-pause", resume: "#btn-resume",
@@ -78,6 +79,9 @@ const points = new PointsPanel($("#points-body"), {
 });
 const jog = new JogPanel($("#jog-panel"), { api, log: (t) => log.add(t), error: showError });
 gui.jog = jog;
+const calib = new CalibrationPanel($("#calib-panel"), { api, camera, status: () => gui.status,
+  log: (t, kind) => log.add(t, kind) });
+gui.calib = calib;
 const plot = new JointPlot($("#joint-plot"), $("#joint-cursor"));
 let scene = null;
 let geom = geometryFrom(null);
@@ -191,7 +195,7 @@ async function loadAll() {
       if (info.jog_speed_max) jog.setLimit(info.jog_speed_max);
       if (info.robot) geom = geometryFrom(info.robot);
     }),
-    loadLibrary(), loadPoints(), loadCycles(), loadAcquisition(), loadPlan(),
+    loadLibrary(), loadPoints(), loadCycles(), loadAcquisition(), loadPlan(), calib.load(),
   ];
   const results = await Promise.allSettled(tasks);
   for (const r of results) if (r.status === "rejected" && !r.reason?.sessionExpired && r.reason?.status !== 0) showError(r.reason);
@@ -213,12 +217,13 @@ function refreshControls() {
   const partial = (library.pick || library.place) && step.error;
   if (!reasons.start && partial) reasons.start = step.error;
   const lk = gui.status && gui.status.lock;
-  const key = JSON.stringify([reasons, live, haveLock(), lk && lk.held, lk && lk.holder]);
+  const key = JSON.stringify([reasons, live, haveLock(), lk && lk.held, lk && lk.holder, gui.status && gui.status.state]);
   if (key === shownControls) return; // status arrives 20-50 times a second; the DOM changes rarely
   shownControls = key;
   for (const [control, sel] of Object.entries(BUTTONS)) setUsable($(sel), reasons[control]);
   jog.applyReason(reasons.jog);
   points.applyReasons({ goto: reasons.goto, teach: reasons.teach });
+  calib.applyReason(reasons.calibrate, live);
   $("#teach-reason").textContent = reasons.teach ? `Teach: ${reasons.teach}` : "";
   const list = $("#reasons");
   list.replaceChildren(...["power_on", "start", "pause", "resume", "stop", "reset"].filter((c) => reasons[c])
@@ -282,8 +287,10 @@ const link = new LiveLink(api, {
   onStatus(status) {
     const before = gui.status;
     gui.status = status;
+    gui.seen.add(status.state); // every state the page was told of (the tests wait on short ones)
     if (before && before.state !== status.state) log.add(`${before.state} → ${status.state}`);
     if (control.held && status.lock && !status.lock.held) control.forget();
+    if (before && before.calibrated !== status.calibrated) calib.load().catch(showError); // e.g. `deltacell calibrate`
     if (gui.liveAt === undefined) gui.liveAt = performance.now(); // ms since navigation: bench/gui.py
     // 20-50 messages a second, several at once after a stall: the panels follow the latest
     // one, once per animation frame (and at least every 250 ms should frames stop)
