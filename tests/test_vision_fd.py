@@ -103,5 +103,9 @@ def test_batch_recogniser_answers_like_the_per_region_one(library):
     one = get_recogniser("fd", library)
     batch = get_batch_recogniser("fd", library)(regions, scene.image)
     assert len(batch) == len(regions) == 4
-    assert batch == [one(r, scene.image) for r in regions]
+    for b, s in zip(batch, [one(r, scene.image) for r in regions]):
+        assert b.label == s.label and b.score == pytest.approx(s.score, rel=1e-9)
+        assert b.distances == pytest.approx(s.distances, rel=1e-9, abs=1e-15)
+    labels = {b.label for b in batch}
+    assert {"bracket", "gear6", "wedge"} <= labels and len(labels - {"bracket", "gear6", "wedge"} - SAME_CONTOUR) == 0
     assert get_batch_recogniser("fd", library)([], scene.image) == []

@@ -104,3 +104,21 @@ def test_msm_pose_of_a_star_shaped_part_is_within_a_few_degrees(angle):
     assert angle_error(est.angle_deg, truth.angle_deg) < 5.0
     assert math.dist(est.centroid_px, truth.centroid_px) < 1.0
     assert est.scale == pytest.approx(1.0, abs=0.03)
+
+
+def test_poses_of_a_whole_workspace_at_once_equal_one_at_a_time():
+    names = ["bracket", "gear6", "wedge", "tab_knurl", "plate2"]
+    placements = [Placement(n, (60.0 + 95 * i, 90.0 + 15 * (i % 2)), 33.0 * i + 7, i % 2 == 0)
+                  for i, n in enumerate(names)]
+    scene = render_scene(placements, (520, 200), seed=2)
+    regions = sorted(segment(scene.image), key=lambda r: r.centroid_px[0])
+    parts = [LIBRARY[n] for n in names]
+    batch = pose_fft.estimate_poses(regions, parts)
+    assert pose_fft.estimate_poses([], []) == []
+    for est, region, part, truth in zip(batch, regions, parts, scene.truth):
+        one = pose_fft.estimate_pose(region, part)
+        assert est.flipped == one.flipped == (truth.flipped and not part.mirror_symmetric)
+        assert est.angle_deg == pytest.approx(one.angle_deg, abs=1e-9)
+        assert est.residual == pytest.approx(one.residual, abs=1e-12)
+        assert (est.scale, est.centroid_px, est.ambiguous) == (one.scale, one.centroid_px, one.ambiguous)
+        assert angle_error(est.angle_deg, truth.angle_deg, part.symmetry) < 0.6

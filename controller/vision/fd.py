@@ -57,14 +57,39 @@ def resample_closed_complex(contour: np.ndarray, n: int) -> np.ndarray:
 
 def fourier_descriptor(contour_px: np.ndarray, harmonics: int = FD_HARMONICS, points: int = FD_POINTS) -> np.ndarray:
     """Normalised FD magnitudes |F(k)|/|F(1)| for k = 2..K and -K..-1 (length 2K - 1)."""
-    z = resample_closed_complex(contour_px, points)
+    return fourier_descriptors([contour_px], harmonics, points)[0]
+
+
+def fourier_descriptors(contours: "Sequence[np.ndarray]", harmonics: int = FD_HARMONICS,
+                        points: int = FD_POINTS) -> np.ndarray:
+    """``fourier_descriptor`` of several contours, (n, 2K - 1).
+
+    Each contour is resampled to ``points`` points equally spaced by arc length, oriented so
+    F(1) dominates, transformed and normalised; all at once: the contours are laid end to end
+    along one arc-length axis (1 px apart) for one np.interp, then one FFT.
+    """
+    if not contours:
+        return np.zeros((0, 2 * harmonics - 1))
+    closed = [np.asarray(c, float) for c in contours]
+    closed = [np.vstack([c, c[:1]]) for c in closed]
+    ends = np.cumsum([len(c) for c in closed])
+    z = np.concatenate(closed)
+    z = z[:, 0] + 1j * z[:, 1]
+    step = np.abs(np.diff(z))
+    step[ends[:-1] - 1] = 1.0  # from one contour's closing point to the next contour's start
+    s = np.zeros(len(z))
+    np.cumsum(step, out=s[1:])
+    start, length = s[ends - np.array([len(c) for c in closed])], s[ends - 1]
+    length = length - start
+    t = start[:, None] + length[:, None] * (np.arange(points) / points)[None, :]
+    zs = np.interp(t.ravel(), s, z).reshape(len(closed), points)
     # y down: positive shoelace = increasing phase = F(1) dominant; shoelace = Im(sum conj(z_i) z_i+1) / 2
-    if np.vdot(z, np.roll(z, -1)).imag < 0:
-        z = z[::-1]
-    f = np.fft.fft(z)
-    f[0] = 0.0
-    mag = np.abs(f) / max(abs(f[1]), 1e-12)
-    return np.concatenate([mag[2:harmonics + 1], mag[-harmonics:]])
+    clockwise = (np.conj(zs) * np.roll(zs, -1, axis=1)).sum(axis=1).imag < 0
+    zs[clockwise] = zs[clockwise, ::-1]
+    f = np.fft.fft(zs, axis=1)
+    f[:, 0] = 0.0
+    mag = np.abs(f) / np.maximum(np.abs(f[:, 1:2]), 1e-12)
+    return np.concatenate([mag[:, 2:harmonics + 1], mag[:, -harmonics:]], axis=1)
 
 
 def fd_distances(descriptor: np.ndarray, library: "Library", fd_matrix: np.ndarray | None = None
@@ -79,7 +104,7 @@ def fd_distance_matrix(regions: "Sequence[Region]", fd_matrix: np.ndarray) -> np
     """(n regions, n parts) least-squares FD distances of the regions' contours to the rows of ``fd_matrix``."""
     if not regions:
         return np.zeros((0, len(fd_matrix)))
-    desc = np.array([fourier_descriptor(r.contour_px) for r in regions])
+    desc = fourier_descriptors([r.contour_px for r in regions])
     return ((desc[:, None, :] - fd_matrix[None, :, :]) ** 2).sum(axis=2)
 
 

@@ -24,12 +24,17 @@ import numpy as np
 
 from controller.errors import UserError
 from controller.vision import pose_fft, pose_msm
-from controller.vision.library import Library
+from controller.vision.library import Library, LibraryPart
 from controller.vision.pose import PoseEstimate
 from controller.vision.preprocess import Region, check_image, neck_ratio, segment
 from controller.vision.recognition import BatchRecogniser, Recognition, get_batch_recogniser
 
-POSE_METHODS: dict[str, Callable] = {"fft": pose_fft.estimate_pose, "msm": pose_msm.estimate_pose}
+PoseMethod = Callable[[Sequence[Region], Sequence[LibraryPart]], list[PoseEstimate]]
+#: pose method name -> poses of regions as instances of the given parts (all regions of an image at once)
+POSE_METHODS: dict[str, PoseMethod] = {
+    "fft": pose_fft.estimate_poses,
+    "msm": lambda regions, parts: [pose_msm.estimate_pose(r, p) for r, p in zip(regions, parts)],
+}
 #: a region larger than this times the largest library part is taken for several touching parts
 MERGED_AREA_FACTOR = 1.35
 #: a rejected region whose two blobs meet at a neck narrower than this fraction of the smaller blob
@@ -121,33 +126,40 @@ class Acquirer:
             return neck_ratio(region) < NECK_RATIO
         return False
 
-    def _part(self, region: Region, rec: Recognition) -> AcquiredPart:
+    def _label(self, region: Region, rec: Recognition) -> tuple[str | None, float, list[str]]:
+        """(label or None, score, flags) of a region from its recognition."""
         flags = list(region.flags)
         if "touching_parts" not in flags and self._looks_like_several(region, rec):
             flags.append("touching_parts")
-        label, score = rec.label, float(rec.score)
         if "touching_parts" in flags:
-            label, score = None, 0.0
-        common = dict(radius_px=region.radius_px, area_px=region.area_px, region=region, distances=rec.distances)
-        if label is None:
-            return AcquiredPart(None, score, region.centroid_px, None, None, None, flipped=False, role="obstacle",
-                                flags=tuple(flags), **common)
-        part = self.library[label]
-        est: PoseEstimate = self._estimate(region, part)
-        if est.ambiguous:
-            flags.append("ambiguous")
-        role = "target" if label in self.targets else "obstacle"
-        return AcquiredPart(label, score, est.centroid_px, est.angle_deg, part.symmetry, est.scale,
-                            flipped=est.flipped, role=role, flags=tuple(flags), **common)
+            return None, 0.0, flags
+        return rec.label, float(rec.score), flags
 
     def __call__(self, image: np.ndarray, name: str = "image") -> Acquisition:
         t0 = time.perf_counter()
         gray = check_image(image, name)
         regions = segment(gray, name=name)
-        parts = tuple(self._part(region, rec) for region, rec in zip(regions, self._recognise_all(regions, gray)))
+        recs = self._recognise_all(regions, gray)
+        labelled = [(region, rec, *self._label(region, rec)) for region, rec in zip(regions, recs)]
+        known = [(region, self.library[label]) for region, _, label, _, _ in labelled if label is not None]
+        poses = iter(self._estimate([r for r, _ in known], [p for _, p in known]))
+        parts = []
+        for region, rec, label, score, flags in labelled:
+            common = dict(radius_px=region.radius_px, area_px=region.area_px, region=region,
+                          distances=rec.distances)
+            if label is None:
+                parts.append(AcquiredPart(None, score, region.centroid_px, None, None, None, flipped=False,
+                                          role="obstacle", flags=tuple(flags), **common))
+                continue
+            part, est = self.library[label], next(poses)
+            if est.ambiguous:
+                flags.append("ambiguous")
+            role = "target" if label in self.targets else "obstacle"
+            parts.append(AcquiredPart(label, score, est.centroid_px, est.angle_deg, part.symmetry, est.scale,
+                                      flipped=est.flipped, role=role, flags=tuple(flags), **common))
         elapsed = (time.perf_counter() - t0) * 1e3
         h, w = gray.shape
-        return Acquisition((w, h), self.method, self.pose, elapsed, parts)
+        return Acquisition((w, h), self.method, self.pose, elapsed, tuple(parts))
 
 
 def acquire(image: np.ndarray, library: Library, *, method: str = "fd", pose: str = "fft",
