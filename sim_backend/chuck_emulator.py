@@ -38,6 +38,9 @@ from sim_backend.fault_switches import FaultSwitches
 
 log = logging.getLogger(__name__)
 
+#: commands kept in PtyChuck.executed (at least; twice as many at most)
+EXECUTED_KEPT = 10_000
+
 
 class ChuckFault(enum.Enum):
     NO_REPLY = "no_reply"  # commands are read but neither executed nor answered (hung device)
@@ -99,10 +102,16 @@ class PtyChuck(abc.ABC):
         self._t0 = time.monotonic()
         self._target = 0.0
         self._tau = model.fall_tau_s
-        #: every command executed, in order (names); retries answered from a dedup cache are not in it
+        #: the commands executed, in order (names; the latest EXECUTED_KEPT to 2 x EXECUTED_KEPT: a soak
+        #: polls for hours); retries answered from a dedup cache are not in it
         self.executed: list[str] = []
         #: frames received and dropped (bad checksum, malformed)
         self.rejected = 0
+
+    def _executed(self, name: str) -> None:
+        self.executed.append(name)
+        if len(self.executed) > 2 * EXECUTED_KEPT:
+            del self.executed[:EXECUTED_KEPT]
 
     @abc.abstractmethod
     def _on_bytes(self, data: bytes) -> None:
@@ -356,7 +365,7 @@ class ChuckEmulator(PtyChuck):
 
     def _execute(self, msg: proto.Message, events: list[str]) -> proto.Message:
         """Run one command (lock held); the reply to send."""
-        self.executed.append(msg.verb)
+        self._executed(msg.verb)
         if msg.verb not in proto.COMMANDS:
             return proto.Message(msg.seq, proto.NAK, (str(int(proto.NakCode.UNKNOWN_COMMAND)),))
         if msg.fields:

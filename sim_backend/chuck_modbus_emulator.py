@@ -113,11 +113,11 @@ class ModbusChuckEmulator(PtyChuck):
     def _execute(self, request: ModbusPDU, events: list[str]) -> ModbusPDU:
         fc = request.function_code
         if isinstance(request, ReadInputRegistersRequest):
-            self.executed.append("read_input")
+            self._executed("read_input")
             regs = self._registers(mm.INPUT_ADDRESS, mm.encode_status(self._status(events)), request)
             return regs if isinstance(regs, ModbusPDU) else ReadInputRegistersResponse(registers=regs)
         if isinstance(request, ReadHoldingRegistersRequest):
-            self.executed.append("read_output")
+            self._executed("read_output")
             regs = self._registers(mm.OUTPUT_ADDRESS, self._output, request)
             return regs if isinstance(regs, ModbusPDU) else ReadHoldingRegistersResponse(registers=regs)
         if isinstance(request, WriteMultipleRegistersRequest):
@@ -126,7 +126,7 @@ class ModbusChuckEmulator(PtyChuck):
                 return ExceptionResponse(fc, ILLEGAL_ADDRESS)
             if len(request.registers) != request.count:
                 return ExceptionResponse(fc, ILLEGAL_VALUE)
-            self.executed.append("write")
+            self._executed("write")
             output = list(self._output)
             output[start:start + request.count] = request.registers
             self._apply(mm.decode_request(output), events)

@@ -74,6 +74,8 @@ class TcpPose:
 
 #: ``Collision.part_index`` of the table (a mover pushed below ``table_z``)
 TABLE_INDEX = -1
+#: collisions kept in the log (the first ones; all are counted)
+COLLISIONS_KEPT = 1000
 
 
 @dataclass(frozen=True)
@@ -156,7 +158,8 @@ class World:
         self._lock = threading.RLock()
         self._tcp = TcpPose(0.0, 0.0, self.table_z + 300.0, 0.0)
         self._t_s: float | None = None
-        self._collisions: list[Collision] = []  # kept across reset(): the run's total
+        self._collisions: list[Collision] = []  # the first COLLISIONS_KEPT, kept across reset()
+        self._n_collisions = 0  # the run's total
         self.reset(parts)
 
     @classmethod
@@ -207,7 +210,7 @@ class World:
     @property
     def collisions(self) -> int:
         with self._lock:
-            return len(self._collisions)
+            return self._n_collisions
 
     def collision_log(self) -> tuple[Collision, ...]:
         with self._lock:
@@ -268,7 +271,7 @@ class World:
         with self._lock:
             return {"table_z": self.table_z,
                     "parts": [{**asdict(p), "top_z": p.z + self.geometry[p.label].height_mm} for p in self._parts],
-                    "held": self._held, "tcp": asdict(self._tcp), "collisions": len(self._collisions),
+                    "held": self._held, "tcp": asdict(self._tcp), "collisions": self._n_collisions,
                     "collision_log": [{"mover": c.mover, "part": c.part_index, "label": c.part_label,
                                        "tcp": asdict(c.tcp), "t_s": c.t_s} for c in self._collisions]}
 
@@ -342,5 +345,7 @@ class World:
                     now.add((name, j))
         for key in sorted(now - self._touching):
             label = "table" if key[1] == TABLE_INDEX else self._parts[key[1]].label
-            self._collisions.append(Collision(key[0], key[1], label, t, self._t_s))
+            self._n_collisions += 1
+            if len(self._collisions) < COLLISIONS_KEPT:
+                self._collisions.append(Collision(key[0], key[1], label, t, self._t_s))
         self._touching = now

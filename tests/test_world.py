@@ -229,3 +229,17 @@ def test_bad_part_library(tmp_path, text, match):
         (tmp_path / "parts.toml").write_text(text)
     with pytest.raises(UserError, match=match):
         load_part_geometry(tmp_path)
+
+
+def test_collision_log_is_bounded_but_every_collision_counts():
+    from sim_backend.world import COLLISIONS_KEPT
+
+    w = world(on_table("disc", 0.0, 0.0), on_table("tall", 200.0, 0.0))
+    n = COLLISIONS_KEPT + 5
+    for _ in range(n):  # the tool into the tall part and out again: one new collision each time
+        w.set_tcp(200.0, 0.0, TABLE_Z + 40.0, 0.0)
+        w.set_tcp(200.0, 0.0, TABLE_Z + 300.0, 0.0)
+    assert w.collisions == n and w.to_json()["collisions"] == n
+    log = w.collision_log()
+    assert len(log) == COLLISIONS_KEPT and len(w.to_json()["collision_log"]) == COLLISIONS_KEPT
+    assert all(c.part_label == "tall" and c.mover == "end_effector" for c in log)

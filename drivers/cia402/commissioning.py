@@ -116,11 +116,11 @@ def _record_failure(reports: list[AxisReport], what: str, exc: Exception) -> Non
 
 
 def _check_transitions(bus, reports, by_name) -> None:
-    first = len(bus.transitions)
+    bus.transitions.clear()  # bounded: only this walk's transitions are wanted
     try:
         bus.enable()
         bus.disable()
-        walked = bus.transitions[first:]
+        walked = list(bus.transitions)
         for r in reports:
             mine = [t for t in walked if t.axis == r.name]
             r.transitions_ok = len(mine) >= 6 and all(t.ok for t in mine)

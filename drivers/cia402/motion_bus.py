@@ -14,6 +14,7 @@ quick-stops every axis and empties the queue.
 """
 from __future__ import annotations
 
+import collections
 import threading
 import time
 from dataclasses import dataclass
@@ -38,6 +39,8 @@ from drivers.interfaces import (AxisState, BusState, DriverConfigError, DriverEr
 S = DriveState
 FOLLOWING_ERROR_PERIOD_S = 0.02  # TPDO2 (0x60F4) every this often
 SDO_TIMEOUT_S = 1.0
+#: transitions kept in MotionBus.transitions
+TRANSITIONS_KEPT = 256
 STALL_TIMEOUT_FACTOR = 10.0  # a confirmation wait gives up after this many timeouts even if the loop stalls
 #: (from, controlword, to): up to OPERATION ENABLED and back, one CiA 402 transition each
 PATH_UP = ((S.QUICK_STOP_ACTIVE, sm.CW_DISABLE_VOLTAGE, S.SWITCH_ON_DISABLED),
@@ -123,7 +126,8 @@ class CiA402MotionBus(MotionBus):
         self.cycle_period_s = bus.sync_period_s
         self.transition_timeout_s = transition_timeout_s
         self.homing_timeout_s = homing_timeout_s
-        self.transitions: list[Transition] = []  # every confirmed (or refused) transition, for commissioning
+        #: the latest confirmed (or refused) transitions, for commissioning (bounded: a cell runs for months)
+        self.transitions: collections.deque[Transition] = collections.deque(maxlen=TRANSITIONS_KEPT)
         self._state = LifecycleState.UNCONFIGURED
         self._network: canopen.Network | None = None
         self._drives: list[_Drive] = []
@@ -492,6 +496,8 @@ class CiA402MotionBus(MotionBus):
             loop.fault = None
             loop.fault_time_s = None
             self._pending_fault = None
+            for drive in self._drives:  # canopen keeps every EMCY in .log (and .active) for ever
+                drive.node.emcy.reset()
 
     def home(self) -> None:
         with self._lock:
