@@ -1,6 +1,7 @@
 """Soak: N cycles of the whole simulated cell with faults injected at random and reset.
 
     python bench/soak.py [--cycles 200] [--fault-rate 0.3] [--seed 0] [--out bench/out] [--json]
+                         [--checkpoint-every 10] [--trace-every 0]
 
 One simulated cell (CiA 402 drive emulators behind the real driver, pty chuck, rendered
 camera) and one CellController for the whole run, served through the real daemon API
@@ -8,16 +9,27 @@ app (in process). Each cycle is either a fault-free assembly cycle or, with
 probability ``--fault-rate``, a fault drill (sim_backend.fault_drill: a random
 ``--inject`` kind at the phase where it matters, the reaction checked, operator reset,
 cell cleared). After every cycle the operator teaches a point (when IDLE) and reads
-status, points and the cycle log through the API. Prints, and writes to
-OUT/soak.json: cycles completed, faults injected / detected / with the correct
-reaction / recovered (the next cycle assembles), detection and stop latencies
-(median / p95 / max), collisions, API errors, teach points and log rows lost (the
-SQLite store reopened from disk at the end), memory growth (RSS and tracemalloc,
-last tenth against the first tenth after warm-up). OUT/soak_memory.png: memory over cycles.
+status, points and the cycle log through the API.
+
+Every cycle's record goes to OUT/soak_cycles.jsonl at once and is not kept in memory
+(the bench's own bookkeeping must not count as the controller's growth); every
+``--checkpoint-every`` cycles and at the end the summary is rebuilt from that file into
+OUT/soak.json (``"partial": true`` until the run ends, so a run cut short is reported):
+cycles completed, faults injected / detected / with the correct reaction / recovered
+(the next cycle assembles) by kind, detection and stop latencies (median / p95 / max),
+collisions (the world's log), API errors, teach points and log rows lost (the SQLite
+store read back from disk), memory growth (RSS of this process and of its children,
+tracemalloc; median of the last tenth against the first tenth after a warm-up of a
+tenth of the run). OUT/soak_memory.png: memory over cycles. ``--trace-every K``: every K
+cycles after the warm-up, the allocations that grew since the warm-up (tracemalloc,
+grouped by traceback) and the object counts by type that grew (gc) go to
+OUT/soak_memory_growth.txt (slower: 12-frame tracebacks).
 """
 from __future__ import annotations
 
 import argparse
+import collections
+import gc
 import json
 import os
 import random
@@ -32,19 +44,45 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from sim_backend.fault_drill import CAMERA_KINDS, PHASE, drill, open_drill_cell, problems, run_cycle  # noqa: E402
+from sim_backend.fault_drill import CAMERA_KINDS, PHASE, DrillResult, drill, open_drill_cell, problems, run_cycle  # noqa: E402
 from sim_backend.sim_cell import FaultSpec  # noqa: E402
 
 #: the injected fault of each kind (axis chosen at random where one applies)
 DRIVE_KINDS = {"heartbeat_loss", "emcy", "following_error", "tpdo_frozen"}
 TOKEN = "soak-operator-token-0123456789abcdef"
+API_PATHS = ("/api/status", "/api/points", "/api/log?n=5")
+#: the operator re-teaches this many point names in turn (the store's point table stays bounded)
+TEACH_NAMES = 50
 
 
-def rss_mb() -> float:
-    """Resident set size of this process (MB), from /proc/self/statm."""
-    with open("/proc/self/statm") as f:
-        pages = int(f.read().split()[1])
+def rss_mb(pid: int | str = "self") -> float:
+    """Resident set size of process ``pid`` (MB), from /proc/PID/statm; 0 if it is gone."""
+    try:
+        with open(f"/proc/{pid}/statm") as f:
+            pages = int(f.read().split()[1])
+    except (OSError, ValueError, IndexError):
+        return 0.0
     return pages * os.sysconf("SC_PAGE_SIZE") / 1e6
+
+
+def descendants(pid: int | str = "self") -> list[int]:
+    """Every live descendant process of ``pid`` (from /proc/PID/task/*/children)."""
+    out, todo = [], [str(pid)]
+    while todo:
+        p = todo.pop()
+        try:
+            tasks = os.listdir(f"/proc/{p}/task")
+        except OSError:
+            continue
+        for t in tasks:
+            try:
+                with open(f"/proc/{p}/task/{t}/children") as f:
+                    kids = [int(k) for k in f.read().split()]
+            except OSError:
+                continue
+            out.extend(kids)
+            todo.extend(str(k) for k in kids)
+    return out
 
 
 def random_fault(rng: random.Random, n_axes: int) -> FaultSpec:
@@ -85,19 +123,71 @@ def _api_client(ctl, config):
     return app, TestClient(app, base_url="http://127.0.0.1:8765", headers={"Authorization": f"Bearer {TOKEN}"})
 
 
-def soak(cycles: int, fault_rate: float, seed: int, config_path: Path | None, state_dir: Path,
-         progress: bool = True) -> dict:
-    """Run the soak (see the module doc); returns the summary dict."""
+def _api_round(api, i: int) -> list[str]:
+    """The operator's reads after cycle ``i``; the errors seen (empty: all answered 200)."""
+    errors = []
+    for path in API_PATHS:
+        try:
+            resp = api.get(path)
+            if resp.status_code != 200:
+                errors.append(f"cycle {i}: GET {path} -> {resp.status_code}")
+        except Exception as exc:  # noqa: BLE001 - counted, the soak goes on
+            errors.append(f"cycle {i}: GET {path}: {exc}")
+    return errors
+
+
+class GrowthTracer:
+    """Allocation growth since a baseline: tracemalloc by traceback and gc object counts by type."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self._base = None
+        self._types: collections.Counter = collections.Counter()
+
+    @staticmethod
+    def _type_counts() -> collections.Counter:
+        gc.collect()
+        return collections.Counter(type(o).__qualname__ for o in gc.get_objects())
+
+    def baseline(self) -> None:
+        self._base = tracemalloc.take_snapshot().filter_traces([tracemalloc.Filter(False, tracemalloc.__file__)])
+        self._types = self._type_counts()
+
+    def report(self, cycle: int, top: int = 12) -> None:
+        snap = tracemalloc.take_snapshot().filter_traces([tracemalloc.Filter(False, tracemalloc.__file__)])
+        lines = [f"===== cycle {cycle}: growth since the baseline"]
+        for st in snap.compare_to(self._base, "traceback")[:top]:
+            lines.append(f"+{st.size_diff / 1e3:.1f} kB in {st.count_diff:+d} blocks")
+            lines.extend("    " + s for s in st.traceback.format(most_recent_first=True)[:24])
+        counts = self._type_counts()
+        grown = sorted(((counts[k] - self._types.get(k, 0), k) for k in counts), reverse=True)[:20]
+        lines.append("objects by type: " + ", ".join(f"{k} {d:+d}" for d, k in grown if d > 0))
+        with self.path.open("a") as f:
+            f.write("\n".join(lines) + "\n")
+        del snap
+
+
+def _drill_record(r: DrillResult) -> dict:
+    return {**r.to_json(), "problems": problems(r)}
+
+
+def soak(cycles: int, fault_rate: float, seed: int, config_path: Path | None, state_dir: Path, out: Path,
+         progress: bool = True, checkpoint_every: int = 10, trace_every: int = 0) -> dict:
+    """Run the soak (see the module doc); returns the final summary (also in OUT/soak.json)."""
     from tqdm import tqdm
 
     from controller.api.app import close_api
-    from controller.store import Store
 
     rng = random.Random(seed)
-    tracemalloc.start()
+    journal = out / "soak_cycles.jsonl"
+    journal.write_text("")
+    tracer = GrowthTracer(out / "soak_memory_growth.txt") if trace_every > 0 else None
+    if tracer is not None:
+        tracer.path.write_text("")
+    tracemalloc.start(12 if tracer is not None else 1)
     cell = open_drill_cell(config_path, state_dir)
     app, api = _api_client(cell.ctl, cell.config)
-    begun: list[int] = []  # every cycle row the controller opened (must all be on disk at the end)
+    begun: list[int] = []  # cycle rows the controller opened during the current cycle (drained per cycle)
     begin_cycle = cell.store.begin_cycle
 
     def counted_begin(*a, **kw):
@@ -105,83 +195,152 @@ def soak(cycles: int, fault_rate: float, seed: int, config_path: Path | None, st
         return begun[-1]
 
     cell.store.begin_cycle = counted_begin
-    drills, cycle_rows, api_errors, taught = [], [], [], []
-    recovered = 0
+    warmup = max(1, cycles // 10)
     pending_recovery = False
-    rss, traced = [], []
     t_start = time.monotonic()
+    meta = {"cycles": cycles, "seed": seed, "fault_rate": fault_rate, "warmup_cycles": warmup}
+    world = None
     try:
-        for i in tqdm(range(cycles), desc="soak", unit="cycle", disable=not progress):
-            if rng.random() < fault_rate:
-                r = drill(cell, random_fault(rng, len(cell.config.axes)))
-                drills.append(r)
-                pending_recovery = True
-            else:
-                row = run_cycle(cell)
-                cycle_rows.append(row)
-                if pending_recovery and row["outcome"] == "done":
-                    recovered += 1
-                pending_recovery = False
-                if cell.ctl.state.value == "IDLE":
-                    name = f"soak-{i}"
-                    cell.ctl.teach(name)
-                    taught.append(name)
-            for path in ("/api/status", "/api/points", "/api/log?n=5"):
-                try:
-                    resp = api.get(path)
-                    if resp.status_code != 200:
-                        api_errors.append(f"cycle {i}: GET {path} -> {resp.status_code}")
-                except Exception as exc:  # noqa: BLE001 - counted, the soak goes on
-                    api_errors.append(f"cycle {i}: GET {path}: {exc}")
-            rss.append(rss_mb())
-            traced.append(tracemalloc.get_traced_memory()[0] / 1e6)
+        with journal.open("a") as jf:
+            for i in tqdm(range(cycles), desc="soak", unit="cycle", disable=not progress):
+                rec: dict = {"i": i}
+                if rng.random() < fault_rate:
+                    rec["drill"] = _drill_record(drill(cell, random_fault(rng, len(cell.config.axes))))
+                    pending_recovery = True
+                else:
+                    row = run_cycle(cell)
+                    rec["cycle"] = {"id": row["id"], "outcome": row["outcome"], "ok": row["ok"],
+                                    "fault": row.get("fault")}
+                    rec["recovered"] = pending_recovery and row["outcome"] == "done"
+                    pending_recovery = False
+                    if cell.ctl.state.value == "IDLE":
+                        rec["taught"] = cell.ctl.teach(f"soak-{i % TEACH_NAMES}")["taught_at"]
+                rec["api_errors"] = _api_round(api, i)
+                rec["begun"], begun[:] = list(begun), []
+                rec["t_s"] = round(time.monotonic() - t_start, 2)
+                rec["rss_mb"] = round(rss_mb(), 2)
+                rec["children_rss_mb"] = round(sum(rss_mb(p) for p in descendants()), 2)
+                rec["tracemalloc_mb"] = round(tracemalloc.get_traced_memory()[0] / 1e6, 3)
+                jf.write(json.dumps(rec) + "\n")
+                jf.flush()
+                del rec
+                if tracer is not None and i + 1 == warmup:
+                    tracer.baseline()
+                elif tracer is not None and i + 1 > warmup and (i + 1 - warmup) % trace_every == 0:
+                    tracer.report(i + 1)
+                if (i + 1) % checkpoint_every == 0 and i + 1 < cycles:
+                    write_summary(out, summarize(journal, meta, cell.sim.world.to_json(), state_dir,
+                                                 cell.ctl.state.value, partial=True))
         world = cell.sim.world.to_json()
-        collisions, collision_log = int(world["collisions"]), world["collision_log"]
         final_state = cell.ctl.state.value
     finally:
         api.close()
         close_api(app)
         cell.close()
         tracemalloc.stop()
-    elapsed = time.monotonic() - t_start
-    store = Store.open(state_dir)  # what survived on disk
+    summary = summarize(journal, meta, world, state_dir, final_state, partial=False)
+    write_summary(out, summary)
+    return summary
+
+
+def _read_journal(journal: Path) -> list[dict]:
+    recs = []
+    for line in journal.read_text().splitlines():
+        try:
+            recs.append(json.loads(line))
+        except json.JSONDecodeError:  # a line cut short by a kill: the rest is still reported
+            break
+    return recs
+
+
+def _on_disk(state_dir: Path, begun: list[int], taught: dict[str, float]) -> dict:
+    """What the SQLite store holds of the points and cycle rows (read back with a second connection)."""
+    from controller.store import Store
+
+    store = Store.open(state_dir)
     try:
-        points = {p["name"] for p in store.points()}
-        on_disk = {c["id"]: c for c in store.recent_cycles(10 * cycles + 10)}
+        points = {p["name"]: p["taught_at"] for p in store.points()}
+        rows = {c["id"]: c for c in store.recent_cycles(len(begun) + 10)} if begun else {}
     finally:
         store.close()
-    spoiled = [r for r in drills if r.error]  # the cell latched something else before the injection
-    ran = [r for r in drills if not r.error]
-    bad = [(r, problems(r)) for r in ran if problems(r)]
-    warmup = max(1, cycles // 10)
+    return {"teach_points_lost": sum(1 for n, t in taught.items() if points.get(n, -1.0) < t),
+            "log_rows_expected": len(begun), "log_rows_lost": sum(1 for i in begun if i not in rows),
+            "log_rows_unfinished": sum(1 for i in begun if i in rows and rows[i]["ended_at"] is None)}
+
+
+def summarize(journal: Path, meta: dict, world: dict | None, state_dir: Path, final_state: str | None,
+              partial: bool) -> dict:
+    """The summary from the journal (and the world's and the store's state at this point)."""
+    recs = _read_journal(journal)
+    drills = [r["drill"] for r in recs if "drill" in r]
+    cycle_rows = [r["cycle"] for r in recs if "cycle" in r]
+    ran = [d for d in drills if not d["error"]]
+    bad = [d for d in ran if d["problems"]]
+    detected = [d for d in ran if d["detected_at_s"] is not None and d["state"] == "FAULT"]
+    recovered_kinds = collections.Counter()
+    last_kind = None
+    for r in recs:  # a drill counts as recovered when the next assembly cycle completes
+        if "drill" in r:
+            last_kind = r["drill"]["kind"]
+        elif last_kind is not None:
+            if r.get("recovered"):
+                recovered_kinds[last_kind] += 1
+            last_kind = None
+    taught = {}
+    for r in recs:
+        if "taught" in r:
+            taught[f"soak-{r['i'] % TEACH_NAMES}"] = r["taught"]
+    begun = [c for r in recs for c in r["begun"]]
+    api_errors = [e for r in recs for e in r["api_errors"]]
+    rss = [r["rss_mb"] for r in recs]
+    child = [r["children_rss_mb"] for r in recs]
+    traced = [r["tracemalloc_mb"] for r in recs]
+    warmup = max(1, len(recs) // 10)
+    by_kind = {}
+    for k in sorted(PHASE):
+        of_kind = [d for d in ran if d["kind"] == k]
+        by_kind[k] = {"injected": len(of_kind), "detected": sum(1 for d in detected if d["kind"] == k),
+                      "correct": sum(1 for d in of_kind if not d["problems"]), "recovered": recovered_kinds[k]}
     summary = {
-        "cycles": cycles, "elapsed_s": round(elapsed, 1), "seed": seed, "fault_rate": fault_rate,
+        **meta, "partial": partial, "cycles_done": len(recs),
+        "elapsed_s": recs[-1]["t_s"] if recs else 0.0,
         "assembly_cycles": len(cycle_rows),
         "assembly_cycles_completed": sum(1 for c in cycle_rows if c["outcome"] == "done" and c["ok"]),
         "assembly_failures": [f"{c['id']}: {c['outcome']} {c.get('fault') or ''}".strip()
                               for c in cycle_rows if not (c["outcome"] == "done" and c["ok"])],
-        "drills": len(drills), "drills_spoiled": [r.error for r in spoiled],
-        "faults_injected": len(ran),
-        "faults_detected": sum(1 for r in ran if r.detected),
-        "faults_correct_reaction": len(ran) - len(bad),
-        "faults_recovered": recovered,
-        "faults_by_kind": {k: sum(1 for r in ran if r.kind == k) for k in sorted(PHASE)},
-        "wrong_reactions": [f"{r.kind}: {'; '.join(p)}" for r, p in bad],
-        "detect_latency_s": stats(r.detected_at_s - r.injected_at_s for r in ran if r.detected),
-        "stop_after_detect_s": stats(r.stopped_at_s - r.detected_at_s for r in ran
-                                     if r.detected and r.stopped_at_s is not None and r.kind not in CAMERA_KINDS),
-        "collisions": collisions, "collision_log": collision_log[:10],  # what moved into what, where, when
-        "api_requests": 3 * cycles, "api_errors": len(api_errors), "api_error_samples": api_errors[:5],
-        "teach_points": len(taught), "teach_points_lost": len(set(taught) - points),
-        "log_rows_expected": len(begun), "log_rows_lost": sum(1 for i in begun if i not in on_disk),
-        "log_rows_unfinished": sum(1 for i in begun if i in on_disk and on_disk[i]["ended_at"] is None),
-        "rss_mb": {"first": round(rss[0], 1), "last": round(rss[-1], 1), "max": round(max(rss), 1)},
-        "rss_growth_pct": growth(rss, warmup), "tracemalloc_growth_pct": growth(traced, warmup),
-        "tracemalloc_mb": {"first": round(traced[0], 2), "last": round(traced[-1], 2)},
+        "drills": len(drills), "drills_spoiled": [d["error"] for d in drills if d["error"]],
+        "faults_injected": len(ran), "faults_detected": len(detected),
+        "faults_correct_reaction": len(ran) - len(bad), "faults_recovered": sum(recovered_kinds.values()),
+        "faults_by_kind": by_kind,
+        "wrong_reactions": [f"{d['kind']}: {'; '.join(d['problems'])}" for d in bad],
+        "detect_latency_s": stats(d["detected_at_s"] - d["injected_at_s"] for d in detected),
+        "stop_after_detect_s": stats(d["stopped_at_s"] - d["detected_at_s"] for d in detected
+                                     if d["stopped_at_s"] is not None and d["kind"] not in CAMERA_KINDS),
+        "collisions": None if world is None else int(world["collisions"]),
+        "collision_log": None if world is None else world["collision_log"][:20],
+        "api_requests": len(API_PATHS) * len(recs), "api_errors": len(api_errors),
+        "api_error_samples": api_errors[:5],
+        "teach_points": len(taught),
+        **_on_disk(state_dir, begun, taught),
+        "rss_mb": {"first": rss[0], "last": rss[-1], "max": max(rss)} if rss else None,
+        "children_rss_mb": {"first": child[0], "last": child[-1], "max": max(child)} if child else None,
+        "rss_growth_pct": growth(rss, warmup), "children_rss_growth_pct": growth(child, warmup),
+        "tracemalloc_growth_pct": growth(traced, warmup),
+        "tracemalloc_mb": {"first": traced[0], "last": traced[-1]} if traced else None,
+        "memory_measured": f"median of the last tenth against the first tenth after cycle {warmup}",
         "final_state": final_state,
+        "series": {"rss_mb": rss, "children_rss_mb": child, "tracemalloc_mb": traced},
     }
-    summary["_series"] = {"rss_mb": rss, "tracemalloc_mb": traced}
     return summary
+
+
+def write_summary(out: Path, summary: dict) -> None:
+    """OUT/soak.json (written whole, then renamed: a reader never sees half a file) and the memory PNG."""
+    tmp = out / "soak.json.tmp"
+    tmp.write_text(json.dumps(summary, indent=1) + "\n")
+    tmp.replace(out / "soak.json")
+    if summary["series"]["rss_mb"]:
+        plot_memory(summary, out / "soak_memory.png")
 
 
 def plot_memory(summary: dict, out: Path) -> None:
@@ -190,17 +349,19 @@ def plot_memory(summary: dict, out: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    s = summary["_series"]
+    s = summary["series"]
     fig, ax = plt.subplots(figsize=(8, 4))
-    ax.plot(s["rss_mb"], label="RSS (MB)")
+    ax.plot(s["rss_mb"], label="RSS, this process (MB)")
+    ax.plot(s["children_rss_mb"], label="RSS, child processes (MB)")
     ax2 = ax.twinx()
-    ax2.plot(s["tracemalloc_mb"], color="tab:orange", label="Python heap, tracemalloc (MB)")
+    ax2.plot(s["tracemalloc_mb"], color="tab:red", label="Python heap, tracemalloc (MB)")
+    ax.axvline(summary["warmup_cycles"], color="grey", lw=0.8, ls=":")
     ax.set_xlabel("cycle")
     ax.set_ylabel("RSS (MB)")
     ax2.set_ylabel("tracemalloc (MB)")
-    ax.set_title(f"soak: {summary['cycles']} cycles, RSS growth {summary['rss_growth_pct']} %, "
-                 f"heap growth {summary['tracemalloc_growth_pct']} %")
-    fig.legend(loc="lower right")
+    ax.set_title(f"soak: {summary['cycles_done']} cycles, RSS growth {summary['rss_growth_pct']} %, "
+                 f"heap growth {summary['tracemalloc_growth_pct']} %", fontsize=9)
+    fig.legend(loc="lower right", fontsize=8)
     fig.tight_layout()
     fig.savefig(out, dpi=100)
     plt.close(fig)
@@ -214,11 +375,15 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--config", type=Path, default=None, help="sim config (default config/sim.toml)")
     p.add_argument("--state-dir", type=Path, default=None, help="SQLite store (default: a fresh temp dir)")
     p.add_argument("--out", type=Path, default=ROOT / "bench" / "out")
+    p.add_argument("--checkpoint-every", type=int, default=10, help="write OUT/soak.json every N cycles")
+    p.add_argument("--trace-every", type=int, default=0,
+                   help="every N cycles after the warm-up, write the allocation growth (0: off)")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.add_argument("--no-progress", action="store_true")
     args = p.parse_args(argv)
-    if args.cycles < 1 or not 0.0 <= args.fault_rate <= 1.0:
-        print("soak: --cycles must be >= 1 and --fault-rate in [0, 1]", file=sys.stderr)
+    if args.cycles < 1 or not 0.0 <= args.fault_rate <= 1.0 or args.checkpoint_every < 1 or args.trace_every < 0:
+        print("soak: --cycles and --checkpoint-every must be >= 1, --trace-every >= 0, --fault-rate in [0, 1]",
+              file=sys.stderr)
         return 2
     args.out.mkdir(parents=True, exist_ok=True)
     state = args.state_dir or Path(tempfile.mkdtemp(prefix="deltacell-soak-"))
@@ -229,16 +394,15 @@ def main(argv: list[str] | None = None) -> int:
 
         config = portable_config(state / "sim.toml", overrides={
             "can": {"heartbeat_period_ms": 100, "heartbeat_timeout_factor": 5.0}})
-    summary = soak(args.cycles, args.fault_rate, args.seed, config, state, progress=not args.no_progress)
-    plot_memory(summary, args.out / "soak_memory.png")
-    series = summary.pop("_series")
-    (args.out / "soak.json").write_text(json.dumps({**summary, "series": series}, indent=1) + "\n")
+    summary = soak(args.cycles, args.fault_rate, args.seed, config, state, args.out, progress=not args.no_progress,
+                   checkpoint_every=args.checkpoint_every, trace_every=args.trace_every)
+    shown = {k: v for k, v in summary.items() if k != "series"}
     if args.json:
-        print(json.dumps(summary, indent=1))
+        print(json.dumps(shown, indent=1))
     else:
-        for k, v in summary.items():
+        for k, v in shown.items():
             print(f"{k:>26}: {v}")
-        print(f"wrote {args.out / 'soak.json'} and {args.out / 'soak_memory.png'}")
+        print(f"wrote {args.out / 'soak.json'}, {args.out / 'soak_cycles.jsonl'} and {args.out / 'soak_memory.png'}")
     ok = (summary["faults_detected"] == summary["faults_correct_reaction"] == summary["faults_injected"]
           and summary["collisions"] == 0 and summary["api_errors"] == 0 and summary["teach_points_lost"] == 0
           and summary["log_rows_lost"] == 0)

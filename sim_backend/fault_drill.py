@@ -14,6 +14,7 @@ and bench/soak.py. Times are seconds since the drill started.
 """
 from __future__ import annotations
 
+import collections
 import re
 import threading
 import time
@@ -179,7 +180,7 @@ class DrillCell:
     sim: object  # sim_backend.sim_cell.SimCell
     store: object  # controller.store.Store
     truth: JointTruth
-    plan_times: list
+    plan_times: collections.deque  # monotonic times of the latest plans (bounded: a soak runs for hours)
 
     def close(self) -> None:
         self.truth.close()
@@ -188,19 +189,15 @@ class DrillCell:
 
 def open_drill_cell(config_path: Path | None, state_dir: Path | None) -> DrillCell:
     """Build the simulated cell + controller for ``config_path`` (calibrated; DISABLED)."""
-    from controller.backend import build_backend
-    from controller.cell import CellController
+    from controller.cell import build_cell
     from controller.config import load_config
-    from controller.services import default_services
     from controller.sim_run import sim_correspondences
     from controller.store import Store
 
     config = load_config(config_path, sim=True)
     store = Store.open(state_dir)
-    services = default_services(config)
-    backend = build_backend(config, sim=True)
-    ctl = CellController(config, backend, store, services=services)
-    plan_times: list[float] = []
+    ctl = build_cell(config, store, sim=True)
+    plan_times: collections.deque = collections.deque(maxlen=64)
     ctl.plan_listeners.append(lambda motion, scene: plan_times.append(time.monotonic()))
     try:
         if not ctl.status()["calibrated"]:
@@ -208,7 +205,7 @@ def open_drill_cell(config_path: Path | None, state_dir: Path | None) -> DrillCe
     except BaseException:
         ctl.shutdown()
         raise
-    return DrillCell(config, ctl, backend.sim, store, JointTruth(backend.sim), plan_times)
+    return DrillCell(config, ctl, ctl.backend.sim, store, JointTruth(ctl.backend.sim), plan_times)
 
 
 def _wait(pred, timeout_s: float, poll_s: float = 0.002) -> bool:
