@@ -94,16 +94,25 @@ class RotaryDelta:
         e[:, :, 2] = -self.upper_arm * np.sin(q)
         return e
 
-    def _centres(self, q_deg: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """Forearm sphere centres (elbows shifted inward by r) as components (3 arms, n) and q in rad."""
+    def _centres(self, q_deg: np.ndarray) -> tuple[np.ndarray, ...]:
+        """Forearm sphere centres (elbows shifted inward by r) as components (3 arms, n), and sin q, cos q."""
         q = np.deg2rad(_as_rows(q_deg, 3, "q")[:, :3].T)
-        rho = (self.base_radius - self.platform_radius) + self.upper_arm * np.cos(q)
-        return rho * _COS[:, None], rho * _SIN[:, None], -self.upper_arm * np.sin(q), q
+        sq, cq = np.sin(q), np.cos(q)
+        rho = (self.base_radius - self.platform_radius) + self.upper_arm * cq
+        return rho * _COS[:, None], rho * _SIN[:, None], -self.upper_arm * sq, sq, cq
 
     def fk(self, q_deg: np.ndarray) -> np.ndarray:
         """TCP positions (n,3) mm for joint angles (n,3) deg (three-sphere intersection); NaN rows where
         the forearms cannot close. The lower of the two intersections (platform below the base)."""
-        cx, cy, cz, _ = self._centres(q_deg)
+        return self._fk_from_centres(*self._centres(q_deg)[:3])
+
+    def fk_with_condition(self, q_deg: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``fk`` and ``condition_number`` of joint angles (n,3) deg in one pass (they share the trigonometry)."""
+        centres = self._centres(q_deg)
+        xyz = self._fk_from_centres(*centres[:3])
+        return xyz, self._condition_from_centres(xyz, *centres)
+
+    def _fk_from_centres(self, cx: np.ndarray, cy: np.ndarray, cz: np.ndarray) -> np.ndarray:
         ax, ay, az = cx[0] - cx[2], cy[0] - cy[2], cz[0] - cz[2]
         bx, by, bz = cx[1] - cx[2], cy[1] - cy[2], cz[1] - cz[2]
         nx, ny, nz = ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx  # normal of the centres' plane
@@ -128,9 +137,8 @@ class RotaryDelta:
         From |X - c_i(q_i)| = l: s_i . dX = (s_i . dc_i/dq_i) dq_i with s_i = X - c_i (X the platform centre).
         """
         p = _as_rows(xyz, 3, "xyz")
-        cx, cy, cz, q = self._centres(q_deg)
+        cx, cy, cz, sq, cq = self._centres(q_deg)
         sx, sy, sz = p[:, 0][None] - cx, p[:, 1][None] - cy, (p[:, 2] + self.tool_length)[None] - cz
-        sq, cq = np.sin(q), np.cos(q)
         b = -self.upper_arm * (sx * sq * _COS[:, None] + sy * sq * _SIN[:, None] + sz * cq) * (np.pi / 180.0)
         i1, i2 = [1, 2, 0], [2, 0, 1]
         adj = np.stack([sy[i1] * sz[i2] - sz[i1] * sy[i2], sz[i1] * sx[i2] - sx[i1] * sz[i2],
@@ -149,8 +157,7 @@ class RotaryDelta:
 
     def condition_number(self, q_deg: np.ndarray) -> np.ndarray:
         """2-norm condition number (n,) of the Jacobian (inf where singular or not closing)."""
-        q = _as_rows(q_deg, 3, "q")[:, :3]
-        return self.condition_number_at(self.fk(q), q)
+        return self.fk_with_condition(q_deg)[1]
 
     def condition_number_at(self, xyz: np.ndarray, q_deg: np.ndarray) -> np.ndarray:
         """As ``condition_number`` when the TCP positions (n,3) belonging to q (n,3) are known already.
@@ -158,10 +165,11 @@ class RotaryDelta:
         From the inverse Jacobian, whose rows are s_i / b_i (see ``_jacobian_parts``): cond(J) =
         cond(J^-1), and J^-1 needs no adjugate.
         """
-        p = _as_rows(xyz, 3, "xyz")
-        cx, cy, cz, q = self._centres(q_deg)
+        return self._condition_from_centres(_as_rows(xyz, 3, "xyz"), *self._centres(q_deg))
+
+    def _condition_from_centres(self, p: np.ndarray, cx: np.ndarray, cy: np.ndarray, cz: np.ndarray,
+                                sq: np.ndarray, cq: np.ndarray) -> np.ndarray:
         sx, sy, sz = p[:, 0][None] - cx, p[:, 1][None] - cy, (p[:, 2] + self.tool_length)[None] - cz
-        sq, cq = np.sin(q), np.cos(q)
         b = -self.upper_arm * (sx * sq * _COS[:, None] + sy * sq * _SIN[:, None] + sz * cq) * (np.pi / 180.0)
         det = (sx[0] * (sy[1] * sz[2] - sz[1] * sy[2]) + sy[0] * (sz[1] * sx[2] - sx[1] * sz[2])
                + sz[0] * (sx[1] * sy[2] - sy[1] * sx[2]))

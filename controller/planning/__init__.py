@@ -12,6 +12,10 @@ Units mm, degrees, seconds. The stable API (the cell controller and the GUI use 
         # start/goal: Pose or {x, y, z, yaw_deg}; obstacles: Cylinder or {x, y, radius_mm, height_mm}
     problems = validate(plan.trajectory, scene, robot)    # [] when valid
 
+    planner = Planner(robot)              # the same, keeping kinematics, limits and Ruckig objects between
+    planner.pick_place(scene, interp=..., strategy=..., blend=..., grip_s=..., release_s=...)   # plans
+    planner.move(start, goal, obstacles, interp=..., ...)
+
 ``Plan``: ``trajectory`` (``Trajectory``: t (n,) s, xyz (n,3) mm, yaw (n,) deg, q (n,4) deg,
 grip (n,) bool -- sampled at ``robot.control_period_s``), ``segments`` (``Segment`` name,
 t_start, t_end: "home->pick", "grip", "pick->place", "release", "place->home"; or "move"),
@@ -40,9 +44,9 @@ allowed), the chuck (``end_effector``: radius, length up from the TCP), the plat
 (platform radius + 25 mm, 40 mm thick, ``tool_length`` above the TCP) and, between grip and
 release, the carried part hanging below the TCP; the lowest envelope never goes below the table.
 """
-from controller.planning.planner import Plan, PlanningError, Segment, StepInfo, plan_move, plan_pick_place
+from controller.planning.planner import Plan, Planner, PlanningError, Segment, StepInfo, plan_move, plan_pick_place
 from controller.planning.scene import Cylinder, EndEffector, Pose, Scene, SceneError, Target
 from controller.planning.validate import Trajectory, validate
 
-__all__ = ["Cylinder", "EndEffector", "Plan", "PlanningError", "Pose", "Scene", "SceneError", "Segment",
+__all__ = ["Cylinder", "EndEffector", "Plan", "Planner", "PlanningError", "Pose", "Scene", "SceneError", "Segment",
            "StepInfo", "Target", "Trajectory", "plan_move", "plan_pick_place", "validate"]

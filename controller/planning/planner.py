@@ -261,7 +261,7 @@ class _StepPlanner:
                 continue
             tr = Trajectory(np.arange(len(s.q)) * self.lim.period_s, s.xyz, s.yaw, s.q,
                             np.full(len(s.q), grip))
-            problems = check_trajectory(tr, world, self.robot)
+            problems = check_trajectory(tr, world, self.robot, self.kin, self.lim)
             if not problems:
                 return s
             problem = problems[0]
@@ -278,7 +278,7 @@ def _time_steps(planner: _StepPlanner, steps: list[StepGeometry], world: World, 
     try:
         timed = planner.first_all(steps)
         trajectory, segments = build(timed)
-        if not check_trajectory(trajectory, world, planner.robot):
+        if not check_trajectory(trajectory, world, planner.robot, planner.kin, planner.lim):
             return steps, timed, trajectory, segments
     except TimingError:
         pass
@@ -301,7 +301,7 @@ def _time_steps(planner: _StepPlanner, steps: list[StepGeometry], world: World, 
         else:
             raise refusal
     trajectory, segments = build(timed)
-    problems = check_trajectory(trajectory, world, planner.robot)
+    problems = check_trajectory(trajectory, world, planner.robot, planner.kin, planner.lim)
     if problems:
         raise PlanningError(f"the plan failed validation: {problems[0]}")
     return used, timed, trajectory, segments
@@ -331,57 +331,123 @@ def _dwell(pose: Pose, q: np.ndarray, seconds: float, dt: float):
 
 
 # ---------------------------------------------------------------- public
+class Planner:
+    """Plans for one RobotConfig, keeping what does not change between plans (kinematics, limits,
+    Ruckig objects) -- the cell builds one and calls it every cycle. Not thread-safe: one per thread.
+
+    ``pick_place(scene, ...)`` and ``move(start, goal, obstacles, ...)`` take the keywords of
+    ``plan_pick_place`` and ``plan_move`` (less ``robot``)."""
+
+    def __init__(self, robot: RobotConfig) -> None:
+        self.robot = robot
+        self._planners: dict[tuple[str, bool], _StepPlanner] = {}
+
+    def _step_planner(self, robot: RobotConfig, interp: str, blend: bool) -> _StepPlanner:
+        if robot is not self.robot:  # a scene's own limits
+            return _StepPlanner(robot, interp, blend)
+        if (interp, blend) not in self._planners:
+            self._planners[interp, blend] = _StepPlanner(robot, interp, blend)
+        return self._planners[interp, blend]
+
+    def pick_place(self, scene: Scene, *, interp: str = "ruckig", strategy: str = "smart", blend: bool = True,
+                   grip_s: float = 0.035, release_s: float = 0.035) -> Plan:
+        """A validated collision-free pick-and-place: home -> pick, grip, pick -> place, release, place -> home.
+
+        Raises PlanningError (a UserError) with the reason when no valid plan exists.
+        """
+        t0 = time.perf_counter()
+        if interp not in INTERPS:
+            raise PlanningError(f"interp: must be one of {', '.join(INTERPS)}, got {interp!r}")
+        if strategy not in STRATEGIES:
+            raise PlanningError(f"strategy: must be one of {', '.join(STRATEGIES)}, got {strategy!r}")
+        robot = robot_with_limits(self.robot, scene.limits)
+        planner = self._step_planner(robot, interp, blend)
+        kin, lim = planner.kin, planner.lim
+        world = scene_world(scene, robot)
+        home = scene.home
+        pick, place = scene.pick_pose, scene.place_pose
+        pick = Pose(pick.x, pick.y, pick.z, nearest_yaw(pick.yaw_deg, home.yaw_deg, lim.q_min[3], lim.q_max[3]))
+        place = Pose(place.x, place.y, place.z, nearest_yaw(place.yaw_deg, pick.yaw_deg, lim.q_min[3], lim.q_max[3]))
+        poses = ((home, "home"), (pick, "pick"), (place, "place"))
+        for pose, what in poses:  # (the arm angles and conditioning are checked in the timing pass)
+            if not lim.q_min[3] <= pose.yaw_deg <= lim.q_max[3]:
+                _check_pose(kin, lim, pose, what)
+        (s0, m0), (s1, m1), (s2, m2) = world.phases
+        pick_part = s0.labels.index("pick part")
+        for i, label in enumerate(s0.labels):
+            if label.startswith("obstacle") and math.hypot(s0.x[i] - s0.x[pick_part], s0.y[i] - s0.y[pick_part]) \
+                    < s0.radius[i] + s0.radius[pick_part]:
+                raise PlanningError(f"pick ({scene.pick.x:g}, {scene.pick.y:g}) mm lies inside {label}")
+        _check_clear(home, s0, m0, world.clearance, "home")
+        _check_clear(pick, s0, m0, world.clearance, "pick")
+        _check_clear(pick, s1, m1, world.clearance, "pick")  # the part itself must stand clear to leave
+        _check_clear(place, s1, m1, world.clearance, "place")
+        common = dict(clearance=world.clearance, table_z=world.table_z, strategy=strategy)
+        steps = [step_geometry("home->pick", home, pick, s0, m0, lift_start=0.0, lift_goal=scene.lift_mm, **common),
+                 step_geometry("pick->place", pick, place, s1, m1, lift_start=scene.lift_mm, lift_goal=scene.lift_mm,
+                               **common),
+                 step_geometry("place->home", place, home, s2, m2, lift_start=scene.lift_mm, lift_goal=0.0, **common)]
+        dt = lim.period_s
+
+        def build(timed: list[Sampled]):
+            return _assemble([("home->pick", timed[0].xyz, timed[0].yaw, timed[0].q, False),
+                              ("grip", *_dwell(pick, timed[0].q[-1], grip_s, dt), True),
+                              ("pick->place", timed[1].xyz, timed[1].yaw, timed[1].q, True),
+                              ("release", *_dwell(place, timed[1].q[-1], release_s, dt), False),
+                              ("place->home", timed[2].xyz, timed[2].yaw, timed[2].q, False)], dt)
+
+        steps, timed, trajectory, segments = _time_steps(planner, steps, world, (False, True, False), build, poses)
+        infos = tuple(StepInfo(g.name, g.via_points(), g.z_top, float(s.time_scale)) for g, s in zip(steps, timed))
+        return Plan(trajectory, segments, float(trajectory.t[-1]), (time.perf_counter() - t0) * 1e3,
+                    lim.to_json(), True, interp, strategy, blend, infos)
+
+    def move(self, start: Any, goal: Any, obstacles: Iterable[Any], *, interp: str = "ruckig", strategy: str = "smart",
+             blend: bool = True, table_z: float = -1800.0, clearance_mm: float = 10.0,
+             end_effector: EndEffector | None = None) -> Plan:
+        """A validated collision-free point-to-point move (no grip) between two TCP poses.
+
+        ``start`` / ``goal``: Pose or {x, y, z, yaw_deg}; ``obstacles``: Cylinder or {x, y, radius_mm,
+        height_mm} standing on the table at ``table_z``. The goal yaw is reached exactly (no mod 360).
+        """
+        t0 = time.perf_counter()
+        if interp not in INTERPS:
+            raise PlanningError(f"interp: must be one of {', '.join(INTERPS)}, got {interp!r}")
+        if strategy not in STRATEGIES:
+            raise PlanningError(f"strategy: must be one of {', '.join(STRATEGIES)}, got {strategy!r}")
+        start, goal = pose_from(start, "start"), pose_from(goal, "goal")
+        cyl = tuple(cylinder_from(o, f"obstacles[{i}]") for i, o in enumerate(obstacles))
+        robot = self.robot
+        ee = end_effector or EndEffector(length_mm=robot.tool_length)
+        planner = self._step_planner(robot, interp, blend)
+        solids = Solids.of(obstacle_rows(cyl, table_z, clearance_mm))
+        movers = robot_movers(ee.radius_mm, ee.length_mm, robot.platform_radius, robot.tool_length)
+        world = World(((solids, movers),), table_z, clearance_mm)
+        for pose, what in ((start, "start"), (goal, "goal")):
+            _check_pose(planner.kin, planner.lim, pose, what)  # (a jog target: refuse early and precisely)
+            _check_clear(pose, solids, movers, clearance_mm, what)
+            if pose.z < table_z:
+                raise PlanningError(f"{what} ({pose.x:g}, {pose.y:g}, {pose.z:g}) mm lies below the table "
+                                    f"z={table_z:g}")
+        geom = step_geometry("move", start, goal, solids, movers, clearance=clearance_mm, table_z=table_z,
+                             lift_start=0.0, lift_goal=0.0, strategy=strategy)
+        build = lambda timed: _assemble([("move", timed[0].xyz, timed[0].yaw, timed[0].q, False)],  # noqa: E731
+                                        planner.lim.period_s)
+        (geom,), (s,), trajectory, segments = _time_steps(planner, [geom], world, (False,), build,
+                                                          ((start, "start"), (goal, "goal")))
+        return Plan(trajectory, segments, float(trajectory.t[-1]), (time.perf_counter() - t0) * 1e3,
+                    planner.lim.to_json(), True, interp, strategy, blend,
+                    (StepInfo("move", geom.via_points(), geom.z_top, float(s.time_scale)),))
+
+
 def plan_pick_place(scene: Scene, robot: RobotConfig, *, interp: str = "ruckig", strategy: str = "smart",
                     blend: bool = True, grip_s: float = 0.035, release_s: float = 0.035) -> Plan:
     """A validated collision-free pick-and-place: home -> pick, grip, pick -> place, release, place -> home.
 
-    Raises PlanningError (a UserError) with the reason when no valid plan exists.
+    Raises PlanningError (a UserError) with the reason when no valid plan exists. (``Planner(robot)
+    .pick_place`` does the same and keeps its set-up for the next plan.)
     """
-    t0 = time.perf_counter()
-    if interp not in INTERPS:
-        raise PlanningError(f"interp: must be one of {', '.join(INTERPS)}, got {interp!r}")
-    if strategy not in STRATEGIES:
-        raise PlanningError(f"strategy: must be one of {', '.join(STRATEGIES)}, got {strategy!r}")
-    robot = robot_with_limits(robot, scene.limits)
-    planner = _StepPlanner(robot, interp, blend)
-    kin, lim = planner.kin, planner.lim
-    world = scene_world(scene, robot)
-    home = scene.home
-    pick, place = scene.pick_pose, scene.place_pose
-    pick = Pose(pick.x, pick.y, pick.z, nearest_yaw(pick.yaw_deg, home.yaw_deg, lim.q_min[3], lim.q_max[3]))
-    place = Pose(place.x, place.y, place.z, nearest_yaw(place.yaw_deg, pick.yaw_deg, lim.q_min[3], lim.q_max[3]))
-    poses = ((home, "home"), (pick, "pick"), (place, "place"))
-    for pose, what in poses:  # (the arm angles and conditioning are checked in the timing pass)
-        if not lim.q_min[3] <= pose.yaw_deg <= lim.q_max[3]:
-            _check_pose(kin, lim, pose, what)
-    (s0, m0), (s1, m1), (s2, m2) = world.phases
-    pick_part = s0.labels.index("pick part")
-    for i, label in enumerate(s0.labels):
-        if label.startswith("obstacle") and math.hypot(s0.x[i] - s0.x[pick_part], s0.y[i] - s0.y[pick_part]) \
-                < s0.radius[i] + s0.radius[pick_part]:
-            raise PlanningError(f"pick ({scene.pick.x:g}, {scene.pick.y:g}) mm lies inside {label}")
-    _check_clear(home, s0, m0, world.clearance, "home")
-    _check_clear(pick, s0, m0, world.clearance, "pick")
-    _check_clear(pick, s1, m1, world.clearance, "pick")  # the part itself must stand clear to leave
-    _check_clear(place, s1, m1, world.clearance, "place")
-    common = dict(clearance=world.clearance, table_z=world.table_z, strategy=strategy)
-    steps = [step_geometry("home->pick", home, pick, s0, m0, lift_start=0.0, lift_goal=scene.lift_mm, **common),
-             step_geometry("pick->place", pick, place, s1, m1, lift_start=scene.lift_mm, lift_goal=scene.lift_mm,
-                           **common),
-             step_geometry("place->home", place, home, s2, m2, lift_start=scene.lift_mm, lift_goal=0.0, **common)]
-    dt = lim.period_s
-
-    def build(timed: list[Sampled]):
-        return _assemble([("home->pick", timed[0].xyz, timed[0].yaw, timed[0].q, False),
-                          ("grip", *_dwell(pick, timed[0].q[-1], grip_s, dt), True),
-                          ("pick->place", timed[1].xyz, timed[1].yaw, timed[1].q, True),
-                          ("release", *_dwell(place, timed[1].q[-1], release_s, dt), False),
-                          ("place->home", timed[2].xyz, timed[2].yaw, timed[2].q, False)], dt)
-
-    steps, timed, trajectory, segments = _time_steps(planner, steps, world, (False, True, False), build, poses)
-    infos = tuple(StepInfo(g.name, g.via_points(), g.z_top, float(s.time_scale)) for g, s in zip(steps, timed))
-    return Plan(trajectory, segments, float(trajectory.t[-1]), (time.perf_counter() - t0) * 1e3,
-                lim.to_json(), True, interp, strategy, blend, infos)
+    return Planner(robot).pick_place(scene, interp=interp, strategy=strategy, blend=blend, grip_s=grip_s,
+                                     release_s=release_s)
 
 
 def plan_move(start: Any, goal: Any, obstacles: Iterable[Any], robot: RobotConfig, *, interp: str = "ruckig",
@@ -391,29 +457,7 @@ def plan_move(start: Any, goal: Any, obstacles: Iterable[Any], robot: RobotConfi
 
     ``start`` / ``goal``: Pose or {x, y, z, yaw_deg}; ``obstacles``: Cylinder or {x, y, radius_mm,
     height_mm} standing on the table at ``table_z``. The goal yaw is reached exactly (no mod 360).
+    (``Planner(robot).move`` does the same and keeps its set-up.)
     """
-    t0 = time.perf_counter()
-    if interp not in INTERPS:
-        raise PlanningError(f"interp: must be one of {', '.join(INTERPS)}, got {interp!r}")
-    if strategy not in STRATEGIES:
-        raise PlanningError(f"strategy: must be one of {', '.join(STRATEGIES)}, got {strategy!r}")
-    start, goal = pose_from(start, "start"), pose_from(goal, "goal")
-    cyl = tuple(cylinder_from(o, f"obstacles[{i}]") for i, o in enumerate(obstacles))
-    ee = end_effector or EndEffector(length_mm=robot.tool_length)
-    planner = _StepPlanner(robot, interp, blend)
-    solids = Solids.of(obstacle_rows(cyl, table_z, clearance_mm))
-    movers = robot_movers(ee.radius_mm, ee.length_mm, robot.platform_radius, robot.tool_length)
-    world = World(((solids, movers),), table_z, clearance_mm)
-    for pose, what in ((start, "start"), (goal, "goal")):
-        _check_pose(planner.kin, planner.lim, pose, what)  # (a jog target: refuse early and precisely)
-        _check_clear(pose, solids, movers, clearance_mm, what)
-        if pose.z < table_z:
-            raise PlanningError(f"{what} ({pose.x:g}, {pose.y:g}, {pose.z:g}) mm lies below the table z={table_z:g}")
-    geom = step_geometry("move", start, goal, solids, movers, clearance=clearance_mm, table_z=table_z,
-                         lift_start=0.0, lift_goal=0.0, strategy=strategy)
-    build = lambda timed: _assemble([("move", timed[0].xyz, timed[0].yaw, timed[0].q, False)], planner.lim.period_s)
-    (geom,), (s,), trajectory, segments = _time_steps(planner, [geom], world, (False,), build,
-                                                      ((start, "start"), (goal, "goal")))
-    return Plan(trajectory, segments, float(trajectory.t[-1]), (time.perf_counter() - t0) * 1e3,
-                planner.lim.to_json(), True, interp, strategy, blend,
-                (StepInfo("move", geom.via_points(), geom.z_top, float(s.time_scale)),))
+    return Planner(robot).move(start, goal, obstacles, interp=interp, strategy=strategy, blend=blend,
+                               table_z=table_z, clearance_mm=clearance_mm, end_effector=end_effector)

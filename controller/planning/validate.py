@@ -107,10 +107,12 @@ def validate(trajectory: Trajectory, scene: Scene, robot: RobotConfig) -> list[s
     return check_trajectory(trajectory, scene_world(scene, robot), robot)
 
 
-def check_trajectory(tr: Trajectory, world: World, robot: RobotConfig) -> list[str]:
-    """Problems of a trajectory against a World and the robot's limits (empty when valid)."""
-    kin = RotaryDelta.from_config(robot)
-    lim = Limits.of(robot)
+def check_trajectory(tr: Trajectory, world: World, robot: RobotConfig, kin: RotaryDelta | None = None,
+                     lim: Limits | None = None) -> list[str]:
+    """Problems of a trajectory against a World and the robot's limits (empty when valid); ``kin`` and
+    ``lim``, when given, must be the robot's (saves building them again)."""
+    kin = kin or RotaryDelta.from_config(robot)
+    lim = lim or Limits.of(robot)
     problems: list[str] = []
     n = len(tr.t)
     if n == 0:
@@ -128,8 +130,8 @@ def check_trajectory(tr: Trajectory, world: World, robot: RobotConfig) -> list[s
         i, j = np.argwhere(out)[0]
         problems.append(f"q{j} = {tr.q[i, j]:.2f} deg beyond the joint limits "
                         f"[{lim.q_min[j]:g}, {lim.q_max[j]:g}] {at(i)}")
-    # forward kinematics of what the axes receive
-    xyz = kin.fk(tr.q[:, :3])
+    # forward kinematics of what the axes receive (and the Jacobian's conditioning there)
+    xyz, cond = kin.fk_with_condition(tr.q[:, :3])
     bad = ~np.isfinite(xyz).all(axis=1)
     if bad.any():
         problems.append(f"the forearms cannot close {at(int(np.argwhere(bad)[0, 0]))}")
@@ -140,7 +142,6 @@ def check_trajectory(tr: Trajectory, world: World, robot: RobotConfig) -> list[s
         problems.append(f"xyz differs from FK(q) by {err[i]:.3g} mm {at(i)}")
     if np.abs(tr.yaw - tr.q[:, 3]).max() > 1e-9:
         problems.append("yaw differs from q3")
-    cond = kin.condition_number_at(xyz, tr.q[:, :3])
     if cond.max() > lim.max_condition:
         i = int(cond.argmax())
         problems.append(f"poorly conditioned (condition number {cond[i]:.1f} > {lim.max_condition:g}) {at(i)}")
