@@ -154,7 +154,7 @@ def measure_animation(page, seconds: float) -> dict:
     return page.execute_script(
         "const f = window.__gui.playback.frames; const s = window.__gui.scene;"
         "return {intervals: f.intervals, at: f.at, work: f.work, perf: window.__perf,"
-        " pixels: s ? s.renderer.domElement.width * s.renderer.domElement.height : null};")
+        " pixels: s ? s.renderer.domElement.width * s.renderer.domElement.height : null, resizes: s ? s.resizes || 0 : null};")
 
 
 def long_frames(anim: dict, limit_ms: float = 50.0) -> list[dict]:
@@ -181,7 +181,8 @@ def report_long_frames(anim: dict) -> None:
     perf = anim["perf"]
     work = np.asarray(anim["work"], float)
     handled = np.asarray([h["dur"] for h in perf["handled"]], float)
-    print(f"render target {anim['pixels']} px; " + figures("page's own work per frame", work, "ms"))
+    print(f"3D view: {anim['pixels']} px at the end, {anim['resizes']} resolution changes; "
+          + figures("page's own work per frame", work, "ms"))
     print(figures("live message handling", handled, "ms") + f" ({handled.size} messages)")
     print(f"long tasks (> 50 ms on the main thread): {len(perf['longtasks'])}"
           + (f", durations {sorted(round(t['dur']) for t in perf['longtasks'])}" if perf["longtasks"] else "")

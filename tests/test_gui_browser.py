@@ -99,6 +99,14 @@ def open_page(browser, url: str) -> None:
              what="page live")
 
 
+def take_control_and_power_on(browser) -> None:
+    """Take the control lock from the page and power on until IDLE."""
+    click(browser, "#btn-lock")
+    wait_for(browser, "!document.querySelector('#btn-power').disabled", what="power usable")
+    click(browser, "#btn-power")
+    wait_for(browser, "window.__gui.status.state === 'IDLE'", what="IDLE")
+
+
 def wait_for_log(browser, line: str) -> None:
     """Wait until the page's cycle log has a line containing ``line`` (a command it saw succeed)."""
     wait_for(browser, f"Array.from(document.querySelectorAll('#cycle-log li')).some(l => l.textContent.includes({line!r}))",
@@ -132,10 +140,7 @@ def test_page_loads_live_with_controls_disabled_and_their_reasons(browser, serve
 
 def test_one_cycle_from_the_page_shows_overlay_path_and_estop_latches(browser, served):
     open_page(browser, served.url)
-    click(browser, "#btn-lock")
-    wait_for(browser, "!document.querySelector('#btn-power').disabled", what="power-on usable")
-    click(browser, "#btn-power")
-    wait_for(browser, "window.__gui.status.state === 'IDLE'", what="IDLE")
+    take_control_and_power_on(browser)
     click(browser, '.thumb[data-role="pick"][data-part="bracket"]')
     click(browser, '.thumb[data-role="place"][data-part="plate2"]')
     browser.find_element("css selector", 'input[name="method"][value="svm"]').click()
@@ -335,10 +340,7 @@ def test_jog_steps_teach_goto_and_hold_to_run_from_the_page(browser, served):
     open_page(browser, served.url)
     jog_plus_x = 'button.jog[data-axis="x"][data-sign="1"]'
     assert "take control first" in browser.find_element("css selector", jog_plus_x).get_attribute("data-reason")
-    click(browser, "#btn-lock")
-    wait_for(browser, "!document.querySelector('#btn-power').disabled", what="power usable")
-    click(browser, "#btn-power")
-    wait_for(browser, "window.__gui.status.state === 'IDLE'", what="IDLE")
+    take_control_and_power_on(browser)
     wait_for(browser, f"!document.querySelector('{jog_plus_x}').disabled", what="jog usable")
     # the speed cannot be set above the reduced-speed limit
     browser.execute_script("const s = document.querySelector('#jog-speed'); s.value = '400'; s.dispatchEvent(new Event('input'));")

@@ -8,7 +8,7 @@ import time
 
 import pytest
 
-from test_gui_browser import browser, click, open_page, shot, text, wait_for  # noqa: F401 - fixture
+from test_gui_browser import browser, click, open_page, shot, take_control_and_power_on, text, wait_for  # noqa: F401
 from test_gui_browser_fake_cell import FakeGuiCell, px_to_table, serve_gui
 
 pytestmark = pytest.mark.browser
@@ -58,10 +58,7 @@ def test_calibration_from_clicked_points_refusal_then_fit(browser, served):
     tcp = browser.find_element("css selector", "#btn-calib-tcp")
     assert not tcp.is_enabled() and "pick the image point first" in tcp.get_attribute("data-reason")
 
-    click(browser, "#btn-lock")
-    wait_for(browser, "!document.querySelector('#btn-power').disabled", what="power usable")
-    click(browser, "#btn-power")
-    wait_for(browser, "window.__gui.status.state === 'IDLE'", what="IDLE")
+    take_control_and_power_on(browser)
     wait_for(browser, "document.querySelector('#btn-calibrate').dataset.reason.includes('at least 4 pairs')",
              what="the pair count as the reason")
 
@@ -119,10 +116,7 @@ def test_calibration_controls_say_why_while_the_cell_is_busy(browser, served):
     from controller.cell_states import Event
 
     open_page(browser, served.new_login_url())
-    click(browser, "#btn-lock")
-    wait_for(browser, "!document.querySelector('#btn-power').disabled", what="power usable")
-    click(browser, "#btn-power")
-    wait_for(browser, "window.__gui.status.state === 'IDLE'", what="IDLE")
+    take_control_and_power_on(browser)
     served.cell._sm.fire(Event.START)  # a cycle that stays in CAPTURE (no worker runs it)
     reason = wait_for(browser, "window.__gui.status.state === 'CAPTURE' && "
                                "document.querySelector('#btn-calibrate').dataset.reason", what="the busy reason")
@@ -136,10 +130,7 @@ def test_calibration_controls_say_why_while_the_cell_is_busy(browser, served):
 
 def test_camera_views_name_the_frame_they_show(browser, served):
     open_page(browser, served.url)
-    click(browser, "#btn-lock")
-    wait_for(browser, "!document.querySelector('#btn-power').disabled", what="power usable")
-    click(browser, "#btn-power")
-    wait_for(browser, "window.__gui.status.state === 'IDLE'", what="IDLE")
+    take_control_and_power_on(browser)
     click(browser, "#btn-start")
     wait_for(browser, "window.__gui.status.state === 'IDLE' && window.__gui.camera.snaps.verify", timeout=15,
              what="cycle done with a verify capture")

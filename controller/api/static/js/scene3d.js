@@ -8,6 +8,8 @@ import { forward, motorDirection, shoulder } from "./kinematics.js";
 import { STEP_COLOURS, stepOfSamples } from "./trajectory.js";
 
 const Y_AXIS = new THREE.Vector3(0, 1, 0);
+/** Most pixels the 3D view draws (software WebGL's cost grows with them): ~ 640 x 470. */
+const MAX_PIXELS = 300000;
 
 /** True when this browser can make a WebGL context. */
 export function webglAvailable() {
@@ -63,7 +65,7 @@ export class Scene3D {
     this.geom = geom;
     // no MSAA: headless and software (SwiftShader) WebGL spend most of a frame on it
     this.renderer = new THREE.WebGLRenderer({ antialias: false });
-    this.renderer.setPixelRatio(Math.min(window.devicePixelRatio || 1, 2));
+    this.renderer.setPixelRatio(Math.min(window.devicePixelRatio || 1, 2)); // resize() caps it to MAX_PIXELS
     container.append(this.renderer.domElement);
     this.scene = new THREE.Scene();
     this.scene.background = new THREE.Color(0xf4f6f8);
@@ -101,6 +103,7 @@ export class Scene3D {
   resize() {
     const w = this.container.clientWidth || 400;
     const h = this.container.clientHeight || 300;
+    if (this.renderer.getPixelRatio() > this.bestRatio()) this.renderer.setPixelRatio(this.bestRatio());
     this.renderer.setSize(w, h, false);
     this.camera.aspect = w / h;
     this.camera.updateProjectionMatrix();
@@ -116,24 +119,36 @@ export class Scene3D {
     return true;
   }
 
+  /** The pixel ratio that keeps the drawing buffer within MAX_PIXELS (and at most 2x). */
+  bestRatio() {
+    const w = this.container.clientWidth || 400;
+    const h = this.container.clientHeight || 300;
+    return Math.min(window.devicePixelRatio || 1, 2, Math.sqrt(MAX_PIXELS / (w * h)));
+  }
+
   /**
    * Dynamic resolution while frames come back to back (an animation): software WebGL's cost
    * grows with the pixels drawn, so when frames arrive slower than ~40 fps the view renders
-   * fewer pixels (down to half), and goes back up when they are fast again.
+   * fewer pixels (down to half), and goes back up when they are fast again. Every change
+   * reallocates the drawing buffer (itself a slow frame), so it changes in two steps at most
+   * and at most once every 2 s; `resizes` counts the changes (bench/gui.py reports it).
    */
   adaptResolution(now) {
     const dt = this.lastRenderAt === undefined ? null : now - this.lastRenderAt;
     this.lastRenderAt = now;
     if (dt === null || dt > 200) return; // not an animation: a single redraw
     this.frameMs = this.frameMs === undefined ? dt : 0.9 * this.frameMs + 0.1 * dt;
-    const best = Math.min(window.devicePixelRatio || 1, 2);
+    if (now - (this.resizedAt ?? -Infinity) < 2000) return;
+    const best = this.bestRatio();
     const ratio = this.renderer.getPixelRatio();
     let next = ratio;
-    if (this.frameMs > 25 && ratio > 0.5) next = Math.max(0.5, ratio - 0.1);
-    else if (this.frameMs < 19 && ratio < best) next = Math.min(best, ratio + 0.05);
+    if (this.frameMs > 25 && ratio > best * 0.5 + 1e-3) next = Math.max(best * 0.5, ratio - best * 0.25);
+    else if (this.frameMs < 18 && ratio < best - 1e-3) next = Math.min(best, ratio + best * 0.25);
     if (Math.abs(next - ratio) > 1e-3) {
       this.renderer.setPixelRatio(next);
       this.renderer.setSize(this.container.clientWidth || 400, this.container.clientHeight || 300, false);
+      this.resizedAt = now;
+      this.resizes = (this.resizes || 0) + 1;
       this.frameMs = 20; // give the new size a few frames before judging it
     }
   }
