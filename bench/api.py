@@ -1,14 +1,21 @@
 """API latency while the cell works: 10 clients poll GET /api/status at 50 Hz during assembly cycles.
 
-    python bench/api.py [--clients 10] [--rate 50] [--seconds 20] [--cycles 20] [--tcp] [--out bench/out]
+    python bench/api.py [--clients 10] [--rate 50] [--seconds 20] [--cycles 20] [--tcp]
+                        [--client raw|httpx] [--procs 1] [--out bench/out]
 
 Starts `deltacell daemon --sim` (a copy of config/sim.toml; the drives'
 heartbeat tolerance is raised to 2 s so that a loaded machine does not fault
 the bench), powers on, calibrates from the simulated camera's true mapping
-(six image points), starts the cycles and polls. Each client is its own HTTP
-connection (httpx, asyncio) over the Unix socket (``--tcp``: 127.0.0.1).
-Printed: latency median, p95, p99, max (ms), the requests answered and the
-states seen while polling (how much of it a cycle was running). Written:
+(six image points), starts the cycles and polls. Each client is its own
+keep-alive HTTP/1.1 connection over the Unix socket (``--tcp``: 127.0.0.1):
+``--client raw`` (default) writes the request bytes on an asyncio stream and
+parses the answer with httptools (uvicorn's C parser), ``--client httpx`` uses
+httpx.AsyncClient (~10x the client CPU per request: at 500 requests/s a single
+Python process of httpx clients needs a good part of a core and becomes what is
+measured). ``--procs N`` spreads the clients over N processes.
+Printed: latency median, p95, p99, max (ms), the requests answered, the states
+seen while polling (how much of it a cycle was running), and the CPU the
+clients and the daemon process used meanwhile (% of one core). Written:
 api_latency.png (histogram and latency over time). Target: p99 <= 20 ms.
 """
 from __future__ import annotations
@@ -60,31 +67,120 @@ def power_on(client, lock_id: str, attempts: int = 3) -> None:
             client.post("/api/reset", lock_id=lock_id)
 
 
-async def poll(client_id: int, base: str, transport_factory, token: str, rate_hz: float, until: float,
+class RawHttp:
+    """One keep-alive HTTP/1.1 connection: the GET's bytes written as they are, the answer parsed
+    by httptools (callbacks collect status, headers and body)."""
+
+    def __init__(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter, token: str) -> None:
+        import httptools
+
+        self.reader, self.writer = reader, writer
+        self.token = token
+        self._parser = httptools.HttpResponseParser(self)
+        self._headers: dict[bytes, bytes] = {}
+        self._body = bytearray()
+        self._done = False
+
+    @classmethod
+    async def connect(cls, where: str, token: str) -> "RawHttp":
+        if where.startswith("http://"):
+            host, port = where[7:].rsplit(":", 1)
+            reader, writer = await asyncio.open_connection(host, int(port))
+        else:
+            reader, writer = await asyncio.open_unix_connection(where)
+        return cls(reader, writer, token)
+
+    # httptools callbacks
+    def on_header(self, name: bytes, value: bytes) -> None:
+        self._headers[name.lower()] = value
+
+    def on_body(self, body: bytes) -> None:
+        self._body += body
+
+    def on_message_complete(self) -> None:
+        self._done = True
+
+    async def get(self, path: str) -> tuple[int, dict[bytes, bytes], bytes]:
+        self._headers, self._body, self._done = {}, bytearray(), False
+        self.writer.write(f"GET {path} HTTP/1.1\r\nHost: localhost\r\n"
+                          f"Authorization: Bearer {self.token}\r\n\r\n".encode())
+        while not self._done:
+            data = await self.reader.read(65536)
+            if not data:
+                raise ConnectionError("the daemon closed the connection")
+            self._parser.feed_data(data)
+        return self._parser.get_status_code(), self._headers, bytes(self._body)
+
+    async def close(self) -> None:
+        self.writer.close()
+        await self.writer.wait_closed()
+
+
+async def poll(client_id: int, where: str, kind: str, token: str, rate_hz: float, until: float,
                out: list, states: collections.Counter) -> None:
-    import httpx
+    """One client polling GET /api/status at ``rate_hz`` until ``until`` (perf_counter s)."""
+    import json
 
     period = 1.0 / rate_hz
-    async with httpx.AsyncClient(transport=transport_factory(), base_url=base,
-                                 headers={"Authorization": f"Bearer {token}"}, timeout=5.0) as http:
+    if kind == "raw":
+        http = await RawHttp.connect(where, token)
+        get, close = http.get, http.close
+    else:
+        import httpx
+
+        transport = httpx.AsyncHTTPTransport(uds=where) if not where.startswith("http://") else None
+        client = httpx.AsyncClient(transport=transport, base_url=where if transport is None else "http://localhost",
+                                   headers={"Authorization": f"Bearer {token}"}, timeout=5.0)
+
+        async def get(path):
+            r = await client.get(path)
+            return r.status_code, {k.encode(): v.encode() for k, v in r.headers.items()}, r.content
+
+        close = client.aclose
+    try:
         next_t = time.perf_counter() + client_id * period / 10  # spread the clients over one period
         while time.perf_counter() < until:
             await asyncio.sleep(max(0.0, next_t - time.perf_counter()))
             t0 = time.perf_counter()
-            r = await http.get("/api/status")
+            code, headers, body = await get("/api/status")
             t1 = time.perf_counter()
-            if r.status_code == 200:
-                app_ms = float(r.headers.get("server-timing", "app;dur=nan").split("dur=")[1])
+            if code == 200:
+                app_ms = float(headers.get(b"server-timing", b"app;dur=nan").split(b"dur=")[1])
                 out.append((t0, (t1 - t0) * 1000.0, app_ms))
-                states[r.json()["state"]] += 1
+                states[json.loads(body)["state"]] += 1
             next_t += period
+    finally:
+        await close()
 
 
-async def follow_events(base: str, transport_factory, token: str, until: float, stamps: list) -> None:
+def poll_process(ids: list[int], where: str, kind: str, token: str, rate_hz: float,
+                 until: float) -> tuple[list, collections.Counter, float]:
+    """Clients ``ids`` in this process (its own event loop): (samples, states, CPU s used)."""
+    samples: list = []
+    states: collections.Counter = collections.Counter()
+    cpu0 = time.process_time()
+
+    async def run() -> None:
+        await asyncio.gather(*(poll(i, where, kind, token, rate_hz, until, samples, states) for i in ids))
+
+    asyncio.run(run())
+    return samples, states, time.process_time() - cpu0
+
+
+def process_cpu_s(pid: int) -> float:
+    """User + system CPU seconds of process ``pid`` so far (/proc/PID/stat)."""
+    import os
+
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+async def follow_events(where: str, token: str, until: float, stamps: list) -> None:
     """Record the arrival time of every ``status`` event on /api/events until ``until``."""
     import httpx
 
-    async with httpx.AsyncClient(transport=transport_factory(), base_url=base,
+    transport = httpx.AsyncHTTPTransport(uds=where) if not where.startswith("http://") else None
+    async with httpx.AsyncClient(transport=transport, base_url=where if transport is None else "http://localhost",
                                  headers={"Authorization": f"Bearer {token}"}, timeout=None) as http:
         async with http.stream("GET", "/api/events") as r:
             event = None
@@ -126,12 +222,17 @@ def main() -> int:
     ap.add_argument("--seconds", type=float, default=20.0)
     ap.add_argument("--cycles", type=int, default=20)
     ap.add_argument("--tcp", action="store_true", help="poll over 127.0.0.1 instead of the Unix socket")
+    ap.add_argument("--client", choices=("raw", "httpx"), default="raw",
+                    help="raw: asyncio stream + httptools parser (light); httpx: httpx.AsyncClient")
+    ap.add_argument("--procs", type=int, default=1, help="spread the clients over this many processes")
     ap.add_argument("--out", type=Path, default=ROOT / "bench" / "out")
     args = ap.parse_args()
-    import httpx
+    from concurrent.futures import ProcessPoolExecutor
+
     from tqdm import tqdm
 
     args.out.mkdir(parents=True, exist_ok=True)
+    load_before = " ".join(f"{v:.1f}" for v in __import__("os").getloadavg())
     with tempfile.TemporaryDirectory(prefix="dcb") as tmp:
         state = Path(tmp)
         cfg_path = portable_config(state / "sim.toml", overrides={
@@ -148,29 +249,36 @@ def main() -> int:
                 info = c.get("/api/info")
             print(f"calibrated: rms {cal['rms_residual_mm']:.3f} mm; started cycle {started['cycle_id']} "
                   f"x{args.cycles}: {[s['pick'] + '->' + s['place'] for s in started['steps']]}")
-            if args.tcp:
-                base = f"http://127.0.0.1:{info['tcp_port']}"
-                transport = httpx.AsyncHTTPTransport
-            else:
-                base = "http://localhost"
-                transport = lambda: httpx.AsyncHTTPTransport(uds=str(state / "daemon.sock"))  # noqa: E731
+            where = f"http://127.0.0.1:{info['tcp_port']}" if args.tcp else str(state / "daemon.sock")
             token = read_token(state / "tokens.json", "viewer")
             samples: list = []
             states: collections.Counter = collections.Counter()
             event_stamps: list = []
+            groups = [list(range(args.clients))[k::args.procs] for k in range(max(1, args.procs))]
+            with ProcessPoolExecutor(len(groups)) as pool:
+                pool.submit(time.sleep, 0).result()  # the workers are up before the clock starts
+                until = time.perf_counter() + 1.0 + args.seconds
+                daemon_cpu0, t_start = process_cpu_s(daemon.proc.pid), time.perf_counter()
+                futures = [pool.submit(poll_process, ids, where, args.client, token, args.rate, until)
+                           for ids in groups if ids]
 
-            async def run_all() -> None:
-                until = time.perf_counter() + args.seconds
-                tasks = [asyncio.create_task(poll(i, base, transport, token, args.rate, until, samples, states))
-                         for i in range(args.clients)]
-                tasks.append(asyncio.create_task(follow_events(base, transport, token, until, event_stamps)))
-                with tqdm(total=int(args.seconds), unit="s", desc="polling") as bar:
-                    while not all(t.done() for t in tasks):
-                        await asyncio.sleep(1.0)
-                        bar.update(1)
-                await asyncio.gather(*tasks)
+                async def events_and_progress() -> None:
+                    task = asyncio.create_task(follow_events(where, token, until, event_stamps))
+                    with tqdm(total=int(args.seconds) + 1, unit="s", desc="polling") as bar:
+                        while not task.done():
+                            await asyncio.sleep(1.0)
+                            bar.update(1)
+                    await task
 
-            asyncio.run(run_all())
+                asyncio.run(events_and_progress())
+                client_cpu_s = 0.0
+                for f in futures:
+                    got, seen, cpu = f.result()
+                    samples += got
+                    states.update(seen)
+                    client_cpu_s += cpu
+                wall_s = time.perf_counter() - t_start
+                daemon_cpu_s = process_cpu_s(daemon.proc.pid) - daemon_cpu0
             with DaemonClient(state) as c:
                 final = c.status()
             code = daemon.terminate()
@@ -182,8 +290,12 @@ def main() -> int:
     ms = lat[:, 1]
     total = sum(states.values())
     busy = sum(n for s, n in states.items() if s in CYCLE_STATES)
-    print(f"GET /api/status over {'127.0.0.1' if args.tcp else 'the Unix socket'}: {args.clients} clients x "
-          f"{args.rate:g} Hz for {args.seconds:g} s: {len(ms)} answers ({len(ms) / args.seconds:.0f}/s)")
+    print(f"GET /api/status over {'127.0.0.1' if args.tcp else 'the Unix socket'}: {args.clients} {args.client} "
+          f"clients in {len(groups)} process(es) x {args.rate:g} Hz for {args.seconds:g} s: {len(ms)} answers "
+          f"({len(ms) / wall_s:.0f}/s); load average before {load_before}")
+    print(f"CPU meanwhile (% of one core): the clients {100 * client_cpu_s / wall_s:.0f}%, "
+          f"the daemon process {100 * daemon_cpu_s / wall_s:.0f}% "
+          f"({1000 * client_cpu_s / max(1, len(ms)):.2f} ms of client CPU per request)")
     print(f"latency ms: median {np.median(ms):.2f}  p95 {np.percentile(ms, 95):.2f}  "
           f"p99 {np.percentile(ms, 99):.2f}  max {ms.max():.2f}   (target p99 <= 20 ms)")
     inside = lat[:, 2][np.isfinite(lat[:, 2])]

@@ -41,6 +41,7 @@ bounded (oldest items dropped).
 """
 from __future__ import annotations
 
+import gc
 import logging
 import math
 import queue
@@ -134,6 +135,7 @@ class CellController:
         self._last_plan_json: tuple | None = None  # (the _last_plan it was made from, JSON)
         self._jog: _JogLease | None = None
         self._first_setpoint_at: float | None = None  # monotonic s: the current step's motion start
+        self._gc_held = False  # the worker disabled the cyclic GC until the motion starts
         self._holding = threading.Event()  # the chuck holds a part (vacuum must stay up)
         #: called with (Motion, scene dict) for every plan made (run --plots, benches)
         self.plan_listeners: list = []
@@ -851,6 +853,7 @@ class CellController:
                 self.backend.bus.stream(np.ascontiguousarray(rows, dtype=float))
                 if self._first_setpoint_at is None:
                     self._first_setpoint_at = time.monotonic()
+                    self._release_gc()
             except DriverError as exc:
                 fault = str(exc)
         if "fault" in locals():
@@ -1164,7 +1167,24 @@ class CellController:
                 return
 
     def _run_step(self, step: dict, method: str, ctx: CycleContext) -> dict:
-        """One 'pick A, place on B' step: CAPTURE ... VERIFY (state VERIFY on return)."""
+        """One 'pick A, place on B' step: CAPTURE ... VERIFY (state VERIFY on return).
+
+        The cyclic garbage collector is held off from the capture to the first setpoint
+        streamed: a collection stops every thread of the process (tens of ms on a loaded
+        machine) and is better spent while the axes follow the queued setpoints."""
+        self._gc_held = gc.isenabled()
+        gc.disable()
+        try:
+            return self._step(step, method, ctx)
+        finally:
+            self._release_gc()
+
+    def _release_gc(self) -> None:
+        if self._gc_held:
+            self._gc_held = False
+            gc.enable()
+
+    def _step(self, step: dict, method: str, ctx: CycleContext) -> dict:
         pick_label, place_label = step["pick"], step["place"]
         cfg = self.config.cell
         frame = self._capture()

@@ -295,7 +295,7 @@ def test_jog_stops_when_not_renewed(api, cell):
     a.post("/api/power-on", headers=lock)
     r = a.post("/api/jog/velocity", json={"mode": "cartesian", "axis": "x", "velocity": 50.0}, headers=lock)
     assert r.status_code == 200 and r.json()["lease_s"] == 0.1
-    assert cell.state == CellState.JOG
+    assert ("jog_velocity", "cartesian", "x", 50.0) in cell.calls  # (it may be over by now: 0.1 s lease)
     assert _wait_for(lambda: cell.state == CellState.IDLE)
     assert ("jog_stop",) in cell.calls
     # the expired jog cannot be renewed
@@ -556,3 +556,36 @@ def test_camera_that_cannot_capture_now_is_409_not_5xx(api, cell):
     cell.camera_png = inactive
     r = client(api, VIEW).get("/api/camera.png")
     assert r.status_code == 409 and "cannot capture" in r.json()["error"]
+
+
+def test_status_fast_lane_answers_like_the_app(api, cell):
+    from controller.api.models import StatusOut
+
+    a = client(api)
+    fast = a.get("/api/status")  # a plain bearer poll: answered from the snapshot
+    assert fast.status_code == 200 and fast.headers["content-type"] == "application/json"
+    assert fast.headers["cache-control"] == "no-store" and fast.headers["x-frame-options"] == "DENY"
+    assert "app;dur=" in fast.headers["server-timing"]
+    body = StatusOut.model_validate(fast.json())  # the documented shape, lock and instance included
+    assert body.state == cell.status()["state"] and body.lock.held is False
+    api.fastapi.state.status_cache.invalidate()  # no snapshot: the app reads the controller itself
+    slow = a.get("/api/status")
+    assert slow.status_code == 200 and set(slow.json()) == set(fast.json())
+    assert slow.json()["instance"] == fast.json()["instance"]
+    # not the plain case: the app's own rules answer
+    assert client(api, token="x" * 30).get("/api/status").status_code == 401
+    assert a.get("/api/status", params={"token": OP}).status_code == 401
+    r = TestClient(api, base_url=BASE, headers={"Authorization": f"Bearer {OP}", "Host": "evil.example"}
+                   ).get("/api/status")
+    assert r.status_code == 403
+
+
+def test_bearer_token_parsing():
+    from controller.api.fast_status import bearer_token
+
+    assert bearer_token([(b"authorization", b"Bearer abc")]) == "abc"
+    assert bearer_token([(b"authorization", b"bearer  abc ")]) == "abc"
+    assert bearer_token([(b"authorization", b"Basic abc")]) is None
+    assert bearer_token([(b"authorization", b"Bearer ")]) is None
+    assert bearer_token([(b"authorization", b"Bearer a"), (b"authorization", b"Bearer b")]) is None
+    assert bearer_token([(b"cookie", b"x=1")]) is None

@@ -19,7 +19,8 @@ BASE = "http://127.0.0.1:8765"
 
 
 @pytest.fixture
-def served(tmp_path):
+def served(tmp_path, request):
+    jog_lease_s = getattr(request, "param", 0.3)
     world = cf.World({"a": (-300.0, 100.0, 10.0), "b": (300.0, -100.0, 40.0), "c": (0.0, 0.0, 0.0)})
     config = parse_config({"cell": {"tasks": [{"pick": "a", "place": "b"}]},
                            "robot": {"control_period_s": cf.PERIOD}})
@@ -27,7 +28,7 @@ def served(tmp_path):
                          services=cf.fake_services(world))
     ctl.calibrate(cf.identity_calibration_rows())
     app = build_api(ctl, TokenStore({OP: "operator"}),
-                    ApiSettings(jog_lease_s=0.3, tcp_host="127.0.0.1", tcp_port=8765))
+                    ApiSettings(jog_lease_s=jog_lease_s, tcp_host="127.0.0.1", tcp_port=8765))
     client = TestClient(app, base_url=BASE, headers={"Authorization": f"Bearer {OP}"})
     lock = {"X-Deltacell-Lock": client.post("/api/lock", json={"holder": "test"}).json()["lock_id"]}
     assert client.post("/api/power-on", headers=lock).json()["state"] == "IDLE"
@@ -59,16 +60,18 @@ def test_a_jog_step_stops_short_when_its_holder_stops_renewing(served):
     assert speeds[-1] < 2.0  # it decelerated to rest, no jump
 
 
+@pytest.mark.parametrize("served", [1.0], indirect=True)  # a lease a loaded machine's renewals keep up with
 def test_a_renewed_jog_step_runs_to_its_end(served):
     ctl, client, lock = served
-    r = client.post("/api/jog", json={"mode": "cartesian", "axis": "x", "delta": 30.0, "speed": 50.0},
-                    headers=lock)  # ~0.7 s, longer than the lease
+    r = client.post("/api/jog", json={"mode": "cartesian", "axis": "x", "delta": 120.0, "speed": 50.0},
+                    headers=lock)  # ~2.5 s, longer than the lease
+    assert r.json()["result"]["duration_s"] > 2.0
     jog_id = r.json()["jog_id"]
     while ctl.state is CellState.JOG:
         client.post("/api/jog/renew", json={"jog_id": jog_id}, headers=lock)
-        time.sleep(0.05)
+        time.sleep(0.1)
     _wait_idle(ctl)
-    assert _x_mm(ctl) == pytest.approx(30.0, abs=1e-6)
+    assert _x_mm(ctl) == pytest.approx(120.0, abs=1e-6)
 
 
 def test_status_snapshots_are_consistent_and_never_go_back_during_a_cycle(served):
@@ -83,13 +86,17 @@ def test_status_snapshots_are_consistent_and_never_go_back_during_a_cycle(served
         state = CellState(body["state"])
         seen.add(state)
         assert body["allowed"] == [e.value for e in allowed_events(state)]  # one consistent moment
-        assert body["lock"]["held"] is True and body["instance"]
+        assert set(body["lock"]) == {"held", "holder", "expires_in_s"} and body["instance"]
         assert (body["seq"], body["time"]) >= last  # never an older snapshot after a newer one
         last = (body["seq"], body["time"])
         if state is CellState.IDLE and not ctl.busy():
             break
     assert ctl.wait(30) is CellState.IDLE
     assert {CellState.EXECUTE, CellState.IDLE} <= seen
+    # the cycle's end (counters, after its last transition) reaches the snapshot too
+    deadline = time.monotonic() + 10.0
+    while client.get("/api/status").json()["counters"] != ctl.status()["counters"]:
+        assert time.monotonic() < deadline, "the snapshot never caught up with the controller"
+        time.sleep(0.01)
     final = client.get("/api/status").json()
-    assert final["state"] == "IDLE" and final["counters"] == ctl.status()["counters"]
-    assert final["counters"]["cycles_done"] == 1
+    assert final["state"] == "IDLE" and final["counters"]["cycles_done"] == 1

@@ -40,6 +40,7 @@ from controller.api.auth import (CREDENTIAL_QUERY_KEYS, SESSION_COOKIE, Role, Se
 from controller.api.calibration_routes import calibration_router
 from controller.api.encode import to_json
 from controller.api.events import event_stream
+from controller.api.fast_status import StatusFastLane
 from controller.api.guard import HostOriginGuard, SecurityHeaders
 from controller.api.library import PART_NAME_RE, list_parts, reference_png
 from controller.api.lock import ControlLock, HoldToRun, LockError
@@ -244,6 +245,13 @@ def create_app(controller: Any, tokens: TokenStore, settings: ApiSettings,
     def api_status() -> dict:
         return {**controller.status(), "lock": lock_state(), "instance": instance}
 
+    def status_body(snap=None) -> bytes | None:
+        """StatusOut's JSON from the kept snapshot (None when there is no fresh one)."""
+        snap = snap or status_cache.latest()
+        return None if snap is None else snap.body(b',"lock":' + to_json(lock_state()).encode() + instance_json)
+
+    app.state.status_body = status_body
+
     viewer_errors = _err(401, 403)
     operator_errors = _err(400, 401, 403, 409, 503)
     holder_errors = _err(400, 401, 403, 409, 422, 503)
@@ -253,14 +261,13 @@ def create_app(controller: Any, tokens: TokenStore, settings: ApiSettings,
     async def get_status(who: Viewer) -> Response:
         """The cell's state, pose, chuck, cycle, fault and the control lock (the controller's
         latest snapshot: ~40 ms old at most while it pushes, never older than a command's answer)."""
-        snap = status_cache.latest()
-        if snap is None:
+        body = status_body()
+        if body is None:
             # in a worker thread: status() takes the controller's state lock, which a command may
             # hold for a while, and the event loop must keep serving (an e-stop) meanwhile
-            snap = await run_in_threadpool(status_cache.refresh)
+            body = status_body(await run_in_threadpool(status_cache.refresh))
         # pre-serialised: no model validation or encoding per poll (the body is StatusOut's shape)
-        return Response(snap.body(b',"lock":' + to_json(lock_state()).encode() + instance_json),
-                        media_type="application/json")
+        return Response(body, media_type="application/json")
 
     @app.get("/api/events", response_class=EventSourceResponse, responses=viewer_errors, tags=["state"])
     async def get_events(who: Viewer,
@@ -559,8 +566,8 @@ def build_api(controller: Any, tokens: TokenStore, settings: ApiSettings,
               sessions: SessionStore | None = None, lock: ControlLock | None = None) -> ASGIApp:
     """The app to serve: ``create_app`` behind the Host/Origin guard and the security headers."""
     app = create_app(controller, tokens, settings, sessions=sessions, lock=lock)
-    served = ServerTiming(SecurityHeaders(CommandLog(HostOriginGuard(
-        RefreshOnWrite(app, app.state.status_cache), settings.tcp_port))))
+    served = ServerTiming(SecurityHeaders(CommandLog(HostOriginGuard(StatusFastLane(
+        RefreshOnWrite(app, app.state.status_cache), tokens, app.state.status_body), settings.tcp_port))))
     served.fastapi = app  # type: ignore[attr-defined]  # for close_api and tests
     return served
 

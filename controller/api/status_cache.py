@@ -3,8 +3,8 @@
 waits for the GIL while the cell's threads are busy), nor a JSON encoding of its own.
 
 The snapshot is refreshed off the request path: from the controller's own ``status`` pushes
-(~25/s), by this module's thread right after every ``transition`` event (it asks the controller
-for a fresh status), and, before the answer of every state-changing API request leaves
+(~25/s), by this module's thread right after every ``transition`` and ``cycle`` event (it asks
+the controller for a fresh status), and, before the answer of every state-changing API request leaves
 (``RefreshOnWrite``), so that a client never reads a state older than its own command's outcome.
 Snapshots never go backwards: one is kept only if its (``seq``, ``time``) is not older than the
 kept one's, and a status computed before the latest transition is refused. A snapshot older than
@@ -105,7 +105,7 @@ class StatusCache:
             data = item.get("data")
             if item.get("type") == "status" and isinstance(data, dict):
                 self.put(data)
-            elif item.get("type") == "transition":
+            elif item.get("type") in ("transition", "cycle"):  # a cycle's end updates the counters
                 at = data.get("at") if isinstance(data, dict) else None
                 with self._mutex:
                     if isinstance(at, (int, float)):

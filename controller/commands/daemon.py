@@ -8,6 +8,7 @@ chuck keeps its commanded state, socket removed.
 from __future__ import annotations
 
 import argparse
+import gc
 import logging
 from pathlib import Path
 
@@ -85,6 +86,10 @@ def _serve(args: argparse.Namespace) -> int:
         served = build_api(controller, tokens, settings,
                            sessions=SessionStore(settings.session_ttl_s, path=paths.sessions))
         where = str(paths.socket) + (f" and http://{config.daemon.tcp_host}:{bound_port}" if bound_port else "")
+        # what start-up allocated (library, models, app, drivers) lives as long as the daemon: out of
+        # the cyclic GC's scans, so that a full collection costs what the running cell allocates
+        gc.collect()
+        gc.freeze()
 
         def started() -> None:
             log.info("listening on %s; state %s", where, controller.state.value,
