@@ -35,10 +35,9 @@ from pymodbus.pdu import ExceptionResponse
 
 from controller.config import ChuckConfig
 from drivers import chuck_modbus_map as mm
-from drivers.interfaces import Chuck, ChuckState, DriverConfigError, DriverError, LifecycleState
-from drivers.lifecycle import LatchedLifecycle
+from drivers.chuck_base import POLL_PERIOD_S, ChuckRefused, Reading, VacuumChuck
+from drivers.interfaces import DriverConfigError, DriverError, LifecycleState
 
-POLL_PERIOD_S = 0.004  # status polling while waiting for a confirmation
 ACTIVATION_TIMEOUT_S = 2.0
 GRIPPER_TIMEOUT_SHARE = 0.8  # rSP: this share of grip()'s timeout
 
@@ -46,35 +45,19 @@ _EXCEPTION_NAMES = {1: "illegal function", 2: "illegal data address", 3: "illega
                     4: "device failure", 5: "acknowledge", 6: "device busy"}
 
 
-class ChuckModbusException(DriverError):
+class ChuckModbusException(ChuckRefused):
     """The gripper answered with a Modbus exception (``code``): the command was refused."""
 
-    def __init__(self, message: str, code: int) -> None:
-        super().__init__(message)
-        self.code = code
 
-
-class ModbusChuck(LatchedLifecycle, Chuck):
+class ModbusChuck(VacuumChuck):
     """``drivers.interfaces.Chuck`` for a Modbus RTU vacuum gripper with the EPick register map."""
 
     def __init__(self, config: ChuckConfig, port: str | None = None) -> None:
         """From ``[chuck]``; ``port`` overrides ``config.port`` (e.g. the emulator's tty)."""
-        super().__init__()
-        self.port = port or config.port
+        super().__init__(config, port)
         self.unit = config.modbus_unit
         self.name = f"chuck {self.port} (Modbus unit {self.unit})"
-        self.baudrate = config.baudrate
-        self.timeout_s = config.timeout_s  # per attempt
-        self.retries = config.retries
-        self.grip_vacuum_kpa = config.grip_vacuum_kpa
-        self.release_vacuum_kpa = config.release_vacuum_kpa
-        self.hold_vacuum_kpa = config.hold_threshold_kpa
-        self.protocol = config.protocol
         self._client: ModbusSerialClient | None = None
-        self._commanded = "none"
-        self._holding = False
-        #: retries pymodbus needed (diagnostics)
-        self.retries_sent = 0
 
     # ------------------------------------------------------------ lifecycle (LatchedLifecycle)
     def _open(self) -> None:
@@ -114,77 +97,25 @@ class ModbusChuck(LatchedLifecycle, Chuck):
             time.sleep(POLL_PERIOD_S)
             status = self._status(latch_fault=False)
 
-    def _on_recover(self) -> None:
-        self._holding = False
-
-    # ------------------------------------------------------------ commands
-    def grip(self, timeout_s: float = 0.5) -> ChuckState:
-        """Vacuum on, then wait for gOBJ's object detection and ``grip_vacuum_kpa``; DriverError if not."""
-        with self._lock:
-            self._require_ready("grip")
+    # ------------------------------------------------------------ VacuumChuck
+    def _command(self, action: str, timeout_s: float) -> None:
+        if action == "grip":
             # the gripper gives up a little before we do, so that its verdict (gOBJ 3) is what we report
-            self._write(mm.Request(activate=True, regulate=True, max_pressure_kpa=0,
-                                   timeout_s=GRIPPER_TIMEOUT_SHARE * timeout_s,
-                                   min_pressure_kpa=mm.ATMOSPHERE_KPA - self.grip_vacuum_kpa), "grip")
-            self._commanded = "grip"
-            self._holding = False
-        done, state, status = self._wait(
-            lambda st: st.obj in (mm.Obj.DETECTED_MIN, mm.Obj.DETECTED_MAX) and st.vacuum_kpa >= self.grip_vacuum_kpa,
-            lambda st: st.obj is mm.Obj.NO_OBJECT, timeout_s)
-        if not done:
-            why = "no object detected (gOBJ 3)" if status.obj is mm.Obj.NO_OBJECT else f"after {timeout_s:.2f} s"
-            raise DriverError(f"{self.name}: grip not confirmed: vacuum {state.vacuum_kpa:.1f} kPa below "
-                              f"{self.grip_vacuum_kpa:.1f} kPa, {why} (no part?)")
-        with self._lock:
-            self._holding = self._commanded == "grip"
-        return state
+            request = mm.Request(activate=True, regulate=True, max_pressure_kpa=0,
+                                 timeout_s=GRIPPER_TIMEOUT_SHARE * timeout_s,
+                                 min_pressure_kpa=mm.ATMOSPHERE_KPA - self.grip_vacuum_kpa)
+        else:
+            request = mm.Request(activate=True, regulate=True, max_pressure_kpa=mm.RELEASE_PRESSURE_KPA,
+                                 timeout_s=timeout_s, min_pressure_kpa=mm.ATMOSPHERE_KPA - self.grip_vacuum_kpa)
+        self._write(request, action)
 
-    def release(self, timeout_s: float = 0.5) -> ChuckState:
-        """Pressure on (active release), then wait until the vacuum falls below ``release_vacuum_kpa``."""
-        with self._lock:
-            self._require_ready("release")
-            self._write(mm.Request(activate=True, regulate=True, max_pressure_kpa=mm.RELEASE_PRESSURE_KPA,
-                                   timeout_s=timeout_s, min_pressure_kpa=mm.ATMOSPHERE_KPA - self.grip_vacuum_kpa),
-                        "release")
-            self._commanded = "release"
-            self._holding = False
-        done, state, _ = self._wait(lambda st: st.vacuum_kpa < self.release_vacuum_kpa, lambda st: False, timeout_s)
-        if not done:
-            raise DriverError(f"{self.name}: release not confirmed: vacuum still {state.vacuum_kpa:.1f} kPa "
-                              f"after {timeout_s:.2f} s")
-        return state
-
-    def read(self) -> ChuckState:
-        """Poll the gripper. A held part lost (gOBJ 3, or vacuum below the hold threshold) latches 'vacuum lost'."""
-        with self._lock:
-            self._require(LifecycleState.INACTIVE, LifecycleState.ACTIVE, LifecycleState.ERROR, what="read")
-            return self._to_state(self._status())
+    def _reading(self) -> Reading:
+        status = self._status()
+        lost = status.obj is mm.Obj.NO_OBJECT
+        return Reading(status.vacuum_kpa, sucking=status.vas is mm.Vas.GRIPPING and not lost,
+                       object_detected=status.obj in (mm.Obj.DETECTED_MIN, mm.Obj.DETECTED_MAX), gave_up=lost)
 
     # ------------------------------------------------------------ internals
-    def _to_state(self, status: mm.Status) -> ChuckState:
-        threshold = self.hold_vacuum_kpa if self._holding else self.grip_vacuum_kpa
-        gripping = status.vas is mm.Vas.GRIPPING and status.obj is not mm.Obj.NO_OBJECT
-        gripped = gripping and status.vacuum_kpa >= threshold
-        if self._holding and self._commanded == "grip" and not gripped and self._fault is None:
-            self._latch(f"vacuum lost while holding a part: {status.vacuum_kpa:.1f} kPa "
-                        f"(hold threshold {self.hold_vacuum_kpa:.1f} kPa, gOBJ {int(status.obj)})")
-            self._holding = False
-        return ChuckState(self._commanded, gripped, status.vacuum_kpa, self._fault)
-
-    def _wait(self, done, failed, timeout_s: float) -> tuple[bool, ChuckState, mm.Status]:
-        """Poll until ``done(status)``, ``failed(status)`` or the timeout: (done, last state, last status).
-        The lock is taken per poll, so a monitor's read() is not held up for the whole confirmation."""
-        deadline = time.monotonic() + timeout_s
-        while True:
-            with self._lock:
-                status = self._status()
-                state = self._to_state(status)
-            if done(status):
-                return True, state, status
-            if failed(status) or time.monotonic() >= deadline:
-                return False, state, status
-            time.sleep(POLL_PERIOD_S)
-
     def _status(self, latch_fault: bool = True) -> mm.Status:
         """The input registers; a major gFLT latches a device fault (``latch_fault``) once configured."""
         regs = self._transact("status", lambda c: c.read_input_registers(mm.INPUT_ADDRESS, count=mm.REGISTERS,

@@ -18,46 +18,29 @@ import serial
 
 from controller.config import ChuckConfig
 from drivers import chuck_protocol as proto
-from drivers.interfaces import Chuck, ChuckState, DriverConfigError, DriverError, LifecycleState
-from drivers.lifecycle import LatchedLifecycle
+from drivers.chuck_base import ChuckRefused, Reading, VacuumChuck
+from drivers.interfaces import Chuck, DriverConfigError, DriverError
 
 #: what pyserial raises when a tty vanishes under it (termios.error is no OSError)
 _PORT_ERRORS = (serial.SerialException, OSError, termios.error)
-POLL_PERIOD_S = 0.004  # status polling while waiting for a grip/release confirmation
 _READ_SLICE_S = 0.01  # serial read timeout; bounds how late a deadline is noticed
 
 
-class ChuckNak(DriverError):
+class ChuckNak(ChuckRefused):
     """The chuck refused a command with a NAK code."""
 
-    def __init__(self, message: str, code: int) -> None:
-        super().__init__(message)
-        self.code = code
 
-
-class SerialChuck(LatchedLifecycle, Chuck):
+class SerialChuck(VacuumChuck):
     """``drivers.interfaces.Chuck`` over the line protocol on a tty (pyserial)."""
 
     def __init__(self, config: ChuckConfig, port: str | None = None) -> None:
         """From ``[chuck]``; ``port`` overrides ``config.port`` (e.g. the emulator's tty)."""
-        super().__init__()
-        self.port = port or config.port
-        self.name = f"chuck {self.port}"
-        self.baudrate = config.baudrate
-        self.timeout_s = config.timeout_s  # per attempt
-        self.retries = config.retries
-        self.grip_vacuum_kpa = config.grip_vacuum_kpa
-        self.release_vacuum_kpa = config.release_vacuum_kpa
-        self.hold_vacuum_kpa = config.hold_threshold_kpa
-        self.protocol = config.protocol
+        super().__init__(config, port)
         self._serial: serial.Serial | None = None
         self._rx = proto.LineBuffer()
         self._seq = 0
-        self._commanded = "none"
-        self._holding = False  # a grip was confirmed and not released since
         self.device_name = ""
-        #: counters for diagnostics: retries sent, lines dropped (garbage, bad checksum, stale seq)
-        self.retries_sent = 0
+        #: diagnostics: lines dropped (garbage, bad checksum, stale seq)
         self.lines_dropped = 0
 
     # ------------------------------------------------------------ lifecycle (LatchedLifecycle)
@@ -75,69 +58,15 @@ class SerialChuck(LatchedLifecycle, Chuck):
     def _on_activate(self) -> None:
         self._status()  # the device answers and its reading parses
 
-    def _on_recover(self) -> None:
-        self._holding = False
+    # ------------------------------------------------------------ VacuumChuck
+    def _command(self, action: str, timeout_s: float) -> None:
+        self._transact(proto.GRIP if action == "grip" else proto.RELEASE)
 
-    # ------------------------------------------------------------ commands
-    def grip(self, timeout_s: float = 0.5) -> ChuckState:
-        """Vacuum on, then wait until the reading crosses ``grip_vacuum_kpa``; DriverError if it does not."""
-        with self._lock:
-            self._require_ready()
-            self._transact(proto.GRIP)
-            self._commanded = "grip"
-            self._holding = False
-        done, state = self._wait(lambda s: s.vacuum_kpa >= self.grip_vacuum_kpa, timeout_s)
-        if not done:
-            raise DriverError(f"{self.name}: grip not confirmed: vacuum {state.vacuum_kpa:.1f} kPa "
-                              f"below {self.grip_vacuum_kpa:.1f} kPa after {timeout_s:.2f} s (no part?)")
-        with self._lock:
-            self._holding = self._commanded == "grip"
-        return state
-
-    def release(self, timeout_s: float = 0.5) -> ChuckState:
-        """Vacuum off (blow-off), then wait until the reading falls below ``release_vacuum_kpa``."""
-        with self._lock:
-            self._require_ready()
-            self._transact(proto.RELEASE)
-            self._commanded = "release"
-            self._holding = False
-        done, state = self._wait(lambda s: s.vacuum_kpa < self.release_vacuum_kpa, timeout_s)
-        if not done:
-            raise DriverError(f"{self.name}: release not confirmed: vacuum still {state.vacuum_kpa:.1f} kPa "
-                              f"after {timeout_s:.2f} s")
-        return state
-
-    def read(self) -> ChuckState:
-        """Poll the chuck. A held part whose vacuum falls below the hold threshold latches 'vacuum lost'."""
-        with self._lock:
-            self._require(LifecycleState.INACTIVE, LifecycleState.ACTIVE, LifecycleState.ERROR)
-            return self._to_state(self._status())
+    def _reading(self) -> Reading:
+        status = self._status()
+        return Reading(status.vacuum_kpa, sucking=status.valve == "GRIP")
 
     # ------------------------------------------------------------ internals
-    def _to_state(self, status: proto.Status) -> ChuckState:
-        # a confirmed grip holds down to the lower hold threshold, so a reading hovering
-        # at the grip threshold does not latch a loss
-        threshold = self.hold_vacuum_kpa if self._holding else self.grip_vacuum_kpa
-        gripped = status.valve == "GRIP" and status.vacuum_kpa >= threshold
-        if self._holding and self._commanded == "grip" and not gripped and self._fault is None:
-            self._latch(f"vacuum lost while holding a part: {status.vacuum_kpa:.1f} kPa "
-                        f"below {self.hold_vacuum_kpa:.1f} kPa")
-            self._holding = False
-        return ChuckState(self._commanded, gripped, status.vacuum_kpa, self._fault)
-
-    def _wait(self, done, timeout_s: float) -> tuple[bool, ChuckState]:
-        """Poll until ``done(state)`` or the timeout: (done, last state). The lock is taken per poll,
-        so a monitor's read() is not held up for the whole confirmation."""
-        deadline = time.monotonic() + timeout_s
-        while True:
-            with self._lock:
-                state = self._to_state(self._status())
-            if done(state):
-                return True, state
-            if time.monotonic() >= deadline:
-                return False, state
-            time.sleep(POLL_PERIOD_S)
-
     def _status(self) -> proto.Status:
         reply = self._transact(proto.STATUS)
         try:

@@ -242,6 +242,22 @@ class PtyChuck(abc.ABC):
             self._retarget(self._model.open_kpa, self._model.rise_tau_s)
         self._notify("vacuum_lost")
 
+    def _outgoing(self, frames: list[bytes]) -> bytes:
+        """The bytes that go out for reply ``frames`` (lock held): lost (DROP_REPLY) or as ``_corrupt`` makes them."""
+        if self._faults.take(ChuckFault.DROP_REPLY):
+            return b""
+        return b"".join(self._corrupt(f) for f in frames)
+
+    def _corrupt(self, frame: bytes) -> bytes:
+        """Apply the reply faults that are switched on to one outgoing frame (lock held; default: none)."""
+        return frame
+
+    def _finish(self, out: bytes, events: list[str]) -> None:
+        """After a request (lock released): tell the world its events, then send ``out``."""
+        for name in events:
+            self._notify(name)
+        self._write(out)
+
     def _write(self, out: bytes) -> None:
         """Send ``out`` to the host (device thread; lost if the port is gone)."""
         master = self._master
@@ -340,13 +356,8 @@ class ChuckEmulator(PtyChuck):
                 else:
                     replies = [proto.encode(self._execute(msg, events))]
                     self._last = (body, replies)
-            if self._faults.take(ChuckFault.DROP_REPLY):
-                out = b""
-            else:
-                out = b"".join(self._corrupt(r) for r in replies)
-        for name in events:
-            self._notify(name)
-        self._write(out)
+            out = self._outgoing(replies)
+        self._finish(out, events)
 
     def _corrupt(self, frame: bytes) -> bytes:
         """Apply the reply faults that are switched on to one outgoing frame."""

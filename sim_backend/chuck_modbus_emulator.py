@@ -62,8 +62,7 @@ class ModbusChuckEmulator(PtyChuck):
         events: list[str] = []
         with self._lock:
             self._update(events)
-        for name in events:
-            self._notify(name)
+        self._finish(b"", events)
         if not data:
             return
         self._buf = (self._buf + data)[-_MAX_BUFFER:]
@@ -90,11 +89,8 @@ class ModbusChuckEmulator(PtyChuck):
                 return
             reply = self._execute(request, events)
             reply.dev_id, reply.transaction_id = self.device_id, request.transaction_id
-            frame = self._framer.buildFrame(reply)
-            out = b"" if self._faults.take(ChuckFault.DROP_REPLY) else self._corrupt(frame)
-        for name in events:
-            self._notify(name)
-        self._write(out)
+            out = self._outgoing([self._framer.buildFrame(reply)])
+        self._finish(out, events)
 
     def _corrupt(self, frame: bytes) -> bytes:
         """Apply the reply faults that are switched on to one outgoing RTU frame."""

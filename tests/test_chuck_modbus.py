@@ -103,7 +103,7 @@ def test_grip_confirmed_by_object_detection_and_vacuum_then_release(bench, chuck
 
 def test_grip_without_a_part_fails_on_the_grippers_no_object_and_does_not_latch(bench, chuck):
     bench.part_under_tool = False
-    with pytest.raises(DriverError, match="grip not confirmed.*no object detected"):
+    with pytest.raises(DriverError, match="grip not confirmed.*the device detected no object"):
         chuck.grip(timeout_s=0.3)  # rSP 3: the gripper itself gives up after 0.3 s
     assert chuck.error() is None and chuck.lifecycle_state is LifecycleState.ACTIVE
     bench.part_under_tool = True
@@ -163,19 +163,28 @@ def test_duplicated_replies_are_dropped_before_the_next_request(bench, chuck):
     assert chuck.grip().gripped
 
 
-def test_port_gone_latches_and_recover_reopens(bench, chuck):
-    chuck.grip()
-    bench.emu.port_gone()
-    with pytest.raises(DriverError, match="port gone|no reply"):
-        chuck.read()
-    assert chuck.lifecycle_state is LifecycleState.ERROR
-    with pytest.raises(DriverError, match="cannot open"):
-        chuck.recover()
-    bench.emu.restore_port()
-    chuck.recover()
-    chuck.activate()
-    state = chuck.read()
-    assert state.fault is None and state.commanded == "grip"
+@pytest.mark.parametrize("protocol", ["line", "modbus"])
+def test_port_gone_latches_and_recover_reopens(protocol):
+    config = chuck_config(protocol=protocol)
+    with emulator_for(config, has_part_under_tool=lambda: True) as emu:
+        chuck = open_chuck(config, port=str(emu.link_path))
+        try:
+            chuck.configure()
+            chuck.activate()
+            chuck.grip()
+            emu.port_gone()
+            with pytest.raises(DriverError, match="port gone|no reply"):
+                chuck.read()
+            assert chuck.lifecycle_state is LifecycleState.ERROR
+            with pytest.raises(DriverError, match="cannot open"):
+                chuck.recover()
+            emu.restore_port()
+            chuck.recover()
+            chuck.activate()
+            state = chuck.read()
+            assert state.fault is None and state.commanded == "grip"
+        finally:
+            chuck.shutdown()
 
 
 def test_configure_refuses_a_missing_port_and_a_silent_unit(bench, tmp_path):

@@ -133,21 +133,6 @@ def test_device_that_stops_answering_latches_a_fault(bench):
         chuck.shutdown()
 
 
-def test_port_gone_latches_and_recover_reopens(bench, chuck):
-    chuck.grip()
-    bench.emu.port_gone()
-    with pytest.raises(DriverError, match="port gone"):
-        chuck.read()
-    assert chuck.lifecycle_state is LifecycleState.ERROR
-    with pytest.raises(DriverError, match="cannot open"):
-        chuck.recover()
-    bench.emu.restore_port()
-    chuck.recover()
-    chuck.activate()
-    state = chuck.read()
-    assert state.fault is None and state.commanded == "grip"
-
-
 def test_vacuum_lost_mid_transfer_latches(bench, chuck):
     chuck.grip()
     bench.emu.inject(ChuckFault.VACUUM_LOSS)
