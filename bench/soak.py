@@ -20,7 +20,8 @@ cycles completed, faults injected / detected / with the correct reaction / recov
 collisions (the world's log), API errors, teach points and log rows lost (the SQLite
 store read back from disk), memory growth (RSS of this process and of its children,
 tracemalloc; median of the last tenth against the first tenth after a warm-up of a
-tenth of the run). OUT/soak_memory.png: memory over cycles. ``--trace-every K``: every K
+tenth of the run). OUT/soak_memory.png: memory over cycles, drawn at the end (``--replot``
+draws it from OUT/soak.json of a run cut short). ``--trace-every K``: every K
 cycles after the warm-up, the allocations that grew since the warm-up (tracemalloc,
 grouped by traceback) and the object counts by type that grew (gc) go to
 OUT/soak_memory_growth.txt (slower: 12-frame tracebacks).
@@ -335,11 +336,12 @@ def summarize(journal: Path, meta: dict, world: dict | None, state_dir: Path, fi
 
 
 def write_summary(out: Path, summary: dict) -> None:
-    """OUT/soak.json (written whole, then renamed: a reader never sees half a file) and the memory PNG."""
+    """OUT/soak.json (written whole, then renamed: a reader never sees half a file); the memory PNG
+    once the run is over (matplotlib's caches grow with every new figure: not during the run)."""
     tmp = out / "soak.json.tmp"
     tmp.write_text(json.dumps(summary, indent=1) + "\n")
     tmp.replace(out / "soak.json")
-    if summary["series"]["rss_mb"]:
+    if not summary["partial"] and summary["series"]["rss_mb"]:
         plot_memory(summary, out / "soak_memory.png")
 
 
@@ -380,7 +382,18 @@ def main(argv: list[str] | None = None) -> int:
                    help="every N cycles after the warm-up, write the allocation growth (0: off)")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--replot", action="store_true",
+                   help="only draw OUT/soak_memory.png from OUT/soak.json (e.g. of a run cut short)")
     args = p.parse_args(argv)
+    if args.replot:
+        try:
+            summary = json.loads((args.out / "soak.json").read_text())
+        except (OSError, ValueError) as exc:
+            print(f"soak: --replot: cannot read {args.out / 'soak.json'}: {exc}", file=sys.stderr)
+            return 2
+        plot_memory(summary, args.out / "soak_memory.png")
+        print(f"wrote {args.out / 'soak_memory.png'}")
+        return 0
     if args.cycles < 1 or not 0.0 <= args.fault_rate <= 1.0 or args.checkpoint_every < 1 or args.trace_every < 0:
         print("soak: --cycles and --checkpoint-every must be >= 1, --trace-every >= 0, --fault-rate in [0, 1]",
               file=sys.stderr)

@@ -111,18 +111,33 @@ def problems(r: DrillResult) -> list[str]:
 
 
 class JointTruth:
-    """Samples the emulated motors' joint angles (deg) every ``period_s`` in a thread."""
+    """Samples the emulated motors' joint angles (deg) every ``period_s`` in a thread, while
+    sampling (``sampling=False``: from ``resume()`` on; ``pause()`` stops it)."""
 
-    def __init__(self, sim, period_s: float = 0.005, keep_s: float = 30.0) -> None:
+    def __init__(self, sim, period_s: float = 0.005, keep_s: float = 30.0, sampling: bool = True) -> None:
         self._sim, self._period, self._keep = sim, period_s, keep_s
         self._lock = threading.Lock()
         self._samples: list[tuple[float, np.ndarray]] = []
         self._stop = threading.Event()
+        self._sampling = threading.Event()
+        if sampling:
+            self._sampling.set()
         self._thread = threading.Thread(target=self._run, name="drill-joint-truth", daemon=True)
         self._thread.start()
 
+    def resume(self) -> None:
+        self._sampling.set()
+
+    def pause(self) -> None:
+        """Stop sampling (each sample is a call into the simulated cell's process)."""
+        self._sampling.clear()
+        with self._lock:
+            self._samples.clear()
+
     def _run(self) -> None:
         while not self._stop.wait(self._period):
+            if not self._sampling.wait(0.2):
+                continue
             now = time.monotonic()
             q = self._sim.joints_deg()
             with self._lock:
@@ -168,6 +183,7 @@ class JointTruth:
 
     def close(self) -> None:
         self._stop.set()
+        self._sampling.set()
         self._thread.join(1.0)
 
 
@@ -205,7 +221,7 @@ def open_drill_cell(config_path: Path | None, state_dir: Path | None) -> DrillCe
     except BaseException:
         ctl.shutdown()
         raise
-    return DrillCell(config, ctl, ctl.backend.sim, store, JointTruth(ctl.backend.sim), plan_times)
+    return DrillCell(config, ctl, ctl.backend.sim, store, JointTruth(ctl.backend.sim, sampling=False), plan_times)
 
 
 def _wait(pred, timeout_s: float, poll_s: float = 0.002) -> bool:
@@ -273,15 +289,24 @@ def recover(cell: DrillCell) -> str | None:
 
 def drill(cell: DrillCell, spec, phase_timeout_s: float = 60.0) -> DrillResult:
     """Inject ``spec`` (sim_backend.sim_cell.FaultSpec) at its PHASE of a cycle and check the
-    reaction; leaves the cell DISABLED and cleared (see the module doc)."""
+    reaction; leaves the cell DISABLED and cleared (see the module doc). The motors' truth is
+    sampled only meanwhile."""
+    phase = PHASE[spec.kind]
+    if cell.ctl.state.value in ("FAULT", "ESTOP"):
+        recover(cell)
+    cell.truth.resume()
+    try:
+        return _drill(cell, spec, phase, phase_timeout_s)
+    finally:
+        cell.truth.pause()
+
+
+def _drill(cell: DrillCell, spec, phase: str, phase_timeout_s: float) -> DrillResult:
     from controller.cell_states import StateError
     from controller.errors import CellFault
 
     ctl, sim = cell.ctl, cell.sim
     hb_s = cell.config.can.heartbeat_period_ms / 1000.0
-    phase = PHASE[spec.kind]
-    if ctl.state.value in ("FAULT", "ESTOP"):
-        recover(cell)
     sim.prepare_cycle(0)
     t0 = time.monotonic()
     error = None

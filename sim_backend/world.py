@@ -172,7 +172,13 @@ class World:
 
     # ------------------------------------------------------------ layout
     def reset(self, parts: Iterable[PartPose]) -> None:
-        """Lay the table out anew (nothing held; the collision count is kept); UserError for an unknown label."""
+        """Lay the table out anew (nothing held; the collision count is kept); UserError for an unknown label.
+
+        A part laid where the tool stands is the layout's contact, not the robot's collision: contacts
+        at the current TCP are taken as already touching (they count once the robot, having left,
+        moves into the part again). So a TCP update from before the motors were put back, arriving
+        after the new layout (SimCell.restore), counts nothing.
+        """
         parts = [replace(p, held=False) for p in parts]
         for p in parts:
             if p.label not in self.geometry:
@@ -181,7 +187,7 @@ class World:
             self._parts = parts
             self._held: int | None = None
             self._grip_offset = (0.0, 0.0, 0.0)  # part centroid in the TCP frame (x, y) and relative yaw
-            self._touching: set[tuple[str, int]] = set()
+            self._touching: set[tuple[str, int]] = self._contacts()
 
     def add_part(self, label: str, x: float, y: float, yaw_deg: float = 0.0, flipped: bool = False) -> int:
         """Put a part on whatever is below (x, y); its index."""
@@ -326,6 +332,17 @@ class World:
         return z
 
     def _check_collisions(self) -> None:
+        now = self._contacts()
+        t = self._tcp
+        for key in sorted(now - self._touching):
+            label = "table" if key[1] == TABLE_INDEX else self._parts[key[1]].label
+            self._n_collisions += 1
+            if len(self._collisions) < COLLISIONS_KEPT:
+                self._collisions.append(Collision(key[0], key[1], label, t, self._t_s))
+        self._touching = now
+
+    def _contacts(self) -> set[tuple[str, int]]:
+        """(mover, part index) pairs intersecting at the current TCP (TABLE_INDEX: below the table)."""
         t, ee = self._tcp, self.end_effector
         movers = [("end_effector", (t.x, t.y), ee.radius_mm, (t.z, t.z + ee.length_mm))]
         if self._held is not None:
@@ -343,9 +360,4 @@ class World:
                 if cylinders_intersect(xy, r, zr, (q.x, q.y), g.radius_mm, (q.z, q.z + g.height_mm),
                                        self.contact_tolerance_mm):
                     now.add((name, j))
-        for key in sorted(now - self._touching):
-            label = "table" if key[1] == TABLE_INDEX else self._parts[key[1]].label
-            self._n_collisions += 1
-            if len(self._collisions) < COLLISIONS_KEPT:
-                self._collisions.append(Collision(key[0], key[1], label, t, self._t_s))
-        self._touching = now
+        return now

@@ -243,3 +243,18 @@ def test_collision_log_is_bounded_but_every_collision_counts():
     log = w.collision_log()
     assert len(log) == COLLISIONS_KEPT and len(w.to_json()["collision_log"]) == COLLISIONS_KEPT
     assert all(c.part_label == "tall" and c.mover == "end_effector" for c in log)
+
+
+def test_a_part_laid_out_where_the_tool_stands_is_no_collision_until_it_is_hit_again():
+    # After a fault the tool may stand low; the operator lays the table out anew (SimCell.restore:
+    # world reset, then the motors put back home). A TCP update from before the motors were moved,
+    # arriving after the new layout, must not count the operator's layout as the robot's collision.
+    w = world(on_table("disc", 0.0, 0.0))
+    w.set_tcp(200.0, 0.0, TABLE_Z + 40.0, 0.0)  # low, beside the disc: nothing touched
+    assert w.collisions == 0
+    w.reset([on_table("disc", 0.0, 0.0), on_table("tall", 200.0, 0.0)])  # a part laid around the tool
+    w.set_tcp(200.0, 0.0, TABLE_Z + 40.0, 0.0)  # the glue's stale update
+    w.set_tcp(200.0, 0.0, TABLE_Z + 300.0, 0.0)  # moved out (home)
+    assert w.collisions == 0
+    w.set_tcp(200.0, 0.0, TABLE_Z + 40.0, 0.0)  # the robot moves into it: that is one
+    assert w.collisions == 1 and w.collision_log()[0].part_label == "tall"
