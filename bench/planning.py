@@ -32,7 +32,7 @@ sys.path.insert(0, str(ROOT))
 
 from controller.config import load_config  # noqa: E402
 from controller.kinematics import RotaryDelta  # noqa: E402
-from controller.planning import PlanningError, Scene, plan_pick_place, validate  # noqa: E402
+from controller.planning import Planner, PlanningError, Scene, plan_pick_place, validate  # noqa: E402
 
 ADEPT_ACROSS_MM = 305.0
 ADEPT_UP_MM = 25.0
@@ -71,12 +71,12 @@ def bench_scenes(robot, cell, n: int, seed: int, interp: str, out: Path) -> dict
     home = cell.home.model_dump()
     wall, cpu, reasons = [], [], Counter()
     planned = collisions = 0
+    planner = Planner(robot)  # as the cell uses it: one planner, many plans
     for _ in tqdm(range(n), desc=f"scenes ({interp})", unit="scene"):
         scene = Scene.from_json(random_scene(rng, cell.table_z, home))
         t0, c0 = time.perf_counter(), time.thread_time()
         try:
-            plan = plan_pick_place(scene, robot, interp=interp, grip_s=cell.grip_time_s,
-                                   release_s=cell.release_time_s)
+            plan = planner.pick_place(scene, interp=interp, grip_s=cell.grip_time_s, release_s=cell.release_time_s)
         except PlanningError as exc:
             reasons[_reason_kind(str(exc))] += 1
             continue

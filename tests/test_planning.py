@@ -316,6 +316,54 @@ def check_refusal_is_real(scene: Scene, strategy: str, message: str) -> None:
         pytest.fail(f"unexpected refusal: {message}")
 
 
+# scenes the property test found refused although a valid plan exists
+HOME = {"x": 0.0, "y": 0.0, "z": -1500.0, "yaw_deg": 0.0}
+LIFT_AT_CONDITION_LIMIT = {  # the planned lift (1 mm margin) is poorly conditioned, the least lift is not
+    "home": HOME, "pick": {"x": 366.6, "y": 144.3, "yaw_deg": 0.0, "height_mm": 128.0, "radius_mm": 15.0},
+    "place": {"x": 208.3, "y": -435.8, "yaw_deg": 0.0, "height_mm": 0.0},
+    "obstacles": [{"x": 272.0, "y": 0.0, "radius_mm": 35.0, "height_mm": 365.0}], "table_z": -1800.0,
+    "clearance_mm": 5.0}
+TANGENT_DESCENT = {  # home -> pick straight down with the platform exactly touching an obstacle's clearance
+    "home": HOME, "pick": {"x": 0.0, "y": 0.0, "yaw_deg": 0.0, "height_mm": 10.0, "radius_mm": 15.0},
+    "place": {"x": 64.7, "y": 135.3, "yaw_deg": 0.0, "height_mm": 0.0},
+    "obstacles": [{"x": 138.0, "y": 0.0, "radius_mm": 15.0, "height_mm": 350.0}], "table_z": -1800.0,
+    "clearance_mm": 20.0}
+VERTICAL_STEP_BESIDE_A_TOWER = {  # a tall obstacle 206 mm beside a straight-down step does not lift it
+    "home": HOME, "pick": {"x": 0.0, "y": 0.0, "yaw_deg": 88.5, "height_mm": 40.1, "radius_mm": 51.1},
+    "place": {"x": 0.0, "y": 0.0, "yaw_deg": -133.9, "height_mm": 123.2},
+    "obstacles": [{"x": -195.8, "y": -64.7, "radius_mm": 80.5, "height_mm": 527.0}], "table_z": -1800,
+    "clearance_mm": 0.0}
+
+
+@pytest.mark.parametrize("d, strategy, step, cruise_z", [
+    (LIFT_AT_CONDITION_LIMIT, "smart", 1, -1800 + 365 + 5 + 128),  # exactly the least lift (+1 um)
+    (TANGENT_DESCENT, "liftover", 0, -1800 + 350 + 20 + 1),
+    (VERTICAL_STEP_BESIDE_A_TOWER, "smart", 0, -1500.0),
+])
+@pytest.mark.parametrize("interp", ["ruckig", "bspline"])
+def test_scenes_once_refused_are_planned(d, strategy, step, cruise_z, interp):
+    scene = Scene.from_json(d)
+    plan = plan_pick_place(scene, ROBOT, strategy=strategy, interp=interp)
+    assert plan.steps[step].cruise_z == pytest.approx(cruise_z, abs=2e-3)
+    assert oracle_collisions(plan, scene) == [] and oracle_limits(plan) == []
+    assert KIN.condition_number(plan.trajectory.q[:, :3]).max() <= ROBOT.max_condition_number
+
+
+def test_planner_keeps_its_setup_and_plans_the_same():
+    from controller.planning import Planner
+    planner = Planner(ROBOT)
+    scenes = [Scene.from_json(EXAMPLE), Scene.from_json(LIFT_AT_CONDITION_LIMIT)]
+    for _ in range(2):  # the second round reuses the first round's kinematics, limits and Ruckig objects
+        for scene in scenes:
+            again, fresh = planner.pick_place(scene), plan_pick_place(scene, ROBOT)
+            assert np.array_equal(again.trajectory.q, fresh.trajectory.q) and again.duration_s == fresh.duration_s
+            assert again.plan_cpu_ms > 0 and again.to_json()["plan_cpu_ms"] > 0
+    move = planner.move({"x": 0, "y": 0, "z": -1500}, {"x": 300, "y": 0, "z": -1700}, [], table_z=-1800.0)
+    assert np.allclose(move.trajectory.xyz[-1], [300, 0, -1700], atol=1e-6)
+    slow = planner.pick_place(Scene.from_json(scene_with(limits={"tcp_speed_max": 1000.0})))  # its own limits
+    assert slow.limits["tcp_speed_max"] == 1000.0 and planner.pick_place(scenes[0]).limits["tcp_speed_max"] > 1000
+
+
 disc = st.tuples(st.floats(0, 650), st.floats(-math.pi, math.pi)).map(
     lambda rt: (round(rt[0] * math.cos(rt[1]), 1), round(rt[0] * math.sin(rt[1]), 1)))
 obstacle = st.builds(lambda xy, r, h: {"x": xy[0], "y": xy[1], "radius_mm": r, "height_mm": h},

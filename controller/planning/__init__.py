@@ -19,9 +19,9 @@ Units mm, degrees, seconds. The stable API (the cell controller and the GUI use 
 ``Plan``: ``trajectory`` (``Trajectory``: t (n,) s, xyz (n,3) mm, yaw (n,) deg, q (n,4) deg,
 grip (n,) bool -- sampled at ``robot.control_period_s``), ``segments`` (``Segment`` name,
 t_start, t_end: "home->pick", "grip", "pick->place", "release", "place->home"; or "move"),
-``duration_s``, ``plan_ms``, ``limits`` (dict of the limits used), ``collision_free``,
-``steps`` (via points P0..P3, cruise height and time scale per step), ``to_json(trajectory=False)``,
-``to_csv(path)`` (header ``t,x,y,z,yaw,q0,q1,q2,q3,grip``).
+``duration_s``, ``plan_ms`` (wall), ``plan_cpu_ms`` (this thread's CPU), ``limits`` (dict of the
+limits used), ``collision_free``, ``steps`` (via points P0..P3, cruise height and time scale per
+step), ``to_json(trajectory=False)``, ``to_csv(path)`` (header ``t,x,y,z,yaw,q0,q1,q2,q3,grip``).
 
 A scene that cannot be planned, or whose plan fails validation, raises ``PlanningError``
 (a ``UserError``: exit 2) with the reason on one line; nothing is returned that was not validated.
@@ -36,7 +36,9 @@ bspline -- quintic B-spline through joint-space via points (corners rounded and 
 from Ruckig segments chained by via velocities when blending). Both are slowed uniformly
 until the joint velocity/acceleration/jerk limits and the TCP speed/acceleration norms hold.
 A step that fails validation is retried without blending (and, for bspline, with denser via
-points) before the plan is refused.
+points); a step whose path leaves the workspace (or cannot be timed at its cruise height) is
+retried at the least height its rules and solids allow (+1 um, without the 1 mm planning margin,
+stopping at P1 and P2) and at higher lifts (+10 .. +400 mm) before the plan is refused.
 
 Collision model: vertical cylinders with their z extents -- obstacles (with the clearance
 horizontally and above), the part being picked and the support it is placed on (touching

@@ -73,12 +73,15 @@ class Plan:
     strategy: str
     blend: bool
     steps: tuple[StepInfo, ...] = field(default=())
+    plan_cpu_ms: float = 0.0  # this thread's CPU time for the plan (plan_ms is wall time: it counts
+    # waiting for the GIL or the CPU in a busy process)
 
     def to_json(self, trajectory: bool = False) -> dict:
         """DESIGN §3 plan JSON; ``trajectory=True`` adds the sampled rows as lists."""
         out: dict[str, Any] = {
             "interp": self.interp, "strategy": self.strategy, "blend": self.blend,
             "duration_s": round(self.duration_s, 6), "plan_ms": round(self.plan_ms, 3),
+            "plan_cpu_ms": round(self.plan_cpu_ms, 3),
             "limits": self.limits, "collision_free": self.collision_free,
             "segments": [{"name": s.name, "t_start": round(s.t_start, 6), "t_end": round(s.t_end, 6)}
                          for s in self.segments],
@@ -355,7 +358,7 @@ class Planner:
 
         Raises PlanningError (a UserError) with the reason when no valid plan exists.
         """
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         if interp not in INTERPS:
             raise PlanningError(f"interp: must be one of {', '.join(INTERPS)}, got {interp!r}")
         if strategy not in STRATEGIES:
@@ -399,7 +402,7 @@ class Planner:
         steps, timed, trajectory, segments = _time_steps(planner, steps, world, (False, True, False), build, poses)
         infos = tuple(StepInfo(g.name, g.via_points(), g.z_top, float(s.time_scale)) for g, s in zip(steps, timed))
         return Plan(trajectory, segments, float(trajectory.t[-1]), (time.perf_counter() - t0) * 1e3,
-                    lim.to_json(), True, interp, strategy, blend, infos)
+                    lim.to_json(), True, interp, strategy, blend, infos, (time.thread_time() - c0) * 1e3)
 
     def move(self, start: Any, goal: Any, obstacles: Iterable[Any], *, interp: str = "ruckig", strategy: str = "smart",
              blend: bool = True, table_z: float = -1800.0, clearance_mm: float = 10.0,
@@ -409,7 +412,7 @@ class Planner:
         ``start`` / ``goal``: Pose or {x, y, z, yaw_deg}; ``obstacles``: Cylinder or {x, y, radius_mm,
         height_mm} standing on the table at ``table_z``. The goal yaw is reached exactly (no mod 360).
         """
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         if interp not in INTERPS:
             raise PlanningError(f"interp: must be one of {', '.join(INTERPS)}, got {interp!r}")
         if strategy not in STRATEGIES:
@@ -436,7 +439,8 @@ class Planner:
                                                           ((start, "start"), (goal, "goal")))
         return Plan(trajectory, segments, float(trajectory.t[-1]), (time.perf_counter() - t0) * 1e3,
                     planner.lim.to_json(), True, interp, strategy, blend,
-                    (StepInfo("move", geom.via_points(), geom.z_top, float(s.time_scale)),))
+                    (StepInfo("move", geom.via_points(), geom.z_top, float(s.time_scale)),),
+                    (time.thread_time() - c0) * 1e3)
 
 
 def plan_pick_place(scene: Scene, robot: RobotConfig, *, interp: str = "ruckig", strategy: str = "smart",

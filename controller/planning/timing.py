@@ -102,11 +102,11 @@ def step_limit_ratios(xyz: np.ndarray, q: np.ndarray, starts: np.ndarray, lim: L
     dt = lim.period_s
     if len(q) < 4:
         return np.array([limit_ratio(xyz, q, lim)] * len(starts))
-    d1 = np.diff(q, axis=0)
-    d2 = np.diff(d1, axis=0)
-    d3 = np.diff(d2, axis=0)
-    x1 = np.diff(xyz, axis=0)
-    x2 = np.diff(x1, axis=0)
+    d1 = q[1:] - q[:-1]
+    d2 = d1[1:] - d1[:-1]
+    d3 = d2[1:] - d2[:-1]
+    x1 = xyz[1:] - xyz[:-1]
+    x2 = x1[1:] - x1[:-1]
     idx = np.minimum(starts, len(d3) - 1)
     worst = lambda a: np.maximum.reduceat(np.abs(a[:len(d3)]), idx, axis=0)
     r = np.column_stack([(worst(d1) / dt / lim.q_vel).max(axis=1),
@@ -196,10 +196,10 @@ class ArchTimer:
             k = 1.0
             if overlaps:
                 xyz = evaluate(np.arange(0.0, total + dt, dt))
-                d1 = np.diff(xyz, axis=0)
-                d2 = np.diff(d1, axis=0)
-                k = max(1.0, float(np.sqrt((d1 * d1).sum(axis=1)).max()) / dt / self.lim.tcp_speed,
-                        math.sqrt(float(np.sqrt((d2 * d2).sum(axis=1)).max()) / dt ** 2 / self.lim.tcp_acc))
+                d1 = xyz[1:] - xyz[:-1]
+                d2 = d1[1:] - d1[:-1]
+                k = max(1.0, math.sqrt(float((d1 * d1).sum(axis=1).max())) / dt / self.lim.tcp_speed,
+                        math.sqrt(math.sqrt(float((d2 * d2).sum(axis=1).max())) / dt ** 2 / self.lim.tcp_acc))
             if best is None or total * k < best[0]:
                 best = (total * k, arch, k)
         return (*self._with_yaw(geom, best[1]), best[2])
