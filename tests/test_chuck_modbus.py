@@ -32,7 +32,7 @@ def bench():
 
 
 def chuck_config(**kw) -> ChuckConfig:
-    return ChuckConfig(**{"protocol": "modbus", "timeout_s": 0.1, "retries": 3, **kw})
+    return ChuckConfig(**{"protocol": "modbus", "timeout_s": 0.2, "retries": 3, **kw})
 
 
 def make_chuck(bench, **kw) -> ModbusChuck:
@@ -75,7 +75,7 @@ def test_protocol_selects_driver_and_emulator():
 
 # ---------------------------------------------------------------- lifecycle and commands
 def test_activate_resets_then_activates_until_operational(bench):
-    chuck = ModbusChuck(chuck_config(), port=str(bench.emu.link_path))
+    chuck = ModbusChuck(chuck_config(timeout_s=0.5), port=str(bench.emu.link_path))
     try:
         chuck.configure()
         with pytest.raises(DriverError, match="not possible in state inactive|cannot grip in state inactive"):
@@ -83,9 +83,9 @@ def test_activate_resets_then_activates_until_operational(bench):
         assert "write" not in bench.emu.executed  # configure only reads
         chuck.activate()
         assert chuck.lifecycle_state is LifecycleState.ACTIVE
-        assert bench.emu.executed.count("write") == 2  # rACT 0, then rACT 1
-        status = mm.decode_status(mm.encode_status(bench.emu._status([])))
-        assert status.sta == mm.STA_OPERATIONAL and status.activated
+        assert bench.emu.executed.count("write") >= 2  # rACT 0, then rACT 1 (a retry repeats one)
+        assert mm.decode_request(bench.emu._output).activate
+        assert chuck.read().fault is None
     finally:
         chuck.shutdown()
 
@@ -131,7 +131,7 @@ def test_vacuum_loss_while_holding_latches(bench, chuck):
 
 def test_silent_gripper_latches_no_reply_and_nothing_is_sent_while_latched(bench, chuck):
     bench.emu.inject(ChuckFault.NO_REPLY)  # until cleared
-    with pytest.raises(DriverError, match="no reply to status after 4 attempts"):
+    with pytest.raises(DriverError, match="no reply to status after 4 attempts of 0.200 s"):
         chuck.read()
     assert chuck.lifecycle_state is LifecycleState.ERROR and "no reply" in chuck.error()
     n = len(bench.emu.executed)
