@@ -1,10 +1,12 @@
 """The hardware set the cell controller drives: camera, motion bus, chuck (+ the sim's extras).
 
 ``build_backend(config, sim=...)`` builds either the real drivers (CiA 402 over
-CANopen, serial chuck, OpenCV/folder camera) or the in-process simulated cell
-(drive emulators on a virtual CAN bus, chuck emulator on a pty, rendered
-camera over the world model; see sim_backend/sim_cell.py). Either way the
-controller sees only the ``drivers.interfaces`` classes; ``Backend.sim`` is
+CANopen, serial chuck, OpenCV/folder camera) or the simulated cell, whose
+devices (drive emulators, chuck emulator on a pty, rendered camera over the
+world model) run in a child process and are reached through the same real
+drivers (CiA 402 bus process on a private udp_multicast bus, SerialChuck on
+the pty, SimCameraClient on the frame socket; see sim_backend/sim_cell.py).
+Either way the controller sees only the ``drivers.interfaces`` classes; ``Backend.sim`` is
 set only for the simulated cell (world truth, fault injection) and is used by
 ``deltacell run --sim`` and the benches, never by the state machine.
 """

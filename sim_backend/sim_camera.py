@@ -190,6 +190,9 @@ class SimCamera(CameraBase):
 # fetches them. One request per line; each reply is one JSON line, a CAPTURE
 # reply followed by ``png_bytes`` bytes of PNG:
 #   CAPTURE            -> {"ok": true, "sequence": n, "timestamp_s": t, "png_bytes": N} + PNG
+#   FRAME              -> {"ok": true, "sequence": n, "timestamp_s": t, "shape": [h, w(, c)],
+#                          "dtype": "uint8", "raw_bytes": N} + the pixels (C order): no PNG
+#                          encoding of a noisy frame on the image -> motion path
 #   WORLD              -> {"ok": true, "world": {...World.to_json()}}
 #   INJECT NAME [N]    -> {"ok": true}      (NAME: camera_fail | corrupt_frame | stale_frame)
 #   CLEAR | RECOVER    -> {"ok": true}
@@ -251,13 +254,18 @@ class FrameServer(socketserver.ThreadingUnixStreamServer):
         """The reply header and payload for one request line."""
         cam = self.camera
         verb = words[0].upper() if words else ""
-        if verb == "CAPTURE":
+        if verb in ("CAPTURE", "FRAME"):
             try:
                 frame = cam.capture()
             except CorruptFrame as exc:
                 return {"ok": False, "kind": "corrupt", "error": str(exc)}, b""
             except DriverError as exc:
                 return {"ok": False, "kind": "fault", "error": str(exc)}, b""
+            if verb == "FRAME":
+                pixels = np.ascontiguousarray(frame.image)
+                return {"ok": True, "sequence": frame.sequence, "timestamp_s": frame.timestamp_s,
+                        "shape": list(pixels.shape), "dtype": pixels.dtype.str, "raw_bytes": pixels.nbytes}, \
+                    pixels.tobytes()
             ok, png = cv2.imencode(".png", frame.image)
             if not ok:
                 return {"ok": False, "kind": "fault", "error": "sim camera: PNG encoding failed"}, b""
@@ -324,7 +332,8 @@ class SimCameraClient(CameraBase):
             header = json.loads(self._rfile.readline(1 << 16) or b"null")
             if not isinstance(header, dict):
                 raise DriverError(f"{self.name}: the sim-cell closed the connection")
-            payload = self._rfile.read(int(header.get("png_bytes", 0))) if header.get("ok") else b""
+            size = int(header.get("raw_bytes", header.get("png_bytes", 0)))
+            payload = self._rfile.read(size) if header.get("ok") else b""
         except (OSError, ValueError) as exc:
             raise DriverError(f"{self.name}: connection to the sim-cell lost ({exc})") from None
         if not header.get("ok"):
@@ -333,12 +342,16 @@ class SimCameraClient(CameraBase):
         return header, payload
 
     def _grab(self) -> Frame:
-        header, png = self._request("CAPTURE")
-        if len(png) != header["png_bytes"]:
-            raise DriverError(f"{self.name}: frame cut short ({len(png)} of {header['png_bytes']} bytes)")
-        image = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_UNCHANGED)
-        if image is None:
-            raise CorruptFrame(f"{self.name}: corrupt frame: PNG does not decode")
+        header, raw = self._request("FRAME")
+        try:
+            shape, dtype, size = tuple(int(n) for n in header["shape"]), np.dtype(header["dtype"]), int(header["raw_bytes"])
+        except (KeyError, TypeError, ValueError) as exc:
+            raise DriverError(f"{self.name}: malformed frame header ({exc})") from None
+        if dtype.kind not in "uif" or len(shape) not in (2, 3):
+            raise DriverError(f"{self.name}: not an image: {header['shape']} {header['dtype']}")
+        if len(raw) != size or size != dtype.itemsize * math.prod(shape):
+            raise DriverError(f"{self.name}: frame cut short ({len(raw)} of {size} bytes for {shape} {dtype})")
+        image = np.frombuffer(raw, dtype).reshape(shape).copy()
         return Frame(image, float(header["timestamp_s"]), int(header["sequence"]))
 
     def world_json(self) -> dict:

@@ -1,50 +1,50 @@
-"""The simulated cell in one process: emulated drives, chuck emulator, world and camera, glued.
+"""The simulated cell: its devices in a child process, the controller's side only real drivers.
 
-``SimCell(config)`` starts, for a config with a [sim] section:
-- CiA 402 drive emulators on the configured CAN bus (``start_sim_drives``) and the
-  real CANopen driver talking to them (``open_motion_bus``), parked at the
-  [cell].home pose (as if powered off there);
-- the chuck emulator on a real pty and the real serial driver on it, hooked to
-  the world (a grip seals when a part is under the tool; grip/release move it);
-- the world (``sim_backend.world``) with [sim].parts, and the sim camera rendering it;
-- a glue thread feeding the TCP into the world: the emulated joints (what the
-  motors really did, not the controller's setpoints) through FK.
+``SimCell(config)`` starts, for a config with a [sim] section, the cell's devices
+in a child process (``python -m sim_backend.cell_host``: the CiA 402 drive
+emulators, the chuck emulator on a pty, the world model with the motors parked
+at [cell].home, the simulated camera's frame server) on a CAN bus of their own:
+udp_multicast on loopback on a private group and port, so cells started one
+after another (or leftovers of a killed run) never hear each other. This
+process uses only the real drivers, as against a real cell: the CiA 402 bus in
+its own process (``ProcessMotionBus``), ``SerialChuck`` on the pty,
+``SimCameraClient`` on the frame socket.
 
 It exposes ``camera``, ``bus``, ``chuck`` (the drivers.interfaces the controller
-uses), ``world``, ``prepare_cycle(k)`` (lay the table out again between cycles),
-``inject(FaultSpec)`` (faults through the emulators' own fault switches) and
-``close()``. Fault specs parse from DESIGN's ``--inject`` syntax with
-``parse_inject``.
+uses), ``world`` (``to_json()`` and ``geometry`` of the child's world),
+``prepare_cycle(k)`` (lay the table out again between cycles), ``inject(FaultSpec)``
+(faults through the emulators' own fault switches), ``clear_faults()``,
+``restore()``, ``joints_deg()`` / ``tcp()`` (the emulated motors' truth) and
+``close()``, all but the drivers through the child's authenticated control
+channel (``sim_backend.cell_host``). The child shuts down when this process
+closes the channel or dies. Fault specs parse from DESIGN's ``--inject`` syntax
+with ``parse_inject``.
 """
 from __future__ import annotations
 
+import json
 import math
+import os
+import random
+import secrets
+import socket
+import subprocess
+import sys
+import tempfile
 import threading
-import time
 from dataclasses import dataclass, field
+from multiprocessing.connection import Listener
+from pathlib import Path
 
 import numpy as np
 
 from controller.errors import UserError
+from drivers.interfaces import DriverConfigError, DriverError
+from sim_backend.cell_host import FAULT_KINDS, ControlClient, config_to_json
 
-#: glue thread period: TCP -> world (s)
-GLUE_PERIOD_S = 0.005
+START_TIMEOUT_S = 60.0
 
-#: --inject kinds: target device and the parameters each takes
-FAULT_KINDS: dict[str, tuple[str, frozenset[str]]] = {
-    "heartbeat_loss": ("drive", frozenset({"axis", "at"})),
-    "emcy": ("drive", frozenset({"axis", "code", "at"})),
-    "following_error": ("drive", frozenset({"axis", "at"})),
-    "tpdo_frozen": ("drive", frozenset({"axis", "at"})),
-    "bus_off": ("drive", frozenset({"axis", "at"})),
-    "chuck_timeout": ("chuck", frozenset({"at", "count"})),
-    "chuck_garbage": ("chuck", frozenset({"at", "count"})),
-    "chuck_port_gone": ("chuck", frozenset({"at"})),
-    "vacuum_loss": ("chuck", frozenset({"at"})),
-    "camera_fail": ("camera", frozenset({"at", "count"})),
-    "corrupt_frame": ("camera", frozenset({"at", "count"})),
-    "stale_frame": ("camera", frozenset({"at", "count"})),
-}
+__all__ = ["FAULT_KINDS", "FaultSpec", "SimCell", "parse_inject", "private_bus_config"]
 
 
 @dataclass(frozen=True)
@@ -90,142 +90,137 @@ def parse_inject(spec: str) -> FaultSpec:
     return FaultSpec(kind, at, params)
 
 
+def free_udp_port() -> int:
+    """A UDP port nothing on this host is bound to now (the kernel's choice)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("", 0))
+        return s.getsockname()[1]
+
+
+def private_bus_config(config, camera_socket: str | None = None):
+    """``config`` with its [can] on udp_multicast on a group and port of its own (a free port:
+    python-can binds the port on every address, so the port is what keeps cells apart) and the
+    bus loop in its own process; [camera] socket set when given."""
+    group = f"239.74.{random.randrange(0, 256)}.{random.randrange(1, 255)}"
+    can = config.can.model_copy(update={"interface": "udp_multicast", "channel": group,
+                                        "udp_port": free_udp_port(), "bus_loop": "process"})
+    update = {"can": can}
+    if camera_socket is not None:
+        update["camera"] = config.camera.model_copy(update={"socket": camera_socket})
+    return config.model_copy(update=update)
+
+
+class RemoteWorld:
+    """The child's world as the reports read it: ``geometry`` (from the part library) and ``to_json()``."""
+
+    def __init__(self, control: ControlClient, library_dir: Path) -> None:
+        from sim_backend.world import load_part_geometry
+
+        self._control = control
+        self.geometry = load_part_geometry(library_dir)
+
+    def to_json(self) -> dict:
+        return self._control.call("world_json")
+
+
+def _accept(listener: Listener, out: list) -> None:
+    try:
+        out.append(listener.accept())
+    except (OSError, EOFError) as exc:  # closed listener, failed authentication
+        out.append(exc)
+
+
 class SimCell:
     """The simulated devices of one cell (see the module docstring)."""
 
     def __init__(self, config, never_boot: tuple[str, ...] = ()) -> None:
         """``never_boot``: axis names whose emulated drive stays silent from power-up (the
         driver must refuse the cell naming it)."""
-        from controller.kinematics import RotaryDelta
         from drivers.chuck_serial import SerialChuck
-        from drivers.cia402 import open_motion_bus
-        from sim_backend.chuck_emulator import ChuckEmulator
-        from sim_backend.drives import start_sim_drives
-        from sim_backend.sim_camera import SimCamera
-        from sim_backend.world import PartPose, World
+        from drivers.cia402 import axis_specs, bus_spec
+        from drivers.cia402.bus_process import ProcessMotionBus
+        from sim_backend.sim_camera import SimCameraClient
 
-        self.config = config
-        self._kin = RotaryDelta.from_config(config.robot)
-        self.world = World.from_config(config)
-        self._initial_parts = [PartPose(p.label, p.x, p.y, config.cell.table_z, p.yaw_deg, p.flipped)
-                               for p in config.sim.parts]
-        self._closers: list = []
-        self._stop = threading.Event()
+        if config.sim is None:
+            raise UserError("the simulated cell needs a [sim] section in the config (see config/sim.toml)")
+        self._dir = tempfile.TemporaryDirectory(prefix="deltacell-simcell-")
+        self.config = private_bus_config(config, os.path.join(self._dir.name, "camera.sock"))
+        self._proc: subprocess.Popen | None = None
+        self.control: ControlClient | None = None
+        self.bus = None
+        self.chuck = self.camera = None
         try:
-            self.drives = start_sim_drives(config, start=False)
-            self._closers.append(self.drives.close)
-            self._park_at_home()
-            for name in never_boot:
-                self.drives.inject("never_boots", name)
-            self.drives.start()
-            self.chuck_emulator = ChuckEmulator(has_part_under_tool=self._has_part_under_tool,
-                                                on_event=self._on_chuck_event, seed=config.sim.seed)
-            port = self.chuck_emulator.start()
-            self._closers.append(self.chuck_emulator.stop)
-            self.chuck = SerialChuck(config.chuck, port=port)
-            self.camera = SimCamera.from_config(self.world, config)
-            self.bus = open_motion_bus(config)
-            self._closers.append(self.bus.shutdown)
+            conn = self._start_host(never_boot)
+            # the bus process starts (imports) while the child sets up the devices
+            self.bus = ProcessMotionBus(axis_specs(self.config), bus_spec(self.config))
+            info = self._host_ready(conn)
+            self.control = ControlClient(conn)
+            self.world = RemoteWorld(self.control, self.config.library_dir)
+            self.chuck = SerialChuck(self.config.chuck, port=info["chuck_port"])
+            self.camera = SimCameraClient(self.config.camera, info["camera_socket"])
+            self.bus.configure()
+            self.bus.activate()
         except BaseException:
             self.close()
             raise
-        self._glue = threading.Thread(target=self._glue_loop, name="sim-tcp-glue", daemon=True)
-        self._glue.start()
 
-    # ------------------------------------------------------------ joints and TCP
-    def _counts_per_deg(self, i: int) -> float:
-        axis = self.config.axes[i]
-        return axis.counts_per_rev * axis.gear_ratio / 360.0
+    # ------------------------------------------------------------ the child
+    def _start_host(self, never_boot: tuple[str, ...]):
+        address = os.path.join(self._dir.name, "control.sock")
+        authkey = secrets.token_bytes(32)
+        root = str(Path(__file__).resolve().parents[1])
+        env = {**os.environ, "DELTACELL_SIM_AUTHKEY": authkey.hex(),
+               "PYTHONPATH": os.pathsep.join(filter(None, [root, os.environ.get("PYTHONPATH")]))}
+        with Listener(address, family="AF_UNIX", authkey=authkey) as listener:
+            self._proc = subprocess.Popen([sys.executable, "-m", "sim_backend.cell_host", address],
+                                          env=env, stdin=subprocess.DEVNULL)
+            accepted: list = []
+            waiter = threading.Thread(target=_accept, args=(listener, accepted), daemon=True)
+            waiter.start()
+            waiter.join(START_TIMEOUT_S)
+            if not accepted or isinstance(accepted[0], Exception):
+                why = accepted[0] if accepted else f"no connection within {START_TIMEOUT_S:g} s"
+                raise DriverError(f"simulated cell process did not start: {why}")
+        conn = accepted[0]
+        conn.send_bytes(json.dumps({**config_to_json(self.config), "camera_socket": self.config.camera.socket,
+                                    "never_boot": list(never_boot), "chuck": True}).encode())
+        return conn
 
-    def _park_at_home(self) -> None:
-        """Put the emulated motors at the home pose's joint angles before they boot."""
-        from sim_backend.motor_model import MotorState
+    def _host_ready(self, conn) -> dict:
+        try:
+            if not conn.poll(START_TIMEOUT_S):
+                raise DriverError(f"simulated cell process: not ready within {START_TIMEOUT_S:g} s")
+            reply = json.loads(conn.recv_bytes(1 << 20))
+        except (EOFError, OSError, ValueError) as exc:
+            conn.close()
+            raise DriverError(f"simulated cell process exited while starting ({exc or type(exc).__name__})") from None
+        if reply.get("ok"):
+            return reply["value"]
+        conn.close()
+        error = reply.get("error", "simulated cell process failed")
+        raise UserError(error) if reply.get("type") == "UserError" else DriverConfigError(error)
 
-        h = self.config.cell.home
-        q = self._kin.ik_pose(np.array([[h.x, h.y, h.z]]), np.array([h.yaw_deg]))[0]
-        if not np.all(np.isfinite(q)):
-            raise UserError(f"cell.home: ({h.x}, {h.y}, {h.z}) is outside the workspace")
-        for i, emu in enumerate(self.drives.emulators.values()):
-            # the emulator has no public 'place the motor' call; its motor state is its position
-            emu._motor = MotorState(float(q[i]) * self._counts_per_deg(i), 0.0, 0.0)
-
+    # ------------------------------------------------------------ truth and cycles
     def joints_deg(self) -> np.ndarray:
         """The emulated motors' joint angles (deg) — the truth, whatever the controller believes."""
-        q = np.zeros(4)
-        for i, emu in enumerate(list(self.drives.emulators.values())[:4]):
-            m = emu._motor
-            q[i] = (m.position + emu._offset) / self._counts_per_deg(i)
-        return q
+        return np.array(self.control.call("joints_deg"), float)
 
     def tcp(self) -> np.ndarray:
         """(x, y, z, yaw_deg) of the TCP from the emulated joints."""
-        q = self.joints_deg()
-        xyz = self._kin.fk(q[None, :3])[0]
-        return np.array([xyz[0], xyz[1], xyz[2], q[3]])
+        return np.array(self.control.call("tcp"), float)
 
-    def _sync_tcp(self) -> None:
-        try:
-            p = self.tcp()
-        except Exception:  # noqa: BLE001 - emulators closing
-            return
-        if np.all(np.isfinite(p)):
-            self.world.set_tcp(*p, t_s=time.monotonic())
-
-    def _glue_loop(self) -> None:
-        while not self._stop.wait(GLUE_PERIOD_S):
-            self._sync_tcp()
-
-    # the chuck acts where the motors really are, not where the glue last saw them
-    def _has_part_under_tool(self) -> bool:
-        self._sync_tcp()
-        return self.world.has_part_under_tool()
-
-    def _on_chuck_event(self, name: str) -> None:
-        self._sync_tcp()
-        self.world.on_chuck_event(name)
-
-    # ------------------------------------------------------------ cycles, faults
     def prepare_cycle(self, index: int) -> None:
         """Lay the table out again as [sim].parts (the operator clears the assembly)."""
-        self.world.reset(self._initial_parts)
+        self.control.call("prepare_cycle")
 
     def inject(self, fault: FaultSpec) -> str:
-        """Switch the fault on in its emulator; returns what was done (one line)."""
-        from sim_backend.chuck_emulator import ChuckFault
-
-        kind, p = fault.kind, fault.params
-        target = FAULT_KINDS[kind][0]
-        if target == "drive":
-            axis = p.get("axis")
-            if axis is not None and not 0 <= axis < len(self.drives.emulators):
-                raise UserError(f"--inject {kind}: axis={axis} is not a configured axis "
-                                f"(0..{len(self.drives.emulators) - 1})")
-            extra = {"code": p["code"]} if "code" in p else {}
-            if kind == "bus_off" and axis is None:
-                self.drives.inject(kind, None)
-            else:
-                self.drives.inject(kind, 0 if axis is None else axis, **extra)
-            return f"{kind} on axis {axis if axis is not None else 'all' if kind == 'bus_off' else 0}"
-        if target == "chuck":
-            if kind == "chuck_timeout":
-                self.chuck_emulator.inject(ChuckFault.NO_REPLY, p.get("count"))
-            elif kind == "chuck_garbage":  # noise before each reply and the reply's CRC broken
-                self.chuck_emulator.inject(ChuckFault.GARBAGE, p.get("count"))
-                self.chuck_emulator.inject(ChuckFault.BAD_CHECKSUM, p.get("count"))
-            elif kind == "chuck_port_gone":  # cable pulled: clear_faults() plugs it back
-                self.chuck_emulator.port_gone()
-            else:
-                self.chuck_emulator.inject(ChuckFault.VACUUM_LOSS)
-            return kind
-        self.camera.inject(kind, p.get("count", 1))
-        return kind
+        """Switch the fault on in its emulator; returns what was done (one line). UserError for
+        an axis the cell does not have."""
+        return self.control.call("inject", kind=fault.kind, params=dict(fault.params))
 
     def clear_faults(self) -> None:
         """Switch every injected device fault off (a drive FAULT still needs the controller's reset)."""
-        self.drives.clear()
-        self.chuck_emulator.clear()
-        self.camera.clear()
-        self.chuck_emulator.restore_port()
+        self.control.call("clear_faults")
 
     def restore(self) -> None:
         """The operator clears the cell after a fault: tool released, table laid out as
@@ -234,13 +229,23 @@ class SimCell:
 
         if self.chuck.lifecycle_state == LifecycleState.ACTIVE:
             self.chuck.release(timeout_s=2.0)
-        self.world.reset(self._initial_parts)
-        self._park_at_home()
+        self.control.call("restore")
 
     def close(self) -> None:
-        self._stop.set()
-        while self._closers:
+        """Shut the drivers down, then the child; leaves no process, socket or pty behind."""
+        for device in (self.bus, self.chuck, self.camera):
+            if device is not None:
+                try:
+                    device.shutdown()
+                except Exception:  # noqa: BLE001 - keep closing the rest
+                    pass
+        if self.control is not None:
+            self.control.close()
+        if self._proc is not None:
             try:
-                self._closers.pop()()
-            except Exception:  # noqa: BLE001 - keep closing the rest
-                pass
+                self._proc.wait(timeout=5.0)
+            except subprocess.TimeoutExpired:
+                self._proc.kill()
+                self._proc.wait()
+            self._proc = None
+        self._dir.cleanup()
