@@ -61,7 +61,7 @@ def login_url(state: Path | None, served) -> str:
     if served is not None:
         return served.new_login_url()
     got = subprocess.run([sys.executable, "-m", "controller.cli", "gui", "--no-browser", "--state-dir", str(state)],
-                         capture_output=True, text=True, timeout=30, cwd=REPO)
+                         capture_output=True, text=True, timeout=120, cwd=REPO)
     if got.returncode != 0:
         raise SystemExit(f"deltacell gui: {got.stderr.strip()}")
     return got.stdout.strip().splitlines()[-1]
@@ -108,7 +108,8 @@ def run_cycle(page) -> list[float]:
         if st != "IDLE":
             continue
         page.execute_script("window.__arrivals = []")
-        click(page, 'input[name="method"][value="fd"]')  # needs no trained SVM model
+        # FD needs no trained SVM model; clicked in the page: a reconnect re-renders the radios
+        page.execute_script("document.querySelector('input[name=\"method\"][value=\"fd\"]').click()")
         wait_for(page, "!document.querySelector('#btn-start').disabled", what="start usable")
         click(page, "#btn-start")
         wait_for(page, "window.__gui.status.state !== 'IDLE'", what="started")

@@ -103,7 +103,8 @@ export function snapshotLabel(kind, snap) {
   if (!snap || !snap.acq) return kind === "verify" ? "no verify capture yet" : "no acquisition yet";
   if (kind === "verify") return `VERIFY capture after ${where || "the last step"} · ${time}`;
   if (snap.origin === "last") return `LAST acquisition of the daemon (made before this page opened) · latest frame ${time}`;
-  return `ACQUISITION for ${where || "the last step"} · ${time}`;
+  return `ACQUISITION for ${where || "the last step"} · ${time}`
+    + (snap.late ? " · frame fetched after the step moved on: it may be a later capture" : "");
 }
 
 /**
@@ -155,10 +156,10 @@ export class CameraView {
   }
 
   /** Keep an acquisition and (a Blob of) the frame it was made from; kind "acquire" | "verify". */
-  setSnapshot(kind, { acq, frame, step = null, origin = "event" }) {
+  setSnapshot(kind, { acq, frame, step = null, origin = "event", late = false }) {
     const old = this.snaps[kind];
     if (old && old.frame) URL.revokeObjectURL(old.frame);
-    this.snaps[kind] = acq ? { acq, frame: frame ? URL.createObjectURL(frame) : null, step, at: Date.now(), origin } : null;
+    this.snaps[kind] = acq ? { acq, frame: frame ? URL.createObjectURL(frame) : null, step, at: Date.now(), origin, late } : null;
     if (kind === this.view || (kind === "acquire" && this.view === "live")) this.show(this.view);
   }
 

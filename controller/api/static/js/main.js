@@ -123,12 +123,17 @@ gui.playback = playback;
  * acquisition), "verify" (the capture after the step) or null (on page load: origin unknown).
  * While the cycle runs the daemon serves the frame it last captured, which is this one.
  */
+const STEP_MOVING = new Set(["ACQUIRE", "PLAN", "EXECUTE", "GRIP", "RELEASE", "PAUSED"]);
 async function loadAcquisition(kind = null) {
   const step = gui.status && gui.status.cycle ? { cycle: gui.status.cycle.id, index: gui.status.cycle.step_index + 1,
     of: gui.status.cycle.steps, pick: gui.status.cycle.pick, place: gui.status.cycle.place } : null;
+  // both at once: the daemon's "latest frame" moves on with the cycle (the verify capture)
+  const framed = api.cameraFrame().then((blob) => ({ blob, state: gui.status && gui.status.state }));
   const acq = await optional(api.acquisition());
-  const frame = acq ? await api.cameraFrame() : null;
-  camera.setSnapshot(kind || "acquire", { acq, frame, step, origin: kind ? "event" : "last" });
+  const frame = await framed;
+  // a step's frame is the latest one only until the verify capture
+  const late = kind === "acquire" && !STEP_MOVING.has(frame.state);
+  camera.setSnapshot(kind || "acquire", { acq, frame: acq ? frame.blob : null, step, origin: kind ? "event" : "last", late });
   showParts();
 }
 
