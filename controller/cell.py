@@ -923,11 +923,13 @@ class CellController:
                 self._stream(rows)
                 self._settle(rows[-1])
                 return
-            st = bus.read()
-            if st.fault:
+            # before the first chunk the queue is empty (every playback ends settled) and stream()
+            # refuses on a fault: no bus read (a round trip to the bus process) before motion starts
+            st = bus.read() if i >= 0 else None
+            if st is not None and st.fault:
                 self._latch_fault("bus", st.fault)
                 raise _Aborted()
-            if st.queued < lookahead:
+            if st is None or st.queued < lookahead:
                 idx = i + np.arange(1, chunk + 1)
                 idx = idx[idx <= n - 1 + 1e-9]
                 if idx.size == 0 or idx[-1] < n - 1 - 1e-9 and idx.size < chunk:
