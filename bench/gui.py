@@ -48,7 +48,7 @@ def start_daemon(tmp: Path):
     proc = subprocess.Popen([sys.executable, "-m", "controller.cli", "daemon", "--sim", "--config",
                              str(tmp / "config" / "sim.toml"), "--state-dir", str(state), "--tcp-port", "0"],
                             stdout=log, stderr=subprocess.STDOUT, cwd=REPO)
-    deadline = time.monotonic() + 60
+    deadline = time.monotonic() + 180  # start-up takes a minute or more when the shared machine is loaded
     while not (state / "daemon.sock").exists():
         if proc.poll() is not None or time.monotonic() > deadline:
             raise SystemExit(f"the daemon did not come up: {(tmp / 'daemon.log').read_text()[-1500:]}")

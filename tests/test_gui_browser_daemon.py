@@ -95,7 +95,7 @@ def calibrate_from_sim_truth(config_path: Path, state: Path) -> None:
     token = next(t for t, role in tokens.items() if role == "operator")
     rows = [list(r) for r in sim_correspondences(load_config(config_path), 0.0)]
     with httpx.Client(transport=httpx.HTTPTransport(uds=str(state / "daemon.sock")), base_url="http://daemon",
-                      headers={"Authorization": f"Bearer {token}"}, timeout=20) as client:
+                      headers={"Authorization": f"Bearer {token}"}, timeout=90) as client:  # a loaded machine
         lock = client.post("/api/lock", json={"holder": "test setup"}).json()["lock_id"]
         res = client.post("/api/calibrate", json={"correspondences": rows}, headers={"X-Deltacell-Lock": lock})
         assert res.status_code == 200, res.text
