@@ -207,10 +207,10 @@ class CellHost:
                 self.drives.inject("never_boots", name)
             self.drives.start()
             if chuck:
-                from sim_backend.chuck_emulator import ChuckEmulator
+                from sim_backend.chuck_emulator import emulator_for
 
                 hooks = self.world_host.chuck_hooks() if self.world_host is not None else {}
-                self.chuck_emulator = ChuckEmulator(**hooks)
+                self.chuck_emulator = emulator_for(config.chuck, **hooks)  # [chuck] protocol: line or modbus
                 self.chuck_port = self.chuck_emulator.start()
         except BaseException:
             self.close()

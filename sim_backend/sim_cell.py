@@ -123,6 +123,18 @@ class RemoteWorld:
         return self._control.call("world_json")
 
 
+def _promote_process(pid: int) -> None:
+    """Start the child at the host's real-time priority (cell_host.HOST_PRIORITY) from its first
+    import on: a normal-priority process can wait tens of seconds for a core on a machine whose
+    real-time threads (bus loops, emulators) take most of it. A no-op without the right."""
+    from sim_backend.cell_host import HOST_PRIORITY
+
+    try:
+        os.sched_setscheduler(pid, os.SCHED_FIFO, os.sched_param(HOST_PRIORITY))
+    except (AttributeError, PermissionError, OSError):
+        pass
+
+
 def _accept(listener: Listener, out: list) -> None:
     try:
         out.append(listener.accept())
@@ -136,7 +148,7 @@ class SimCell:
     def __init__(self, config, never_boot: tuple[str, ...] = ()) -> None:
         """``never_boot``: axis names whose emulated drive stays silent from power-up (the
         driver must refuse the cell naming it)."""
-        from drivers.chuck_serial import SerialChuck
+        from drivers.chuck_serial import open_chuck
         from drivers.cia402 import axis_specs, bus_spec
         from drivers.cia402.bus_process import ProcessMotionBus
         from sim_backend.sim_camera import SimCameraClient
@@ -156,7 +168,7 @@ class SimCell:
             info = self._host_ready(conn)
             self.control = ControlClient(conn)
             self.world = RemoteWorld(self.control, self.config.library_dir)
-            self.chuck = SerialChuck(self.config.chuck, port=info["chuck_port"])
+            self.chuck = open_chuck(self.config.chuck, port=info["chuck_port"])
             self.camera = SimCameraClient(self.config.camera, info["camera_socket"])
             self.bus.configure()
             self.bus.activate()
@@ -174,6 +186,7 @@ class SimCell:
         with Listener(address, family="AF_UNIX", authkey=authkey) as listener:
             self._proc = subprocess.Popen([sys.executable, "-m", "sim_backend.cell_host", address],
                                           env=env, stdin=subprocess.DEVNULL)
+            _promote_process(self._proc.pid)
             accepted: list = []
             waiter = threading.Thread(target=_accept, args=(listener, accepted), daemon=True)
             waiter.start()
