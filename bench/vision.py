@@ -1,6 +1,6 @@
 """Vision benchmark: FD-MSM vs FD-FFT on rendered workspaces, the paper's Table 3, and speed.
 
-    python bench/vision.py [--workspaces 65] [--seed 0] [--background light|dark|both] [--quick]
+    python bench/vision.py [--workspaces 65] [--seed 0] [--background light|dark|both] [--quick] [--speed-only]
 
 Prints, for fd+msm and fd+fft on 500x500 workspaces with 3-6 parts (random
 poses, 30 % flipped): recognition rate per part, centroid error (px), angle
@@ -8,7 +8,8 @@ error modulo symmetry (median, p95, max; asymmetric parts and all), scale
 error, flip accuracy, time per workspace and per part; the paper's Table 3
 (nine prescribed angles) for both pose methods; the FD distance margin; the
 time of one 500x500 workspace and of a 2048x2048 image with 40 parts
-(wall clock and process CPU, OpenCV single-threaded and default). Writes
+(wall clock and process CPU, OpenCV single-threaded and default), in this
+process after the study and again in a fresh one (``--speed-only``). Writes
 bench/out/vision_overlay.png, vision_errors.png and vision_recognition.png (the
 paper's Fig. 8).
 """
@@ -159,24 +160,46 @@ def fd_margin(library, seed: int) -> None:
 
 
 def speed(acquirer: Acquirer, seed: int, quick: bool) -> None:
+    """Time per image; also counts the cyclic GC's collections and the minor page faults while timing
+    (neither is what makes a long-lived process slower: both ~0 per acquisition, measured)."""
+    import gc
+    import resource
+
     rng = np.random.default_rng(seed)
     small = [render_scene(random_placements(rng, int(rng.integers(3, 7))), seed=i).image for i in range(20)]
     big = render_scene(random_placements(rng, 40, (2048, 2048)), (2048, 2048), seed=seed).image
     reps = 2 if quick else 5
-    print("\n== speed, fd+fft in-process (machine shared: wall clock includes waiting for a core) ==")
+    print(f"\n== speed, fd+fft in-process, {len(gc.get_objects())} live GC objects "
+          f"(machine shared: wall clock includes waiting for a core) ==")
     for threads in (1, cv2.getNumThreads()):
         cv2.setNumThreads(threads)
         for name, images in (("500x500, 3-6 parts", small), ("2048x2048, 40 parts", [big] * 3)):
             acquirer(images[0])
             wall, cpu = [], []
+            gc0 = [g["collections"] for g in gc.get_stats()]
+            faults0 = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
             for _ in range(reps):
                 for img in images:
                     t0, c0 = time.perf_counter(), time.process_time()
                     acq = acquirer(img)
                     wall.append((time.perf_counter() - t0) * 1e3)
                     cpu.append((time.process_time() - c0) * 1e3)
+            faults = (resource.getrusage(resource.RUSAGE_SELF).ru_minflt - faults0) / len(cpu)
+            collections = [g["collections"] - c for g, c in zip(gc.get_stats(), gc0)]
             print(f"  opencv threads {threads}: {name:20s} wall ms {stats(wall)}")
             print(f"  {'':17s} {'':20s} cpu  ms {stats(cpu)}   parts found {len(acq.parts)}")
+            print(f"  {'':17s} {'':20s} GC collections (gen 0/1/2) {collections}, minor page faults "
+                  f"per image {faults:.1f}")
+
+
+def fresh_process_speed(seed: int, quick: bool) -> None:
+    """The same speed section in a fresh interpreter (no accuracy study before it), for comparison."""
+    import subprocess
+
+    argv = [sys.executable, str(Path(__file__)), "--speed-only", "--seed", str(seed)] + (["--quick"] if quick else [])
+    out = subprocess.run(argv, capture_output=True, text=True, check=False).stdout
+    print("\n== the same in a fresh process ==")
+    print("\n".join(line for line in out.splitlines() if line.startswith("  ")))
 
 
 def pictures(scenes, acquirers: dict[str, Acquirer], results: dict[str, dict]) -> None:
@@ -227,9 +250,13 @@ def main() -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--background", choices=("light", "dark", "both"), default="light")
     ap.add_argument("--quick", action="store_true", help="fewer workspaces and repetitions")
+    ap.add_argument("--speed-only", action="store_true", help="only the speed section (in this fresh process)")
     args = ap.parse_args()
     n = 12 if args.quick else args.workspaces
     library = load_library(CONFIG_DIR / "parts")
+    if args.speed_only:
+        speed(Acquirer(library, "fd", "fft"), args.seed, args.quick)
+        return 0
     backgrounds = ["light", "dark"] if args.background == "both" else [args.background]
     scenes = workspaces(n, args.seed, backgrounds)
     print(f"{n} workspaces 500x500, {sum(len(s.truth) for s in scenes)} parts, background {args.background}, "
@@ -242,6 +269,7 @@ def main() -> int:
         table3(library, acquirers, label)
     fd_margin(library, args.seed)
     speed(acquirers["fft"], args.seed, args.quick)
+    fresh_process_speed(args.seed, args.quick)
     pictures(scenes, acquirers, results)
     return 0
 

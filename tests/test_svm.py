@@ -158,3 +158,14 @@ def test_grid_search_agrees_with_sklearn_gridsearchcv():
     c, gamma, cv = svm.search_hyperparameters(x, y, seed=3)
     assert (c, gamma) == (reference.best_params_["svm__C"], reference.best_params_["svm__gamma"])
     assert np.isclose(cv, reference.best_score_)
+
+
+def test_prediction_uses_one_blas_thread_and_restores_the_setting(model):
+    from threadpoolctl import threadpool_info
+
+    before = [(i["filepath"], i["num_threads"]) for i in threadpool_info() if i["user_api"] == "blas"]
+    x, _ = blobs(n_per_class=2, seed=5)
+    p = model.proba(x)
+    assert np.allclose(p, model.pipeline.predict_proba(x)[:, [list(model.pipeline.classes_).index(c)
+                                                                 for c in model.classes]], atol=1e-9)
+    assert [(i["filepath"], i["num_threads"]) for i in threadpool_info() if i["user_api"] == "blas"] == before

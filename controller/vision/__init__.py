@@ -29,12 +29,20 @@ Public API (others call it; keep it stable):
   a module with ``make_recogniser(library, **options)`` returning
   ``f(region, gray) -> Recognition(label | None, score in [0, 1], distances)``.
   ``controller.vision.fd`` is the paper's FD method; its ``distances`` are the
-  per-part least-squares FD distances (the fused method reuses them).
+  per-part least-squares FD distances (the fused method reuses them). A module
+  may also offer ``make_batch_recogniser(library, **options)`` returning
+  ``f(regions, gray) -> list[Recognition]`` (all regions of an image in one
+  call: one FD distance matrix, one SVM call); ``recognition.get_batch_recogniser``
+  gives that or loops over the per-region one. The Acquirer uses it.
 - Pose: ``controller.vision.pose_fft.estimate_pose`` (default, FFT circular
   cross-correlation of polar area signatures + sub-sample refinement) and
   ``controller.vision.pose_msm.estimate_pose`` (the paper's modulus-shift
   matching), both ``(region, part) -> PoseEstimate(angle_deg in [0, 360/k),
-  scale, flipped, centroid_px, residual, ambiguous)``.
+  scale, flipped, centroid_px, residual, ambiguous)``;
+  ``pose_fft.estimate_poses(regions, parts) -> list[PoseEstimate]`` does all
+  regions of an image at once.
+- Features: ``controller.vision.features.features_of(gray, views) -> (n, d)``
+  (``part_features`` of each PartView, HOG and GLCM computed for all at once).
 - Overlay: ``controller.vision.overlay.draw_overlay(gray, acquisition) -> BGR``.
 
 Measured by bench/vision.py (65 rendered 500x500 workspaces, light table):

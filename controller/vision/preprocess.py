@@ -210,7 +210,7 @@ def _soft_coverage(gray: np.ndarray, fg: np.ndarray, filled: np.ndarray, x0: int
     fallback = bg - 60.0 if background.light else bg + 60.0
     span = np.where(den > 1e-3, num / np.maximum(den, 1e-3), fallback) - bg
     span = np.where(np.abs(span) < MIN_CONTRAST, np.where(span < 0, -MIN_CONTRAST, MIN_CONTRAST), span)
-    alpha.ravel()[band] = np.clip((gray.take(band) - bg) / span, 0.0, 1.0)
+    alpha.ravel()[band] = np.minimum(np.maximum((gray.take(band) - bg) / span, 0.0), 1.0)  # np.clip, cheaper
     return alpha
 
 
@@ -313,7 +313,7 @@ def segment(gray: np.ndarray, *, min_area_px: float = 60.0, name: str = "image")
         x1, y1 = min(bx + bw + pad, w), min(by + bh + pad, h)
         # morphology per filled component crop: cheaper than on the whole image, same use
         component = np.zeros((y1 - y0, x1 - x0), np.uint8)
-        cv2.drawContours(component, [c - (x0, y0)], -1, 1, thickness=cv2.FILLED)
+        cv2.drawContours(component, [c], -1, 1, thickness=cv2.FILLED, offset=(-x0, -y0))
         for filled in _silhouettes(component, min_area_px):
             region = _measure(gray[y0:y1, x0:x1], fg[y0:y1, x0:x1], filled, x0, y0, background, (h, w), min_area_px)
             if region is not None:

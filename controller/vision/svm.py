@@ -15,6 +15,7 @@ version, the classes and the fusion weights. Using a model needs numpy only. A f
 """
 from __future__ import annotations
 
+import functools
 import io
 import json
 import os
@@ -154,11 +155,18 @@ class FastRbf:
         return fast
 
     def predict_proba(self, x: np.ndarray) -> np.ndarray:
-        """(n, k) probabilities in ``classes`` order."""
+        """(n, k) probabilities in ``classes`` order.
+
+        The kernel's product runs on one BLAS thread: OpenBLAS splits a product this size
+        (14 x 360 x 452) over its threads, and on a loaded 2-core machine the main thread then
+        waits for a starved worker (measured: 0.2 ms CPU, 27 ms wall median; 1 ms on one thread).
+        """
         from scipy.special import softmax
 
         z = (x - self.mean) / self.scale
-        d2 = (z**2).sum(axis=1)[:, None] + self.support_sq[None, :] - 2.0 * z @ self.support.T
+        with _blas_controller().limit(limits=1, user_api="blas"):
+            cross = z @ self.support.T
+        d2 = (z**2).sum(axis=1)[:, None] + self.support_sq[None, :] - 2.0 * cross
         decision = np.exp(-self.gamma * np.maximum(d2, 0.0)) @ self.pair_weights + self.intercept
         if len(self.classes) == 2:  # temperature scaling of a binary decision: logits (-d, d)
             return softmax(self.beta * np.hstack([-decision, decision]), axis=1)
@@ -167,6 +175,14 @@ class FastRbf:
         confidence = decision @ self.first - decision @ self.second
         ovr = votes + confidence / (3.0 * (np.abs(confidence) + 1.0))
         return softmax(self.beta * ovr, axis=1)
+
+
+@functools.lru_cache(maxsize=1)
+def _blas_controller() -> Any:
+    """threadpoolctl's view of the BLAS libraries loaded (built once: it inspects the process)."""
+    from threadpoolctl import ThreadpoolController
+
+    return ThreadpoolController()
 
 
 @dataclass(frozen=True)
