@@ -107,3 +107,12 @@ def test_ik_pose_appends_yaw_and_rejects_bad_shapes():
     assert q.shape == (2, 4) and q[:, 3].tolist() == [30.0, -45.0]
     with pytest.raises(ValueError, match="shape"):
         KIN.ik(np.zeros((2, 2)))
+
+
+def test_fk_with_condition_is_fk_and_the_jacobians_condition_number():
+    q = np.random.default_rng(3).uniform(-20, 80, (300, 3))
+    xyz, cond = KIN.fk_with_condition(q)
+    assert np.array_equal(xyz, KIN.fk(q))
+    svd = np.linalg.svd(KIN.jacobian(q), compute_uv=False)
+    assert np.allclose(cond, svd[:, 0] / svd[:, -1], rtol=1e-6) and cond.min() < 3 < 5 < cond.max()
+    assert np.allclose(KIN.condition_number(q), cond)
