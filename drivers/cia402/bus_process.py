@@ -126,17 +126,21 @@ class ProcessMotionBus(MotionBus):
         with Listener(address, family="AF_UNIX", authkey=authkey) as listener:
             self._proc = subprocess.Popen([sys.executable, "-m", "drivers.cia402.bus_process", address],
                                           env=env, stdin=subprocess.DEVNULL)
+            try:  # real-time from its first import: at normal priority its start-up can starve for 30 s
+                os.sched_setscheduler(self._proc.pid, os.SCHED_FIFO, os.sched_param(RPC_PRIORITY))
+            except (AttributeError, PermissionError, OSError):
+                pass
             accepted: list = []
             waiter = threading.Thread(target=lambda: accepted.append(_accept(listener)), daemon=True)
             waiter.start()
             waiter.join(START_TIMEOUT_S)
-            if not accepted or isinstance(accepted[0], Exception):
-                self._proc.kill()
-                self._proc.wait()
-                self._dir.cleanup()
-                why = accepted[0] if accepted else f"no connection within {START_TIMEOUT_S:g} s"
-                raise DriverError(f"motion bus process did not start: {why}")
-            self._conn = accepted[0]
+        if not accepted or isinstance(accepted[0], Exception):
+            self._proc.kill()
+            self._proc.wait()
+            self._dir.cleanup()  # after the listener has removed its socket
+            why = accepted[0] if accepted else f"no connection within {START_TIMEOUT_S:g} s"
+            raise DriverError(f"motion bus process did not start: {why}")
+        self._conn = accepted[0]
         self._conn.send((tuple(axes), bus, options))
         self._lock = threading.Lock()
         self._closed = False
