@@ -115,6 +115,12 @@ def default_services(config: CellFileConfig, methods: tuple[str, ...] = ()) -> S
     acquirers: dict[str, Acquirer] = {}
     last: dict[str, Any] = {}
     lock = threading.Lock()
+    per_thread = threading.local()  # a Planner keeps its set-up between plans but is not thread-safe
+
+    def planner() -> "planning.Planner":
+        if not hasattr(per_thread, "planner"):
+            per_thread.planner = planning.Planner(robot)
+        return per_thread.planner
 
     def acquirer(method: str) -> Acquirer:
         with lock:
@@ -132,14 +138,14 @@ def default_services(config: CellFileConfig, methods: tuple[str, ...] = ()) -> S
         return out
 
     def plan_pick_place(scene: dict) -> Motion:
-        plan = planning.plan_pick_place(planning.Scene.from_json(scene), robot, interp=cell.interp,
-                                        grip_s=cell.grip_time_s, release_s=cell.release_time_s)
+        plan = planner().pick_place(planning.Scene.from_json(scene), interp=cell.interp,
+                                    grip_s=cell.grip_time_s, release_s=cell.release_time_s)
         return motion_from_plan(plan, period)
 
     def plan_move(start: dict, goal: dict, obstacles: list[dict]) -> Motion:
         obstacles = [{k: o[k] for k in ("x", "y", "radius_mm", "height_mm")} for o in obstacles]
-        plan = planning.plan_move(start, goal, obstacles, robot, interp=cell.interp, table_z=cell.table_z,
-                                  clearance_mm=cell.clearance_mm)
+        plan = planner().move(start, goal, obstacles, interp=cell.interp, table_z=cell.table_z,
+                              clearance_mm=cell.clearance_mm)
         return motion_from_plan(plan, period)
 
     def fk(q: np.ndarray) -> np.ndarray:

@@ -95,7 +95,12 @@ export class JogPanel {
       } else {
         const delta = sign * Math.abs(Number(this.step.value));
         if (!Number.isFinite(delta) || delta === 0) throw new Error("jog step: give a non-zero number");
-        await this.api.jog({ mode: this.mode, axis: ax, delta, speed });
+        const lease = await this.api.jog({ mode: this.mode, axis: ax, delta, speed });
+        // a step is hold-to-run too: the page renews it while it runs (until the daemon says it ended)
+        this.stopHold();
+        const period = Math.max(50, (lease.lease_s || 0.3) * 1000 / 3);
+        const until = Date.now() + 1000 * ((lease.result && lease.result.duration_s) || 0) + 1000;
+        this.hold = { jogId: lease.jog_id, step: true, until, timer: setInterval(() => this.renew(), period) };
         this.log(`jog ${this.mode} ${axis} by ${delta}`);
       }
     } catch (err) {
@@ -105,7 +110,12 @@ export class JogPanel {
 
   async renew() {
     if (!this.hold) return;
-    try { await this.api.jogRenew(this.hold.jogId); } catch (err) { this.stopHold(); this.error(err); }
+    const step = this.hold.step;
+    if (step && Date.now() > this.hold.until) { this.stopHold(); return; }
+    try { await this.api.jogRenew(this.hold.jogId); } catch (err) {
+      this.stopHold();
+      if (!step) this.error(err); // a finished step's lease is gone: not an error
+    }
   }
 
   stopHold() {
@@ -116,6 +126,7 @@ export class JogPanel {
   }
 
   release() {
+    if (this.hold && this.hold.step) return; // a step runs to its end while the page renews it
     if (this.stopHold()) this.api.jogStop().catch(() => {}); // it stops by itself anyway when not renewed
   }
 }
