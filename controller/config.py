@@ -198,7 +198,7 @@ class CellConfig(Section):
     home: Pose = Pose()
     clearance_mm: float = Field(10.0, ge=0)
     library: str = "parts"  # relative to the config file's folder
-    method: Literal["fd", "svm", "fused"] = "fd"
+    method: Literal["fd", "svm", "fused"] = "fused"
     pose: Literal["msm", "fft"] = "fft"
     interp: Literal["ruckig", "bspline"] = "ruckig"
     placement_tolerance_mm: float = Field(1.0, gt=0)

@@ -72,7 +72,7 @@ class ApiSettings:
     static_dir: Path = STATIC_DIR
     min_status_hz: float = 10.0
     library_dir: Path | None = None  # the part library the GUI lists
-    default_method: str = "fd"
+    default_method: str = "fused"
     tasks: tuple[dict, ...] = ()  # [cell].tasks: {pick, place, method}
     robot: dict | None = None  # [robot] geometry for the GUI's 3D view (mm)
 
