@@ -370,11 +370,14 @@ def serve_control(host: CellHost, listener, stop: threading.Event) -> threading.
     """Accept authenticated connections on ``listener`` (a multiprocessing Listener with an authkey)
     in a thread, each served in a thread of its own, until ``stop`` is set."""
 
+    from multiprocessing import AuthenticationError
+
     def accept_loop() -> None:
         while not stop.is_set():
             try:
                 conn = listener.accept()
-            except (OSError, EOFError):  # a failed authentication, or the listener closed
+            except (OSError, EOFError, AuthenticationError):  # a failed authentication (not an OSError:
+                # uncaught it ended this loop and every later client hung in the handshake), or closed
                 if stop.is_set():
                     return
                 continue

@@ -19,6 +19,7 @@ import pytest
 import schemathesis
 from hypothesis import HealthCheck, settings
 from schemathesis.config import SchemathesisConfig
+from schemathesis.specs.openapi.checks import positive_data_acceptance
 
 from _fake_cell import FakeCell
 from controller.api.app import ApiSettings, build_api, close_api
@@ -50,12 +51,12 @@ def _app(controller, **extra):
     return app, {"Authorization": f"Bearer {OP}", "Origin": BASE, "X-Deltacell-Lock": lock_id}
 
 
-def _call_and_validate(case, app, headers) -> None:
+def _call_and_validate(case, app, headers, excluded_checks=None) -> None:
     if case.path == "/api/events":  # a live stream: end a valid one after a few events (its documented knob)
         limit = str((case.query or {}).get("limit", "3"))
         if limit.isdigit() and int(limit) >= 1:
             case.query = {**(case.query or {}), "limit": min(int(limit), 3)}
-    case.call_and_validate(base_url=BASE, headers=headers, app=app)
+    case.call_and_validate(base_url=BASE, headers=headers, app=app, excluded_checks=excluded_checks)
 
 
 # ------------------------------------------------------------------ the fake controller
@@ -113,5 +114,8 @@ real_schema = schemathesis.pytest.from_fixture("real_cell_schema").exclude(tag=[
 @real_schema.parametrize()
 @settings(max_examples=4, deadline=None, derandomize=True, suppress_health_check=SUPPRESS)
 def test_api_over_the_real_cell_answers_as_documented(case, real_cell):
-    _call_and_validate(case, *real_cell)
+    # the real controller refuses, with a documented 4xx and its reason, schema-valid requests whose
+    # content it checks against its library and state (an unknown part name, a move in the wrong
+    # state): "schema-valid request rejected" is the point there, not a failure
+    _call_and_validate(case, *real_cell, excluded_checks=[positive_data_acceptance])
 
