@@ -42,6 +42,7 @@ GLUE_PERIOD_S = 0.004
 #: emulators' (drivers.cia402.realtime.EMULATOR_PRIORITY): a normal-priority thread holding the
 #: GIL would otherwise make the emulators wait for it behind every other process on the machine
 HOST_PRIORITY = 20
+AUTHKEY_ENV = "DELTACELL_SIM_AUTHKEY"  # the parent's authkey for ADDRESS (removed at once)
 #: an armed vacuum loss tears the next gripped part off once it is lifted this far (mid-transfer)
 LIFT_BEFORE_LOSS_MM = 30.0
 PARENT_CHECK_S = 0.5
@@ -57,9 +58,9 @@ FAULT_KINDS: dict[str, tuple[str, frozenset[str]]] = {
     "chuck_garbage": ("chuck", frozenset({"at", "count"})),
     "chuck_port_gone": ("chuck", frozenset({"at"})),
     "vacuum_loss": ("chuck", frozenset({"at"})),
-    "camera_fail": ("camera", frozenset({"at", "count"})),
-    "corrupt_frame": ("camera", frozenset({"at", "count"})),
-    "stale_frame": ("camera", frozenset({"at", "count"})),
+    "camera_fail": ("camera", frozenset({"at", "count", "after"})),
+    "corrupt_frame": ("camera", frozenset({"at", "count", "after"})),
+    "stale_frame": ("camera", frozenset({"at", "count", "after"})),  # after=N: the next N captures pass
 }
 
 CONTROL_CALLS = ("joints_deg", "tcp", "world_json", "prepare_cycle", "inject", "clear_faults", "restore",
@@ -273,8 +274,8 @@ class CellHost:
         camera = self._world().camera
         if camera is None:
             raise ControlError(f"inject {kind}: this sim-cell serves no camera", user=True)
-        camera.inject(kind, params.get("count", 1))
-        return kind
+        camera.inject(kind, params.get("count", 1), int(params.get("after", 0)))
+        return kind if not params.get("after") else f"{kind} after {int(params['after'])} capture(s)"
 
     def clear_faults(self) -> None:
         """Every injected device fault off (a drive FAULT still needs the controller's reset)."""
@@ -472,16 +473,15 @@ def _watch_parent(parent: int, done: threading.Event) -> None:
             return
 
 
-def child_main(address: str, authkey: bytes) -> int:
+def child_main() -> int:
     """The child of a SimCell (see the module doc)."""
-    from multiprocessing.connection import Client
-
+    from drivers.child_process import connect_to_parent
     from drivers.cia402.realtime import promote_current_thread
 
     parent = os.getppid()
     promote_current_thread(HOST_PRIORITY)  # threads started from here inherit it
     sys.setswitchinterval(0.0005)  # the emulators get the GIL back within half a millisecond
-    conn = Client(address, family="AF_UNIX", authkey=authkey)
+    conn = connect_to_parent(AUTHKEY_ENV)
     setup = json.loads(conn.recv_bytes(1 << 22))
     options = HostOptions(setup["camera_socket"], tuple(setup.get("never_boot") or ()), bool(setup.get("chuck", True)))
     try:
@@ -503,4 +503,4 @@ def child_main(address: str, authkey: bytes) -> int:
 
 
 if __name__ == "__main__":  # python -m sim_backend.cell_host ADDRESS
-    sys.exit(child_main(sys.argv[1], bytes.fromhex(os.environ.pop("DELTACELL_SIM_AUTHKEY"))))
+    sys.exit(child_main())

@@ -26,19 +26,16 @@ import json
 import math
 import os
 import random
-import secrets
 import socket
 import subprocess
-import sys
 import tempfile
-import threading
 from dataclasses import dataclass, field
-from multiprocessing.connection import Listener
 from pathlib import Path
 
 import numpy as np
 
 from controller.errors import UserError
+from drivers.child_process import start_child
 from drivers.interfaces import DriverConfigError, DriverError
 from sim_backend.cell_host import FAULT_KINDS, ControlClient, config_to_json
 
@@ -123,25 +120,6 @@ class RemoteWorld:
         return self._control.call("world_json")
 
 
-def _promote_process(pid: int) -> None:
-    """Start the child at the host's real-time priority (cell_host.HOST_PRIORITY) from its first
-    import on: a normal-priority process can wait tens of seconds for a core on a machine whose
-    real-time threads (bus loops, emulators) take most of it. A no-op without the right."""
-    from sim_backend.cell_host import HOST_PRIORITY
-
-    try:
-        os.sched_setscheduler(pid, os.SCHED_FIFO, os.sched_param(HOST_PRIORITY))
-    except (AttributeError, PermissionError, OSError):
-        pass
-
-
-def _accept(listener: Listener, out: list) -> None:
-    try:
-        out.append(listener.accept())
-    except (OSError, EOFError) as exc:  # closed listener, failed authentication
-        out.append(exc)
-
-
 class SimCell:
     """The simulated devices of one cell (see the module docstring)."""
 
@@ -178,23 +156,11 @@ class SimCell:
 
     # ------------------------------------------------------------ the child
     def _start_host(self, never_boot: tuple[str, ...]):
-        address = os.path.join(self._dir.name, "control.sock")
-        authkey = secrets.token_bytes(32)
-        root = str(Path(__file__).resolve().parents[1])
-        env = {**os.environ, "DELTACELL_SIM_AUTHKEY": authkey.hex(),
-               "PYTHONPATH": os.pathsep.join(filter(None, [root, os.environ.get("PYTHONPATH")]))}
-        with Listener(address, family="AF_UNIX", authkey=authkey) as listener:
-            self._proc = subprocess.Popen([sys.executable, "-m", "sim_backend.cell_host", address],
-                                          env=env, stdin=subprocess.DEVNULL)
-            _promote_process(self._proc.pid)
-            accepted: list = []
-            waiter = threading.Thread(target=_accept, args=(listener, accepted), daemon=True)
-            waiter.start()
-            waiter.join(START_TIMEOUT_S)
-            if not accepted or isinstance(accepted[0], Exception):
-                why = accepted[0] if accepted else f"no connection within {START_TIMEOUT_S:g} s"
-                raise DriverError(f"simulated cell process did not start: {why}")
-        conn = accepted[0]
+        from sim_backend.cell_host import AUTHKEY_ENV, HOST_PRIORITY
+
+        self._proc, conn = start_child("sim_backend.cell_host", self._dir.name, authkey_env=AUTHKEY_ENV,
+                                       what="simulated cell process", timeout_s=START_TIMEOUT_S,
+                                       priority=HOST_PRIORITY)
         conn.send_bytes(json.dumps({**config_to_json(self.config), "camera_socket": self.config.camera.socket,
                                     "never_boot": list(never_boot), "chuck": True}).encode())
         return conn

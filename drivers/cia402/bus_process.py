@@ -15,24 +15,22 @@ from __future__ import annotations
 import collections
 import dataclasses
 import gc
-import os
-import secrets
 import subprocess
 import sys
 import tempfile
 import threading
 import time
-from multiprocessing.connection import Client, Listener
-from pathlib import Path
 from typing import Sequence
 
 import numpy as np
 
+from drivers.child_process import connect_to_parent, start_child
 from drivers.cia402.cyclic import LatencyProbe, LoopStats
 from drivers.cia402.motion_bus import AxisSpec, BusSpec, CiA402MotionBus
 from drivers.cia402.realtime import RPC_PRIORITY, lock_memory, promote_current_thread
 from drivers.interfaces import BusState, DriverError, LifecycleState, MotionBus
 
+AUTHKEY_ENV = "DELTACELL_BUS_AUTHKEY"
 CALL_TIMEOUT_S = 60.0
 START_TIMEOUT_S = 30.0
 GC_INTERVAL_S = 10.0  # a garbage collection in the bus process this often
@@ -102,13 +100,6 @@ def _dispatch(bus: CiA402MotionBus, method: str, args: tuple, gc_pauses: Sequenc
     raise DriverError(f"motion bus: unknown call {method!r}")
 
 
-def _accept(listener: Listener):
-    try:
-        return listener.accept()
-    except (OSError, EOFError) as exc:  # closed listener, failed authentication
-        return exc
-
-
 class ProcessMotionBus(MotionBus):
     """A MotionBus whose CiA 402 driver runs in a spawned child process (see the module doc)."""
 
@@ -118,29 +109,13 @@ class ProcessMotionBus(MotionBus):
         self.axis_names = tuple(a.name for a in axes)
         self.cycle_period_s = bus.sync_period_s
         self._dir = tempfile.TemporaryDirectory(prefix="deltacell-bus-")
-        address = os.path.join(self._dir.name, "bus.sock")
-        authkey = secrets.token_bytes(32)
-        root = str(Path(__file__).resolve().parents[2])
-        env = {**os.environ, "DELTACELL_BUS_AUTHKEY": authkey.hex(),
-               "PYTHONPATH": os.pathsep.join(filter(None, [root, os.environ.get("PYTHONPATH")]))}
-        with Listener(address, family="AF_UNIX", authkey=authkey) as listener:
-            self._proc = subprocess.Popen([sys.executable, "-m", "drivers.cia402.bus_process", address],
-                                          env=env, stdin=subprocess.DEVNULL)
-            try:  # real-time from its first import: at normal priority its start-up can starve for 30 s
-                os.sched_setscheduler(self._proc.pid, os.SCHED_FIFO, os.sched_param(RPC_PRIORITY))
-            except (AttributeError, PermissionError, OSError):
-                pass
-            accepted: list = []
-            waiter = threading.Thread(target=lambda: accepted.append(_accept(listener)), daemon=True)
-            waiter.start()
-            waiter.join(START_TIMEOUT_S)
-        if not accepted or isinstance(accepted[0], Exception):
-            self._proc.kill()
-            self._proc.wait()
-            self._dir.cleanup()  # after the listener has removed its socket
-            why = accepted[0] if accepted else f"no connection within {START_TIMEOUT_S:g} s"
-            raise DriverError(f"motion bus process did not start: {why}")
-        self._conn = accepted[0]
+        try:  # real-time from its first import: at normal priority its start-up can starve for 30 s
+            self._proc, self._conn = start_child("drivers.cia402.bus_process", self._dir.name,
+                                                 authkey_env=AUTHKEY_ENV, what="motion bus process",
+                                                 timeout_s=START_TIMEOUT_S, priority=RPC_PRIORITY)
+        except DriverError:
+            self._dir.cleanup()
+            raise
         self._conn.send((tuple(axes), bus, options))
         self._lock = threading.Lock()
         self._closed = False
@@ -238,4 +213,4 @@ class ProcessMotionBus(MotionBus):
 
 
 if __name__ == "__main__":  # the child: python -m drivers.cia402.bus_process ADDRESS
-    _serve(Client(sys.argv[1], family="AF_UNIX", authkey=bytes.fromhex(os.environ.pop("DELTACELL_BUS_AUTHKEY"))))
+    _serve(connect_to_parent(AUTHKEY_ENV))
