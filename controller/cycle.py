@@ -106,6 +106,8 @@ def robot_parts(acq: dict, cal: Calibration, heights: Mapping[str, float],
         j_scale = math.sqrt(abs(np.linalg.det(_jac(cal, u, v))))
         label = p.get("label")
         height = float(heights.get(label, unknown_height_mm)) if label else unknown_height_mm
+        for other in p.get("candidates") or ():  # a contour-only label: the tallest look-alike
+            height = max(height, float(heights.get(other, unknown_height_mm)))
         stack = ctx.stack_at(x, y) if ctx else None
         if stack is not None:
             height = max(height, stack.height_mm)

@@ -6,7 +6,9 @@ the state machine does not depend on those packages' classes and its unit tests
 can pass small fakes. ``default_services(config)`` binds the project's own.
 
 Shapes:
-- ``acquire(image, targets, method) -> dict``: DESIGN §3 acquire JSON.
+- ``acquire(image, targets, method) -> dict``: DESIGN §3 acquire JSON; only the targets are
+  sure to carry a pose (controller.vision.pipeline's ``focus``), a contour-only obstacle label
+  lists its look-alikes under ``candidates``.
 - ``plan_pick_place(scene_json) -> Motion``; ``plan_move(start, goal, obstacles) -> Motion``
   with start/goal {x, y, z, yaw_deg} and obstacles [{x, y, radius_mm, height_mm}].
   Both raise UserError (PlanningError) with the reason when no plan exists.
@@ -130,7 +132,8 @@ def default_services(config: CellFileConfig, methods: tuple[str, ...] = ()) -> S
 
     def acquire(image: np.ndarray, targets: tuple[str, ...], method: str) -> dict:
         check_targets(targets, library)
-        acq = acquirer(method)(image[..., 1] if image.ndim == 3 else image, "frame")
+        # focus: only A and B need a pose and (fused) their appearance; the rest are obstacles
+        acq = acquirer(method)(image[..., 1] if image.ndim == 3 else image, "frame", focus=targets)
         last["acq"] = acq
         out = acq.to_json("frame")
         for part in out["parts"]:

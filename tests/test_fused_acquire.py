@@ -144,3 +144,43 @@ def test_batch_recogniser_answers_like_the_per_region_one(setup, method):
         assert b.score == pytest.approx(s.score, rel=1e-9)
         assert b.distances == pytest.approx(s.distances, rel=1e-9, abs=1e-12)
     assert {b.label for b in batch} == set(KNOWN) | ({None} if method == "fused" else set())
+
+
+def test_focus_decides_the_focus_parts_in_full_and_the_rest_by_contour(setup):
+    """The cell's form (Acquirer(...)(image, focus=(A, B))): A and B labelled and posed exactly as
+    without focus; a look-alike of a focus part (same contour) still gets the appearance model; a
+    part unlike both is labelled by its contour alone, without a pose; an unknown object stays
+    unknown."""
+    from controller.vision.pipeline import Acquirer
+
+    root, lib_dir, scene = setup
+    acquirer = Acquirer(load_library(lib_dir), "fused", model=root / "model.npz")
+    full, focused = acquirer(scene.image), acquirer(scene.image, focus=("tab_knurl", "wedge"))
+    assert [p.centroid_px for p in focused.parts] == [p.centroid_px for p in full.parts]
+    by_label = {p.label: (f, p) for f, p in zip(full.parts, focused.parts)}
+    assert set(by_label) == set(KNOWN) | {None}
+    for label in ("tab_knurl", "wedge"):
+        f, p = by_label[label]
+        assert (p.label, p.angle_deg, p.flipped, p.scale, p.flags) == (f.label, f.angle_deg, f.flipped, f.scale, f.flags)
+        assert p.angle_deg is not None and p.candidates == ()
+    f, p = by_label["tab_anodised"]  # the same contour as tab_knurl: decided by appearance
+    assert p.label == "tab_anodised" and "contour_only" not in p.flags
+    assert p.angle_deg is None  # not a focus part: no pose
+    _, p = by_label["bracket"]
+    assert "contour_only" in p.flags and p.angle_deg is None and p.candidates[0] == "bracket"
+    assert p.to_json()["candidates"] == list(p.candidates) and "candidates" not in by_label["wedge"][1].to_json()
+    _, p = by_label[None]
+    assert p.role == "obstacle" and p.angle_deg is None
+
+
+def test_a_contour_only_obstacle_stands_as_tall_as_its_tallest_look_alike():
+    from controller.calibration import Calibration
+    from controller.cycle import robot_parts
+
+    cal = Calibration.from_homography([[2.0, 0, -500], [0, -2.0, 500], [0, 0, 1]])
+    part = {"label": "tab_knurl", "score": 0.9, "centroid_px": [100.0, 100.0], "angle_deg": None,
+            "radius_px": 20.0, "flipped": False, "flags": ["contour_only"]}
+    heights = {"tab_knurl": 18.0, "tab_tall": 40.0}
+    (plain,) = robot_parts({"parts": [part]}, cal, heights, 100.0)
+    (wary,) = robot_parts({"parts": [{**part, "candidates": ["tab_knurl", "tab_tall"]}]}, cal, heights, 100.0)
+    assert (plain.height_mm, wary.height_mm) == (18.0, 40.0)

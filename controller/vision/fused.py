@@ -103,6 +103,17 @@ def fd_distance_row(region, library) -> np.ndarray:
 
 #: FD vetoes a fused label when the best contour distance exceeds this many FD rejection distances
 FD_VETO_FACTOR = 4.0
+#: a focused recogniser's contour shortlist: the parts within this factor of a region's best FD
+#: distance. A part's own renders lie within 5.9x of the best (the same-contour tabs; 420 regions
+#: of 30 bench/recognition.py workspaces: the true part ranks 1st 360, 2nd 25, 3rd 35 times).
+SHORTLIST_RATIO = 16.0
+
+
+def contour_shortlist(d: np.ndarray) -> np.ndarray:
+    """(n, K) bool: the parts each region's contour matches nearly as well as its best (FD rows ``d``)."""
+    if d.size == 0:
+        return np.zeros(d.shape, dtype=bool)
+    return d <= SHORTLIST_RATIO * d.min(axis=1, keepdims=True)
 
 
 def make_batch_recogniser(library, *, model=None, **_options):
@@ -112,6 +123,11 @@ def make_batch_recogniser(library, *, model=None, **_options):
     Uses the SVM model (``model`` path, else the library's cached one) and its fusion weights;
     ``distances`` of the answer are 1 - q(c). A region flagged touching_parts gets no label
     (and no appearance features: its SVM probabilities are taken as 0).
+
+    ``focus`` (part names, e.g. a cell step's A and B): the appearance features (most of the
+    cost) and the SVM only for the regions whose contour shortlist holds a focus part; every
+    other region gets a contour-only answer: None when FD vetoes it (as here anyway), else the
+    FD-nearest part with its shortlist as ``candidates`` and FD's own score and distances.
     """
     from controller.errors import UserError
     from controller.vision.fd import FD_REJECT_DISTANCE, fd_distance_matrix
@@ -130,21 +146,48 @@ def make_batch_recogniser(library, *, model=None, **_options):
     orient = svm_model.info.orient
     veto = FD_VETO_FACTOR * FD_REJECT_DISTANCE
 
-    def recognise_all(regions, gray: np.ndarray) -> list[Recognition]:
+    def recognise_all(regions, gray: np.ndarray, focus: "tuple[str, ...] | None" = None) -> list[Recognition]:
         d = fd_distance_matrix(regions, fd_matrix)
         touching = np.array(["touching_parts" in r.flags for r in regions], dtype=bool)
+        rejected = touching | (d.min(axis=1) > veto)
+        full = ~touching
+        shortlist = None
+        if focus is not None:
+            shortlist = contour_shortlist(d)
+            wanted = [names.index(n) for n in focus if n in names]
+            full &= ~rejected & shortlist[:, wanted].any(axis=1)
         p = np.zeros((len(regions), len(names)))
-        seen = np.flatnonzero(~touching)
+        seen = np.flatnonzero(full)
         if seen.size:
             views = [view_of(regions[i]) for i in seen]
             p[np.ix_(seen, columns)] = svm_model.proba(features_of(gray, views, orient=orient))
-        rejected = touching | (d.min(axis=1) > veto)
         q = fused_proba(d, p, weights)
         idx, score = decide(q, weights, fd_rejected=rejected)
-        return [Recognition(names[i] if i >= 0 else None, s, dict(zip(names, (1.0 - row).tolist())))
-                for i, s, row in zip(idx.tolist(), score.tolist(), q)]
+        out = []
+        for k, (i, s, row) in enumerate(zip(idx.tolist(), score.tolist(), q)):
+            if shortlist is not None and not full[k] and not touching[k]:
+                out.append(_contour_only(d[k], shortlist[k], bool(rejected[k]), names))
+            else:
+                out.append(Recognition(names[i] if i >= 0 else None, s, dict(zip(names, (1.0 - row).tolist()))))
+        return out
 
+    recognise_all.focusable = True
     return recognise_all
+
+
+def _contour_only(d: np.ndarray, shortlist: np.ndarray, rejected: bool, names) -> "Recognition":
+    """A region's answer from its FD distances alone: None when vetoed, else the FD-nearest part
+    with the shortlist it was not told apart from."""
+    from controller.vision.fd import score_of
+    from controller.vision.recognition import Recognition
+
+    best = int(np.argmin(d))
+    distances = dict(zip(names, d.tolist()))
+    if rejected:
+        return Recognition(None, score_of(float(d[best])), distances)
+    order = np.argsort(d[shortlist], kind="stable")
+    candidates = tuple(np.asarray(names, dtype=object)[shortlist][order].tolist())
+    return Recognition(names[best], score_of(float(d[best])), distances, candidates)
 
 
 def make_recogniser(library, *, model=None, **options):

@@ -5,7 +5,17 @@
 
 ``Acquirer`` builds the recogniser once (the SVM model loads once) and is
 then called per image; the recogniser answers for all regions of the image
-in one call (controller.vision.recognition.get_batch_recogniser). ``options`` go to the recogniser's
+in one call (controller.vision.recognition.get_batch_recogniser).
+
+``Acquirer(...)(image, focus=(A, B))`` is the cell's form: only the parts it
+will move or place on need their pose and (method fused) their appearance.
+The pose is estimated only for regions labelled a focus part; a fused
+recogniser then runs its appearance model only on regions whose contour
+could be a focus part, and labels the others by contour alone: flag
+"contour_only", with ``candidates`` (the parts that contour did not tell
+apart; an obstacle's height should be the tallest of them). Focus parts are
+labelled as without focus; other labelled regions have no pose (angle_deg,
+scale None). ``options`` go to the recogniser's
 ``make_recogniser`` (e.g. ``model`` = an SVM model path for svm/fused).
 
 A region becomes an unknown obstacle (label None, no pose) when the
@@ -56,16 +66,19 @@ class AcquiredPart:
     flipped: bool
     role: str  # "target" | "obstacle"
     flags: tuple[str, ...] = ()
+    #: a contour-only label's look-alikes (label among them); () when the label was decided in full
+    candidates: tuple[str, ...] = ()
     region: Region | None = field(default=None, repr=False, compare=False)
     distances: dict[str, float] = field(default_factory=dict, repr=False, compare=False)
 
     def to_json(self) -> dict:
         r = lambda v, n: None if v is None else round(float(v), n)  # noqa: E731
+        extra = {"candidates": list(self.candidates)} if self.candidates else {}
         return {"label": self.label, "score": r(self.score, 4),
                 "centroid_px": [r(self.centroid_px[0], 3), r(self.centroid_px[1], 3)],
                 "angle_deg": r(self.angle_deg, 3), "symmetry": self.symmetry, "scale": r(self.scale, 4),
                 "radius_px": r(self.radius_px, 2), "area_px": r(self.area_px, 1), "flipped": self.flipped,
-                "role": self.role, "flags": list(self.flags)}
+                "role": self.role, "flags": list(self.flags), **extra}
 
 
 @dataclass(frozen=True)
@@ -133,15 +146,23 @@ class Acquirer:
             flags.append("touching_parts")
         if "touching_parts" in flags:
             return None, 0.0, flags
+        if rec.candidates:
+            flags.append("contour_only")
         return rec.label, float(rec.score), flags
 
-    def __call__(self, image: np.ndarray, name: str = "image") -> Acquisition:
+    def __call__(self, image: np.ndarray, name: str = "image", focus: Sequence[str] | None = None) -> Acquisition:
+        """Acquire a gray image; ``focus``: part names that need a pose (the others: label and
+        cylinder only; see the module docstring)."""
         t0 = time.perf_counter()
         gray = check_image(image, name)
         regions = segment(gray, name=name)
-        recs = self._recognise_all(regions, gray)
+        if focus is not None and getattr(self._recognise_all, "focusable", False):
+            recs = self._recognise_all(regions, gray, focus=tuple(focus))
+        else:
+            recs = self._recognise_all(regions, gray)
         labelled = [(region, rec, *self._label(region, rec)) for region, rec in zip(regions, recs)]
-        known = [(region, self.library[label]) for region, _, label, _, _ in labelled if label is not None]
+        posed = lambda label: label is not None and (focus is None or label in focus)  # noqa: E731
+        known = [(region, self.library[label]) for region, _, label, _, _ in labelled if posed(label)]
         poses = iter(self._estimate([r for r, _ in known], [p for _, p in known]))
         parts = []
         for region, rec, label, score, flags in labelled:
@@ -151,12 +172,21 @@ class Acquirer:
                 parts.append(AcquiredPart(None, score, region.centroid_px, None, None, None, flipped=False,
                                           role="obstacle", flags=tuple(flags), **common))
                 continue
-            part, est = self.library[label], next(poses)
+            part = self.library[label]
+            cands = tuple(rec.candidates) if "contour_only" in flags else ()
+            if not posed(label):
+                parts.append(AcquiredPart(label, score, region.centroid_px, None, part.symmetry, None, flipped=False,
+                                          role="target" if label in self.targets else "obstacle",
+                                          flags=tuple(flags), candidates=cands,
+                                          **common))
+                continue
+            est = next(poses)
             if est.ambiguous:
                 flags.append("ambiguous")
             role = "target" if label in self.targets else "obstacle"
             parts.append(AcquiredPart(label, score, est.centroid_px, est.angle_deg, part.symmetry, est.scale,
-                                      flipped=est.flipped, role=role, flags=tuple(flags), **common))
+                                      flipped=est.flipped, role=role, flags=tuple(flags), candidates=cands,
+                                      **common))
         elapsed = (time.perf_counter() - t0) * 1e3
         h, w = gray.shape
         return Acquisition((w, h), self.method, self.pose, elapsed, tuple(parts))

@@ -11,7 +11,11 @@ also define
 
 which answers for all regions of one image at once (the SVM's kernel and the
 FD distances are then one matrix operation per image instead of one per
-region); ``get_batch_recogniser`` falls back to calling the per-region one. The
+region); ``get_batch_recogniser`` falls back to calling the per-region one.
+A batch recogniser whose ``focusable`` attribute is true also takes
+``focus=(names...)``: then only the regions that could be one of those parts
+get its full (appearance) treatment, the others a contour-only answer
+(``Recognition.candidates``); the cell uses it for a step's parts A and B. The
 pipeline looks the module up here by name, so adding a method is one line in
 ``METHOD_MODULES``. A method whose module is absent is refused with a
 UserError.
@@ -39,11 +43,17 @@ METHOD_MODULES = {
 
 @dataclass(frozen=True)
 class Recognition:
-    """A recogniser's answer: the part name or None (unknown), a score in [0, 1], per-part distances."""
+    """A recogniser's answer: the part name or None (unknown), a score in [0, 1], per-part distances.
+
+    ``candidates`` is set only by a contour-only answer (a focused batch recogniser skipping the
+    appearance model for a region that cannot be a focus part): the parts whose contour the region
+    matches nearly as well as ``label``'s, which it did not tell apart (``label`` among them).
+    """
 
     label: str | None
     score: float
     distances: dict[str, float] = field(default_factory=dict)
+    candidates: tuple[str, ...] = ()
 
 
 Recogniser = Callable[["Region", np.ndarray], Recognition]
