@@ -26,7 +26,9 @@ periodic loops with no CAN on them in processes of their own at the bus loop's
 priority: "python" (the same CycleTimer, gc off, memory locked) and "c"
 (bench/periodic_probe.c, clock_nanosleep to absolute deadlines; built with cc
 when one is installed). Their missed cycles are the platform's (kernel,
-hypervisor, other real-time work), not the bus loop's.
+hypervisor, other real-time work), not the bus loop's. Also printed: the
+hypervisor's steal time over the window (/proc/stat) and how many of the bus
+loop's stalls fall where it grew.
 """
 from __future__ import annotations
 
@@ -169,6 +171,44 @@ def coinciding(stalls: list, reference: list, slack_s: float) -> int:
     return sum(any(a <= t + late and t <= b for a, b in spans) for t, late in stalls)
 
 
+class StealSampler:
+    """Samples the hypervisor's steal time (/proc/stat, every CPU together) every ``period_s``:
+    time the virtual CPUs were runnable but the host ran something else. No priority inside the
+    guest can prevent such a stall, so the bench reports how many of the bus loop's stalls fall
+    where steal grew (a jiffy is 10 ms, so a short steal can round to nothing)."""
+
+    def __init__(self, period_s: float = 0.05) -> None:
+        self.samples: list[tuple[float, int]] = []
+        self._stop = threading.Event()
+        self._period_s = period_s
+        self._thread = threading.Thread(target=self._run, name="steal-sampler", daemon=True)
+        self._thread.start()
+
+    @staticmethod
+    def steal_jiffies() -> int:
+        with open("/proc/stat") as f:
+            fields = f.readline().split()  # cpu user nice system idle iowait irq softirq steal ...
+        return int(fields[8]) if len(fields) > 8 else 0
+
+    def _run(self) -> None:
+        while not self._stop.wait(self._period_s):
+            self.samples.append((time.monotonic(), self.steal_jiffies()))
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=1.0)
+
+    def total_ms(self, start: float) -> float:
+        inside = [j for t, j in self.samples if t >= start]
+        return (inside[-1] - inside[0]) * 1000.0 / os.sysconf("SC_CLK_TCK") if len(inside) > 1 else 0.0
+
+    def coinciding(self, stalls: list) -> int:
+        """How many stall episodes (due time s, lateness s) lie in a sample interval in which steal grew."""
+        grew = [(a[0] - self._period_s, b[0] + self._period_s)
+                for a, b in zip(self.samples, self.samples[1:]) if b[1] > a[1]]
+        return sum(any(lo <= t <= hi for lo, hi in grew) for t, _late in stalls)
+
+
 # ----------------------------------------------------------------- drives
 def start_drive_process(config_path: Path) -> tuple[subprocess.Popen, dict]:
     proc = subprocess.Popen([sys.executable, "-m", "controller.cli", "sim-cell", "--no-chuck", "--json",
@@ -250,6 +290,7 @@ def main() -> int:
         bus.start_latency_probe(0)
         probe_names = [name for name in args.probes.split(",") if name and name != "none"]
         window_start = time.monotonic()
+        steal = StealSampler()
         probes = start_probes(probe_names, args.seconds, period, args.out)
         chunk = int(1.0 / period)
         wave = triangle(int(args.seconds / period) + 2 * chunk, args.axes, period)
@@ -267,6 +308,7 @@ def main() -> int:
                 time.sleep(0.1)
                 bar.update(int(time.monotonic() - t0) - bar.n)
         after = bus.timing()
+        steal.stop()
         probe_results = {name: json.loads(p.communicate(timeout=120)[0] or "{}") for name, p in probes.items()}
         cycles = after.cycles - before.cycles
         lateness = after.lateness_s[before.cycles:after.cycles] * 1000.0
@@ -293,6 +335,10 @@ def main() -> int:
     print(f"stall episodes (>= 1 period late):  {len(stalls)}"
           + (": " + ", ".join(f"{t - window_start:.1f} s {late * 1e3:.1f} ms" for t, late in stalls[:12]) if stalls else "")
           + (" ..." if len(stalls) > 12 else ""))
+    steal_ms = steal.total_ms(window_start)
+    print(f"hypervisor steal (all CPUs):        {steal_ms:.0f} ms in {args.seconds:g} s "
+          f"({steal_ms / (10 * args.seconds * os.cpu_count()):.2f} % of CPU time); "
+          f"{steal.coinciding(stalls)} of the bus loop's {len(stalls)} stalls fall where steal grew")
     gc_ms = after.gc_pauses_s * 1000.0
     print(f"bus process gc pauses (ms):         {percentiles(gc_ms)}  ({len(gc_ms)} collections)")
     for name, r in probe_results.items():
