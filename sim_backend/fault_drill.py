@@ -30,8 +30,20 @@ PHASE: dict[str, str] = {
     "tpdo_frozen": "moving", "chuck_timeout": "moving", "chuck_garbage": "moving",
     "chuck_port_gone": "moving", "vacuum_loss": "carrying",
     "camera_fail": "capture", "corrupt_frame": "capture",
-    "stale_frame": "moving",  # the next capture (verify) repeats the frame the controller just saw
+    "stale_frame": "capture",  # with DRILL_PARAMS' after=1: the verify capture repeats the acquire frame
 }
+
+#: parameters a drill adds to the spec's own (the spec's win). stale_frame is switched on before
+#: the cycle starts, to apply to the capture after the next: the acquire capture is fresh and the
+#: verify capture repeats it, whatever the load. (Injected once the axes moved, the injection raced
+#: the verify capture and now and then came after it: the cycle completed and nothing was tested.)
+DRILL_PARAMS: dict[str, dict] = {"stale_frame": {"after": 1}}
+
+#: plans a drill's cycle makes from good frames after the injection (the acquire frame of stale_frame)
+GOOD_PLANS: dict[str, int] = {"stale_frame": 1}
+
+#: the cell state in which the fault must be found, where the drill aims at one capture
+LATCH_STATE: dict[str, str] = {"camera_fail": "CAPTURE", "corrupt_frame": "CAPTURE", "stale_frame": "VERIFY"}
 
 #: faults found at a capture, when nothing moves: the reaction is to hold, and nothing may be planned
 CAMERA_KINDS = frozenset({"camera_fail", "corrupt_frame", "stale_frame"})
@@ -69,6 +81,7 @@ class DrillResult:
     reset_state: str | None  # state after the operator's reset
     heartbeat_period_s: float
     error: str | None = None  # the drill itself could not run as meant
+    latched_in: str | None = None  # the cell state the fault was detected in
 
     @property
     def detected(self) -> bool:
@@ -103,8 +116,10 @@ def problems(r: DrillResult) -> list[str]:
         out.append("motion accepted while latched")
     if r.kind == "vacuum_loss" and r.chuck_commanded != "grip":
         out.append(f"grip not kept commanded on vacuum loss (chuck {r.chuck_commanded})")
-    if r.kind in CAMERA_KINDS and r.plans_after_injection:
-        out.append(f"{r.plans_after_injection} plan(s) made from a bad frame")
+    if r.kind in CAMERA_KINDS and r.plans_after_injection > GOOD_PLANS.get(r.kind, 0):
+        out.append(f"{r.plans_after_injection - GOOD_PLANS.get(r.kind, 0)} plan(s) made from a bad frame")
+    if r.kind in LATCH_STATE and r.latched_in != LATCH_STATE[r.kind]:
+        out.append(f"detected in {r.latched_in}, not at the {LATCH_STATE[r.kind]} capture the fault was aimed at")
     if r.reset_state != "DISABLED":
         out.append(f"reset reached {r.reset_state}, not DISABLED")
     return out
@@ -292,6 +307,8 @@ def drill(cell: DrillCell, spec, phase_timeout_s: float = 60.0) -> DrillResult:
     reaction; leaves the cell DISABLED and cleared (see the module doc). The motors' truth is
     sampled only meanwhile."""
     phase = PHASE[spec.kind]
+    if spec.kind in DRILL_PARAMS:
+        spec = type(spec)(spec.kind, spec.at_s, {**DRILL_PARAMS[spec.kind], **spec.params})
     if cell.ctl.state.value in ("FAULT", "ESTOP"):
         recover(cell)
     cell.truth.resume()
@@ -359,4 +376,5 @@ def _drill(cell: DrillCell, spec, phase: str, phase_timeout_s: float) -> DrillRe
                        fault_text=rec.get("text") if rec else None, chuck_commanded=chuck_commanded,
                        moved_after_stop_deg=round(moved, 4), latched_after_clear=latched_after_clear,
                        motion_refused=refused == 2, plans_after_injection=plans_after,
-                       reset_state=reset_state, heartbeat_period_s=hb_s, error=error)
+                       reset_state=reset_state, heartbeat_period_s=hb_s, error=error,
+                       latched_in=rec.get("state") if rec else None)

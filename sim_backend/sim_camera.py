@@ -143,10 +143,12 @@ class SimCamera(CameraBase):
         view = camera_view(sim.camera, (config.camera.width_px, config.camera.height_px))
         return cls(world, view, noise_sigma=sim.noise_sigma, light_gradient=sim.light_gradient, seed=sim.seed)
 
-    def inject(self, fault: SimCameraFault | str, count: int | None = 1) -> None:
-        """Switch a fault on for the next ``count`` captures (None: until cleared)."""
+    def inject(self, fault: SimCameraFault | str, count: int | None = 1, after: int = 0) -> None:
+        """Switch a fault on for ``count`` captures (None: until cleared), from the capture after
+        the next ``after`` ones on (``stale_frame`` with after=1: the next capture is fresh, the
+        one after it repeats it)."""
         with self._lock:
-            self._faults.switch_on(SimCameraFault(fault), count)
+            self._faults.switch_on(SimCameraFault(fault), count, after)
 
     def clear(self, fault: SimCameraFault | str | None = None) -> None:
         with self._lock:
@@ -176,8 +178,11 @@ class SimCamera(CameraBase):
 
     def capture(self) -> Frame:
         with self._lock:
-            if (self._fault is None and self._state is LifecycleState.ACTIVE and self._last_frame is not None
-                    and self._faults.take(SimCameraFault.STALE_FRAME)):
+            # the switch counts every capture of a ready camera, the first one too (``after`` counts
+            # captures, whether or not a frame was there to repeat)
+            stale = (self._fault is None and self._state is LifecycleState.ACTIVE
+                     and self._faults.take(SimCameraFault.STALE_FRAME))
+            if stale and self._last_frame is not None:
                 return self._last_frame  # the same frame again: same sequence number and timestamp
         frame = super().capture()
         self._last_frame = frame
@@ -194,7 +199,8 @@ class SimCamera(CameraBase):
 #                          "dtype": "uint8", "raw_bytes": N} + the pixels (C order): no PNG
 #                          encoding of a noisy frame on the image -> motion path
 #   WORLD              -> {"ok": true, "world": {...World.to_json()}}
-#   INJECT NAME [N]    -> {"ok": true}      (NAME: camera_fail | corrupt_frame | stale_frame)
+#   INJECT NAME [N [AFTER]] -> {"ok": true} (NAME: camera_fail | corrupt_frame | stale_frame; N
+#                         captures, beginning after the next AFTER ones)
 #   CLEAR | RECOVER    -> {"ok": true}
 # Errors: {"ok": false, "kind": "corrupt" | "fault" | "request", "error": "..."}.
 # time.monotonic() is CLOCK_MONOTONIC, shared by the processes of one host, so
@@ -274,8 +280,8 @@ class FrameServer(socketserver.ThreadingUnixStreamServer):
                     "png_bytes": len(data)}, data
         if verb == "WORLD":
             return {"ok": True, "world": cam.world.to_json()}, b""
-        if verb == "INJECT" and len(words) in (2, 3):
-            cam.inject(words[1], int(words[2]) if len(words) == 3 else 1)
+        if verb == "INJECT" and len(words) in (2, 3, 4):
+            cam.inject(words[1], int(words[2]) if len(words) >= 3 else 1, int(words[3]) if len(words) == 4 else 0)
             return {"ok": True}, b""
         if verb == "CLEAR":
             cam.clear()
@@ -359,7 +365,8 @@ class SimCameraClient(CameraBase):
         with self._lock:
             return self._request("WORLD")[0]["world"]
 
-    def inject(self, fault: str, count: int = 1) -> None:
-        """Inject a sim camera fault in the sim-cell (camera_fail | corrupt_frame | stale_frame)."""
+    def inject(self, fault: str, count: int = 1, after: int = 0) -> None:
+        """Inject a sim camera fault in the sim-cell (camera_fail | corrupt_frame | stale_frame) for
+        ``count`` captures beginning after the next ``after``."""
         with self._lock:
-            self._request(f"INJECT {SimCameraFault(fault).value} {int(count)}")
+            self._request(f"INJECT {SimCameraFault(fault).value} {int(count)} {int(after)}")

@@ -134,6 +134,23 @@ def test_faults_fail_corrupt_and_stale(geometry):
     assert cam.capture().sequence == first.sequence + 2
 
 
+def test_stale_frame_after_one_capture_repeats_that_capture(geometry):
+    """after=1 (the fault drill's stale_frame): the next capture is fresh, the one after repeats
+    it, on a camera that has served no frame yet too (the switch counts that first capture)."""
+    world = World([PartPose("gear6", 0.0, 0.0, TABLE_Z)], geometry, TABLE_Z)
+    cam = sim_camera(world)
+    cam.inject("stale_frame", after=1)
+    fresh = cam.capture()
+    assert cam.capture().sequence == fresh.sequence == 1
+    assert cam.capture().sequence == 2
+    cam.inject("stale_frame", count=2, after=2)
+    seqs = [cam.capture().sequence for _ in range(5)]
+    assert seqs == [3, 4, 4, 4, 5]
+    cam.inject("stale_frame", after=1)
+    cam.clear()
+    assert [cam.capture().sequence for _ in range(2)] == [6, 7]
+
+
 def test_from_config_uses_the_sim_camera_pose(geometry):
     cfg = load_config(sim=True)
     world = World([], geometry, cfg.cell.table_z)
@@ -197,6 +214,8 @@ def test_frames_from_another_process(socket_dir):
         assert world["parts"][0]["label"] == "gear6" and world["parts"][0]["yaw_deg"] == 7.0
         cam.inject("stale_frame")
         assert cam.capture().sequence == 2
+        cam.inject("stale_frame", after=1)  # INJECT NAME N AFTER over the socket
+        assert [cam.capture().sequence for _ in range(2)] == [3, 3]
         cam.inject("corrupt_frame")
         with pytest.raises(CorruptFrame):
             cam.capture()
@@ -206,7 +225,7 @@ def test_frames_from_another_process(socket_dir):
         assert cam.lifecycle_state is LifecycleState.ERROR
         cam.recover()  # reconnects and recovers the remote camera too
         cam.activate()
-        assert cam.capture().sequence == 3
+        assert cam.capture().sequence == 4
         proc.stdin.write("\n")
         proc.stdin.flush()
         proc.wait(timeout=10)

@@ -14,7 +14,8 @@ import pytest
 
 from controller.api.spawn import portable_config
 from controller.errors import CellFault
-from sim_backend.fault_drill import CAMERA_KINDS, PHASE, drill, open_drill_cell, problems, run_cycle
+from sim_backend.fault_drill import (CAMERA_KINDS, GOOD_PLANS, LATCH_STATE, PHASE, drill, open_drill_cell, problems,
+                                     run_cycle)
 from sim_backend.sim_cell import FAULT_KINDS, parse_inject
 
 pytestmark = pytest.mark.slow
@@ -59,8 +60,10 @@ def test_fault_gets_the_correct_reaction(cell, kind):
     expected_kind = {"vacuum_loss": "vacuum_loss", "camera_fail": "camera", "corrupt_frame": "camera",
                      "stale_frame": "camera"}.get(kind, "chuck" if kind.startswith("chuck") else "bus")
     assert r.fault_kind == expected_kind
-    if kind in CAMERA_KINDS:
-        assert r.plans_after_injection == 0 and r.reaction == "hold"
+    if kind in CAMERA_KINDS:  # found at the capture aimed at (stale_frame: the verify capture, after one plan
+        # from the good acquire frame), never planned from
+        assert r.plans_after_injection == GOOD_PLANS.get(kind, 0) and r.reaction == "hold"
+        assert r.latched_in == LATCH_STATE[kind]
     else:
         assert r.reaction == "quick_stop"
         assert r.stopped_at_s - r.detected_at_s <= 3 * r.heartbeat_period_s
