@@ -55,6 +55,7 @@ import numpy as np
 from pydantic import ValidationError
 
 from controller import calibration
+from controller.acquisition_frames import AcquisitionFrames
 from controller.backend import Backend
 from controller.cell_states import (BUSY_STATES, LATCHED_STATES, MOTION_STATES, CellState, Event,
                                     StateError, StateMachine, Transition, allowed_events, next_state)
@@ -131,6 +132,7 @@ class CellController:
         self._counters = {"cycles_done": 0, "steps_done": 0, "steps_failed": 0, "faults": 0}
         self._last_frame = None
         self._last_acq: dict | None = None
+        self._acq_frames = AcquisitionFrames()  # the frames of the last few acquisitions
         self._last_plan: tuple | None = None  # (Motion, scene)
         self._last_plan_json: tuple | None = None  # (the _last_plan it was made from, JSON)
         self._jog: _JogLease | None = None
@@ -575,6 +577,20 @@ class CellController:
         """The last acquisition (DESIGN acquire JSON) + "robot_parts" [{label, x, y, yaw_deg,
         radius_mm, height_mm}] (robot frame, same order as "parts")."""
         return self._last_acq
+
+    def acquisition_at(self, sequence: int) -> dict | None:
+        """The kept acquisition made from frame ``sequence`` (None when not kept)."""
+        kept = self._acq_frames.get(sequence)
+        return None if kept is None else kept.acquisition
+
+    def acquisition_frames(self) -> list[dict]:
+        """The kept acquisition frames, newest first: [{sequence, timestamp_s, captured_at, for, size_px}]."""
+        return self._acq_frames.listing()
+
+    def acquisition_frame_png(self, sequence: int, overlay: bool = False) -> bytes | None:
+        """The frame acquisition ``sequence`` was made from as PNG (its own acquisition drawn on it
+        when ``overlay``); None when that frame is no longer kept."""
+        return self._acq_frames.png(sequence, (self.services.overlay or draw_acquisition) if overlay else None)
 
     def last_plan(self) -> dict | None:
         """The last plan: the planner's JSON + "trajectory": {t, xyz, yaw, q, grip} lists (the
@@ -1260,8 +1276,9 @@ class CellController:
             raise self._step_abort(step, f"{what}: {exc}")
         parts = robot_parts(acq, self._calibration, self.services.part_heights,
                             self.config.cell.unknown_part_height_mm, ctx, self.services.grip_offsets)
-        self._last_acq = {**acq, "robot_parts": [p.to_json() for p in parts]}
-        self._publish({"type": "acquisition", "data": {"parts": len(parts), "method": method, "for": what}})
+        self._last_acq = self._acq_frames.add(frame, what, {**acq, "robot_parts": [p.to_json() for p in parts]})
+        self._publish({"type": "acquisition", "data": {"parts": len(parts), "method": method, "for": what,
+                                                       "sequence": frame.sequence}})
         return acq, parts
 
     def _approach_motion(self, motion: Motion, obstacles: list[dict]) -> Motion | None:

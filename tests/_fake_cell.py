@@ -13,8 +13,11 @@ import time
 import cv2
 import numpy as np
 
+from controller.acquisition_frames import AcquisitionFrames
+from controller.cell import draw_acquisition
 from controller.cell_states import CellState, Event, StateError, StateMachine, allowed_events
 from controller.errors import UserError
+from drivers.interfaces import Frame
 
 MOTION_CALLS = frozenset({"power_on", "start", "resume", "jog", "jog_velocity", "goto", "calibrate"})
 
@@ -28,6 +31,8 @@ class FakeCell:
         self._jog: dict | None = None
         self._seq = 0
         self._mutex = threading.Lock()
+        self.frames = AcquisitionFrames(keep=3)
+        self._acq: dict | None = None
         self.cycle_s: float | None = None  # set: a started cycle ends by itself after this long
 
     # ------------------------------------------------------------ helpers for tests
@@ -188,8 +193,25 @@ class FakeCell:
                 {"id": 1, "started_at": 900.0, "ended_at": None, "outcome": "running", "ok": None,
                  "steps": [], "faults": [], "detail": {}}][:n]
 
+    def record_acquisition(self, image: np.ndarray, sequence: int, what: str, acq: dict) -> dict:
+        """Keep ``acq`` as made from ``image`` (capture ``sequence``) and publish it, as the cell does."""
+        self._acq = self.frames.add(Frame(image, time.monotonic(), sequence), what, acq)
+        self._publish({"type": "acquisition", "data": {"parts": len(acq.get("parts", [])), "method": acq.get("method"),
+                                                       "for": what, "sequence": sequence}})
+        return self._acq
+
     def last_acquisition(self):
-        return None
+        return self._acq
+
+    def acquisition_at(self, sequence: int):
+        kept = self.frames.get(sequence)
+        return None if kept is None else kept.acquisition
+
+    def acquisition_frames(self) -> list[dict]:
+        return self.frames.listing()
+
+    def acquisition_frame_png(self, sequence: int, overlay: bool = False):
+        return self.frames.png(sequence, draw_acquisition if overlay else None)
 
     def last_plan(self):  # numpy values and a NaN, as a real plan may carry
         return {"duration_s": 1.0, "segments": [], "trajectory": {"t": np.array([0.0, 0.5])},

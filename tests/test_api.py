@@ -2,6 +2,8 @@
 import threading
 import time
 
+import cv2
+import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 from openapi_spec_validator import validate
@@ -365,6 +367,59 @@ def test_views(api):
     assert info["tcp_port"] == PORT and info["jog_speed_max"] <= 250
 
 
+def _frame(value: int) -> np.ndarray:
+    img = np.full((6, 8, 3), value, np.uint8)
+    img[1, 2] = (0, 0, 255)
+    return img
+
+
+def _acq(u: float) -> dict:
+    return {"image": "frame", "size_px": [8, 6], "method": "fd", "pose": "fft", "elapsed_ms": 1.0,
+            "parts": [{"label": "gear6", "score": 0.9, "centroid_px": [u, 3.0], "angle_deg": 0.0, "symmetry": 1,
+                       "scale": 1.0, "radius_px": 2.0, "area_px": 12, "flipped": False, "role": "target",
+                       "flags": []}], "robot_parts": []}
+
+
+def test_each_acquisition_is_served_with_the_frame_it_was_made_from(api, cell):
+    c = client(api, VIEW)
+    assert c.get("/api/frames").json() == {"frames": [], "keep": 8}
+    r = c.get("/api/frames/1.png")
+    assert r.status_code == 404 and r.json()["error"] == "frame 1: not kept (the daemon keeps the frames of its last acquisitions: none yet)"
+    cell.record_acquisition(_frame(10), 41, "acquire", _acq(2.0))
+    cell.record_acquisition(_frame(20), 45, "verify", _acq(5.0))
+    frames = c.get("/api/frames").json()["frames"]
+    assert [(f["sequence"], f["for"], f["size_px"]) for f in frames] == [(45, "verify", [8, 6]), (41, "acquire", [8, 6])]
+    assert abs(frames[0]["captured_at"] - time.time()) < 60
+    # the last acquisition names its frame; an older one is still served by its sequence
+    assert c.get("/api/acquisition").json()["frame"]["sequence"] == 45
+    older = c.get("/api/acquisition", params={"sequence": 41}).json()
+    assert older["frame"] == {k: frames[1][k] for k in ("sequence", "timestamp_s", "captured_at", "for")}
+    assert older["parts"][0]["centroid_px"] == [2.0, 3.0]
+    for seq, value in ((41, 10), (45, 20)):
+        r = c.get(f"/api/frames/{seq}.png")
+        assert r.status_code == 200 and r.headers["content-type"] == "image/png"
+        assert r.headers["x-deltacell-frame-sequence"] == str(seq)
+        assert float(r.headers["x-deltacell-frame-timestamp"]) == pytest.approx(
+            next(f["captured_at"] for f in frames if f["sequence"] == seq), abs=1e-5)
+        img = cv2.imdecode(np.frombuffer(r.content, np.uint8), cv2.IMREAD_UNCHANGED)
+        np.testing.assert_array_equal(img, _frame(value))  # lossless: the pixels the acquisition saw
+    drawn = cv2.imdecode(np.frombuffer(c.get("/api/frames/41.png", params={"overlay": "true"}).content, np.uint8),
+                         cv2.IMREAD_COLOR)
+    assert drawn.shape == (6, 8, 3) and not np.array_equal(drawn, _frame(10))  # its own acquisition drawn on it
+    # bounded: the oldest frame and its acquisition go
+    cell.record_acquisition(_frame(30), 46, "acquire", _acq(1.0))
+    cell.record_acquisition(_frame(40), 47, "verify", _acq(1.0))
+    assert [f["sequence"] for f in c.get("/api/frames").json()["frames"]] == [47, 46, 45]
+    r = c.get("/api/frames/41.png")
+    assert r.status_code == 404 and "frame 41: not kept" in r.json()["error"] and "45..47" in r.json()["error"]
+    assert c.get("/api/acquisition", params={"sequence": 41}).status_code == 404
+    # bad input and credentials as every route
+    assert c.get("/api/frames/x.png").status_code == 422
+    assert c.get("/api/frames/-1.png").status_code == 422
+    assert client(api, token=None).get("/api/frames/45.png").status_code == 401
+    assert client(api, token=None).get("/api/frames").status_code == 401
+
+
 def test_library_log_and_geometry_for_the_gui(cell, tmp_path):
     from controller import CONFIG_DIR
 
@@ -461,6 +516,11 @@ def test_openapi_is_valid_and_documents_errors(api):
             assert "401" in op["responses"], (method, path)
     assert spec["paths"]["/api/jog"]["post"]["responses"]["409"]
     assert "text/event-stream" in spec["paths"]["/api/events"]["get"]["responses"]["200"]["content"]
+    frame = spec["paths"]["/api/frames/{sequence}.png"]["get"]
+    assert "image/png" in frame["responses"]["200"]["content"] and "404" in frame["responses"]
+    assert {p["name"] for p in frame["parameters"]} == {"sequence", "overlay"}
+    assert "sequence" in {p["name"] for p in spec["paths"]["/api/acquisition"]["get"]["parameters"]}
+    assert "frames" in spec["components"]["schemas"]["AcquisitionFramesOut"]["properties"]
     assert {"HTTPBearer", "APIKeyCookie"} <= set(spec["components"]["securitySchemes"])
 
 

@@ -100,3 +100,41 @@ def test_status_snapshots_are_consistent_and_never_go_back_during_a_cycle(served
         time.sleep(0.01)
     final = client.get("/api/status").json()
     assert final["state"] == "IDLE" and final["counters"]["cycles_done"] == 1
+
+
+def test_a_cycles_acquisitions_are_served_each_with_its_own_frame(served):
+    import cv2
+
+    ctl, client, lock = served
+    camera = ctl.backend.camera
+    capture = camera.capture
+
+    def stamped():  # every capture's pixels name its sequence
+        frame = capture()
+        return type(frame)(np.full_like(frame.image, frame.sequence % 256), frame.timestamp_s, frame.sequence)
+
+    camera.capture = stamped
+    events = ctl.subscribe()
+    assert client.post("/api/start", headers=lock).status_code == 200
+    assert ctl.wait(30) is CellState.IDLE
+    published = []
+    while not events.empty():
+        item = events.get_nowait()
+        if item["type"] == "acquisition":
+            published.append((item["data"]["for"], item["data"]["sequence"]))
+    ctl.unsubscribe(events)
+    assert [p[0] for p in published] == ["acquire", "verify"]
+    frames = client.get("/api/frames").json()["frames"]
+    assert [(f["for"], f["sequence"]) for f in frames] == published[::-1]  # newest first
+    for purpose, seq in published:
+        acq = client.get("/api/acquisition", params={"sequence": seq}).json()
+        assert acq["frame"]["sequence"] == seq and acq["frame"]["for"] == purpose
+        img = cv2.imdecode(np.frombuffer(client.get(f"/api/frames/{seq}.png").content, np.uint8),
+                           cv2.IMREAD_UNCHANGED)
+        assert img.shape == (500, 500) and (img == seq % 256).all()  # the capture it was made from
+    by_seq = {seq: client.get("/api/acquisition", params={"sequence": seq}).json() for _, seq in published}
+    (_, seq_acq), (_, seq_ver) = published
+    a_before = next(p for p in by_seq[seq_acq]["parts"] if p["label"] == "a")["centroid_px"]
+    a_after = next(p for p in by_seq[seq_ver]["parts"] if p["label"] == "a")["centroid_px"]
+    assert a_before != a_after  # the part moved between the two frames: each overlay needs its own
+    assert client.get("/api/acquisition").json()["frame"]["sequence"] == seq_ver

@@ -34,6 +34,7 @@ from fastapi.staticfiles import StaticFiles
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.types import ASGIApp
 
+from controller.acquisition_frames import KEEP_FRAMES
 from controller.api import models as m
 from controller.api.auth import (CREDENTIAL_QUERY_KEYS, SESSION_COOKIE, Role, SessionStore, TokenStore,
                                  role_allows)
@@ -326,12 +327,44 @@ def create_app(controller: Any, tokens: TokenStore, settings: ApiSettings,
 
     @app.get("/api/acquisition", responses={200: {"content": {"application/json": {}}}, **_err(401, 403, 404)},
              tags=["state"])
-    def get_acquisition(who: Viewer) -> Response:
-        """The last acquisition (DESIGN.md acquire JSON plus each part's robot-frame pose)."""
-        acq = controller.last_acquisition()
+    def get_acquisition(who: Viewer, sequence: Annotated[int | None, Query(
+            ge=0, description="the acquisition made from this frame (GET /api/frames lists the kept ones)")] = None
+                        ) -> Response:
+        """The last acquisition, or the one made from frame ``sequence``: DESIGN.md acquire JSON plus
+        each part's robot-frame pose and ``frame`` (sequence, timestamp_s, captured_at, for)."""
+        acq = controller.last_acquisition() if sequence is None else controller.acquisition_at(sequence)
         if acq is None:
-            raise HTTPException(404, "no acquisition yet")
+            raise HTTPException(404, "no acquisition yet" if sequence is None else kept_frames_note(sequence))
         return Response(to_json(acq), media_type="application/json")
+
+    def kept_frames_note(sequence: int) -> str:
+        kept = [f["sequence"] for f in controller.acquisition_frames()]
+        return (f"frame {sequence}: not kept (the daemon keeps the frames of its last acquisitions: "
+                + (f"{min(kept)}..{max(kept)})" if kept else "none yet)"))
+
+    @app.get("/api/frames", response_model=m.AcquisitionFramesOut, response_model_by_alias=True,
+             responses=viewer_errors, tags=["state"])
+    def get_frames(who: Viewer) -> dict:
+        """The frames of the last few acquisitions the daemon keeps (newest first; bounded)."""
+        return {"frames": controller.acquisition_frames(), "keep": KEEP_FRAMES}
+
+    @app.get("/api/frames/{sequence}.png", response_class=Response,
+             responses={200: {"content": {"image/png": {}},
+                              "description": "the frame an acquisition was made from (X-Deltacell-Frame-Sequence, "
+                                             "X-Deltacell-Frame-Timestamp: its sequence and Unix capture time)"},
+                        **_err(401, 403, 404)}, tags=["state"])
+    def get_frame(who: Viewer, sequence: Annotated[int, PathParam(ge=0, description="the frame's capture sequence")],
+                  overlay: Annotated[bool, Query(description="draw that frame's own acquisition on it")] = False
+                  ) -> Response:
+        """The frame acquisition ``sequence`` was made from, as PNG (404 once it is no longer kept)."""
+        png = controller.acquisition_frame_png(sequence, overlay=overlay)
+        acq = controller.acquisition_at(sequence)
+        if png is None or acq is None:
+            raise HTTPException(404, kept_frames_note(sequence))
+        frame = acq.get("frame", {})
+        return Response(png, media_type="image/png",
+                        headers={"X-Deltacell-Frame-Sequence": str(sequence),
+                                 "X-Deltacell-Frame-Timestamp": f"{frame.get('captured_at', 0.0):.6f}"})
 
     @app.get("/api/plan", responses={200: {"content": {"application/json": {}}}, **_err(401, 403, 404)},
              tags=["state"])

@@ -195,6 +195,19 @@ class LogOut(BaseModel):
     cycles: list[CycleLogOut]
 
 
+class AcquisitionFrameOut(Response):
+    sequence: int = Field(description="the camera's capture sequence number of the frame")
+    timestamp_s: float = Field(description="the camera's monotonic clock at capture (s)")
+    captured_at: float = Field(description="the capture as Unix time (s)")
+    for_: Literal["acquire", "verify"] = Field(alias="for", description="a step's acquisition or the verify capture")
+    size_px: list[int] = Field(description="[width, height] of the frame (px)")
+
+
+class AcquisitionFramesOut(BaseModel):
+    frames: list[AcquisitionFrameOut] = Field(description="the kept frames, newest first")
+    keep: int = Field(description="how many frames the daemon keeps")
+
+
 # ------------------------------------------------------------------ commands
 class StepIn(Request):
     pick: Annotated[str, Field(min_length=1, max_length=64)]
