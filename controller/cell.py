@@ -225,6 +225,7 @@ class CellController:
             for dev in (self.backend.camera, self.backend.chuck, self.backend.bus):
                 if dev.lifecycle_state == LifecycleState.INACTIVE:
                     dev.activate()
+            self._release_empty_grip()
             self.backend.bus.enable()
             self.backend.bus.home()
         except DriverError as exc:
@@ -237,6 +238,17 @@ class CellController:
             self._homed = True
             self._sm.fire(Event.HOMED)
         return self.status()
+
+    def _release_empty_grip(self) -> None:
+        """Vacuum off when a grip is still commanded but holds nothing (kept through a vacuum-loss
+        latch and the reset; the part fell or the operator took it out). Left on, the next cycle
+        lowers a sucking cup onto its part and its grip is no new grip: the valve is already open
+        (the simulated chuck seals only when the valve opens over a part; its next grip failed at
+        6 kPa after every vacuum-loss drill). A part still held keeps its grip."""
+        st = self.backend.chuck.read()
+        if st.commanded == "grip" and not st.gripped:
+            self.backend.chuck.release(timeout_s=max(0.5, 10 * self.config.cell.release_time_s))
+            self._read_chuck()
 
     def power_off(self) -> dict:
         """IDLE -> DISABLED: disable every axis (brakes hold). Returns status()."""

@@ -179,9 +179,11 @@ class PtyChuck(abc.ABC):
             self._faults.switch_on(fault, count)
 
     def clear(self, fault: ChuckFault | None = None) -> None:
-        """Switch one fault (or all) off."""
+        """Switch one fault (or all, an armed VACUUM_LOSS too) off."""
         with self._lock:
             self._faults.clear(fault)
+            if fault in (None, ChuckFault.VACUUM_LOSS):
+                self._break_at = None
 
     def vacuum_kpa(self) -> float:
         """The true vacuum now (no sensor noise)."""

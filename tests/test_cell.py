@@ -186,6 +186,36 @@ def test_vacuum_loss_in_transfer_is_fault(cell):
     ctl.backend.chuck.lose_vacuum()
     _wait_state(ctl, {CellState.FAULT})
     assert ctl.status()["fault"]["kind"] == "vacuum_loss"
+    assert ctl.backend.chuck.commanded == "grip"  # kept commanded while latched
+
+
+def test_power_on_after_a_vacuum_loss_releases_the_grip_left_on(cell):
+    """The grip stays commanded through the latch and the reset; the part is gone, so power on
+    switches the vacuum off (a grip command to a chuck still sucking on nothing is no new grip)."""
+    ctl = cell()
+    ctl.power_on()
+    ctl.start()
+    deadline = time.monotonic() + 20
+    while ctl.world.held is None and time.monotonic() < deadline:
+        time.sleep(0.002)
+    ctl.backend.chuck.lose_vacuum()
+    _wait_state(ctl, {CellState.FAULT})
+    ctl.wait(10)
+    ctl.reset()
+    assert ctl.backend.chuck.commanded == "grip"  # nothing commands a DISABLED cell's chuck
+    ctl.power_on()
+    assert ctl.backend.chuck.commanded == "release" and ctl.status()["chuck"]["commanded"] == "release"
+
+
+def test_power_on_keeps_a_grip_that_still_holds_a_part(cell):
+    ctl = cell()
+    ctl.power_on()
+    ctl.backend.bus.inject("bus off")
+    ctl.backend.chuck.commanded, ctl.backend.chuck.vacuum = "grip", 60.0  # a part in the tool
+    _wait_state(ctl, {CellState.FAULT})
+    ctl.reset()
+    ctl.power_on()
+    assert ctl.backend.chuck.commanded == "grip" and ctl.status()["chuck"]["gripped"]
 
 
 def test_missing_part_aborts_without_motion(cell):

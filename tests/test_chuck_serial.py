@@ -310,3 +310,13 @@ def test_failing_world_hooks_do_not_stop_the_device(caplog):
         assert chuck.release().commanded == "release"  # still answering
         chuck.shutdown()
     assert "has_part_under_tool failed" in caplog.text and "listener failed" in caplog.text
+
+
+def test_clear_disarms_a_vacuum_loss_that_never_broke_a_seal(bench, chuck):
+    bench.emu.vacuum_loss_after_s = 0.05
+    bench.emu.inject(ChuckFault.VACUUM_LOSS)  # nothing sealed: armed for the next grip
+    bench.emu.clear()  # the operator's clearing: every fault off, the armed loss too
+    assert chuck.grip().gripped
+    time.sleep(0.3)
+    state = chuck.read()
+    assert state.fault is None and state.gripped and bench.events == ["grip"]

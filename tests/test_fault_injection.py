@@ -71,6 +71,16 @@ def test_fault_gets_the_correct_reaction(cell, kind):
         assert r.chuck_commanded == "grip"
 
 
+@pytest.mark.parametrize("kind", ["vacuum_loss", "camera_fail"])
+def test_the_next_cycle_assembles_right_after_the_drill(cell, kind):
+    """The operator's reset and clearing leave a cell that assembles (after a vacuum loss the
+    grip stayed commanded with nothing in the tool: the next grip failed at 6 kPa)."""
+    r = drill(cell, parse_inject(SPECS[kind]))
+    assert problems(r) == [], r
+    row = run_cycle(cell)
+    assert row["fault"] is None and row["outcome"] == "done" and row["ok"], row
+
+
 def test_cell_assembles_again_after_the_drills(cell):
     row = run_cycle(cell)
     assert row["fault"] is None and row["outcome"] == "done" and row["ok"], row
