@@ -15,8 +15,8 @@ Every cycle's record goes to OUT/soak_cycles.jsonl at once and is not kept in me
 (the bench's own bookkeeping must not count as the controller's growth); every
 ``--checkpoint-every`` cycles and at the end the summary is rebuilt from that file into
 OUT/soak.json (``"partial": true`` until the run ends, so a run cut short is reported):
-cycles completed, faults injected / detected / with the correct reaction / recovered
-(the next cycle assembles) by kind, detection and stop latencies (median / p95 / max),
+cycles completed, faults injected / detected / with the correct reaction / recovery checked
+(an assembly cycle followed) / recovered (that next cycle assembled) by kind, detection and stop latencies (median / p95 / max),
 collisions (the world's log), API errors, teach points and log rows lost (the SQLite
 store read back from disk), memory growth (RSS of this process and of its children,
 tracemalloc; median of the last tenth against the first tenth after a warm-up of a
@@ -278,15 +278,26 @@ def summarize(journal: Path, meta: dict, world: dict | None, state_dir: Path, fi
     ran = [d for d in drills if not d["error"]]
     bad = [d for d in ran if d["problems"]]
     detected = [d for d in ran if d["detected_at_s"] is not None and d["state"] == "FAULT"]
-    recovered_kinds = collections.Counter()
-    last_kind = None
-    for r in recs:  # a drill counts as recovered when the next assembly cycle completes
+    # a drill counts as recovered when the next assembly cycle completes: every drill since the
+    # last cycle, not only the latest (counting the latest only, a kind drilled before another
+    # drill was never checked and showed as 0 recovered)
+    recovered_kinds, checked_kinds = collections.Counter(), collections.Counter()
+    recovery_failures: list[str] = []
+    since: list[str] = []
+    for r in recs:
         if "drill" in r:
-            last_kind = r["drill"]["kind"]
-        elif last_kind is not None:
-            if r.get("recovered"):
-                recovered_kinds[last_kind] += 1
-            last_kind = None
+            if not r["drill"]["error"]:
+                since.append(r["drill"]["kind"])
+        elif "cycle" in r and since:
+            c = r["cycle"]
+            ok = c["outcome"] == "done" and bool(c["ok"])
+            for k in since:
+                checked_kinds[k] += 1
+                recovered_kinds[k] += ok
+            if not ok:
+                recovery_failures.append(f"cycle {c['id']} after {', '.join(since)}: {c['outcome']} "
+                                         f"{c.get('fault') or ''}".strip())
+            since = []
     taught = {}
     for r in recs:
         if "taught" in r:
@@ -301,7 +312,8 @@ def summarize(journal: Path, meta: dict, world: dict | None, state_dir: Path, fi
     for k in sorted(PHASE):
         of_kind = [d for d in ran if d["kind"] == k]
         by_kind[k] = {"injected": len(of_kind), "detected": sum(1 for d in detected if d["kind"] == k),
-                      "correct": sum(1 for d in of_kind if not d["problems"]), "recovered": recovered_kinds[k]}
+                      "correct": sum(1 for d in of_kind if not d["problems"]),
+                      "recovery_checked": checked_kinds[k], "recovered": recovered_kinds[k]}
     summary = {
         **meta, "partial": partial, "cycles_done": len(recs),
         "elapsed_s": recs[-1]["t_s"] if recs else 0.0,
@@ -311,7 +323,8 @@ def summarize(journal: Path, meta: dict, world: dict | None, state_dir: Path, fi
                               for c in cycle_rows if not (c["outcome"] == "done" and c["ok"])],
         "drills": len(drills), "drills_spoiled": [d["error"] for d in drills if d["error"]],
         "faults_injected": len(ran), "faults_detected": len(detected),
-        "faults_correct_reaction": len(ran) - len(bad), "faults_recovered": sum(recovered_kinds.values()),
+        "faults_correct_reaction": len(ran) - len(bad), "faults_recovery_checked": sum(checked_kinds.values()),
+        "faults_recovered": sum(recovered_kinds.values()), "recovery_failures": recovery_failures[:20],
         "faults_by_kind": by_kind,
         "wrong_reactions": [f"{d['kind']}: {'; '.join(d['problems'])}" for d in bad],
         "detect_latency_s": stats(d["detected_at_s"] - d["injected_at_s"] for d in detected),

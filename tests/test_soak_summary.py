@@ -1,0 +1,43 @@
+"""bench/soak.py's summary from its journal: recovery counted for every drill before an assembly cycle."""
+import importlib.util
+import json
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _soak():
+    spec = importlib.util.spec_from_file_location("soak_bench", ROOT / "bench" / "soak.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def _drill(kind, error=None):
+    return {"kind": kind, "error": error, "problems": [], "detected_at_s": 1.0, "injected_at_s": 0.5,
+            "stopped_at_s": 1.01, "state": "FAULT"}
+
+
+def _rec(i, **kw):
+    return {"i": i, "api_errors": [], "begun": [], "t_s": float(i), "rss_mb": 100.0, "children_rss_mb": 50.0,
+            "tracemalloc_mb": 10.0, **kw}
+
+
+def test_every_drill_before_a_cycle_is_checked_for_recovery(tmp_path):
+    soak = _soak()
+    done = {"id": 1, "outcome": "done", "ok": True, "fault": None}
+    failed = {"id": 2, "outcome": "fault", "ok": False, "fault": "grip: grip not confirmed"}
+    recs = [_rec(0, drill=_drill("camera_fail")), _rec(1, drill=_drill("chuck_garbage")), _rec(2, cycle=done),
+            _rec(3, drill=_drill("vacuum_loss")), _rec(4, drill=_drill("emcy", error="could not begin")),
+            _rec(5, cycle=failed), _rec(6, cycle=done), _rec(7, drill=_drill("camera_fail"))]
+    journal = tmp_path / "soak_cycles.jsonl"
+    journal.write_text("".join(json.dumps(r) + "\n" for r in recs))
+    s = soak.summarize(journal, {"cycles": 8}, None, tmp_path / "state", "IDLE", partial=False)
+    by = s["faults_by_kind"]
+    assert (by["camera_fail"]["injected"], by["camera_fail"]["recovery_checked"], by["camera_fail"]["recovered"]) \
+        == (2, 1, 1)  # the one drilled before chuck_garbage counts; the last one has no cycle after it
+    assert (by["chuck_garbage"]["recovery_checked"], by["chuck_garbage"]["recovered"]) == (1, 1)
+    assert (by["vacuum_loss"]["recovery_checked"], by["vacuum_loss"]["recovered"]) == (1, 0)
+    assert by["emcy"]["recovery_checked"] == 0  # a spoiled drill injected nothing
+    assert s["faults_recovery_checked"] == 3 and s["faults_recovered"] == 2
+    assert s["recovery_failures"] == ["cycle 2 after vacuum_loss: fault grip: grip not confirmed"]
