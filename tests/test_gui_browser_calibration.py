@@ -157,3 +157,58 @@ def test_camera_views_name_the_frame_they_show(browser, served):
         "the live frame carries no acquisition overlay"
     wait_for(browser, "document.querySelector('#camera-frame-note').textContent.startsWith('live frame of')",
              what="a live frame")
+
+
+SHOWN_PIXEL_JS = """
+const img = document.querySelector('#camera-img');
+const c = document.createElement('canvas'); c.width = img.naturalWidth; c.height = img.naturalHeight;
+const ctx = c.getContext('2d'); ctx.drawImage(img, 0, 0);
+return Array.from(ctx.getImageData(arguments[0], arguments[1], 1, 1).data.slice(0, 3));
+"""
+
+
+def shows_frame(browser, view: str, sequence: int) -> str:
+    """Switch the camera to ``view``; wait until it shows capture ``sequence``; the badge text."""
+    click(browser, f'input[name="camera-view"][value="{view}"]')
+    wait_for(browser, f"!document.querySelector('#camera-img').hidden && "
+                      f"document.querySelector('#camera-img').dataset.sequence === '{sequence}' && "
+                      f"window.__gui.camera.view === '{view}'", what=f"{view} frame #{sequence}")
+    return text(browser, "#camera-badge")
+
+
+def test_each_acquisition_is_drawn_on_the_frame_it_was_made_from(browser, served):
+    open_page(browser, served.url)
+    take_control_and_power_on(browser)
+    click(browser, "#btn-start")
+    wait_for(browser, "window.__gui.status.state === 'IDLE' && window.__gui.camera.snaps.verify", timeout=15,
+             what="cycle done with a verify capture")
+    (_, acq_seq), (_, ver_seq) = served.cell.published
+    assert served.cell.published == [("acquire", acq_seq), ("verify", ver_seq)] and ver_seq > acq_seq
+
+    badge = shows_frame(browser, "acquire", acq_seq)
+    assert badge.startswith("ACQUISITION") and f"frame #{acq_seq}" in badge
+    assert browser.execute_script("return window.__gui.acquisition.frame.sequence") == acq_seq
+    # the image under the overlay is that capture: the bracket (grey) where it lay, plate2 bare
+    assert browser.execute_script(SHOWN_PIXEL_JS, 100, 200) == [90, 90, 90]
+    assert browser.execute_script("return window.__gui.acquisition.parts[0].centroid_px") == [100.0, 200.0]
+    assert browser.find_element("css selector", "#camera-overlay").get_attribute("data-parts") == "4"
+    shot(browser, "gui-acquisition-own-frame")
+
+    badge = shows_frame(browser, "verify", ver_seq)
+    assert badge.startswith("VERIFY") and f"frame #{ver_seq}" in badge
+    assert browser.execute_script("return window.__gui.acquisition.frame.sequence") == ver_seq
+    assert browser.execute_script(SHOWN_PIXEL_JS, 100, 200) == [205, 205, 205]  # the bracket has gone from there
+
+    # live: a later capture, no overlay, no acquisition's sequence on it
+    click(browser, 'input[name="camera-view"][value="live"]')
+    wait_for(browser, "document.querySelector('#camera-frame-note').textContent.startsWith('live frame of')",
+             what="a live frame")
+    assert browser.find_element("css selector", "#camera-img").get_attribute("data-sequence") == ""
+    assert browser.find_element("css selector", "#camera-overlay").get_attribute("data-parts") == "0"
+
+    # a page opened later finds both again, each on its kept frame
+    open_page(browser, served.new_login_url())
+    badge = shows_frame(browser, "acquire", acq_seq)
+    assert badge.startswith("LAST acquisition") and f"frame #{acq_seq}" in badge
+    assert browser.execute_script(SHOWN_PIXEL_JS, 100, 200) == [90, 90, 90]
+    assert shows_frame(browser, "verify", ver_seq).startswith("VERIFY")

@@ -12,6 +12,7 @@ page URL with a one-time login code.
 """
 from __future__ import annotations
 
+import itertools
 import socket
 import threading
 import time
@@ -70,13 +71,18 @@ def make_acquisition(placed: bool = False) -> dict:
             "elapsed_ms": 3.2, "parts": parts, "robot_parts": robot_parts}
 
 
-def render_frame(placed: bool = False) -> bytes:
+def render_image(placed: bool = False) -> np.ndarray:
+    """The fake camera's frame (BGR): parts grey (90), the unknown one purple, on 205."""
     img = np.full((500, 500, 3), 205, np.uint8)
     for label, _role, u, v, a, r, _h in scene_parts(placed):
         colour = (90, 90, 90) if label else (60, 40, 140)
         box = cv2.boxPoints(((u, v), (1.6 * r, 0.9 * r), -a))
         cv2.fillPoly(img, [box.astype(np.int32)], colour)
-    ok, buf = cv2.imencode(".png", img)
+    return img
+
+
+def render_frame(placed: bool = False) -> bytes:
+    ok, buf = cv2.imencode(".png", render_image(placed))
     assert ok
     return buf.tobytes()
 
@@ -168,8 +174,9 @@ class FakeGuiCell(FakeCell):
         self._gripped = False
         self._fault: dict | None = None
         self._cycle: dict | None = None
-        self._acq: dict | None = None
         self._plan: FakePlan | None = None
+        self._captures = itertools.count(1)  # the fake camera's capture sequence (live frames count too)
+        self.published: list[tuple[str, int]] = []  # (for, frame sequence) of every acquisition
         self._cycle_id = 0
         self._log: list[dict] = []
         self._jogging: dict | None = None
@@ -227,9 +234,7 @@ class FakeGuiCell(FakeCell):
         try:
             time.sleep(0.1)
             self._sm.fire(Event.CAPTURED, expect=CellState.CAPTURE)
-            self._acq = make_acquisition() | {"method": method}
-            self._publish({"type": "acquisition", "data": {"parts": len(self._acq["parts"]), "method": method,
-                                                           "for": "acquire"}})
+            self._acquire(make_acquisition() | {"method": method}, "acquire")
             self._sm.fire(Event.ACQUIRED, expect=CellState.ACQUIRE)
             self._plan = make_plan(self.robot)
             self._publish({"type": "plan", "data": {"duration_s": self._plan.json["duration_s"]}})
@@ -252,9 +257,7 @@ class FakeGuiCell(FakeCell):
                 time.sleep(0.005)
             self._sm.fire(Event.EXECUTED, expect=CellState.EXECUTE)
             self._placed = True
-            self._acq = make_acquisition(placed=True) | {"method": method, "image": "frame-0002.png"}
-            self._publish({"type": "acquisition", "data": {"parts": len(self._acq["parts"]), "method": method,
-                                                           "for": "verify"}})
+            self._acquire(make_acquisition(placed=True) | {"method": method, "image": "frame-0002.png"}, "verify")
             time.sleep(self.verify_s)
             self._sm.fire(Event.DONE, expect=CellState.VERIFY)
             self._log.append({"id": self._cycle_id, "started_at": self._cycle["started_at"], "ended_at": time.time(),
@@ -267,6 +270,12 @@ class FakeGuiCell(FakeCell):
             self._cycle = None
         except StateError:
             pass  # e-stop or fault meanwhile: the state is already latched
+
+    def _acquire(self, acq: dict, what: str) -> None:
+        """A capture of the scene as it is now, acquired and published with its sequence."""
+        seq = next(self._captures)
+        self.published.append((what, seq))
+        self.record_acquisition(render_image(self._placed), seq, what, acq)
 
     def estop(self, reason: str = "operator e-stop") -> dict:
         self.calls.append(("estop", reason))
@@ -341,13 +350,11 @@ class FakeGuiCell(FakeCell):
     def recent_cycles(self, n: int) -> list[dict]:
         return [dict(c) for c in reversed(self._log)][:n]
 
-    def last_acquisition(self):
-        return self._acq
-
     def last_plan(self):
         return self._plan.json if self._plan else None
 
     def camera_png(self, overlay: bool = True) -> bytes:
+        next(self._captures)  # a live frame is a capture too
         return render_frame(placed=self._placed)
 
     def shutdown(self) -> None:

@@ -85,7 +85,22 @@ export class Api {
 
   // --- state and data ---------------------------------------------------------------
   status() { return this.get("/api/status"); }
-  acquisition() { return this.get("/api/acquisition"); }
+  /** The last acquisition, or (with `sequence`) the one made from that frame; its `frame` names the frame. */
+  acquisition(sequence = null) {
+    return this.get(sequence === null ? "/api/acquisition" : `/api/acquisition?sequence=${encodeURIComponent(sequence)}`);
+  }
+  /** The frames of the daemon's last acquisitions: {frames: [{sequence, for, captured_at, ...}], keep}. */
+  frames() { return this.get("/api/frames"); }
+  /** The frame acquisition `sequence` was made from, as a Blob (PNG); null when the daemon no longer keeps it. */
+  async acquisitionFrame(sequence) {
+    try {
+      const res = await fetch(this.url(`/api/frames/${encodeURIComponent(sequence)}.png`), { credentials: "same-origin", cache: "no-store" });
+      if (res.status === 401) this.onAuthFailure(new ApiError(401, "the session has expired", "/api/frames"));
+      return res.ok ? await res.blob() : null;
+    } catch {
+      return null;
+    }
+  }
   plan() { return this.get("/api/plan", { timeoutMs: 10000 }); }
   library() { return this.get("/api/library"); }
   points() { return this.get("/api/points"); }

@@ -96,14 +96,18 @@ export const VIEWS = Object.freeze(["acquire", "verify", "live"]);
 
 /** The badge text naming the frame on screen and the acquisition drawn on it. */
 export function snapshotLabel(kind, snap) {
-  const time = snap && snap.at ? new Date(snap.at).toLocaleTimeString() : "";
+  const captured = snap && snap.acq && snap.acq.frame && snap.acq.frame.captured_at;
+  const time = captured ? new Date(captured * 1000).toLocaleTimeString() : snap && snap.at ? new Date(snap.at).toLocaleTimeString() : "";
+  const frame = snap && snap.sequence !== null && snap.sequence !== undefined ? ` · frame #${snap.sequence}` : "";
   const st = snap && snap.step;
   const where = st ? `cycle #${st.cycle} step ${st.index}/${st.of} (${st.pick} → ${st.place})` : "";
   if (kind === "live") return `LIVE frame ${time} · no overlay (the acquisitions belong to their own frames)`;
   if (!snap || !snap.acq) return kind === "verify" ? "no verify capture yet" : "no acquisition yet";
-  if (kind === "verify") return `VERIFY capture after ${where || "the last step"} · ${time}`;
-  if (snap.origin === "last") return `LAST acquisition of the daemon (made before this page opened) · latest frame ${time}`;
-  return `ACQUISITION for ${where || "the last step"} · ${time}`
+  if (kind === "verify") return `VERIFY capture after ${where || "the last step"} · ${time}${frame}`;
+  if (snap.origin === "last") {
+    return `LAST acquisition of the daemon (made before this page opened) · ${frame ? `its frame #${snap.sequence}` : "latest frame"} ${time}`;
+  }
+  return `ACQUISITION for ${where || "the last step"} · ${time}${frame}`
     + (snap.late ? " · frame fetched after the step moved on: it may be a later capture" : "");
 }
 
@@ -136,7 +140,7 @@ export class CameraView {
     this.badge = badge;
     this.frameNote = frameNote;
     this.view = "acquire";
-    this.snaps = { acquire: null, verify: null }; // {acq, frame (object URL), step, at, origin}
+    this.snaps = { acquire: null, verify: null }; // {acq, frame (object URL), sequence, step, at, origin, late}
     this.live = null; // {url, at}
     this.loading = false;
     this.markList = [];
@@ -155,11 +159,13 @@ export class CameraView {
     return acq?.size_px || [this.img.naturalWidth || 500, this.img.naturalHeight || 500];
   }
 
-  /** Keep an acquisition and (a Blob of) the frame it was made from; kind "acquire" | "verify". */
-  setSnapshot(kind, { acq, frame, step = null, origin = "event", late = false }) {
+  /** Keep an acquisition and (a Blob of) the frame it was made from (capture `sequence`, null when
+   * the daemon does not say); kind "acquire" | "verify". */
+  setSnapshot(kind, { acq, frame, sequence = null, step = null, origin = "event", late = false }) {
     const old = this.snaps[kind];
     if (old && old.frame) URL.revokeObjectURL(old.frame);
-    this.snaps[kind] = acq ? { acq, frame: frame ? URL.createObjectURL(frame) : null, step, at: Date.now(), origin, late } : null;
+    this.snaps[kind] = acq ? { acq, frame: frame ? URL.createObjectURL(frame) : null, sequence: frame ? sequence : null,
+      step, at: Date.now(), origin, late } : null;
     if (kind === this.view || (kind === "acquire" && this.view === "live")) this.show(this.view);
   }
 
@@ -169,7 +175,10 @@ export class CameraView {
     const url = view === "live" ? this.live?.url : this.snaps[view]?.frame;
     if (url && this.img.src !== url) this.swapImage(url); // redraws once decoded
     else {
-      if (!url && view !== "live") this.img.hidden = true; // a snapshot without its frame: no other frame under it
+      if (!url && view !== "live") { // a snapshot without its frame: no other frame under it
+        this.img.hidden = true;
+        this.img.dataset.sequence = "";
+      }
       this.redraw();
     }
   }
@@ -182,6 +191,7 @@ export class CameraView {
       if ((this.view === "live" ? this.live?.url : this.snaps[this.view]?.frame) !== url) return;
       this.img.src = url; // decoded already: the swap costs no decode on the main thread
       this.img.hidden = false;
+      this.img.dataset.sequence = this.view === "live" ? "" : String(this.snaps[this.view].sequence ?? "");
       this.redraw();
     }).catch(() => {});
   }
@@ -198,6 +208,7 @@ export class CameraView {
       if (this.view === "live") {
         this.img.src = url;
         this.img.hidden = false;
+        this.img.dataset.sequence = "";
         this.redraw();
       }
       this.frameNote.textContent = `live frame of ${new Date().toLocaleTimeString()}`;

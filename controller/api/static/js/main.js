@@ -119,22 +119,39 @@ gui.playback = playback;
 
 // ------------------------------------------------------------------ data
 /**
- * The daemon's last acquisition with the frame it was made from: ``kind`` "acquire" (a step's
- * acquisition), "verify" (the capture after the step) or null (on page load: origin unknown).
- * While the cycle runs the daemon serves the frame it last captured, which is this one.
+ * An acquisition with the frame it was made from: ``kind`` "acquire" (a step's acquisition),
+ * "verify" (the capture after the step) or null (on page load: the acquisition says which);
+ * ``sequence`` the frame's capture sequence from the event (null: the daemon's last one).
+ * The daemon keeps the frames of its last acquisitions (GET /api/frames/{sequence}.png), so the
+ * overlay is drawn on the acquisition's own frame, never on a later capture.
  */
 const STEP_MOVING = new Set(["ACQUIRE", "PLAN", "EXECUTE", "GRIP", "RELEASE", "PAUSED"]);
-async function loadAcquisition(kind = null) {
+async function loadAcquisition(kind = null, sequence = null, origin = kind ? "event" : "last") {
   const step = gui.status && gui.status.cycle ? { cycle: gui.status.cycle.id, index: gui.status.cycle.step_index + 1,
     of: gui.status.cycle.steps, pick: gui.status.cycle.pick, place: gui.status.cycle.place } : null;
-  // both at once: the daemon's "latest frame" moves on with the cycle (the verify capture)
-  const framed = api.cameraFrame().then((blob) => ({ blob, state: gui.status && gui.status.state }));
-  const acq = await optional(api.acquisition());
-  const frame = await framed;
-  // a step's frame is the latest one only until the verify capture
-  const late = kind === "acquire" && !STEP_MOVING.has(frame.state);
-  camera.setSnapshot(kind || "acquire", { acq, frame: acq ? frame.blob : null, step, origin: kind ? "event" : "last", late });
+  const framed = sequence === null ? null : api.acquisitionFrame(sequence); // both at once
+  const acq = await optional(api.acquisition(sequence));
+  const seq = acq && acq.frame ? acq.frame.sequence : null;
+  if (seq !== null && seq !== undefined) {
+    const frame = await (seq === sequence ? framed : api.acquisitionFrame(seq));
+    camera.setSnapshot(kind || acq.frame.for || "acquire", { acq, frame, sequence: seq,
+      step: origin === "event" ? step : null, origin });
+  } else if (sequence === null || acq) {
+    // a daemon that keeps no acquisition frames: its latest frame, fetched at once (it moves on with the cycle)
+    const latest = await api.cameraFrame();
+    const late = kind === "acquire" && !STEP_MOVING.has(gui.status && gui.status.state);
+    camera.setSnapshot(kind || "acquire", { acq, frame: acq ? latest : null, step, origin, late });
+  }
   showParts();
+}
+
+/** On load: the newest kept step acquisition and verify capture, each on its own frame. */
+async function loadKeptAcquisitions() {
+  const doc = await optional(api.frames());
+  if (!doc || !doc.frames.length) return loadAcquisition(); // none yet, or a daemon that keeps no frames
+  const newest = {};
+  for (const f of doc.frames) if (!(f.for in newest)) newest[f.for] = f.sequence; // newest first
+  await Promise.all(Object.entries(newest).map(([kind, seq]) => loadAcquisition(kind, seq, "last")));
 }
 
 /** The parts table and gui.acquisition follow the acquisition on screen. */
@@ -200,7 +217,7 @@ async function loadAll() {
       if (info.jog_speed_max) jog.setLimit(info.jog_speed_max);
       if (info.robot) geom = geometryFrom(info.robot);
     }),
-    loadLibrary(), loadPoints(), loadCycles(), loadAcquisition(), loadPlan(), calib.load(),
+    loadLibrary(), loadPoints(), loadCycles(), loadKeptAcquisitions(), loadPlan(), calib.load(),
   ];
   const results = await Promise.allSettled(tasks);
   for (const r of results) if (r.status === "rejected" && !r.reason?.sessionExpired && r.reason?.status !== 0) showError(r.reason);
@@ -303,7 +320,10 @@ const link = new LiveLink(api, {
     if (!statusTimer) statusTimer = setTimeout(applyStatus, 250);
   },
   onEvent(kind, data) {
-    if (kind === "acquisition") loadAcquisition(data && data.for === "verify" ? "verify" : "acquire").catch(showError);
+    if (kind === "acquisition") {
+      loadAcquisition(data && data.for === "verify" ? "verify" : "acquire", Number.isInteger(data && data.sequence) ? data.sequence : null)
+        .catch(showError);
+    }
     else if (kind === "plan") loadPlan().catch(showError);
     else if (kind === "cycle") loadCycles().catch(showError);
     else if (kind === "points") loadPoints().catch(showError);
