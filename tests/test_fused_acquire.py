@@ -156,12 +156,17 @@ def test_focus_decides_the_focus_parts_in_full_and_the_rest_by_contour(setup):
     root, lib_dir, scene = setup
     acquirer = Acquirer(load_library(lib_dir), "fused", model=root / "model.npz")
     full, focused = acquirer(scene.image), acquirer(scene.image, focus=("tab_knurl", "wedge"))
-    assert [p.centroid_px for p in focused.parts] == [p.centroid_px for p in full.parts]
-    by_label = {p.label: (f, p) for f, p in zip(full.parts, focused.parts)}
+    assert len(focused.parts) == len(full.parts) == 5
+    by_label = {}
+    for p in focused.parts:  # the regions that are not focus parts are measured coarsely: nearest centroid
+        f = min(full.parts, key=lambda f: math.dist(f.centroid_px, p.centroid_px))
+        assert math.dist(f.centroid_px, p.centroid_px) < 0.5
+        by_label[p.label] = (f, p)
     assert set(by_label) == set(KNOWN) | {None}
     for label in ("tab_knurl", "wedge"):
         f, p = by_label[label]
-        assert (p.label, p.angle_deg, p.flipped, p.scale, p.flags) == (f.label, f.angle_deg, f.flipped, f.scale, f.flags)
+        assert (p.label, p.centroid_px, p.angle_deg, p.flipped, p.scale, p.flags) == \
+            (f.label, f.centroid_px, f.angle_deg, f.flipped, f.scale, f.flags)
         assert p.angle_deg is not None and p.candidates == ()
     f, p = by_label["tab_anodised"]  # the same contour as tab_knurl: decided by appearance
     assert p.label == "tab_anodised" and "contour_only" not in p.flags

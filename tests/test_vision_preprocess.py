@@ -115,3 +115,33 @@ def test_strong_light_gradient_that_saturates_the_table_still_segments():
     assert len(regions) == 6
     for region, d, t in _match(regions, scene.truth):
         assert d < 0.5 and region.area_px == pytest.approx(t.area_px, rel=0.04)
+
+
+@pytest.mark.parametrize("seed", [1, 2])
+def test_precise_picks_the_regions_measured_in_full_the_rest_stay_coarse(seed):
+    """segment(precise=...): the chosen regions are exactly those of a full segmentation; the others
+    come from the binary mask: centroid within half a pixel of the truth, radius not below it."""
+    from controller.vision.preprocess import shoelace
+
+    rng = np.random.default_rng(seed)
+    scene = render_scene(random_placements(rng, 6, flip_probability=0.5), noise_sigma=2.0, seed=seed)
+    full = segment(scene.image)
+    seen = []
+
+    def precise(coarse):
+        seen.append(len(coarse))
+        return [i % 2 == 0 for i in range(len(coarse))]
+
+    mixed = segment(scene.image, precise=precise)
+    assert seen == [6] and len(mixed) == 6
+    kept = [r for r in mixed if r.coverage.dtype == np.float32 and np.any((r.coverage > 0) & (r.coverage < 1))]
+    assert len(kept) == 3  # the soft coverage has fractional edge pixels; a coarse one is 0/1
+    for r in kept:
+        (same,) = [f for f in full if f.bbox == r.bbox]
+        assert same.centroid_px == r.centroid_px and np.array_equal(same.contour_px, r.contour_px)
+    for r, d, t in _match([r for r in mixed if r not in kept], scene.truth):
+        if d > 1.0:
+            continue  # a truth matched to a region measured in full, not to this coarse one
+        assert d < 0.5 and r.radius_px >= t.radius_px - 0.5
+        assert t.area_px <= r.area_px < 1.2 * t.area_px and r.flags == ()  # edge pixels count whole
+        assert shoelace(r.contour_px) < 0  # counter-clockwise on screen, like a full region's

@@ -171,7 +171,14 @@ def make_batch_recogniser(library, *, model=None, **_options):
                 out.append(Recognition(names[i] if i >= 0 else None, s, dict(zip(names, (1.0 - row).tolist()))))
         return out
 
+    def precise_for(focus: "tuple[str, ...]"):
+        """For segment(precise=...): a coarse region needs its full measurement when its contour
+        shortlist holds a focus part (coarse contours keep the true part within 2.8x of the best)."""
+        wanted = [names.index(n) for n in focus if n in names]
+        return lambda regions: contour_shortlist(fd_distance_matrix(regions, fd_matrix))[:, wanted].any(axis=1)
+
     recognise_all.focusable = True
+    recognise_all.precise_for = precise_for
     return recognise_all
 
 

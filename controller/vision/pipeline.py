@@ -13,9 +13,11 @@ The pose is estimated only for regions labelled a focus part; a fused
 recogniser then runs its appearance model only on regions whose contour
 could be a focus part, and labels the others by contour alone: flag
 "contour_only", with ``candidates`` (the parts that contour did not tell
-apart; an obstacle's height should be the tallest of them). Focus parts are
-labelled as without focus; other labelled regions have no pose (angle_deg,
-scale None). ``options`` go to the recogniser's
+apart; an obstacle's height should be the tallest of them); those regions
+are not measured to sub-pixel precision either (preprocess.coarse_region:
+centroid and radius from the binary mask, within about half a pixel). Focus
+parts are labelled and posed as without focus; other labelled regions have
+no pose (angle_deg, scale None). ``options`` go to the recogniser's
 ``make_recogniser`` (e.g. ``model`` = an SVM model path for svm/fused).
 
 A region becomes an unknown obstacle (label None, no pose) when the
@@ -155,10 +157,12 @@ class Acquirer:
         cylinder only; see the module docstring)."""
         t0 = time.perf_counter()
         gray = check_image(image, name)
-        regions = segment(gray, name=name)
         if focus is not None and getattr(self._recognise_all, "focusable", False):
+            # only regions that could be a focus part are measured to sub-pixel precision
+            regions = segment(gray, name=name, precise=self._recognise_all.precise_for(tuple(focus)))
             recs = self._recognise_all(regions, gray, focus=tuple(focus))
         else:
+            regions = segment(gray, name=name)
             recs = self._recognise_all(regions, gray)
         labelled = [(region, rec, *self._label(region, rec)) for region, rec in zip(regions, recs)]
         posed = lambda label: label is not None and (focus is None or label in focus)  # noqa: E731

@@ -18,11 +18,17 @@ each pixel covered by the part, from the raw gray levels between the local
 part and background levels, holes filled), from which the area centroid and
 area are measured to sub-pixel accuracy, and a sub-pixel outer contour (the
 0.5 iso-line of the coverage, traced at 1/4 px).
+
+``segment(gray, precise=pred)`` measures only the regions ``pred`` wants
+that way; the others stay coarse (``coarse_region``: binary coverage, the
+pixel-centre contour, the binary centroid and area), which is enough for an
+obstacle's cylinder and costs a fraction (no soft coverage, no 4x contour).
 """
 from __future__ import annotations
 
 import functools
 from dataclasses import dataclass, field
+from typing import Callable, Sequence
 
 import cv2
 import numpy as np
@@ -254,7 +260,6 @@ def _silhouettes(component: np.ndarray, min_area_px: float) -> list[np.ndarray]:
 def _measure(gray: np.ndarray, fg: np.ndarray, filled: np.ndarray, x0: int, y0: int, background: Background,
              image_shape: tuple[int, int], min_area_px: float) -> Region | None:
     """A Region from one filled silhouette (crop at x0, y0), or None when its soft area is too small."""
-    h, w = image_shape
     ch, cw = filled.shape
     cov = _soft_coverage(gray, fg, filled, x0, y0, background)
     m = cv2.moments(cov)
@@ -266,14 +271,41 @@ def _measure(gray: np.ndarray, fg: np.ndarray, filled: np.ndarray, x0: int, y0: 
     pcx, pcy = x0 + mb["m10"] / mb["m00"], y0 + mb["m01"] / mb["m00"]
     contour = _subpixel_contour(cov) + (x0, y0)
     radius = float(np.hypot(contour[:, 0] - cx, contour[:, 1] - cy).max())
+    return Region((x0, y0, cw, ch), filled.astype(bool), cov, contour, (cx, cy), area, radius, (pcx, pcy),
+                  _flags(filled, x0, y0, image_shape, area))
+
+
+def _flags(filled: np.ndarray, x0: int, y0: int, image_shape: tuple[int, int], area: float) -> tuple[str, ...]:
+    """"touches_border" and "touching_parts" of a filled silhouette (crop at x0, y0) of ``area`` px."""
+    h, w = image_shape
     flags = []
     bx, by, bw, bh = cv2.boundingRect(filled)
     if y0 + by == 0 or x0 + bx == 0 or y0 + by + bh == h or x0 + bx + bw == w:
         flags.append("touches_border")
     if _looks_merged(filled, area):
         flags.append("touching_parts")
-    return Region((x0, y0, cw, ch), filled.astype(bool), cov, contour, (cx, cy), area, radius, (pcx, pcy),
-                  tuple(flags))
+    return tuple(flags)
+
+
+def coarse_region(filled: np.ndarray, x0: int, y0: int, image_shape: tuple[int, int],
+                  min_area_px: float) -> Region | None:
+    """A Region from one filled silhouette's pixels alone (crop at x0, y0), or None below min_area:
+    coverage = the binary mask, contour = its outer pixel centres (counter-clockwise on screen),
+    centroid and area of the mask; radius + 0.5 px (the pixel-centre contour lies inside the edge)."""
+    ch, cw = filled.shape
+    mb = cv2.moments(filled, binaryImage=True)
+    area = float(mb["m00"])
+    if area < min_area_px:
+        return None
+    cx, cy = x0 + mb["m10"] / area, y0 + mb["m01"] / area
+    contours, _ = cv2.findContours(filled, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    line = max(contours, key=len).reshape(-1, 2).astype(np.float64)
+    if shoelace(line) > 0:  # clockwise on screen (y down)
+        line = line[::-1].copy()
+    contour = line + (x0, y0)
+    radius = float(np.hypot(contour[:, 0] - cx, contour[:, 1] - cy).max()) + 0.5
+    return Region((x0, y0, cw, ch), filled.astype(bool), filled.astype(np.float32), contour, (cx, cy), area,
+                  radius, (cx, cy), _flags(filled, x0, y0, image_shape, area))
 
 
 def neck_ratio(region: Region) -> float:
@@ -297,13 +329,15 @@ def neck_ratio(region: Region) -> float:
     return float(line.min() / min(dt[y0, x0], dt[y1, x1]))
 
 
-def segment(gray: np.ndarray, *, min_area_px: float = 60.0, name: str = "image") -> list[Region]:
-    """Regions of the image, largest first. Raises ImageError for a non-image or a uniform image."""
+def segment(gray: np.ndarray, *, min_area_px: float = 60.0, name: str = "image",
+            precise: Callable[[list[Region]], Sequence[bool]] | None = None) -> list[Region]:
+    """Regions of the image, largest first. Raises ImageError for a non-image or a uniform image.
+    ``precise``: given all regions' ``coarse_region``, which to measure in full (default: all)."""
     gray = check_image(gray, name)
     h, w = gray.shape
     fg, background = foreground_mask(gray, name)
     contours, _ = cv2.findContours(fg, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
-    regions = []
+    regions, pieces = [], []
     pad = 4
     for c in contours:
         if len(c) < 4 or cv2.contourArea(c) < min_area_px:
@@ -314,9 +348,17 @@ def segment(gray: np.ndarray, *, min_area_px: float = 60.0, name: str = "image")
         # morphology per filled component crop: cheaper than on the whole image, same use
         component = np.zeros((y1 - y0, x1 - x0), np.uint8)
         cv2.drawContours(component, [c], -1, 1, thickness=cv2.FILLED, offset=(-x0, -y0))
-        for filled in _silhouettes(component, min_area_px):
+        pieces += [(filled, x0, y0, x1, y1) for filled in _silhouettes(component, min_area_px)]
+    if precise is None:
+        wanted = [(piece, None) for piece in pieces]
+    else:  # coarse regions first, then the wanted ones measured in full (one call: a batch)
+        coarse = [(piece, coarse_region(piece[0], piece[1], piece[2], (h, w), min_area_px)) for piece in pieces]
+        coarse = [(piece, r) for piece, r in coarse if r is not None]
+        wanted = [(piece, None if full else r) for (piece, r), full in zip(coarse, precise([r for _, r in coarse]))]
+    for (filled, x0, y0, x1, y1), region in wanted:
+        if region is None:
             region = _measure(gray[y0:y1, x0:x1], fg[y0:y1, x0:x1], filled, x0, y0, background, (h, w), min_area_px)
-            if region is not None:
-                regions.append(region)
+        if region is not None:
+            regions.append(region)
     regions.sort(key=lambda r: -r.area_px)
     return regions
