@@ -22,7 +22,12 @@ Two more studies on the same kind of workspaces:
   (both trained on rotated samples);
 - unknown objects: a library without UNKNOWN_PARTS (their model trained
   too) sees all 14 parts; known parts must be recognised, the others get
-  label null (the SVM alone cannot reject them).
+  label null (the SVM alone cannot reject them);
+- focus (the cell's form, ``Acquirer(...)(image, focus=(A, B))``): per
+  workspace three random pairs (A, B); A and B must be found, labelled and
+  posed as without focus, no other region taken for A or B, every other
+  part's true name among its contour-only candidates; thread CPU per
+  workspace with and without focus.
 
 The SVM is trained in-process from the library (seed --seed) unless --model is given.
 """
@@ -168,6 +173,47 @@ def unknown_study(library, seed: int, n_workspaces: int, flip: float, background
         print(f"  {m:6s} known parts recognised {sum(hits)}/{len(hits)} ({100 * np.mean(hits):.2f} %), "
               f"unknown rejected {sum(rejected)}/{len(rejected)} ({100 * np.mean(rejected):.1f} %)"
               + (f"; unknowns taken for {', '.join(wrong)}" if wrong else ""))
+
+
+def focus_study(library, model, n_workspaces: int, seed: int, flip: float, background: str) -> None:
+    """fused with focus=(A, B) against fused without, on the same workspaces (see the module docstring)."""
+    from tqdm import tqdm
+
+    acquirer = Acquirer(library, "fused", "fft", model=model)
+    rng = np.random.default_rng(seed)
+    n = dict(targets=0, found=0, same_pose=0, others=0, false_target=0, in_candidates=0, label_only=0)
+    cpu = {"without": [], "with": []}
+    for scene in tqdm(workspaces(library.names, n_workspaces, seed, flip, background), total=n_workspaces,
+                      desc="focus workspaces", unit="ws"):
+        for _ in range(3):
+            focus = tuple(rng.choice(library.names, 2, replace=False).tolist())
+            with Clock() as c:
+                full = acquirer(scene.image)
+            cpu["without"].append(c.cpu_ms)
+            with Clock() as c:
+                part = acquirer(scene.image, focus=focus)
+            cpu["with"].append(c.cpu_ms)
+            found = match_truth([p.centroid_px for p in part.parts], scene.truth)
+            found_full = match_truth([p.centroid_px for p in full.parts], scene.truth)
+            for truth, i, j in zip(scene.truth, found, found_full):
+                p = part.parts[i] if i is not None else None
+                f = full.parts[j] if j is not None else None
+                if truth.label in focus:
+                    n["targets"] += 1
+                    n["found"] += p is not None and p.label == truth.label
+                    n["same_pose"] += p is not None and f is not None and \
+                        (p.label, p.centroid_px, p.angle_deg, p.flipped) == (f.label, f.centroid_px, f.angle_deg, f.flipped)
+                else:
+                    n["others"] += 1
+                    n["false_target"] += p is not None and p.label in focus
+                    n["in_candidates"] += p is not None and (p.label == truth.label or truth.label in p.candidates)
+                    n["label_only"] += p is not None and p.label == truth.label
+    print(f"\nfocus (the cell's form: fused with focus=(A, B)), {n_workspaces} workspaces x 3 random pairs:")
+    print(f"  A/B found {n['found']}/{n['targets']}, measured and posed as without focus {n['same_pose']}/{n['targets']}; "
+          f"other parts taken for A or B {n['false_target']}/{n['others']}; true part among the contour-only "
+          f"candidates {n['in_candidates']}/{n['others']} (the label alone {n['label_only']})")
+    for k, v in cpu.items():
+        print(f"  thread CPU per workspace {k:7s} focus: {figures(v)}")
 
 
 def figures(values_ms: list[float]) -> str:
@@ -334,6 +380,8 @@ def main(argv: list[str] | None = None) -> int:
                     help="workspaces of the crop-orientation comparison (0: skip it)")
     ap.add_argument("--unknown-workspaces", type=int, default=20,
                     help="workspaces of the unknown-object study (0: skip it)")
+    ap.add_argument("--focus-workspaces", type=int, default=20,
+                    help="workspaces of the focus study, the cell's form (0: skip it)")
     args = ap.parse_args(argv)
     library = load_library(args.library)
     t = time.perf_counter()
@@ -354,6 +402,8 @@ def main(argv: list[str] | None = None) -> int:
     print(f"\nwrote {args.out / 'recognition_counts.png'}, recognition_counts_texture.png and confusion_<method>.png")
     if args.orientation_workspaces > 0:
         orientation_study(library, args.seed, args.orientation_workspaces, args.flip, args.background)
+    if args.focus_workspaces > 0:
+        focus_study(library, model, args.focus_workspaces, args.seed + 13, args.flip, args.background)
     if args.unknown_workspaces > 0:
         import tempfile
 
