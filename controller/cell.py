@@ -65,6 +65,7 @@ from controller.cycle import (CycleContext, StepError, build_scene, find_part, g
 from controller.errors import CellFault, UserError
 from controller.motion import JOG_ACC, cartesian_jog_rows, joint_jog_rows, ramp, rows_at
 from controller.services import Motion
+from drivers.cia402.realtime import demote_current_thread, promote_current_thread
 from drivers.interfaces import DriverError, Frame, LifecycleState
 
 log = logging.getLogger("deltacell.cell")
@@ -78,6 +79,9 @@ _CHUNK_S = 0.05  # setpoints are streamed in chunks of this many seconds ...
 _LOOKAHEAD_S = 0.2  # ... keeping this much queued: a stall of the process shorter than it starves nothing
 _PAUSE_RAMP_S = 0.25  # pause/resume ramp of the path rate
 _AT_START_DEG = 0.05  # closer than this to a motion's first row: no approach move needed
+#: SCHED_FIFO priority of the cycle worker from the capture to the first setpoint streamed (image ->
+#: motion), below every thread of the bus path and of the sim host (drivers.cia402.realtime)
+DECISION_PRIORITY = 10
 _JOG_JOINT_ACC = 200.0  # deg/s^2 for joint and yaw hold-to-run jogs
 _CYCLE_STATES = frozenset({CellState.CAPTURE, CellState.ACQUIRE, CellState.PLAN, CellState.EXECUTE,
                            CellState.GRIP, CellState.RELEASE, CellState.VERIFY})
@@ -138,6 +142,7 @@ class CellController:
         self._jog: _JogLease | None = None
         self._first_setpoint_at: float | None = None  # monotonic s: the current step's motion start
         self._gc_held = False  # the worker disabled the cyclic GC until the motion starts
+        self._promoted: int | None = None  # the thread running image -> motion at DECISION_PRIORITY
         self._holding = threading.Event()  # the chuck holds a part (vacuum must stay up)
         #: called with (Motion, scene dict) for every plan made (run --plots, benches)
         self.plan_listeners: list = []
@@ -1201,18 +1206,27 @@ class CellController:
 
         The cyclic garbage collector is held off from the capture to the first setpoint
         streamed: a collection stops every thread of the process (tens of ms on a loaded
-        machine) and is better spent while the axes follow the queued setpoints."""
+        machine) and is better spent while the axes follow the queued setpoints. In that
+        window the worker also runs under SCHED_FIFO at DECISION_PRIORITY (where permitted):
+        ahead of every normal process, behind the bus path, so image -> motion does not wait
+        for the machine's other work."""
         self._gc_held = gc.isenabled()
         gc.disable()
+        if promote_current_thread(DECISION_PRIORITY):
+            self._promoted = threading.get_ident()
         try:
             return self._step(step, method, ctx)
         finally:
             self._release_gc()
 
     def _release_gc(self) -> None:
+        """The motion started (or the step ended): cyclic GC back on, the worker back to normal priority."""
         if self._gc_held:
             self._gc_held = False
             gc.enable()
+        if self._promoted is not None and self._promoted == threading.get_ident():
+            self._promoted = None
+            demote_current_thread()
 
     def _step(self, step: dict, method: str, ctx: CycleContext) -> dict:
         pick_label, place_label = step["pick"], step["place"]

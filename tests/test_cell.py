@@ -541,3 +541,58 @@ def test_tiny_jog_steps_move_exactly(cell):
         ctl.jog("joint", 0, delta)
         assert ctl.state is CellState.IDLE
     assert ctl.backend.bus.read().axes[0].position_deg == pytest.approx(1e-9, abs=1e-12)
+
+
+def _may_run_fifo() -> bool:
+    import os
+    import threading
+
+    ok = []
+
+    def probe():
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(1))
+            ok.append(True)
+        except (AttributeError, PermissionError, OSError):
+            pass
+
+    t = threading.Thread(target=probe)
+    t.start()
+    t.join()
+    return bool(ok)
+
+
+@pytest.mark.skipif(not _may_run_fifo(), reason="SCHED_FIFO not permitted here")
+def test_image_to_motion_runs_under_sched_fifo_until_the_motion_starts(tmp_path):
+    """Capture to first setpoint: the worker at DECISION_PRIORITY with the GC held off; the verify
+    acquisition after the motion at normal priority with the GC back on."""
+    import dataclasses
+    import gc
+    import os
+
+    from controller.cell import DECISION_PRIORITY
+
+    world = cf.World({"a": (-300.0, 100.0, 10.0), "b": (300.0, -100.0, 40.0)})
+    fake = cf.fake_services(world)
+    seen = []
+
+    def acquire(image, targets, method):
+        seen.append(("acquire", os.sched_getscheduler(0), os.sched_getparam(0).sched_priority, gc.isenabled()))
+        return fake.acquire(image, targets, method)
+
+    def plan(scene):
+        seen.append(("plan", os.sched_getscheduler(0), os.sched_getparam(0).sched_priority, gc.isenabled()))
+        return fake.plan_pick_place(scene)
+
+    ctl = CellController(_config(), cf.fake_backend(world), Store(tmp_path / "s.db"),
+                         services=dataclasses.replace(fake, acquire=acquire, plan_pick_place=plan))
+    try:
+        ctl.calibrate(cf.identity_calibration_rows())
+        ctl.power_on()
+        ctl.start(cycles=1)
+        assert ctl.wait(30) is CellState.IDLE, ctl.status()
+        assert ctl.recent_cycles(1)[0]["ok"] is True
+    finally:
+        ctl.shutdown()
+    fifo = (os.SCHED_FIFO, DECISION_PRIORITY, False)
+    assert seen == [("acquire", *fifo), ("plan", *fifo), ("acquire", os.SCHED_OTHER, 0, True)]

@@ -30,6 +30,15 @@ def promote_current_thread(priority: int) -> bool:
         return False
 
 
+def demote_current_thread() -> bool:
+    """Return the calling thread to normal scheduling (SCHED_OTHER); False where that fails."""
+    try:
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+        return True
+    except (AttributeError, PermissionError, OSError):
+        return False
+
+
 def _libc() -> ctypes.CDLL | None:
     name = ctypes.util.find_library("c")
     try:
