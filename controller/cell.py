@@ -1340,10 +1340,14 @@ def build_cell(config: CellFileConfig, store, *, sim: bool, config_path: Path | 
     """The controller with its devices, built in the order that keeps the bus safe: vision and
     planning first — loading them, or an SVM model (for [cell].method, the tasks' methods and
     ``methods``), is heavy and would starve a running bus loop past the drives' heartbeat
-    timeout — then the backend (its bus thread starts), then the controller."""
+    timeout — then the backend (its bus thread starts), then the controller. Before any of
+    it, glibc's malloc arenas are bounded (controller.malloc_arenas: the threads the process
+    keeps starting fragmented one arena each and grew its RSS)."""
     from controller.backend import build_backend
+    from controller.malloc_arenas import limit_malloc_arenas
     from controller.services import default_services
 
+    limit_malloc_arenas()
     services = default_services(config, methods)
     backend = build_backend(config, sim=sim)
     try:

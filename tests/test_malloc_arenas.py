@@ -1,0 +1,62 @@
+"""controller.malloc_arenas: the controller's process keeps to a few glibc malloc arenas."""
+import os
+import platform
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from controller.malloc_arenas import limit_malloc_arenas
+
+ROOT = Path(__file__).resolve().parents[1]
+
+# 8 threads alive at once, each allocating; then glibc's own report of its arenas (<heap nr=...>)
+PROBE = r"""
+import ctypes, os, sys, tempfile, threading
+from controller.malloc_arenas import limit_malloc_arenas
+print("limited" if (sys.argv[1] == "limit" and limit_malloc_arenas(2)) else "default")
+go, ready = threading.Event(), threading.Barrier(9)
+def work():
+    keep = [bytearray(4096) for _ in range(200)]
+    ready.wait()
+    go.wait()
+threads = [threading.Thread(target=work) for _ in range(8)]
+for t in threads: t.start()
+ready.wait()
+libc = ctypes.CDLL("libc.so.6")
+libc.fopen.restype = ctypes.c_void_p
+path = tempfile.mktemp()
+f = libc.fopen(path.encode(), b"w")
+libc.malloc_info(0, ctypes.c_void_p(f))
+libc.fclose(ctypes.c_void_p(f))
+go.set()
+for t in threads: t.join()
+print(open(path).read().count("<heap nr="))
+os.unlink(path)
+"""
+
+
+def _arenas(mode: str) -> tuple[str, int]:
+    env = {k: v for k, v in os.environ.items() if k != "MALLOC_ARENA_MAX"}
+    env["PYTHONPATH"] = str(ROOT)
+    out = subprocess.run([sys.executable, "-c", PROBE, mode], capture_output=True, text=True, env=env,
+                         timeout=60, check=True).stdout.split()
+    return out[0], int(out[1])
+
+
+@pytest.mark.skipif(platform.libc_ver()[0] != "glibc", reason="glibc malloc only")
+def test_threads_share_two_arenas_once_limited():
+    mode, limited = _arenas("limit")
+    assert mode == "limited" and limited <= 2
+    assert _arenas("default")[1] > 2  # the probe does make arenas without the bound
+
+
+def test_the_operator_setting_wins(monkeypatch):
+    monkeypatch.setenv("MALLOC_ARENA_MAX", "4")
+    assert limit_malloc_arenas() is False
+
+
+def test_at_least_one_arena():
+    with pytest.raises(ValueError, match="at least 1"):
+        limit_malloc_arenas(0)
