@@ -112,7 +112,8 @@ def run_cycle(page) -> list[float]:
         page.execute_script("document.querySelector('input[name=\"method\"][value=\"fd\"]').click()")
         wait_for(page, "!document.querySelector('#btn-start').disabled", what="start usable")
         click(page, "#btn-start")
-        wait_for(page, "window.__gui.status.state !== 'IDLE'", what="started")
+        # every state the page was told of: a cycle of the stand-in cell (2 s) can end between two polls
+        wait_for(page, "window.__gui.seen.has('EXECUTE') || window.__gui.seen.has('FAULT')", timeout=60, what="started")
         st = wait_for(page, "['IDLE', 'FAULT', 'ESTOP'].includes(window.__gui.status.state) && window.__gui.status.state",
                       timeout=120, what="cycle end")
         if st == "IDLE":
@@ -154,8 +155,29 @@ def measure_animation(page, seconds: float) -> dict:
     time.sleep(0.3)  # let the observers deliver the last entries
     return page.execute_script(
         "const f = window.__gui.playback.frames; const s = window.__gui.scene;"
-        "return {intervals: f.intervals, at: f.at, work: f.work, perf: window.__perf,"
+        "return {intervals: f.intervals, at: f.at, work: f.work, drew: f.drew, perf: window.__perf,"
         " pixels: s ? s.renderer.domElement.width * s.renderer.domElement.height : null, resizes: s ? s.resizes || 0 : null};")
+
+
+CONTROL_JS = """
+const done = arguments[arguments.length - 1];
+const out = []; let last = null; const t0 = performance.now();
+function f(now) { if (last !== null) out.push(now - last); last = now;
+  if (now - t0 < arguments[0] * 1000) requestAnimationFrame(f); else done(out); }
+requestAnimationFrame(f);
+"""
+
+
+def measure_control(page, seconds: float) -> list[float]:
+    """rAF intervals (ms) of an empty page in the same browser: what the machine alone imposes now."""
+    page.get("data:text/html,<title>control</title><p>control")
+    return page.execute_async_script(CONTROL_JS.replace("arguments[0]", str(float(seconds))))
+
+
+def view_intervals(anim: dict) -> list[float]:
+    """Intervals (ms) between the frames that drew the 3D view (the view's own pace)."""
+    at = [t for t, drew in zip(anim["at"], anim.get("drew") or []) if drew]
+    return list(np.diff(at)) if len(at) > 1 else []
 
 
 def long_frames(anim: dict, limit_ms: float = 50.0) -> list[dict]:
@@ -250,6 +272,7 @@ def main() -> int:
         gaps = run_cycle(page)
         anim = measure_animation(page, args.seconds)
         frames = anim["intervals"]
+        control = measure_control(page, min(args.seconds, 5.0))
     finally:
         page.quit()
         if served is not None:
@@ -266,6 +289,11 @@ def main() -> int:
     print(f"live status rate during a cycle: {rate:.1f} updates/s  target >= 10")
     print(figures("animation frame interval", frames, "ms", "every frame <= 50 ms"))
     print(f"animation frames over 50 ms: {int(np.sum(np.asarray(frames) > 50))} of {len(frames)}")
+    views = view_intervals(anim)
+    print(figures("3D view: interval between frames that drew it", views, "ms")
+          + f"; over 50 ms: {int(np.sum(np.asarray(views) > 50))}")
+    print(figures("control, an empty page right after (the machine's own jitter)", control, "ms")
+          + f"; over 50 ms: {int(np.sum(np.asarray(control) > 50))} of {len(control)}")
     report_long_frames(anim)
     plot(load_ms, live_ms, gaps, frames, OUT / "gui.png")
     print(f"wrote {OUT / 'gui.png'}")

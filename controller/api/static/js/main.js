@@ -392,8 +392,8 @@ function frame(now) {
   applyStatus();
   const playing = playback.frame(now);
   if (playing && scene) gui.lastFrameAt = now;
-  if (scene) scene.renderIfNeeded(now);
-  if (playing) playback.frames.worked(performance.now() - began);
+  const drew = scene ? scene.renderIfNeeded(now) : false;
+  if (playing) playback.frames.worked(performance.now() - began, drew);
   requestAnimationFrame(frame);
 }
 

@@ -3,22 +3,27 @@
 // the time between animation frames (for bench/gui.py).
 import { indexAt } from "./trajectory.js";
 
-/** Frame intervals (ms) kept for the smoothness figures, with each frame's rAF time and the
- * page's own work in it (ms spent in the frame callback), so bench/gui.py can tell a long
- * frame the page caused from one the browser or the machine did. */
+/** Frame intervals (ms) kept for the smoothness figures, with each frame's rAF time, the
+ * page's own work in it (ms spent in the frame callback) and whether it drew the 3D view, so
+ * bench/gui.py can tell a long frame the page caused from one the browser or the machine did,
+ * and report the 3D view's own pace. */
 export class FrameStats {
   constructor(size = 4000) { this.size = size; this.reset(); }
   tick(now) {
     if (this.last !== null) {
       this.intervals.push(now - this.last);
       this.at.push(now);
-      if (this.intervals.length > this.size) { this.intervals.shift(); this.at.shift(); this.work.shift(); }
+      if (this.intervals.length > this.size) {
+        this.intervals.shift(); this.at.shift(); this.work.shift(); this.drew.shift();
+      }
     }
     this.last = now;
   }
-  /** The page's work (ms) in the frame last ticked. */
-  worked(ms) { if (this.at.length > this.work.length) this.work.push(ms); }
-  reset() { this.intervals = []; this.at = []; this.work = []; this.last = null; }
+  /** The page's work (ms) in the frame last ticked, and whether it drew the 3D view. */
+  worked(ms, drew = false) {
+    if (this.at.length > this.work.length) { this.work.push(ms); this.drew.push(drew); }
+  }
+  reset() { this.intervals = []; this.at = []; this.work = []; this.drew = []; this.last = null; }
 }
 
 export class Playback {

@@ -11,6 +11,23 @@ const Y_AXIS = new THREE.Vector3(0, 1, 0);
 /** Most pixels the 3D view draws (software WebGL's cost grows with them): ~ 640 x 470. */
 const MAX_PIXELS = 300000;
 
+/** Fewest ms between two 3D frames on software WebGL: each frame there costs 15-30 ms of CPU in the
+ * GPU process (SwiftShader, mostly fixed per frame: halving the pixels saves a third), so at the
+ * display rate the page misses every other vsync and any contention makes a frame over 50 ms; at
+ * 30 Hz the view keeps a steady pace and the page (joint cursor, status) its 60 Hz. */
+const SOFTWARE_MIN_FRAME_MS = 30;
+
+/** True when the context renders in software (SwiftShader, llvmpipe): every frame costs CPU. */
+export function softwareWebGL(gl) {
+  try {
+    const info = gl.getExtension("WEBGL_debug_renderer_info");
+    const name = info ? gl.getParameter(info.UNMASKED_RENDERER_WEBGL) : gl.getParameter(gl.RENDERER);
+    return /swiftshader|llvmpipe|softpipe|software/i.test(String(name));
+  } catch {
+    return false;
+  }
+}
+
 /** True when this browser can make a WebGL context. */
 export function webglAvailable() {
   try {
@@ -67,6 +84,8 @@ export class Scene3D {
     this.renderer = new THREE.WebGLRenderer({ antialias: false });
     this.renderer.setPixelRatio(Math.min(window.devicePixelRatio || 1, 2)); // resize() caps it to MAX_PIXELS
     container.append(this.renderer.domElement);
+    this.software = softwareWebGL(this.renderer.getContext());
+    this.minFrameMs = this.software ? SOFTWARE_MIN_FRAME_MS : 0;
     this.scene = new THREE.Scene();
     this.scene.background = new THREE.Color(0xf4f6f8);
     this.camera = new THREE.PerspectiveCamera(40, 1, 10, 50000);
@@ -110,9 +129,12 @@ export class Scene3D {
     this.requestRender();
   }
 
-  /** Render if anything changed; returns true when a frame was drawn. */
+  /** Render if anything changed and the last 3D frame is at least minFrameMs old (else a later
+   * animation frame draws it); returns true when a frame was drawn. */
   renderIfNeeded(now = performance.now()) {
     if (!this.needsRender) return false;
+    // 4 ms slack: a display-rate frame arrives 16.7 +- a few ms after the last one
+    if (this.lastRenderAt !== undefined && now - this.lastRenderAt < this.minFrameMs - 4) return false;
     this.needsRender = false;
     this.adaptResolution(now);
     this.renderer.render(this.scene, this.camera);
@@ -128,8 +150,9 @@ export class Scene3D {
 
   /**
    * Dynamic resolution while frames come back to back (an animation): software WebGL's cost
-   * grows with the pixels drawn, so when frames arrive slower than ~40 fps the view renders
-   * fewer pixels (down to half), and goes back up when they are fast again. Every change
+   * grows with the pixels drawn, so when 3D frames arrive 1.5x slower than their pace (16.7 ms,
+   * or minFrameMs) the view renders fewer pixels (down to half), and goes back up when they
+   * keep the pace again. Every change
    * reallocates the drawing buffer (itself a slow frame), so it changes in two steps at most
    * and at most once every 2 s; `resizes` counts the changes (bench/gui.py reports it).
    */
@@ -142,14 +165,15 @@ export class Scene3D {
     const best = this.bestRatio();
     const ratio = this.renderer.getPixelRatio();
     let next = ratio;
-    if (this.frameMs > 25 && ratio > best * 0.5 + 1e-3) next = Math.max(best * 0.5, ratio - best * 0.25);
-    else if (this.frameMs < 18 && ratio < best - 1e-3) next = Math.min(best, ratio + best * 0.25);
+    const pace = Math.max(1000 / 60, this.minFrameMs + 1000 / 120); // 16.7 ms, or ~ two display frames
+    if (this.frameMs > 1.5 * pace && ratio > best * 0.5 + 1e-3) next = Math.max(best * 0.5, ratio - best * 0.25);
+    else if (this.frameMs < 1.08 * pace && ratio < best - 1e-3) next = Math.min(best, ratio + best * 0.25);
     if (Math.abs(next - ratio) > 1e-3) {
       this.renderer.setPixelRatio(next);
       this.renderer.setSize(this.container.clientWidth || 400, this.container.clientHeight || 300, false);
       this.resizedAt = now;
       this.resizes = (this.resizes || 0) + 1;
-      this.frameMs = 20; // give the new size a few frames before judging it
+      this.frameMs = 1.2 * pace; // give the new size a few frames before judging it
     }
   }
 
