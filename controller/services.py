@@ -165,8 +165,22 @@ def default_services(config: CellFileConfig, methods: tuple[str, ...] = ()) -> S
         return draw_overlay(gray, obj) if obj is not None else image
 
     for method in dict.fromkeys((cell.method, *(t.method for t in cell.tasks if t.method), *methods)):
-        acquirer(method)
+        _warm_up(acquirer(method), library)
     heights = {p.name: float(p.height_mm) for p in library.parts}
     grips = {p.name: (float(p.grip_offset_mm[0]), float(p.grip_offset_mm[1])) for p in library.parts}
     return Services(acquire=acquire, plan_pick_place=plan_pick_place, plan_move=plan_move, fk=fk,
                     ik=ik, part_heights=heights, overlay=overlay, grip_offsets=grips)
+
+
+def _warm_up(acquirer: Any, library: Any) -> None:
+    """One focused and one unfocused acquisition of a library reference image, now: the first
+    acquisition pays lazy imports and caches (threadpoolctl's BLAS inspection, ...), ~20 ms CPU
+    measured, which would otherwise land on the first step's image -> motion."""
+    from controller.errors import UserError
+
+    part = library.parts[0]
+    for focus in ((part.name,), ()):
+        try:
+            acquirer(part.image, "warm-up", focus=focus)
+        except UserError:  # a reference image the pipeline refuses: the first step pays instead
+            pass

@@ -57,3 +57,26 @@ def test_a_missing_recogniser_module_is_refused(library, monkeypatch):
     monkeypatch.setitem(recognition.METHOD_MODULES, "svm", "controller.vision.no_such_module")
     with pytest.raises(UserError, match="--method svm: not available"):
         Acquirer(library, method="svm")
+
+
+def test_services_warm_each_acquirer_up_before_the_first_step(monkeypatch):
+    """default_services acquires a reference image focused and unfocused with every acquirer it
+    builds, so the first step's image -> motion does not pay the first call's lazy set-up."""
+    from controller.config import parse_config
+    from controller.services import default_services
+    from controller.vision import pipeline
+
+    calls = []
+    real = pipeline.Acquirer.__call__
+
+    def spy(self, image, name="image", focus=None):
+        calls.append((self.method, name, focus))
+        return real(self, image, name, focus=focus)
+
+    monkeypatch.setattr(pipeline.Acquirer, "__call__", spy)
+    services = default_services(parse_config({"cell": {"method": "fd"}}))
+    first = load_library(CONFIG_DIR / "parts").parts[0].name
+    assert calls == [("fd", "warm-up", (first,)), ("fd", "warm-up", ())]
+    scene = render_scene(random_placements(np.random.default_rng(3), 3), seed=3)
+    out = services.acquire(scene.image, (), "fd")
+    assert len(out["parts"]) == 3 and calls[-1] == ("fd", "frame", ())
