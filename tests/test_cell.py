@@ -175,7 +175,8 @@ def test_grip_not_confirmed_is_fault(cell):
     assert ctl.world.parts["a"]["x"] == -300.0
 
 
-def test_vacuum_loss_in_transfer_is_fault(cell):
+def _lose_vacuum_in_transfer(cell):
+    """A cell whose part lost its vacuum while carried (FAULT latched)."""
     ctl = cell()
     ctl.power_on()
     ctl.start()
@@ -185,6 +186,11 @@ def test_vacuum_loss_in_transfer_is_fault(cell):
     time.sleep(0.05)
     ctl.backend.chuck.lose_vacuum()
     _wait_state(ctl, {CellState.FAULT})
+    return ctl
+
+
+def test_vacuum_loss_in_transfer_is_fault(cell):
+    ctl = _lose_vacuum_in_transfer(cell)
     assert ctl.status()["fault"]["kind"] == "vacuum_loss"
     assert ctl.backend.chuck.commanded == "grip"  # kept commanded while latched
 
@@ -192,14 +198,7 @@ def test_vacuum_loss_in_transfer_is_fault(cell):
 def test_power_on_after_a_vacuum_loss_releases_the_grip_left_on(cell):
     """The grip stays commanded through the latch and the reset; the part is gone, so power on
     switches the vacuum off (a grip command to a chuck still sucking on nothing is no new grip)."""
-    ctl = cell()
-    ctl.power_on()
-    ctl.start()
-    deadline = time.monotonic() + 20
-    while ctl.world.held is None and time.monotonic() < deadline:
-        time.sleep(0.002)
-    ctl.backend.chuck.lose_vacuum()
-    _wait_state(ctl, {CellState.FAULT})
+    ctl = _lose_vacuum_in_transfer(cell)
     ctl.wait(10)
     ctl.reset()
     assert ctl.backend.chuck.commanded == "grip"  # nothing commands a DISABLED cell's chuck
