@@ -273,7 +273,15 @@ def main() -> int:
     else:
         sim = start_sim_drives(config)
         print(f"drives: in this process on {config.can.interface} {config.can.channel}")
-    bus = open_motion_bus(config)
+    try:
+        bus = open_motion_bus(config)
+    except BaseException:  # the drive process (or thread) must not outlive a bench that did not start
+        if sim is not None:
+            sim.close()
+        if proc is not None:
+            proc.terminate()
+            proc.wait(timeout=10)
+        raise
     print(f"bus loop: {type(bus).__name__} ({'its own process' if args.loop == 'process' else 'a thread here'})")
     if args.pin_bus is not None:
         print(f"bus process threads pinned to CPU {args.pin_bus}: {pin_process(bus._proc.pid, args.pin_bus)}")
