@@ -209,7 +209,10 @@ def soak(cycles: int, fault_rate: float, seed: int, config_path: Path | None, st
                     rec["drill"] = _drill_record(drill(cell, random_fault(rng, len(cell.config.axes))))
                     pending_recovery = True
                 else:
-                    row = run_cycle(cell)
+                    try:
+                        row = run_cycle(cell)
+                    except Exception as exc:  # noqa: BLE001 - reported as a failed cycle; the run goes on
+                        row = {"id": None, "outcome": "error", "ok": False, "fault": f"{type(exc).__name__}: {exc}"}
                     rec["cycle"] = {"id": row["id"], "outcome": row["outcome"], "ok": row["ok"],
                                     "fault": row.get("fault")}
                     rec["recovered"] = pending_recovery and row["outcome"] == "done"

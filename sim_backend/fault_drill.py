@@ -259,7 +259,10 @@ def _phase_reached(cell: DrillCell, phase: str) -> bool:
 
 def run_cycle(cell: DrillCell, timeout_s: float = 120.0) -> dict:
     """One fault-free assembly cycle from DISABLED or IDLE on a table laid out anew; returns
-    the store's cycle log row (plus ``fault``: the latched fault's kind and text, if any)."""
+    the store's cycle log row (plus ``fault``: the latched fault's kind and text, if any).
+    A cycle the cell cannot start (power on failed, or a fault latched in HOMING) is a row
+    with ``id`` None and the reason; the next cycle's recover() clears the latch."""
+    from controller.cell_states import StateError
     from controller.errors import CellFault
 
     ctl = cell.ctl
@@ -271,7 +274,12 @@ def run_cycle(cell: DrillCell, timeout_s: float = 120.0) -> dict:
             ctl.power_on()
         except CellFault as exc:  # latched FAULT: the next cycle's recover() clears it
             return {"id": None, "outcome": "power_on_failed", "ok": False, "fault": str(exc)}
-    cid = ctl.start(cycles=1)["cycle_id"]
+    try:
+        cid = ctl.start(cycles=1)["cycle_id"]
+    except StateError as exc:  # a fault latched after power on returned (e.g. in HOMING)
+        fault = ctl.status()["fault"]
+        return {"id": None, "outcome": "start_refused", "ok": False,
+                "fault": str(exc) if fault is None else f"{fault['kind']}: {fault['text']}"}
     _wait(lambda: not ctl.busy(), timeout_s, 0.02)
     row = next(c for c in ctl.recent_cycles(5) if c["id"] == cid)
     fault = ctl.status()["fault"]

@@ -41,3 +41,38 @@ def test_every_drill_before_a_cycle_is_checked_for_recovery(tmp_path):
     assert by["emcy"]["recovery_checked"] == 0  # a spoiled drill injected nothing
     assert s["faults_recovery_checked"] == 3 and s["faults_recovered"] == 2
     assert s["recovery_failures"] == ["cycle 2 after vacuum_loss: fault grip: grip not confirmed"]
+
+
+class _FaultAfterPowerOn:
+    """A controller whose power on returns but a fault latches in HOMING right after."""
+
+    class _State:
+        value = "DISABLED"
+
+    def __init__(self):
+        self.state = self._State()
+        self.started = False
+
+    def power_on(self):
+        self.state.value = "FAULT"
+
+    def start(self, cycles=1):
+        from controller.cell_states import StateError
+
+        raise StateError("'start' is not allowed in state FAULT; the FAULT latch is cleared only by reset")
+
+    def status(self):
+        return {"fault": {"kind": "bus", "text": "axis q2 (node 3): heartbeat lost (none for 501 ms)"}}
+
+
+def test_a_cycle_that_cannot_start_is_a_failed_row_not_a_crash():
+    from types import SimpleNamespace
+
+    from sim_backend.fault_drill import run_cycle
+
+    laid_out = []
+    cell = SimpleNamespace(ctl=_FaultAfterPowerOn(), sim=SimpleNamespace(prepare_cycle=laid_out.append))
+    row = run_cycle(cell)
+    assert laid_out == [0]
+    assert row["id"] is None and row["ok"] is False and row["outcome"] == "start_refused"
+    assert "heartbeat lost" in row["fault"]
