@@ -205,6 +205,19 @@ def test_each_acquisition_is_drawn_on_the_frame_it_was_made_from(browser, served
              what="a live frame")
     assert browser.find_element("css selector", "#camera-img").get_attribute("data-sequence") == ""
     assert browser.find_element("css selector", "#camera-overlay").get_attribute("data-parts") == "0"
+    # out of sight, the live view fetches no frames; back in sight, it does again
+    browser.execute_script("document.querySelector('#camera').style.transform = 'translateY(-9000px)'")
+    wait_for(browser, "window.__gui.cameraInSight() === false && !window.__gui.camera.loading",
+             what="camera out of sight, no frame in flight")
+    fetched = served.cell.live_frames
+    time.sleep(2.5)  # a live frame a second while in sight
+    assert served.cell.live_frames == fetched
+    browser.execute_script("document.querySelector('#camera').style.transform = ''")
+    wait_for(browser, "window.__gui.cameraInSight()", what="camera in sight")
+    deadline = time.monotonic() + 10
+    while served.cell.live_frames == fetched and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert served.cell.live_frames > fetched
 
     # a page opened later finds both again, each on its kept frame
     open_page(browser, served.new_login_url())

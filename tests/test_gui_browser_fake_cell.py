@@ -177,6 +177,7 @@ class FakeGuiCell(FakeCell):
         self._plan: FakePlan | None = None
         self._captures = itertools.count(1)  # the fake camera's capture sequence (live frames count too)
         self.published: list[tuple[str, int]] = []  # (for, frame sequence) of every acquisition
+        self.live_frames = 0  # GET /api/camera.png answered
         self._cycle_id = 0
         self._log: list[dict] = []
         self._jogging: dict | None = None
@@ -355,6 +356,7 @@ class FakeGuiCell(FakeCell):
 
     def camera_png(self, overlay: bool = True) -> bytes:
         next(self._captures)  # a live frame is a capture too
+        self.live_frames += 1
         return render_frame(placed=self._placed)
 
     def shutdown(self) -> None:

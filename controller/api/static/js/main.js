@@ -59,10 +59,15 @@ gui.camera = camera;
 /** States in which the camera is active (the backend is powered). */
 const CAMERA_OFF = new Set(["DISABLED", "HOMING", "FAULT", "ESTOP"]);
 let liveFrameAt = 0;
+// the camera panel scrolled out of sight fetches and decodes no live frames
+let cameraInSight = true;
+new IntersectionObserver((entries) => { cameraInSight = entries[entries.length - 1].isIntersecting; })
+  .observe($("#camera"));
+gui.cameraInSight = () => cameraInSight;
 setInterval(() => { // live frames only when shown: once a second, every 3 s while the animation plays
   const st = gui.status && gui.status.state;
   const now = performance.now();
-  if (camera.view === "live" && link.link === LINK.LIVE && st && !CAMERA_OFF.has(st) && !document.hidden
+  if (camera.view === "live" && cameraInSight && link.link === LINK.LIVE && st && !CAMERA_OFF.has(st) && !document.hidden
       && now - liveFrameAt >= (playback.playing ? 2950 : 950)) {
     liveFrameAt = now;
     camera.showFrame(api.cameraUrl(Date.now()));
