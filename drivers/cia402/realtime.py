@@ -89,7 +89,7 @@ class CycleTimer:
     (counted in ``missed``, the grid kept), and the loop goes on with the next due time.
     """
 
-    def __init__(self, period_s: float, spin_s: float = 0.0004, absolute_sleep: bool = True) -> None:
+    def __init__(self, period_s: float, spin_s: float = 0.0001, absolute_sleep: bool = True) -> None:
         self.period_s, self.spin_s = period_s, spin_s
         self.missed = 0
         self.deadline = time.monotonic()  # the grid: the next wait() is due one period after it
