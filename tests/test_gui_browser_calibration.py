@@ -118,7 +118,9 @@ def test_calibration_controls_say_why_while_the_cell_is_busy(browser, served):
     open_page(browser, served.new_login_url())
     take_control_and_power_on(browser)
     served.cell._sm.fire(Event.START)  # a cycle that stays in CAPTURE (no worker runs it)
+    # the controls follow the status within a frame: wait for the state's reason, not just any one
     reason = wait_for(browser, "window.__gui.status.state === 'CAPTURE' && "
+                               "(document.querySelector('#btn-calibrate').dataset.reason || '').includes('CAPTURE') && "
                                "document.querySelector('#btn-calibrate').dataset.reason", what="the busy reason")
     assert reason == "needs one of DISABLED, IDLE, FAULT, ESTOP; the cell is in CAPTURE"
     assert text(browser, "#calib-reason") == f"Calibrate: {reason}"

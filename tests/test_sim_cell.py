@@ -43,7 +43,10 @@ def _config(tmp_path):
 
 
 def test_two_cells_at_once_each_on_a_bus_of_its_own(tmp_path):
+    # two cells' real-time processes want ~2.6 of this machine's 2 cores: the test is about the
+    # buses being apart, so the heartbeat consumers get slack (10 periods) against starvation
     config = _config(tmp_path)
+    config = config.model_copy(update={"can": config.can.model_copy(update={"heartbeat_timeout_factor": 10.0})})
     a = SimCell(config)  # a leftover of the other would make node 1..4 boot twice: a node-id conflict
     try:
         b = SimCell(config)
