@@ -496,20 +496,11 @@ class DriveEmulator:
             if "tpdo_frozen" not in self._faults:
                 self._send_tpdos()
 
-    def tick(self, behind: bool = False) -> None:
-        """Called every few ms by the host: the heartbeat consumer, and stopping when SYNC has gone.
-
-        ``behind``: frames are waiting to be received. A real drive's CAN controller takes every
-        frame the moment it is on the bus; this emulator takes them when its process gets a
-        core, so while frames wait, the master's heartbeat and SYNC are late only here, not on
-        the bus: the watchdogs decide at the next tick after the emulator has caught up
-        (before, a process held off a core for tens of ms tripped a spurious heartbeat EMCY, or
-        held the motor while SYNCs queued, which then showed as a following error)."""
+    def tick(self) -> None:
+        """Called every few ms by the host: the heartbeat consumer, and stopping when SYNC has gone."""
         with self._lock:
             now = time.monotonic()
             self._produce_heartbeat(now)
-            if behind and "bus_off" not in self._faults:
-                return
             lost = [n for n, limit in self._consumers.items()
                     if n in self._heard and now - self._heard[n] > limit]
             if "bus_off" in self._faults and self._consumers:

@@ -7,7 +7,6 @@ driver (``drivers.cia402.open_motion_bus``) then talks to them as to drives.
 """
 from __future__ import annotations
 
-import select
 import threading
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -49,12 +48,9 @@ class SimDrives:
 
     def _run(self) -> None:
         promote_current_thread(EMULATOR_PRIORITY)
-        fd = _receive_fd(self.network.bus)
         while not self._stop.wait(TICK_S):
-            # frames waiting in the socket: the bus is not silent, this process is behind it
-            behind = fd is not None and bool(select.select([fd], [], [], 0)[0])
             for emulator in self.emulators.values():
-                emulator.tick(behind=behind)
+                emulator.tick()
 
     def start(self) -> None:
         for emulator in self.emulators.values():
@@ -79,16 +75,6 @@ class SimDrives:
 
     def __exit__(self, *exc) -> None:
         self.close()
-
-
-def _receive_fd(bus) -> int | None:
-    """The file descriptor frames arrive on (udp_multicast, socketcan); None for the in-process
-    virtual bus, whose frames are handed over at once."""
-    try:
-        fd = bus.fileno()
-    except (NotImplementedError, AttributeError, OSError):
-        return None
-    return fd if isinstance(fd, int) and fd >= 0 else None
 
 
 def motor_params_for(config, axis_index: int) -> MotorParams:

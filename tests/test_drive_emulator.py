@@ -88,28 +88,6 @@ def test_drive_watches_the_master_heartbeat_and_reacts_per_0x6007(drive):
     assert emulator.drive_state in (DriveState.QUICK_STOP_ACTIVE, DriveState.SWITCH_ON_DISABLED)
 
 
-def test_the_master_heartbeat_is_not_lost_while_frames_wait_to_be_received():
-    # the emulator's process may be held off a core while frames queue in its socket: the
-    # master's heartbeat is late only here, not on the bus, so the consumer waits to catch up
-    config = sim_config(1)
-    with start_sim_drives(config, start=False) as sim, \
-            raw_master(config, 1, config.resolve(config.axes[0].eds)) as (network, node):
-        emulator = sim["a0"]
-        emulator.start()  # no tick thread: the test ticks the watchdogs itself
-        node.sdo[0x1016][1].raw = 127 << 16 | 60  # watch node 127, 60 ms
-        node.sdo[0x6007].raw = 1  # fault
-        received = []
-        node.emcy.add_callback(received.append)
-        network.send_message(0x77F, b"\x05")  # one heartbeat starts the consumer
-        threading.Event().wait(0.15)  # then none for longer than the consumer time
-        emulator.tick(behind=True)
-        threading.Event().wait(0.05)
-        assert not received and emulator.drive_state != DriveState.FAULT
-        emulator.tick()
-        assert wait_for(lambda: any(e.code == 0x8130 for e in received))
-        assert emulator.drive_state == DriveState.FAULT
-
-
 @pytest.mark.skipif(not TECHNOSOFT.is_file(), reason="vendor EDS not present")
 def test_homing_mode6_on_an_eds_that_lists_it():
     config = sim_config(1, eds=TECHNOSOFT)
