@@ -130,12 +130,17 @@ def test_calibration_controls_say_why_while_the_cell_is_busy(browser, served):
     assert tcp_reason == "needs state IDLE (the TCP standing on the mark); the cell is in CAPTURE"
 
 
-def test_camera_views_name_the_frame_they_show(browser, served):
+def run_one_cycle_from_the_page(browser, served) -> None:
+    """Load the page, take control, power on, start, and wait for the cycle's verify capture."""
     open_page(browser, served.url)
     take_control_and_power_on(browser)
     click(browser, "#btn-start")
     wait_for(browser, "window.__gui.status.state === 'IDLE' && window.__gui.camera.snaps.verify", timeout=15,
              what="cycle done with a verify capture")
+
+
+def test_camera_views_name_the_frame_they_show(browser, served):
+    run_one_cycle_from_the_page(browser, served)
     badge = wait_for(browser, "document.querySelector('#camera-badge').textContent.startsWith('ACQUISITION') && "
                               "document.querySelector('#camera-badge').textContent", what="acquisition badge")
     assert "cycle #1 step 1/1 (bracket → plate2)" in badge
@@ -179,11 +184,7 @@ def shows_frame(browser, view: str, sequence: int) -> str:
 
 
 def test_each_acquisition_is_drawn_on_the_frame_it_was_made_from(browser, served):
-    open_page(browser, served.url)
-    take_control_and_power_on(browser)
-    click(browser, "#btn-start")
-    wait_for(browser, "window.__gui.status.state === 'IDLE' && window.__gui.camera.snaps.verify", timeout=15,
-             what="cycle done with a verify capture")
+    run_one_cycle_from_the_page(browser, served)
     (_, acq_seq), (_, ver_seq) = served.cell.published
     assert served.cell.published == [("acquire", acq_seq), ("verify", ver_seq)] and ver_seq > acq_seq
 
