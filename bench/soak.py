@@ -30,12 +30,14 @@ from __future__ import annotations
 
 import argparse
 import collections
+import ctypes
 import gc
 import json
 import os
 import random
 import sys
 import tempfile
+import threading
 import time
 import tracemalloc
 from pathlib import Path
@@ -64,6 +66,57 @@ def rss_mb(pid: int | str = "self") -> float:
     except (OSError, ValueError, IndexError):
         return 0.0
     return pages * os.sysconf("SC_PAGE_SIZE") / 1e6
+
+
+class _MallInfo2(ctypes.Structure):
+    _fields_ = [(n, ctypes.c_size_t) for n in ("arena", "ordblks", "smblks", "hblks", "hblkhd", "usmblks",
+                                               "fsmblks", "uordblks", "fordblks", "keepcost")]
+
+
+def malloc_mb() -> dict | None:
+    """glibc malloc's own view of this process (MB): in use, free but kept, mmapped; None
+    without glibc >= 2.33. Tells native growth that is fragmentation (free grows) from a leak."""
+    try:
+        fn = ctypes.CDLL(None).mallinfo2
+    except (OSError, AttributeError):
+        return None
+    fn.restype = _MallInfo2
+    m = fn()
+    return {"in_use": round(m.uordblks / 1e6, 2), "free": round(m.fordblks / 1e6, 2),
+            "mmapped": round(m.hblkhd / 1e6, 2)}
+
+
+def rss_by_mapping_mb(pid: int | str = "self") -> dict[str, float]:
+    """This process's RSS (MB) by kind of mapping, from /proc/PID/smaps: the main malloc heap,
+    other malloc arenas (heaps aligned to their 64 MB reservation), other anonymous memory (pymalloc's arenas,
+    mmapped buffers), files (code, libraries), stacks. Shows which allocator grows."""
+    kinds: collections.Counter = collections.Counter()
+    kind = "anon"
+    try:
+        with open(f"/proc/{pid}/smaps") as f:
+            for line in f:
+                head = line.split(maxsplit=6)
+                if "-" in head[0] and len(head) >= 5 and ":" in head[3]:  # a mapping's first line
+                    lo, hi = (int(x, 16) for x in head[0].split("-"))
+                    name = head[5].strip() if len(head) > 5 else ""
+                    kind = ("heap" if name == "[heap]" else "stack" if name.startswith("[stack") else
+                            "file" if name.startswith("/") else "other" if name else
+                            "arena" if lo % (64 << 20) == 0 else "anon")  # glibc aligns arena heaps
+                elif head[0] == "Rss:":
+                    kinds[kind] += int(head[1])
+    except (OSError, ValueError, IndexError):
+        return {}
+    return {k: round(v / 1e3, 2) for k, v in sorted(kinds.items())}
+
+
+def sqlite_mb() -> float | None:
+    """Memory SQLite holds in this process (MB: page caches, statements); None if unknown."""
+    try:
+        lib = ctypes.CDLL("libsqlite3.so.0")
+    except OSError:
+        return None
+    lib.sqlite3_memory_used.restype = ctypes.c_int64
+    return round(lib.sqlite3_memory_used() / 1e6, 2)
 
 
 def descendants(pid: int | str = "self") -> list[int]:
@@ -206,7 +259,11 @@ def soak(cycles: int, fault_rate: float, seed: int, config_path: Path | None, st
             for i in tqdm(range(cycles), desc="soak", unit="cycle", disable=not progress):
                 rec: dict = {"i": i}
                 if rng.random() < fault_rate:
-                    rec["drill"] = _drill_record(drill(cell, random_fault(rng, len(cell.config.axes))))
+                    spec = random_fault(rng, len(cell.config.axes))
+                    try:
+                        rec["drill"] = _drill_record(drill(cell, spec))
+                    except Exception as exc:  # noqa: BLE001 - a drill that broke is spoiled; the run goes on
+                        rec["drill"] = {"kind": spec.kind, "error": f"{type(exc).__name__}: {exc}", "problems": []}
                     pending_recovery = True
                 else:
                     try:
@@ -225,6 +282,10 @@ def soak(cycles: int, fault_rate: float, seed: int, config_path: Path | None, st
                 rec["rss_mb"] = round(rss_mb(), 2)
                 rec["children_rss_mb"] = round(sum(rss_mb(p) for p in descendants()), 2)
                 rec["tracemalloc_mb"] = round(tracemalloc.get_traced_memory()[0] / 1e6, 3)
+                rec["malloc_mb"] = malloc_mb()
+                rec["sqlite_mb"] = sqlite_mb()
+                rec["rss_by_mapping_mb"] = rss_by_mapping_mb()
+                rec["threads"] = threading.active_count()
                 jf.write(json.dumps(rec) + "\n")
                 jf.flush()
                 del rec
@@ -325,6 +386,7 @@ def summarize(journal: Path, meta: dict, world: dict | None, state_dir: Path, fi
         "assembly_failures": [f"{c['id']}: {c['outcome']} {c.get('fault') or ''}".strip()
                               for c in cycle_rows if not (c["outcome"] == "done" and c["ok"])],
         "drills": len(drills), "drills_spoiled": [d["error"] for d in drills if d["error"]],
+        "drill_recovery_errors": [d["recovery_error"] for d in drills if d.get("recovery_error")][:20],
         "faults_injected": len(ran), "faults_detected": len(detected),
         "faults_correct_reaction": len(ran) - len(bad), "faults_recovery_checked": sum(checked_kinds.values()),
         "faults_recovered": sum(recovered_kinds.values()), "recovery_failures": recovery_failures[:20],

@@ -63,6 +63,7 @@ from controller.config import AssemblyStep, CellFileConfig
 from controller.cycle import (CycleContext, StepError, build_scene, find_part, grip_edges, robot_parts,
                               verify_placement)
 from controller.errors import CellFault, UserError
+from controller.malloc_arenas import trim_free_memory
 from controller.motion import JOG_ACC, cartesian_jog_rows, joint_jog_rows, ramp, rows_at
 from controller.services import Motion
 from drivers.cia402.realtime import demote_current_thread, promote_current_thread
@@ -1192,6 +1193,7 @@ class CellController:
                 ok = outcome == "done" and all(r.get("ok") for r in records)
                 self.store.end_cycle(cycle_id, outcome, ok, records, faults,
                                      {"duration_s": time.time() - started, "method": method})
+                trim_free_memory()
                 if outcome == "done":
                     self._counters["cycles_done"] += 1
                 self._publish({"type": "cycle", "data": {"id": cycle_id, "outcome": outcome, "ok": ok,

@@ -14,13 +14,38 @@ process of its own.
 from __future__ import annotations
 
 import ctypes
-import ctypes.util
+import functools
 import os
 
 #: mallopt's M_ARENA_MAX (glibc malloc.h)
 _M_ARENA_MAX = -8
 #: the controller's default bound (MALLOC_ARENA_MAX in the environment takes precedence)
 ARENAS = 2
+
+
+@functools.lru_cache(maxsize=1)
+def _glibc() -> ctypes.CDLL | None:
+    """The process's libc as a ctypes library when it is glibc, else None (the symbols already
+    loaded: no ``find_library``, which runs ldconfig in a subprocess)."""
+    try:
+        libc = ctypes.CDLL(None)
+    except OSError:
+        return None
+    return libc if hasattr(libc, "gnu_get_libc_version") else None
+
+
+def trim_free_memory() -> bool:
+    """Hand malloc's free pages back to the system (glibc malloc_trim(0): every arena, the
+    middle of the heap too). A cycle's large temporaries (images, paths: MBs) leave free
+    chunks between live ones that malloc keeps; the soak saw the RSS step up by ~2.5 MB with
+    malloc's free bytes growing by as much and its in-use bytes flat. Called when a cycle
+    ends, off the image -> motion path (it walks the arenas: ~1 ms). False without glibc."""
+    libc = _glibc()
+    if libc is None:
+        return False
+    libc.malloc_trim.argtypes, libc.malloc_trim.restype = (ctypes.c_size_t,), ctypes.c_int
+    libc.malloc_trim(0)
+    return True
 
 
 def limit_malloc_arenas(n: int = ARENAS) -> bool:
@@ -31,13 +56,9 @@ def limit_malloc_arenas(n: int = ARENAS) -> bool:
         raise ValueError(f"malloc arenas: need at least 1, got {n}")
     if os.environ.get("MALLOC_ARENA_MAX"):
         return False
-    name = ctypes.util.find_library("c")
-    try:
-        libc = ctypes.CDLL(name)
-        mallopt = libc.mallopt
-    except (OSError, AttributeError, TypeError):
+    libc = _glibc()  # mallopt exists elsewhere with other options
+    if libc is None:
         return False
-    if not hasattr(libc, "gnu_get_libc_version"):  # mallopt exists elsewhere with other options
-        return False
+    mallopt = libc.mallopt
     mallopt.argtypes, mallopt.restype = (ctypes.c_int, ctypes.c_int), ctypes.c_int
     return mallopt(_M_ARENA_MAX, int(n)) == 1

@@ -82,6 +82,7 @@ class DrillResult:
     heartbeat_period_s: float
     error: str | None = None  # the drill itself could not run as meant
     latched_in: str | None = None  # the cell state the fault was detected in
+    recovery_error: str | None = None  # the operator's clearing after the drill failed (the next one retries)
 
     @property
     def detected(self) -> bool:
@@ -294,7 +295,7 @@ def recover(cell: DrillCell) -> str | None:
     ctl, sim = cell.ctl, cell.sim
     ctl.wait(10.0)
     sim.clear_faults()
-    sim.restore()  # the operator takes the part out of the tool, then resets
+    _restore(sim, attempts=1)  # the operator takes the part out of the tool, then resets
     reset_state = None
     if ctl.state.value in ("FAULT", "ESTOP"):
         for _ in range(20):  # a drive's heartbeat or the chuck port may take a moment to come back
@@ -306,8 +307,27 @@ def recover(cell: DrillCell) -> str | None:
     elif ctl.state.value == "IDLE":
         ctl.power_off()
     ctl.wait(10.0)
-    sim.restore()  # again: a chuck that was gone could release only after the reset
+    _restore(sim, attempts=10, must=True)  # again: a chuck that was gone can release only after the reset
     return reset_state
+
+
+def _restore(sim, attempts: int, must: bool = False) -> bool:
+    """``sim.restore()``, tried ``attempts`` times 0.2 s apart while the chuck refuses (a port
+    that is coming back, a chuck latched by the drill). False if it never took; with ``must``
+    the last DriverError is raised instead."""
+    from drivers.interfaces import DriverError
+
+    for attempt in range(attempts):
+        try:
+            sim.restore()
+            return True
+        except DriverError:
+            if attempt == attempts - 1:
+                if must:
+                    raise
+                return False
+            time.sleep(0.2)
+    return False
 
 
 def drill(cell: DrillCell, spec, phase_timeout_s: float = 60.0) -> DrillResult:
@@ -376,7 +396,13 @@ def _drill(cell: DrillCell, spec, phase: str, phase_timeout_s: float) -> DrillRe
         except StateError:
             refused += 1
     moved = cell.truth.travel_since(stopped_mono + 0.05) if stopped_mono is not None else 0.0
-    reset_state = recover(cell)
+    try:
+        reset_state = recover(cell)
+    except Exception as exc:  # noqa: BLE001 - the drill reports it; the next drill or cycle recovers again
+        reset_state = None
+        recovery_error = f"{type(exc).__name__}: {exc}"
+    else:
+        recovery_error = None
     rel = (lambda m: None if m is None else round(m - t0, 4))
     return DrillResult(kind=spec.kind, injected_at_s=rel(t_inj), detected_at_s=rel(detected_mono),
                        stopped_at_s=rel(stopped_mono), reaction=rec.get("reaction") if rec else None,
@@ -385,4 +411,4 @@ def _drill(cell: DrillCell, spec, phase: str, phase_timeout_s: float) -> DrillRe
                        moved_after_stop_deg=round(moved, 4), latched_after_clear=latched_after_clear,
                        motion_refused=refused == 2, plans_after_injection=plans_after,
                        reset_state=reset_state, heartbeat_period_s=hb_s, error=error,
-                       latched_in=rec.get("state") if rec else None)
+                       latched_in=rec.get("state") if rec else None, recovery_error=recovery_error)

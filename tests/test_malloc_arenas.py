@@ -60,3 +60,34 @@ def test_the_operator_setting_wins(monkeypatch):
 def test_at_least_one_arena():
     with pytest.raises(ValueError, match="at least 1"):
         limit_malloc_arenas(0)
+
+
+# 40 MB of 4 KB blocks (below the mmap threshold: on the heap), every 16th kept, the rest freed:
+# the free chunks sit between live ones, so malloc keeps their pages until trimmed
+TRIM_PROBE = r"""
+import ctypes, sys
+from controller.malloc_arenas import trim_free_memory
+libc = ctypes.CDLL(None)
+libc.malloc.restype = ctypes.c_void_p
+libc.free.argtypes = (ctypes.c_void_p,)
+def rss_mb():
+    return int(open("/proc/self/statm").read().split()[1]) * 4096 / 1e6
+blocks = [libc.malloc(4096) for _ in range(10000)]
+for b in blocks:
+    ctypes.memset(b, 1, 4096)
+for i, b in enumerate(blocks):
+    if i % 16:
+        libc.free(b)
+before = rss_mb()
+trimmed = trim_free_memory()
+print(trimmed, before - rss_mb())
+"""
+
+
+@pytest.mark.skipif(platform.libc_ver()[0] != "glibc", reason="glibc malloc only")
+def test_trim_hands_the_free_pages_between_live_blocks_back():
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    out = subprocess.run([sys.executable, "-c", TRIM_PROBE], capture_output=True, text=True, env=env,
+                         timeout=60, check=True).stdout.split()
+    assert out[0] == "True"
+    assert float(out[1]) > 20.0  # of the ~38 MB freed, most pages went back
