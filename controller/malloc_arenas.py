@@ -1,4 +1,5 @@
-"""A bound on glibc's malloc arenas for the controller's process.
+"""glibc malloc settings for the controller's long-running process: a bound on its arenas,
+a fixed mmap threshold, and trimming free pages after each cycle (the soak's memory target).
 
 glibc gives a thread its own malloc arena (up to 8 per core) when it first allocates
 while the existing ones are taken. The controller's process starts short-lived threads
@@ -21,6 +22,9 @@ import os
 _M_ARENA_MAX = -8
 #: the controller's default bound (MALLOC_ARENA_MAX in the environment takes precedence)
 ARENAS = 2
+#: mallopt's M_MMAP_THRESHOLD, and the controller's fixed value (bytes)
+_M_MMAP_THRESHOLD = -3
+MMAP_THRESHOLD = 256 * 1024
 
 
 @functools.lru_cache(maxsize=1)
@@ -62,3 +66,22 @@ def limit_malloc_arenas(n: int = ARENAS) -> bool:
     mallopt = libc.mallopt
     mallopt.argtypes, mallopt.restype = (ctypes.c_int, ctypes.c_int), ctypes.c_int
     return mallopt(_M_ARENA_MAX, int(n)) == 1
+
+
+def fix_mmap_threshold(n_bytes: int = MMAP_THRESHOLD) -> bool:
+    """Serve every allocation of ``n_bytes`` or more from its own mmap, returned to the system
+    when freed. glibc's default threshold is dynamic: it rises to the size of the largest
+    mmapped block freed (up to 32 MB), so after a cycle frees its first images and paths,
+    the next ones of that size go to the heap, between long-lived blocks, and leave holes
+    the heap keeps (the soak's RSS crept while malloc's free bytes grew). A fixed threshold
+    also fixes the trim threshold. False when not done: no glibc, or MALLOC_MMAP_THRESHOLD_
+    is set (the operator's setting wins)."""
+    if n_bytes < 0:
+        raise ValueError(f"mmap threshold: need >= 0 bytes, got {n_bytes}")
+    if os.environ.get("MALLOC_MMAP_THRESHOLD_"):
+        return False
+    libc = _glibc()
+    if libc is None:
+        return False
+    libc.mallopt.argtypes, libc.mallopt.restype = (ctypes.c_int, ctypes.c_int), ctypes.c_int
+    return libc.mallopt(_M_MMAP_THRESHOLD, int(n_bytes)) == 1

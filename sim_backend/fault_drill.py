@@ -45,6 +45,9 @@ GOOD_PLANS: dict[str, int] = {"stale_frame": 1}
 #: the cell state in which the fault must be found, where the drill aims at one capture
 LATCH_STATE: dict[str, str] = {"camera_fail": "CAPTURE", "corrupt_frame": "CAPTURE", "stale_frame": "VERIFY"}
 
+#: the cycle's states before its VERIFY capture (a fault latched in one of them came before it)
+_BEFORE_VERIFY = frozenset({"CAPTURE", "ACQUIRE", "PLAN", "EXECUTE", "GRIP", "RELEASE"})
+
 #: faults found at a capture, when nothing moves: the reaction is to hold, and nothing may be planned
 CAMERA_KINDS = frozenset({"camera_fail", "corrupt_frame", "stale_frame"})
 
@@ -90,6 +93,18 @@ class DrillResult:
 
     def to_json(self) -> dict:
         return {k: getattr(self, k) for k in self.__dataclass_fields__}
+
+
+def preempted(kind: str, latched_in: str | None, fault_text: str | None) -> str | None:
+    """Why a drill tested nothing, or None: a fault aimed at the VERIFY capture (stale_frame)
+    whose cycle latched an unrelated fault before reaching that capture — the injected fault
+    never acted, so the latch says nothing about its reaction (the unrelated fault is reported
+    with the cycle's own failures)."""
+    if LATCH_STATE.get(kind) != "VERIFY" or latched_in not in _BEFORE_VERIFY:
+        return None
+    if re.search(CAUSE[kind], fault_text or "", re.I):
+        return None
+    return f"pre-empted in {latched_in}, before the VERIFY capture it was aimed at, by: {fault_text}"
 
 
 def problems(r: DrillResult) -> list[str]:
@@ -380,6 +395,8 @@ def _drill(cell: DrillCell, spec, phase: str, phase_timeout_s: float) -> DrillRe
     rec = ctl.fault_record() if latched else None
     if rec is not None and rec["detected_mono"] < t_inj - 1e-3:
         error = f"a fault latched before the injection: {rec['kind']}: {rec['text']}"
+    elif rec is not None:
+        error = error or preempted(spec.kind, rec.get("state"), f"{rec.get('kind')}: {rec.get('text')}")
     detected_mono = rec["detected_mono"] if rec else None
     stopped_mono = cell.truth.stopped_after(detected_mono) if rec else None
     chuck_commanded = st["chuck"]["commanded"]

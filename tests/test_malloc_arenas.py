@@ -91,3 +91,42 @@ def test_trim_hands_the_free_pages_between_live_blocks_back():
                          timeout=60, check=True).stdout.split()
     assert out[0] == "True"
     assert float(out[1]) > 20.0  # of the ~38 MB freed, most pages went back
+
+
+# glibc's dynamic threshold: freeing a 4 MB mmapped block raises it to 4 MB, so the next 1 MB
+# block comes from the heap; with the threshold fixed it is mmapped (and handed back when freed)
+MMAP_PROBE = r"""
+import ctypes, sys
+from controller.malloc_arenas import fix_mmap_threshold
+class MI(ctypes.Structure):
+    _fields_ = [(n, ctypes.c_size_t) for n in ("arena", "ordblks", "smblks", "hblks", "hblkhd", "usmblks",
+                                               "fsmblks", "uordblks", "fordblks", "keepcost")]
+libc = ctypes.CDLL(None)
+libc.malloc.restype, libc.free.argtypes = ctypes.c_void_p, (ctypes.c_void_p,)
+libc.mallinfo2.restype = MI
+fixed = sys.argv[1] == "fix" and fix_mmap_threshold()
+libc.free(libc.malloc(4 << 20))
+before = libc.mallinfo2().hblks
+block = libc.malloc(1 << 20)
+print(fixed, libc.mallinfo2().hblks - before)
+"""
+
+
+@pytest.mark.skipif(platform.libc_ver()[0] != "glibc", reason="glibc malloc only")
+def test_a_fixed_mmap_threshold_keeps_large_blocks_off_the_heap():
+    env = {k: v for k, v in os.environ.items() if k != "MALLOC_MMAP_THRESHOLD_"}
+    env["PYTHONPATH"] = str(ROOT)
+
+    def probe(mode):
+        return subprocess.run([sys.executable, "-c", MMAP_PROBE, mode], capture_output=True, text=True,
+                              env=env, timeout=60, check=True).stdout.split()
+
+    assert probe("fix") == ["True", "1"]  # the 1 MB block has a mapping of its own
+    assert probe("default") == ["False", "0"]  # without: the risen threshold put it on the heap
+
+
+def test_the_operator_mmap_threshold_wins(monkeypatch):
+    from controller.malloc_arenas import fix_mmap_threshold
+
+    monkeypatch.setenv("MALLOC_MMAP_THRESHOLD_", "65536")
+    assert fix_mmap_threshold() is False

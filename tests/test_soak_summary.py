@@ -76,3 +76,13 @@ def test_a_cycle_that_cannot_start_is_a_failed_row_not_a_crash():
     assert laid_out == [0]
     assert row["id"] is None and row["ok"] is False and row["outcome"] == "start_refused"
     assert "heartbeat lost" in row["fault"]
+
+
+def test_a_verify_aimed_drill_preempted_by_an_unrelated_fault_tested_nothing():
+    from sim_backend.fault_drill import preempted
+
+    text = "bus: axis q1 (node 2): following error 3.198 deg exceeds 3 deg"
+    assert "pre-empted in EXECUTE" in preempted("stale_frame", "EXECUTE", text)
+    assert preempted("stale_frame", "VERIFY", text) is None  # at the capture: a wrong reaction, counted
+    assert preempted("stale_frame", "EXECUTE", "camera: stale frame (sequence 7 again)") is None
+    assert preempted("heartbeat_loss", "EXECUTE", text) is None  # acts at once: never pre-empted
