@@ -80,10 +80,16 @@ def main() -> int:
     print(f"  acquired -> motion  {stats(t.get('acquired_to_motion') for t in timing)}")
     print(f"  vision acquire_ms   {stats(s.get('acquire_ms') for s in steps)}")
     print(f"  planner plan_ms     {stats(s.get('plan_ms') for s in steps)}")
-    print("  the split per phase, wall (the cell thread's own CPU; the rest waited for the GIL / a core):")
+    print("  the split per phase, wall; the cell thread's own CPU; its run-queue wait (runnable, no core:"
+          " higher-priority threads had both); the rest it slept (the GIL, a lock, I/O):")
     for phase, what in PHASES:
-        cpu = f"   cpu {stats(t.get(phase + '_cpu') for t in timing)}" if phase != "to_setpoint" else ""
-        print(f"    {phase:11s} {stats(t.get(phase) for t in timing)}{cpu}   {what}")
+        print(f"    {phase:11s} {stats(t.get(phase) for t in timing)}   {what}")
+        for kind in ("cpu", "runq") if phase != "to_setpoint" else ():
+            print(f"    {'':11s} {kind:5s} {stats(t.get(f'{phase}_{kind}') for t in timing)}")
+        if phase != "to_setpoint":
+            slept = [t[phase] - t[f"{phase}_cpu"] - t[f"{phase}_runq"] for t in timing
+                     if t.get(f"{phase}_runq") is not None]
+            print(f"    {'':11s} slept {stats(slept)}")
     print("\nplacement of A on B as the world measures it (targets <= 1 mm, <= 0.5 deg):")
     pairs = sorted({(s["pick"], s["place"]) for s in steps})
     for pick, place in pairs:

@@ -44,6 +44,7 @@ from __future__ import annotations
 import gc
 import logging
 import math
+import os
 import queue
 import re
 import threading
@@ -66,7 +67,8 @@ from controller.errors import CellFault, UserError
 from controller.malloc_arenas import trim_free_memory
 from controller.motion import JOG_ACC, cartesian_jog_rows, joint_jog_rows, ramp, rows_at
 from controller.services import Motion
-from drivers.cia402.realtime import demote_current_thread, promote_current_thread
+from drivers.cia402.realtime import (demote_current_thread, demote_threads, promote_current_thread,
+                                     promote_other_threads)
 from drivers.interfaces import DriverError, Frame, LifecycleState
 
 log = logging.getLogger("deltacell.cell")
@@ -144,6 +146,7 @@ class CellController:
         self._first_setpoint_at: float | None = None  # monotonic s: the current step's motion start
         self._gc_held = False  # the worker disabled the cyclic GC until the motion starts
         self._promoted: int | None = None  # the thread running image -> motion at DECISION_PRIORITY
+        self._promoted_others: list[int] = []  # the other threads (native ids) raised with it
         self._holding = threading.Event()  # the chuck holds a part (vacuum must stay up)
         #: called with (Motion, scene dict) for every plan made (run --plots, benches)
         self.plan_listeners: list = []
@@ -774,6 +777,7 @@ class CellController:
         for listener in list(self.plan_listeners):
             listener(motion, scene)
         self._publish({"type": "plan", "data": {"duration_s": motion.duration_s,
+                                                "plan_ms": motion.summary.get("plan_ms"),
                                                 "segments": list(motion.segments)}})
 
     # ---------------------------------------------------------- faults
@@ -1211,11 +1215,15 @@ class CellController:
         machine) and is better spent while the axes follow the queued setpoints. In that
         window the worker also runs under SCHED_FIFO at DECISION_PRIORITY (where permitted):
         ahead of every normal process, behind the bus path, so image -> motion does not wait
-        for the machine's other work."""
+        for the machine's other work. The process's other threads at normal priority (the
+        monitor, the chuck poller, API threads) run at DECISION_PRIORITY in the window too:
+        the worker waits for the GIL whenever one of them holds it, and one preempted by a
+        normal process while holding it kept the worker waiting for ms (bench/cell.py: 'slept')."""
         self._gc_held = gc.isenabled()
         gc.disable()
         if promote_current_thread(DECISION_PRIORITY):
             self._promoted = threading.get_ident()
+            self._promoted_others = promote_other_threads(DECISION_PRIORITY)
         try:
             return self._step(step, method, ctx)
         finally:
@@ -1229,6 +1237,8 @@ class CellController:
         if self._promoted is not None and self._promoted == threading.get_ident():
             self._promoted = None
             demote_current_thread()
+            demote_threads(self._promoted_others, DECISION_PRIORITY)
+            self._promoted_others = []
 
     def _step(self, step: dict, method: str, ctx: CycleContext) -> dict:
         pick_label, place_label = step["pick"], step["place"]
@@ -1387,27 +1397,47 @@ def _cycle_info(cycle_id: int, index: int, of: int, steps: list[dict]) -> dict:
 
 class _StepClock:
     """Where a cycle step's image -> motion time goes: monotonic and this thread's CPU time at
-    named points, from the frame's timestamp (capture) to the first setpoint streamed."""
+    named points, from the frame's timestamp (capture) to the first setpoint streamed; and, where
+    Linux keeps scheduler statistics, the time the thread was runnable but had no core (run queue:
+    preempted by higher-priority threads). The rest of a phase's wall time the thread slept: for
+    the GIL, a lock, I/O."""
 
     def __init__(self, t_image: float) -> None:
         self.t_image = t_image
-        self._marks = [("", t_image, time.thread_time())]  # CPU before the capture returned is not ours
+        self._marks = [("", t_image, time.thread_time(), self._runq())]  # CPU before the capture returned is not ours
+
+    @staticmethod
+    def _runq() -> float | None:
+        """The calling thread's total run-queue wait (s), None without scheduler statistics."""
+        try:
+            fd = os.open("/proc/thread-self/schedstat", os.O_RDONLY)
+        except OSError:
+            return None
+        try:
+            return int(os.read(fd, 64).split()[1]) * 1e-9
+        except (OSError, IndexError, ValueError):
+            return None
+        finally:
+            os.close(fd)
 
     def mark(self, name: str) -> None:
-        self._marks.append((name, time.monotonic(), time.thread_time()))
+        self._marks.append((name, time.monotonic(), time.thread_time(), self._runq()))
 
     def timing_ms(self, t_motion: float) -> dict[str, float]:
         """image_to_motion, capture_to_acquired, acquired_to_motion, and per phase (the time since
-        the previous mark) NAME and NAME_cpu; the last phase, 'to_setpoint', ends at ``t_motion``."""
-        marks = self._marks + [("to_setpoint", t_motion, self._marks[-1][2])]
-        at = {name: t for name, t, _ in marks}
+        the previous mark) NAME, NAME_cpu and NAME_runq; the last phase, 'to_setpoint', ends at
+        ``t_motion``."""
+        marks = self._marks + [("to_setpoint", t_motion, self._marks[-1][2], None)]
+        at = {name: t for name, t, _, _ in marks}
         out = {"image_to_motion": (t_motion - self.t_image) * 1e3,
                "capture_to_acquired": (at.get("scene", t_motion) - self.t_image) * 1e3,
                "acquired_to_motion": (t_motion - at.get("scene", t_motion)) * 1e3}
-        for (_, t0, c0), (name, t1, c1) in zip(marks, marks[1:]):
+        for (_, t0, c0, r0), (name, t1, c1, r1) in zip(marks, marks[1:]):
             out[name] = (t1 - t0) * 1e3
             if name != "to_setpoint":
                 out[name + "_cpu"] = (c1 - c0) * 1e3
+            if r0 is not None and r1 is not None:
+                out[name + "_runq"] = (r1 - r0) * 1e3
         return out
 
 

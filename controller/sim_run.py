@@ -166,6 +166,7 @@ def _follow(ctl, events: queue.Queue, t0: float, timeout_s: float, progress) -> 
     """Print progress from the controller's events until the worker is done."""
     deadline = t0 + timeout_s
     last_cycle = None
+    plan: dict = {}  # the last "plan" event's data (not ctl.last_plan(): its JSON costs the worker ms)
     while True:
         done = not ctl.busy()
         try:  # once the worker is done: print what is still queued, then stop
@@ -187,13 +188,14 @@ def _follow(ctl, events: queue.Queue, t0: float, timeout_s: float, progress) -> 
                     last_cycle = cyc["index"]
                     progress(f"cycle {cyc['index'] + 1}/{cyc['of']} (id {cyc['id']})")
             if d["to"] == "EXECUTE" and d["from"] == "PLAN" and cyc:
-                plan = ctl.last_plan() or {}
                 progress(f"  t={t:6.2f} s  step {cyc['step_index'] + 1}/{cyc['steps']}: "
                          f"{cyc['pick']} -> {cyc['place']}: planned {plan.get('duration_s', 0):.2f} s "
                          f"of motion in {plan.get('plan_ms') or 0:.1f} ms")
             elif d["to"] in ("FAULT", "ESTOP"):
                 f = ctl.status()["fault"] or {}
                 progress(f"  t={t:6.2f} s  {d['to']}: {f.get('kind')}: {f.get('text')}")
+        elif item["type"] == "plan":
+            plan = item["data"]
         elif item["type"] == "log" and item["data"]["level"] == "WARNING":
             progress(f"  t={t:6.2f} s  {item['data']['message']}")
         elif item["type"] == "cycle":

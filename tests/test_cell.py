@@ -561,26 +561,21 @@ def _may_run_fifo() -> bool:
     return bool(ok)
 
 
-@pytest.mark.skipif(not _may_run_fifo(), reason="SCHED_FIFO not permitted here")
-def test_image_to_motion_runs_under_sched_fifo_until_the_motion_starts(tmp_path):
-    """Capture to first setpoint: the worker at DECISION_PRIORITY with the GC held off; the verify
-    acquisition after the motion at normal priority with the GC back on."""
+def _watched_cycle(tmp_path, watch, after=None):
+    """One fake cycle whose acquire and plan calls record ("acquire" | "plan", watch()); returns
+    (those records, the cycle's stored record, after() called before the controller shuts down)."""
     import dataclasses
-    import gc
-    import os
-
-    from controller.cell import DECISION_PRIORITY
 
     world = cf.World({"a": (-300.0, 100.0, 10.0), "b": (300.0, -100.0, 40.0)})
     fake = cf.fake_services(world)
     seen = []
 
     def acquire(image, targets, method):
-        seen.append(("acquire", os.sched_getscheduler(0), os.sched_getparam(0).sched_priority, gc.isenabled()))
+        seen.append(("acquire", watch()))
         return fake.acquire(image, targets, method)
 
     def plan(scene):
-        seen.append(("plan", os.sched_getscheduler(0), os.sched_getparam(0).sched_priority, gc.isenabled()))
+        seen.append(("plan", watch()))
         return fake.plan_pick_place(scene)
 
     ctl = CellController(_config(), cf.fake_backend(world), Store(tmp_path / "s.db"),
@@ -590,8 +585,84 @@ def test_image_to_motion_runs_under_sched_fifo_until_the_motion_starts(tmp_path)
         ctl.power_on()
         ctl.start(cycles=1)
         assert ctl.wait(30) is CellState.IDLE, ctl.status()
-        assert ctl.recent_cycles(1)[0]["ok"] is True
+        record = ctl.recent_cycles(1)[0]
+        assert record["ok"] is True
+        return seen, record, after() if after is not None else None
     finally:
         ctl.shutdown()
+
+
+@pytest.mark.skipif(not _may_run_fifo(), reason="SCHED_FIFO not permitted here")
+def test_image_to_motion_runs_under_sched_fifo_until_the_motion_starts(tmp_path):
+    """Capture to first setpoint: the worker at DECISION_PRIORITY with the GC held off; the verify
+    acquisition after the motion at normal priority with the GC back on."""
+    import gc
+    import os
+
+    from controller.cell import DECISION_PRIORITY
+
+    seen, _, _ = _watched_cycle(tmp_path, lambda: (os.sched_getscheduler(0), os.sched_getparam(0).sched_priority,
+                                                   gc.isenabled()))
     fifo = (os.SCHED_FIFO, DECISION_PRIORITY, False)
-    assert seen == [("acquire", *fifo), ("plan", *fifo), ("acquire", os.SCHED_OTHER, 0, True)]
+    assert seen == [("acquire", fifo), ("plan", fifo), ("acquire", (os.SCHED_OTHER, 0, True))]
+
+
+@pytest.mark.skipif(not _may_run_fifo(), reason="SCHED_FIFO not permitted here")
+def test_the_other_threads_run_at_the_decision_priority_in_the_window(tmp_path):
+    """While the worker decides (acquire, plan), the process's other normal threads (here the
+    monitor, the chuck poller and a bystander) run at DECISION_PRIORITY too, so one holding the
+    GIL is not held off a core by normal processes; after the motion started they are back to
+    normal scheduling, and a thread already real-time is left as it was."""
+    import os
+    import threading
+
+    from controller.cell import DECISION_PRIORITY
+
+    def policy(tid: int) -> tuple[int, int]:
+        return os.sched_getscheduler(tid) & ~os.SCHED_RESET_ON_FORK, os.sched_getparam(tid).sched_priority
+
+    stop = threading.Event()
+    ids: dict[str, int] = {}
+
+    def bystander(name: str, rt: bool) -> None:
+        if rt:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(5))
+        ids[name] = threading.get_native_id()
+        stop.wait()
+
+    for name, rt in (("normal", False), ("rt", True)):
+        threading.Thread(target=bystander, args=(name, rt), daemon=True).start()
+    while len(ids) < 2:
+        time.sleep(0.01)
+
+    def others() -> dict[str, tuple[int, int]]:
+        named = {t.name: t.native_id for t in threading.enumerate() if t.name in ("cell-monitor", "cell-chuck")}
+        return {name: policy(tid) for name, tid in {**named, **ids}.items()}
+
+    try:
+        seen, _, after = _watched_cycle(tmp_path, others, after=others)
+    finally:
+        stop.set()
+    raised, rt = (os.SCHED_FIFO, DECISION_PRIORITY), (os.SCHED_FIFO, 5)
+    window = {"cell-monitor": raised, "cell-chuck": raised, "normal": raised, "rt": rt}
+    assert seen[:2] == [("acquire", window), ("plan", window)]
+    assert seen[2] == ("acquire", {**{n: (os.SCHED_OTHER, 0) for n in window}, "rt": rt})  # the verify
+    assert after == seen[2][1]
+
+
+def test_a_step_records_where_its_image_to_motion_time_went(tmp_path):
+    """timing_ms per phase: wall, the worker's CPU and (where Linux keeps scheduler statistics)
+    its run-queue wait (read just after the clocks: a preemption between the reads lands in the
+    next phase's wall, so no sum is checked here)."""
+    import os
+
+    _, record, _ = _watched_cycle(tmp_path, lambda: None)
+    (step,) = record["steps"]
+    timing = step["timing_ms"]
+    schedstat = os.path.exists("/proc/thread-self/schedstat")
+    for phase in ("captured", "acquire", "scene", "plan", "checks", "planned"):
+        assert timing[phase] >= 0.0 and timing[phase + "_cpu"] >= 0.0
+        assert (phase + "_runq" in timing) is schedstat
+        if schedstat:
+            assert timing[phase + "_runq"] >= 0.0
+    assert timing["image_to_motion"] >= timing["acquire"] + timing["plan"]

@@ -39,6 +39,44 @@ def demote_current_thread() -> bool:
         return False
 
 
+def promote_other_threads(priority: int) -> list[int]:
+    """Run every other thread of this process that is under normal scheduling (SCHED_OTHER)
+    under SCHED_FIFO at ``priority`` (threads they start get normal scheduling); the thread ids
+    promoted, for ``demote_threads``. Threads already under a real-time policy keep it.
+
+    For a window in which the calling thread runs at ``priority`` too: a thread holding the GIL
+    runs no later than it would, instead of behind every normal process of the machine while
+    the caller waits for the GIL. Linux only ([] elsewhere, or without the right)."""
+    try:
+        tids = [int(t) for t in os.listdir("/proc/self/task")]
+        policy = os.SCHED_FIFO | os.SCHED_RESET_ON_FORK
+        me = threading.get_native_id()
+    except (AttributeError, OSError, ValueError):
+        return []
+    done = []
+    for tid in tids:
+        try:
+            if tid == me or os.sched_getscheduler(tid) != os.SCHED_OTHER:
+                continue
+            os.sched_setscheduler(tid, policy, os.sched_param(priority))
+            done.append(tid)
+        except (PermissionError, OSError):  # gone meanwhile, or not permitted
+            continue
+    return done
+
+
+def demote_threads(tids: list[int], priority: int) -> None:
+    """Return the threads ``promote_other_threads(priority)`` promoted to normal scheduling: those
+    still alive and still as it left them (not one that has set its own policy since)."""
+    for tid in tids:
+        try:
+            if (os.sched_getscheduler(tid) == os.SCHED_FIFO | os.SCHED_RESET_ON_FORK
+                    and os.sched_getparam(tid).sched_priority == priority):
+                os.sched_setscheduler(tid, os.SCHED_OTHER, os.sched_param(0))
+        except (AttributeError, PermissionError, OSError):
+            continue
+
+
 def _libc() -> ctypes.CDLL | None:
     name = ctypes.util.find_library("c")
     try:

@@ -1,0 +1,151 @@
+"""The cell's decision path in isolation: acquire and plan CPU per step, no sim cell running.
+
+    python bench/decision.py [--repeat 40] [--method fused] [--profile acquire|plan] [--dump PATH]
+                             [--compare PATH]
+
+Renders the default simulated cell's workspace (config/sim.toml, the world as it starts),
+calibrates as ``deltacell run --sim`` does (nine simulated teach points, no noise), and for
+each task step (pick A, place on B) runs what the cell worker runs between the capture and
+the first setpoint: ``Services.acquire`` (focused on A and B), robot-frame parts + the scene,
+``Services.plan_pick_place`` and the resampling to the bus period. Printed per step and phase:
+wall and thread-CPU milliseconds, median / p95 / max over ``--repeat`` calls (after 5 warm-up
+calls). ``--profile`` prints cProfile's top functions of one phase. ``--dump`` writes the
+results (labels, poses, plan arrays) to an .npz; ``--compare`` checks them against such a
+file written by another version of the code (labels equal, numbers within printed deltas).
+"""
+from __future__ import annotations
+
+import argparse
+import cProfile
+import json
+import pstats
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+from controller import calibration  # noqa: E402
+from controller.config import load_config  # noqa: E402
+from controller.cycle import build_scene, find_part, robot_parts  # noqa: E402
+from controller.services import default_services  # noqa: E402
+from controller.sim_run import sim_correspondences  # noqa: E402
+from sim_backend.sim_camera import SimCamera  # noqa: E402
+from sim_backend.world import World  # noqa: E402
+
+PHASES = ("acquire", "scene", "plan", "resample")
+
+
+def figures(v: list[float]) -> str:
+    a = np.asarray(v)
+    return f"median {np.median(a):7.3f}  p95 {np.percentile(a, 95):7.3f}  max {a.max():7.3f}"
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--config", type=Path, default=ROOT / "config" / "sim.toml")
+    ap.add_argument("--repeat", type=int, default=40)
+    ap.add_argument("--method", default=None, help="recognition method (default: [cell].method)")
+    ap.add_argument("--profile", choices=PHASES, default=None)
+    ap.add_argument("--dump", type=Path, default=None, help="write the results to this .npz")
+    ap.add_argument("--compare", type=Path, default=None, help="compare the results with this .npz")
+    args = ap.parse_args()
+
+    cfg = load_config(args.config, sim=True)
+    world = World.from_config(cfg)
+    cam = SimCamera.from_config(world, cfg)
+    cam.configure()
+    cam.activate()
+    image = cam.capture().image
+    svc = default_services(cfg)
+    cal = calibration.fit(sim_correspondences(cfg, 0.0), (cfg.camera.width_px, cfg.camera.height_px))
+    method = args.method or cfg.cell.method
+    period = cfg.robot.control_period_s
+    cell = cfg.cell
+    print(f"image {image.shape[1]}x{image.shape[0]}, method {method}, {args.repeat} calls per phase")
+
+    results: dict[str, np.ndarray] = {}
+    for step in cell.tasks:
+        targets = (step.pick, step.place)
+        state: dict = {}
+
+        def do_acquire() -> None:
+            state["acq"] = svc.acquire(image, targets, method)
+
+        def do_scene() -> None:
+            parts = robot_parts(state["acq"], cal, svc.part_heights, cell.unknown_part_height_mm, None,
+                                svc.grip_offsets)
+            a = find_part(parts, step.pick, "pick")
+            b = find_part(parts, step.place, "place", exclude=a)
+            state["scene"] = build_scene(a, b, [p for p in parts if p is not a and p is not b],
+                                         home=cell.home.model_dump(), table_z=cell.table_z,
+                                         clearance_mm=cell.clearance_mm)
+
+        def do_plan() -> None:
+            state["motion"] = svc.plan_pick_place(state["scene"])
+
+        def do_resample() -> None:
+            state["rows"] = state["motion"].resampled(period)
+
+        calls = dict(zip(PHASES, (do_acquire, do_scene, do_plan, do_resample)))
+        times = {p: ([], []) for p in PHASES}
+        for i in range(5 + args.repeat):
+            for phase, fn in calls.items():
+                t, c = time.perf_counter(), time.thread_time()
+                fn()
+                if i >= 5:
+                    times[phase][0].append((time.perf_counter() - t) * 1e3)
+                    times[phase][1].append((time.thread_time() - c) * 1e3)
+        print(f"\n{step.pick} -> {step.place}: {len(state['acq']['parts'])} regions, "
+              f"plan {state['motion'].duration_s:.3f} s")
+        for phase in PHASES:
+            wall, cpu = times[phase]
+            print(f"  {phase:9s} cpu {figures(cpu)}   wall {figures(wall)}")
+        if args.profile:
+            prof = cProfile.Profile()
+            prof.enable()
+            for _ in range(20):
+                calls[args.profile]()
+            prof.disable()
+            pstats.Stats(prof).sort_stats("tottime").print_stats(20)
+        key = f"{step.pick}-{step.place}"
+        parts = state["acq"]["parts"]
+        results[key + ":labels"] = np.array([json.dumps([p["label"], p.get("candidates", []), p["flags"]])
+                                             for p in parts])
+        results[key + ":pose"] = np.array([[*p["centroid_px"], p["angle_deg"] if p["angle_deg"] is not None
+                                            else np.nan, p["radius_px"], p["area_px"]] for p in parts], float)
+        m = state["motion"]
+        results[key + ":q"] = m.q
+        results[key + ":t"] = m.t
+        results[key + ":grip"] = m.grip.astype(float)
+    if args.dump:
+        np.savez(args.dump, **results)
+    if args.compare:
+        return compare(results, dict(np.load(args.compare)))
+    return 0
+
+
+def compare(new: dict[str, np.ndarray], old: dict[str, np.ndarray]) -> int:
+    """Print how the results differ from ``old``; 1 when labels or array shapes differ."""
+    bad = 0
+    print("\ncompared with the stored results:")
+    for key in sorted(old):
+        a, b = new.get(key), old[key]
+        if a is None or a.shape != b.shape:
+            print(f"  {key}: shape {None if a is None else a.shape} vs {b.shape}")
+            bad = 1
+        elif a.dtype.kind in "US":
+            same = bool((a == b).all())
+            print(f"  {key}: {'identical' if same else 'DIFFERENT'}")
+            bad |= not same
+        else:
+            d = np.nanmax(np.abs(a - b)) if a.size else 0.0
+            print(f"  {key}: max |delta| {d:.3g}")
+    return bad
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
