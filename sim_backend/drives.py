@@ -13,7 +13,7 @@ from pathlib import Path
 
 import canopen
 
-from drivers.cia402.can_bus import open_can_bus
+from drivers.cia402.can_bus import connect_network, open_can_bus
 from drivers.cia402.realtime import EMULATOR_PRIORITY, promote_current_thread
 from sim_backend.drive_emulator import DriveEmulator
 from sim_backend.motor_model import MotorParams
@@ -96,7 +96,7 @@ def start_sim_drives(config, eds_override: str | Path | None = None, start: bool
     bus = open_can_bus(c.interface, c.channel, c.bitrate, c.udp_port)
     network = canopen.Network(bus)
     network.NOTIFIER_CYCLE = 0.1  # the notifier's recv timeout: how long closing waits
-    network.connect()
+    connect_network(network)
     emulators: dict[str, DriveEmulator] = {}
     try:
         for i, axis in enumerate(config.axes):

@@ -1,24 +1,262 @@
-"""Opening the python-can bus a CanConfig names (virtual, udp_multicast on loopback, socketcan)."""
+"""Opening the python-can bus a CanConfig names (virtual, udp_multicast on loopback, socketcan),
+and connecting a canopen Network to it.
+
+udp_multicast is served by ``MulticastCanBus`` (python-can's udp_multicast datagrams, so plain
+python-can peers and sniffers still interoperate), whose receive path is built for the thousands
+of frames a second of a 2 ms SYNC: per wake-up it reads every datagram queued in its socket, it
+never sees its own datagrams (a kernel socket filter on its sending port, checked again here), and
+``connect_network`` feeds the frames straight to ``canopen.Network.notify`` from one thread of its
+own (``BatchNotifier``), where python-can's Notifier takes a select, a recvmsg with its timestamp
+and a checked ``can.Message`` per frame. The other interfaces keep python-can's Notifier.
+"""
 from __future__ import annotations
 
+import collections
+import ctypes
+import logging
+import select
+import socket
+import struct
+import threading
+import time
+from typing import NamedTuple
+
 import can
+import canopen
+from can.interfaces.udp_multicast.utils import pack_message
+
+try:
+    import msgpack
+except ImportError:  # python-can's udp_multicast needs it too; only that interface fails without it
+    msgpack = None
 
 from drivers.interfaces import DriverConfigError
+
+logger = logging.getLogger(__name__)
+
+DEFAULT_UDP_PORT = 43113
+MAX_DATAGRAM = 4096
+#: datagrams read per wake-up at most (the rest wait for the next call, in order)
+MAX_BATCH = 256
+SO_ATTACH_FILTER = 26  # Linux <asm-generic/socket.h>
+
+
+class Frame(NamedTuple):
+    """One received CAN frame: identifier, payload, receive time (s, time.time clock) and flags."""
+
+    can_id: int
+    data: bytearray
+    timestamp: float
+    is_remote_frame: bool = False
+    is_error_frame: bool = False
+    is_extended_id: bool = False
+
+
+def _drop_source_port_filter(port: int) -> bytes:
+    """Classic BPF for a UDP socket (the program sees the packet from the UDP header): drop a
+    datagram whose source port is ``port``, accept any other whole."""
+    ld_h_abs, jeq_k, ret_k = 0x28, 0x15, 0x06
+    program = [(ld_h_abs, 0, 0, 0),  # A = source port (offset 0 of the UDP header)
+               (jeq_k, 0, 1, port),  # own port: next instruction, else skip it
+               (ret_k, 0, 0, 0),  # drop
+               (ret_k, 0, 0, 0xFFFFFFFF)]  # accept
+    return b"".join(struct.pack("HBBI", *insn) for insn in program)
+
+
+class MulticastCanBus(can.BusABC):
+    """CAN over UDP multicast on this host, in python-can's udp_multicast wire format (msgpack).
+
+    One socket, bound to the group's port, receives; another, on a port of its own (the
+    kernel's choice), sends, so the datagrams this bus sent are told apart by their source
+    port: a socket filter drops them in the kernel where Linux allows it, and ``recv_frames``
+    drops any that still arrive. So, as a node on a real CAN bus, it never hears its own frames.
+    ``recv_frames`` returns every frame queued now (after waiting up to ``timeout`` for the first);
+    ``recv`` (python-can's API) hands them out one by one.
+    """
+
+    def __init__(self, channel: str, port: int = DEFAULT_UDP_PORT, hop_limit: int = 0, kernel_filter: bool = True,
+                 **kwargs) -> None:
+        """``kernel_filter`` False: own datagrams are dropped here only, as where Linux's socket
+        filters are not available."""
+        if msgpack is None:
+            raise can.CanInterfaceNotImplementedError("udp_multicast needs msgpack, which is not installed")
+        family = socket.getaddrinfo(channel, port, type=socket.SOCK_DGRAM)[0][0]
+        self._destination = (channel, port)
+        self._rx = socket.socket(family, socket.SOCK_DGRAM)
+        self._tx = socket.socket(family, socket.SOCK_DGRAM)
+        try:
+            self._rx.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            if hasattr(socket, "SO_REUSEPORT"):
+                self._rx.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEPORT, 1)
+            self._rx.bind(("", port))
+            group = socket.inet_pton(family, channel)
+            hops = struct.pack("@I", hop_limit)
+            if family == socket.AF_INET:
+                self._rx.setsockopt(socket.IPPROTO_IP, socket.IP_ADD_MEMBERSHIP,
+                                    group + struct.pack("@I", socket.INADDR_ANY))
+                self._tx.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_TTL, hops)
+            else:
+                self._rx.setsockopt(socket.IPPROTO_IPV6, socket.IPV6_JOIN_GROUP, group + struct.pack("@I", 0))
+                self._tx.setsockopt(socket.IPPROTO_IPV6, socket.IPV6_MULTICAST_HOPS, hops)
+            self._tx.bind(("", 0))
+            self.own_port: int = self._tx.getsockname()[1]
+            self.kernel_filter = kernel_filter and self._attach_own_port_filter()
+            self._rx.setblocking(False)
+        except OSError:
+            self._rx.close()
+            self._tx.close()
+            raise
+        self._poll = select.poll()
+        self._poll.register(self._rx.fileno(), select.POLLIN)
+        self._pending: collections.deque[can.Message] = collections.deque()
+        self._can_protocol = can.CanProtocol.CAN_FD
+        self.own_dropped = 0  # own datagrams that reached this process (none with the kernel filter)
+        self.channel = channel
+        self.channel_info = f"udp_multicast {channel} port {port}"
+        super().__init__(channel, **kwargs)  # last, as python-can's buses do: it marks the bus open
+
+    def _attach_own_port_filter(self) -> bool:
+        insns = _drop_source_port_filter(self.own_port)
+        code = ctypes.create_string_buffer(insns, len(insns))  # alive until the kernel has copied it
+        program = struct.pack("@HP", len(insns) // 8, ctypes.addressof(code))  # struct sock_fprog
+        try:
+            self._rx.setsockopt(socket.SOL_SOCKET, SO_ATTACH_FILTER, program)
+            return True
+        except OSError:  # not Linux, or filters not permitted: recv_frames drops them itself
+            return False
+
+    # ------------------------------------------------------------------ send
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        try:
+            self._tx.sendto(pack_message(msg), self._destination)
+        except OSError as exc:
+            raise can.CanOperationError(f"failed to send via socket: {exc}") from exc
+
+    # ------------------------------------------------------------------ receive
+    def _datagrams(self, timeout: float | None) -> list[bytes]:
+        """Wait up to ``timeout`` s (None: for ever) for a datagram, then read every one queued
+        (at most MAX_BATCH), without this bus's own."""
+        if not self._poll.poll(-1 if timeout is None else max(0, int(timeout * 1000))):
+            return []
+        received: list[bytes] = []
+        recvfrom, own = self._rx.recvfrom, self.own_port
+        for _ in range(MAX_BATCH):
+            try:
+                data, address = recvfrom(MAX_DATAGRAM)
+            except BlockingIOError:
+                break
+            if address[1] == own:
+                self.own_dropped += 1
+                continue
+            received.append(data)
+        return received
+
+    def recv_frames(self, timeout: float | None) -> list[Frame]:
+        """Every frame received now, in the order sent (waits up to ``timeout`` s for the first)."""
+        try:
+            datagrams = self._datagrams(timeout)
+        except (OSError, ValueError) as exc:  # a closed socket
+            raise can.CanOperationError(f"could not receive from the multicast socket: {exc}") from exc
+        if not datagrams:
+            return []
+        now = time.time()  # one receive time for the batch: every datagram in it had arrived by now
+        frames = []
+        for datagram in datagrams:
+            try:
+                d = msgpack.unpackb(datagram, raw=False)
+                frames.append(Frame(d["arbitration_id"], bytearray(d["data"]), now, d["is_remote_frame"],
+                                    d["is_error_frame"], d["is_extended_id"]))
+            except Exception as exc:  # noqa: BLE001 - a stray datagram on the port is not a CAN frame
+                logger.warning("%s: dropped a datagram that is not a CAN frame (%s)", self.channel_info, exc)
+        return frames
+
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        if not self._pending:
+            for f in self.recv_frames(timeout):
+                self._pending.append(can.Message(timestamp=f.timestamp, arbitration_id=f.can_id,
+                                                 is_extended_id=f.is_extended_id, is_remote_frame=f.is_remote_frame,
+                                                 is_error_frame=f.is_error_frame, data=f.data,
+                                                 channel=self.channel))
+        return (self._pending.popleft() if self._pending else None), False
+
+    def fileno(self) -> int:
+        return self._rx.fileno()
+
+    def shutdown(self) -> None:
+        super().shutdown()
+        for sock in (self._rx, self._tx):
+            try:
+                sock.close()
+            except OSError:
+                pass
+
+
+class BatchNotifier:
+    """Feeds every frame a MulticastCanBus receives to ``network.notify`` from one daemon thread,
+    a batch per wake-up; in place of can.Notifier on a canopen Network (``stop``, ``exception``).
+
+    Remote and error frames are skipped and a callback's exception is logged, not raised, as
+    canopen's own MessageListener does. A receive error ends the thread and is kept in
+    ``exception`` (``Network.check`` raises it on the next send), except once the bus is shut down.
+    """
+
+    def __init__(self, bus: MulticastCanBus, network: canopen.Network, timeout_s: float) -> None:
+        self.bus, self.network, self.timeout_s = bus, network, timeout_s
+        self.exception: BaseException | None = None
+        self._running = True
+        self._thread = threading.Thread(target=self._run, name=f"CAN receive {bus.channel_info}", daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        notify, recv_frames = self.network.notify, self.bus.recv_frames
+        try:
+            while self._running:
+                for frame in recv_frames(self.timeout_s):
+                    if frame.is_error_frame or frame.is_remote_frame:
+                        continue
+                    try:
+                        notify(frame.can_id, frame.data, frame.timestamp)
+                    except Exception as exc:  # noqa: BLE001 - a callback's failure must not stop receiving
+                        logger.error("CAN frame 0x%03X: %s", frame.can_id, exc)
+        except Exception as exc:  # noqa: BLE001 - kept for Network.check, as can.Notifier does
+            if self._running and not self.bus._is_shutdown:
+                self.exception = exc
+                logger.error("CAN receive on %s stopped: %s", self.bus.channel_info, exc)
+
+    @property
+    def running(self) -> bool:
+        return self._thread.is_alive()
+
+    def stop(self, timeout: float = 5.0) -> None:
+        """Stop the thread (it notices within ``timeout_s``); waits up to ``timeout`` s for it."""
+        self._running = False
+        if self._thread is not threading.current_thread():
+            self._thread.join(timeout)
 
 
 def open_can_bus(interface: str, channel: str, bitrate: int, udp_port: int | None = None) -> can.BusABC:
     """A python-can bus; DriverConfigError naming interface and channel when it cannot be opened."""
     kwargs: dict = {"interface": interface, "channel": channel}
-    if interface == "udp_multicast":  # needs msgpack; without it can.Bus raises CanInterfaceNotImplementedError
-        kwargs.update(port=udp_port or 43113, hop_limit=0)  # hop limit 0: never leaves this host
-    elif interface == "socketcan":
+    if interface == "socketcan":
         pass  # the bitrate of a socketcan link is set with `ip link`, not here
     elif interface == "virtual":
         kwargs.update(receive_own_messages=False)
-    else:
+    elif interface != "udp_multicast":
         kwargs.update(bitrate=bitrate)
     try:
+        if interface == "udp_multicast":  # hop limit 0: never leaves this host
+            return MulticastCanBus(channel, port=udp_port or DEFAULT_UDP_PORT, hop_limit=0)
         return can.Bus(**kwargs)
     except (can.CanError, OSError, ValueError, ImportError, NotImplementedError) as exc:
         raise DriverConfigError(f"can.interface {interface!r} channel {channel!r}: cannot open the bus: "
                                 f"{str(exc) or type(exc).__name__}") from None
+
+
+def connect_network(network: canopen.Network) -> canopen.Network:
+    """``network.connect()`` for its bus: a BatchNotifier on a MulticastCanBus whose only listener
+    is canopen's own, python-can's Notifier otherwise (socketcan, virtual: as before)."""
+    only_canopen = all(type(listener) is canopen.network.MessageListener for listener in network.listeners)
+    if not isinstance(network.bus, MulticastCanBus) or not only_canopen:
+        return network.connect()
+    network.notifier = BatchNotifier(network.bus, network, network.NOTIFIER_CYCLE)
+    return network

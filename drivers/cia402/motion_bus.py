@@ -27,7 +27,7 @@ from canopen.sdo import SdoAbortedError, SdoCommunicationError
 
 from drivers.cia402 import state_machine as sm
 from drivers.cia402.boot import NMT_PRE_OPERATIONAL, NMT_START, HeartbeatMonitor
-from drivers.cia402.can_bus import open_can_bus
+from drivers.cia402.can_bus import connect_network, open_can_bus
 from drivers.cia402.cyclic import AxisChannel, CyclicLoop, LatencyProbe, LoopStats
 from drivers.cia402.emcy import describe_emcy
 from drivers.cia402.object_dictionary import OdFeatures, check_object_dictionary, load_eds
@@ -160,7 +160,7 @@ class CiA402MotionBus(MotionBus):
             can_bus = open_can_bus(b.interface, b.channel, b.bitrate, b.udp_port)
             self._network = canopen.Network(can_bus)
             self._network.NOTIFIER_CYCLE = 0.1  # the notifier's recv timeout: how long closing waits
-            self._network.connect()
+            connect_network(self._network)
             try:
                 for drive in self._drives:
                     self._configure_drive(drive)

@@ -1,0 +1,173 @@
+"""The udp_multicast CAN bus (drivers.cia402.can_bus.MulticastCanBus) and its batched receive path."""
+import random
+import socket
+import threading
+import time
+
+import can
+import canopen
+import pytest
+
+from drivers.cia402.can_bus import BatchNotifier, MulticastCanBus, connect_network, open_can_bus
+from sim_backend.sim_cell import free_udp_port
+
+
+@pytest.fixture
+def group():
+    """A private (group, port): nothing else on this host hears these tests' frames."""
+    return f"239.74.{random.randrange(0, 256)}.{random.randrange(1, 255)}", free_udp_port()
+
+
+def frames(n: int) -> list[can.Message]:
+    return [can.Message(arbitration_id=0x100 + i % 0x600, data=bytes([i & 0xFF, i >> 8 & 0xFF] * (i % 4 + 1)),
+                        is_extended_id=False) for i in range(n)]
+
+
+def receive_all(bus: MulticastCanBus, n: int, timeout_s: float = 5.0) -> list:
+    got, t_end = [], time.monotonic() + timeout_s
+    while len(got) < n and time.monotonic() < t_end:
+        got += bus.recv_frames(0.2)
+    return got
+
+
+def test_every_frame_arrives_in_order_in_batches(group):
+    a, b = MulticastCanBus(*group), MulticastCanBus(*group)
+    try:
+        sent = frames(200)  # a burst: far more than one wake-up's worth at a time
+        for msg in sent:
+            a.send(msg)
+        got = receive_all(b, len(sent))
+        assert [(f.can_id, bytes(f.data)) for f in got] == [(m.arbitration_id, bytes(m.data)) for m in sent]
+        assert not any(f.is_remote_frame or f.is_error_frame or f.is_extended_id for f in got)
+        assert b.recv_frames(0.05) == []
+    finally:
+        a.shutdown()
+        b.shutdown()
+
+
+@pytest.mark.parametrize("kernel_filter", [True, False])
+def test_a_bus_drops_its_own_frames_only(group, kernel_filter):
+    a, b = MulticastCanBus(*group, kernel_filter=kernel_filter), MulticastCanBus(*group)
+    plain = can.Bus(interface="udp_multicast", channel=group[0], port=group[1], hop_limit=0)  # python-can's own
+    try:
+        assert a.own_port != b.own_port
+        for msg in frames(20):
+            a.send(msg)
+        b.send(can.Message(arbitration_id=0x181, data=b"\x01\x02", is_extended_id=False))
+        plain.send(can.Message(arbitration_id=0x80, data=b"", is_extended_id=False))
+        got = receive_all(a, 2)
+        time.sleep(0.1)
+        got += a.recv_frames(0.1)
+        assert sorted((f.can_id, bytes(f.data)) for f in got) == [(0x80, b""), (0x181, b"\x01\x02")]
+        if kernel_filter:  # where the socket filter attached, no own datagram reached the process
+            assert a.own_dropped == (0 if a.kernel_filter else 20)
+        else:
+            assert a.own_dropped == 20
+        assert len(receive_all(b, 21)) == 21  # b hears a's 20 and python-can's, not its own
+    finally:
+        for bus in (a, b, plain):
+            bus.shutdown()
+
+
+def test_python_can_peers_read_and_write_the_same_datagrams(group):
+    ours = MulticastCanBus(*group)
+    plain = can.Bus(interface="udp_multicast", channel=group[0], port=group[1], hop_limit=0)
+    try:
+        ours.send(can.Message(arbitration_id=0x201, data=b"\x0f\x00\x10\x27\x00\x00", is_extended_id=False))
+        msg = plain.recv(2.0)
+        assert msg is not None and msg.arbitration_id == 0x201 and bytes(msg.data) == b"\x0f\x00\x10\x27\x00\x00"
+        plain.send(can.Message(arbitration_id=0x701, data=b"\x05", is_extended_id=False))
+        msg = ours.recv(2.0)  # python-can's BusABC.recv on top of the batches
+        assert msg is not None and msg.arbitration_id == 0x701 and bytes(msg.data) == b"\x05"
+    finally:
+        ours.shutdown()
+        plain.shutdown()
+
+
+def test_a_stray_datagram_is_dropped_and_the_frames_after_it_arrive(group):
+    bus, peer = MulticastCanBus(*group), MulticastCanBus(*group)
+    stray = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        stray.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_TTL, 0)
+        stray.sendto(b"\xc1 not msgpack", group)
+        peer.send(can.Message(arbitration_id=0x182, data=b"\x07", is_extended_id=False))
+        got = receive_all(bus, 1)
+        assert [(f.can_id, bytes(f.data)) for f in got] == [(0x182, b"\x07")]
+    finally:
+        stray.close()
+        bus.shutdown()
+        peer.shutdown()
+
+
+def connected(group) -> canopen.Network:
+    network = canopen.Network(open_can_bus("udp_multicast", group[0], 1_000_000, group[1]))
+    network.NOTIFIER_CYCLE = 0.1
+    return connect_network(network)
+
+
+def test_a_network_gets_every_frame_in_order_and_survives_a_failing_callback(group):
+    network, peer = connected(group), MulticastCanBus(*group)
+    assert isinstance(network.notifier, BatchNotifier)
+    got, done = [], threading.Event()
+
+    def on_tpdo(can_id, data, timestamp):
+        got.append((can_id, bytes(data)))
+        if len(got) == 1:
+            raise RuntimeError("a callback that fails once")  # logged; receiving goes on
+        if len(got) == 100:
+            done.set()
+
+    try:
+        network.subscribe(0x185, on_tpdo)
+        network.subscribe(0x186, on_tpdo)
+        sent = [(0x185 + i % 2, bytes([i])) for i in range(100)]
+        for can_id, data in sent:
+            peer.send(can.Message(arbitration_id=can_id, data=data, is_extended_id=False))
+        peer.send(can.Message(arbitration_id=0x185, is_remote_frame=True, is_extended_id=False))  # skipped
+        assert done.wait(5.0)
+        time.sleep(0.1)
+        assert got == sent
+        network.send_message(0x605, b"\x40\x00\x10\x00\x00\x00\x00\x00")  # check() finds no receive error
+    finally:
+        network.disconnect()
+        peer.shutdown()
+
+
+def test_the_receive_thread_ends_quietly_when_the_bus_closes_under_it(group):
+    network = connected(group)
+    notifier = network.notifier
+    network.bus.shutdown()  # the socket closes while the thread waits on it
+    t_end = time.monotonic() + 2.0
+    while notifier.running and time.monotonic() < t_end:
+        time.sleep(0.02)
+    assert not notifier.running and notifier.exception is None
+    with pytest.raises(can.CanOperationError):
+        network.bus.recv_frames(0.0)
+    network.disconnect()  # stopping a thread that has ended, closing a closed bus: no error
+
+
+def test_a_receive_error_is_kept_for_the_network_to_raise(group):
+    network = connected(group)
+    notifier = network.notifier
+    bus = network.bus
+    try:
+        bus._rx.close()  # the socket fails with the bus still open
+        t_end = time.monotonic() + 2.0
+        while notifier.running and time.monotonic() < t_end:
+            time.sleep(0.02)
+        assert not notifier.running and isinstance(notifier.exception, can.CanOperationError)
+        with pytest.raises(can.CanOperationError):
+            network.send_message(0x80, b"")  # as after can.Notifier's thread died
+        with pytest.raises(can.CanOperationError):
+            network.disconnect()  # closes the bus, then reports the error
+    finally:
+        bus.shutdown()
+
+
+def test_other_interfaces_keep_python_cans_notifier():
+    network = canopen.Network(open_can_bus("virtual", f"test-{random.random()}", 1_000_000))
+    try:
+        connect_network(network)
+        assert isinstance(network.notifier, can.Notifier)
+    finally:
+        network.disconnect()
