@@ -69,6 +69,24 @@ class DriveEmulator:
         self.name = name or f"node{node_id}"
         self.node_id = node_id
         self.od = load_eds(eds, node_id)
+        #: decoded values of the stored objects read so far (not _DYNAMIC): the drive reads its
+        #: settings every SYNC, and through LocalNode.get_data each read costs an OD walk and a
+        #: decode; every path that changes the data store updates or drops its entry
+        self._values: dict[tuple[int, int], object] = {}
+        self._dynamic_value = {  # the _DYNAMIC objects, each computed alone when read
+            0x6040: lambda: self._cw,
+            0x6041: self._statusword,
+            0x6060: lambda: self._requested_mode,
+            0x6061: lambda: self._mode,
+            0x6062: lambda: round((self._demand + self._offset) / self._factor()),
+            0x60FC: lambda: round(self._demand + self._offset),
+            0x6064: lambda: round((self._motor.position + self._offset) / self._factor()),
+            0x606C: lambda: round(self._motor.velocity / self._factor()),
+            0x607A: lambda: self._target_user,
+            0x60F4: lambda: round((self._demand - self._motor.position) / self._factor()),
+            0x603F: lambda: self._error_code,
+            0x1001: lambda: self._error_register,
+        }
         self.motor_params = motor
         self._network = network
         self._default_period = sync_period_s
@@ -141,7 +159,8 @@ class DriveEmulator:
 
     @property
     def position_user(self) -> int:
-        return round((self._motor.position + self._offset) / self._factor())
+        with self._lock:  # every read that fills self._values holds the lock, as every write does
+            return round((self._motor.position + self._offset) / self._factor())
 
     @property
     def active_faults(self) -> frozenset[str]:
@@ -193,6 +212,7 @@ class DriveEmulator:
         for s, v in enumerate(new, start=1):
             store[s] = struct.pack("<I", v)
         store[0] = bytes([min(depth, sum(1 for v in new if v))])
+        self._values.clear()
 
     # ------------------------------------------------------------------ boot / NMT
     def start(self) -> None:
@@ -232,6 +252,7 @@ class DriveEmulator:
             if command in (0x81, 0x82):  # reset node / reset communication
                 for index in [i for i in self.node.data_store if command == 0x81 or 0x1000 <= i < 0x2000]:
                     del self.node.data_store[index]
+                self._values.clear()
                 if command == 0x81:
                     self._reset_application()
                 self._consumers.clear()
@@ -270,28 +291,16 @@ class DriveEmulator:
             return self._default_period
 
     def _dynamic(self, index: int) -> int:
-        f = self._factor()
-        actual = self._motor.position + self._offset
-        return {
-            0x6040: self._cw,
-            0x6041: self._statusword(),
-            0x6060: self._requested_mode,
-            0x6061: self._mode,
-            0x6062: round((self._demand + self._offset) / f),
-            0x60FC: round(self._demand + self._offset),
-            0x6064: round(actual / f),
-            0x606C: round(self._motor.velocity / f),
-            0x607A: self._target_user,
-            0x60F4: round((self._demand - self._motor.position) / f),
-            0x603F: self._error_code,
-            0x1001: self._error_register,
-        }[index]
+        return self._dynamic_value[index]()
 
     def _get_value(self, index: int, subindex: int = 0) -> int:
         if index in _DYNAMIC and subindex == 0:
-            return self._dynamic(index)
-        var = self._od_var(index, subindex)
-        return var.decode_raw(self.node.get_data(index, subindex))
+            return self._dynamic_value[index]()
+        key = (index, subindex)
+        value = self._values.get(key)
+        if value is None:
+            value = self._values[key] = self._od_var(index, subindex).decode_raw(self.node.get_data(index, subindex))
+        return value
 
     def _od_var(self, index: int, subindex: int) -> odm.ODVariable:
         obj = self.od[index]
@@ -310,6 +319,7 @@ class DriveEmulator:
                 self._homing_attained = self._homing_error = False
         else:
             self.node.data_store.setdefault(index, {})[subindex] = self._od_var(index, subindex).encode_raw(value)
+            self._values.pop((index, subindex), None)
 
     def _on_read(self, index: int, subindex: int, od: odm.ODVariable):
         if index in _DYNAMIC and subindex == 0:
@@ -331,6 +341,7 @@ class DriveEmulator:
             self._pdo_dirty = True
         elif index == 0x1017:
             self._next_heartbeat = None  # the new period starts now
+        self._values.pop((index, subindex), None)  # LocalNode.set_data stores the new value after this callback
 
     # ------------------------------------------------------------------ PDOs
     def _rebuild_pdos(self) -> None:
