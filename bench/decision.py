@@ -8,8 +8,10 @@ calibrates as ``deltacell run --sim`` does (nine simulated teach points, no nois
 each task step (pick A, place on B) runs what the cell worker runs between the capture and
 the first setpoint: ``Services.acquire`` (focused on A and B), robot-frame parts + the scene,
 ``Services.plan_pick_place`` and the resampling to the bus period. Printed per step and phase:
-wall and thread-CPU milliseconds, median / p95 / max over ``--repeat`` calls (after 5 warm-up
-calls). ``--profile`` prints cProfile's top functions of one phase. ``--dump`` writes the
+wall and thread-CPU milliseconds, min / median / p95 / max over ``--repeat`` calls (after 5
+warm-up calls; on a shared machine the CPU time of the same work grows with the load, the
+others' use of the caches and the core's sibling: compare versions by interleaved runs, and by
+the min as well as the median). ``--profile`` prints cProfile's top functions of one phase. ``--dump`` writes the
 results (labels, poses, plan arrays) to an .npz; ``--compare`` checks them against such a
 file written by another version of the code (labels equal, numbers within printed deltas).
 """
@@ -41,7 +43,7 @@ PHASES = ("acquire", "scene", "plan", "resample")
 
 def figures(v: list[float]) -> str:
     a = np.asarray(v)
-    return f"median {np.median(a):7.3f}  p95 {np.percentile(a, 95):7.3f}  max {a.max():7.3f}"
+    return f"min {a.min():7.3f}  median {np.median(a):7.3f}  p95 {np.percentile(a, 95):7.3f}  max {a.max():7.3f}"
 
 
 def main() -> int:

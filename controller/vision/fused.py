@@ -13,6 +13,7 @@ SVM is trained and stored in the model file's header.
 """
 from __future__ import annotations
 
+import weakref
 from dataclasses import asdict, dataclass
 
 import numpy as np
@@ -145,9 +146,26 @@ def make_batch_recogniser(library, *, model=None, **_options):
     columns = np.array([names.index(c) for c in svm_model.classes])
     orient = svm_model.info.orient
     veto = FD_VETO_FACTOR * FD_REJECT_DISTANCE
+    # FD rows precise_for computed for coarse regions; segment passes the ones it keeps coarse on
+    # to recognise_all unchanged (the same objects), whose rows are then not computed again
+    known_rows: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
+
+    def distances(regions) -> np.ndarray:
+        """fd_distance_matrix of the regions, reusing the rows precise_for computed."""
+        rows = [known_rows.get(r) for r in regions]
+        missing = [i for i, row in enumerate(rows) if row is None]
+        if len(missing) == len(regions):
+            return fd_distance_matrix(regions, fd_matrix)
+        d = np.empty((len(regions), len(names)))
+        if missing:
+            d[missing] = fd_distance_matrix([regions[i] for i in missing], fd_matrix)
+        for i, row in enumerate(rows):
+            if row is not None:
+                d[i] = row
+        return d
 
     def recognise_all(regions, gray: np.ndarray, focus: "tuple[str, ...] | None" = None) -> list[Recognition]:
-        d = fd_distance_matrix(regions, fd_matrix)
+        d = distances(regions)
         touching = np.array(["touching_parts" in r.flags for r in regions], dtype=bool)
         rejected = touching | (d.min(axis=1) > veto)
         full = ~touching
@@ -175,7 +193,14 @@ def make_batch_recogniser(library, *, model=None, **_options):
         """For segment(precise=...): a coarse region needs its full measurement when its contour
         shortlist holds a focus part (coarse contours keep the true part within 2.8x of the best)."""
         wanted = [names.index(n) for n in focus if n in names]
-        return lambda regions: contour_shortlist(fd_distance_matrix(regions, fd_matrix))[:, wanted].any(axis=1)
+
+        def precise(regions) -> np.ndarray:
+            d = fd_distance_matrix(regions, fd_matrix)
+            for region, row in zip(regions, d):
+                known_rows[region] = row
+            return contour_shortlist(d)[:, wanted].any(axis=1)
+
+        return precise
 
     recognise_all.focusable = True
     recognise_all.precise_for = precise_for

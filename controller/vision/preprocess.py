@@ -237,11 +237,18 @@ def _subpixel_contour(coverage: np.ndarray) -> np.ndarray:
     return line[::-1].copy() if signed > 0 else line
 
 
-def _looks_merged(mask_u8: np.ndarray, area: float) -> bool:
-    """True when a narrow neck splits the silhouette into two or more substantial blobs."""
+def _neck_blobs(mask_u8: np.ndarray) -> np.ndarray:
+    """Areas (px) of the blobs the silhouette falls into once eroded by SPLIT_RADIUS_PX."""
     eroded = cv2.erode(mask_u8, _K_SPLIT)
     _, _, stats, _ = cv2.connectedComponentsWithStats(eroded, connectivity=8)
-    return int(np.count_nonzero(stats[1:, cv2.CC_STAT_AREA] >= max(120.0, 0.15 * area))) >= 2
+    return stats[1:, cv2.CC_STAT_AREA]
+
+
+def _looks_merged(mask_u8: np.ndarray, area: float, blobs: np.ndarray | None = None) -> bool:
+    """True when a narrow neck splits the silhouette into two or more substantial blobs
+    (``blobs``: its ``_neck_blobs``, when already at hand)."""
+    blobs = _neck_blobs(mask_u8) if blobs is None else blobs
+    return int(np.count_nonzero(blobs >= max(120.0, 0.15 * area))) >= 2
 
 
 def _silhouettes(component: np.ndarray, min_area_px: float) -> list[np.ndarray]:
@@ -258,8 +265,11 @@ def _silhouettes(component: np.ndarray, min_area_px: float) -> list[np.ndarray]:
 
 
 def _measure(gray: np.ndarray, fg: np.ndarray, filled: np.ndarray, x0: int, y0: int, background: Background,
-             image_shape: tuple[int, int], min_area_px: float) -> Region | None:
-    """A Region from one filled silhouette (crop at x0, y0), or None when its soft area is too small."""
+             image_shape: tuple[int, int], min_area_px: float, coarse: "Region | None" = None,
+             blobs: np.ndarray | None = None) -> Region | None:
+    """A Region from one filled silhouette (crop at x0, y0), or None when its soft area is too small.
+    ``coarse``, ``blobs``: the silhouette's ``coarse_region`` and ``_neck_blobs``, when already made
+    (their binary centroid, border test and blobs are the same)."""
     ch, cw = filled.shape
     cov = _soft_coverage(gray, fg, filled, x0, y0, background)
     m = cv2.moments(cov)
@@ -267,31 +277,42 @@ def _measure(gray: np.ndarray, fg: np.ndarray, filled: np.ndarray, x0: int, y0: 
     if area < min_area_px:
         return None
     cx, cy = x0 + m["m10"] / area, y0 + m["m01"] / area
-    mb = cv2.moments(filled, binaryImage=True)
-    pcx, pcy = x0 + mb["m10"] / mb["m00"], y0 + mb["m01"] / mb["m00"]
+    if coarse is None:
+        mb = cv2.moments(filled, binaryImage=True)
+        pcx, pcy = x0 + mb["m10"] / mb["m00"], y0 + mb["m01"] / mb["m00"]
+    else:
+        pcx, pcy = coarse.pixel_centroid_px
     contour = _subpixel_contour(cov) + (x0, y0)
     radius = float(np.hypot(contour[:, 0] - cx, contour[:, 1] - cy).max())
-    return Region((x0, y0, cw, ch), filled.astype(bool), cov, contour, (cx, cy), area, radius, (pcx, pcy),
-                  _flags(filled, x0, y0, image_shape, area))
+    if coarse is None or blobs is None:
+        flags = _flags(filled, x0, y0, image_shape, area)
+    else:
+        flags = tuple(f for f in coarse.flags if f != "touching_parts")
+        flags += ("touching_parts",) if _looks_merged(filled, area, blobs) else ()
+    return Region((x0, y0, cw, ch), coarse.mask if coarse is not None else filled.astype(bool), cov, contour,
+                  (cx, cy), area, radius, (pcx, pcy), flags)
 
 
-def _flags(filled: np.ndarray, x0: int, y0: int, image_shape: tuple[int, int], area: float) -> tuple[str, ...]:
-    """"touches_border" and "touching_parts" of a filled silhouette (crop at x0, y0) of ``area`` px."""
+def _flags(filled: np.ndarray, x0: int, y0: int, image_shape: tuple[int, int], area: float,
+           blobs: np.ndarray | None = None) -> tuple[str, ...]:
+    """"touches_border" and "touching_parts" of a filled silhouette (crop at x0, y0) of ``area`` px
+    (``blobs``: its ``_neck_blobs``, when already at hand)."""
     h, w = image_shape
     flags = []
     bx, by, bw, bh = cv2.boundingRect(filled)
     if y0 + by == 0 or x0 + bx == 0 or y0 + by + bh == h or x0 + bx + bw == w:
         flags.append("touches_border")
-    if _looks_merged(filled, area):
+    if _looks_merged(filled, area, blobs):
         flags.append("touching_parts")
     return tuple(flags)
 
 
 def coarse_region(filled: np.ndarray, x0: int, y0: int, image_shape: tuple[int, int],
-                  min_area_px: float) -> Region | None:
+                  min_area_px: float, blobs: np.ndarray | None = None) -> Region | None:
     """A Region from one filled silhouette's pixels alone (crop at x0, y0), or None below min_area:
     coverage = the binary mask, contour = its outer pixel centres (counter-clockwise on screen),
-    centroid and area of the mask; radius + 0.5 px (the pixel-centre contour lies inside the edge)."""
+    centroid and area of the mask; radius + 0.5 px (the pixel-centre contour lies inside the edge).
+    ``blobs``: the silhouette's ``_neck_blobs``, when already at hand."""
     ch, cw = filled.shape
     mb = cv2.moments(filled, binaryImage=True)
     area = float(mb["m00"])
@@ -305,7 +326,7 @@ def coarse_region(filled: np.ndarray, x0: int, y0: int, image_shape: tuple[int, 
     contour = line + (x0, y0)
     radius = float(np.hypot(contour[:, 0] - cx, contour[:, 1] - cy).max()) + 0.5
     return Region((x0, y0, cw, ch), filled.astype(bool), filled.astype(np.float32), contour, (cx, cy), area,
-                  radius, (cx, cy), _flags(filled, x0, y0, image_shape, area))
+                  radius, (cx, cy), _flags(filled, x0, y0, image_shape, area, blobs))
 
 
 def neck_ratio(region: Region) -> float:
@@ -349,15 +370,20 @@ def segment(gray: np.ndarray, *, min_area_px: float = 60.0, name: str = "image",
         component = np.zeros((y1 - y0, x1 - x0), np.uint8)
         cv2.drawContours(component, [c], -1, 1, thickness=cv2.FILLED, offset=(-x0, -y0))
         pieces += [(filled, x0, y0, x1, y1) for filled in _silhouettes(component, min_area_px)]
-    if precise is None:
-        wanted = [(piece, None) for piece in pieces]
+    if precise is None:  # (piece, its region when kept coarse, its coarse region, its neck blobs)
+        todo = [(piece, None, None, None) for piece in pieces]
     else:  # coarse regions first, then the wanted ones measured in full (one call: a batch)
-        coarse = [(piece, coarse_region(piece[0], piece[1], piece[2], (h, w), min_area_px)) for piece in pieces]
-        coarse = [(piece, r) for piece, r in coarse if r is not None]
-        wanted = [(piece, None if full else r) for (piece, r), full in zip(coarse, precise([r for _, r in coarse]))]
-    for (filled, x0, y0, x1, y1), region in wanted:
-        if region is None:
-            region = _measure(gray[y0:y1, x0:x1], fg[y0:y1, x0:x1], filled, x0, y0, background, (h, w), min_area_px)
+        coarse = []
+        for piece in pieces:
+            blobs = _neck_blobs(piece[0])
+            r = coarse_region(piece[0], piece[1], piece[2], (h, w), min_area_px, blobs)
+            if r is not None:
+                coarse.append((piece, r, blobs))
+        todo = [(piece, None if full else r, r, blobs)
+                for (piece, r, blobs), full in zip(coarse, precise([r for _, r, _ in coarse]))]
+    for (filled, x0, y0, x1, y1), kept, r, blobs in todo:
+        region = kept if kept is not None else _measure(gray[y0:y1, x0:x1], fg[y0:y1, x0:x1], filled, x0, y0,
+                                                        background, (h, w), min_area_px, r, blobs)
         if region is not None:
             regions.append(region)
     regions.sort(key=lambda r: -r.area_px)
