@@ -89,7 +89,9 @@ class AxisConfig(Section):
     homing: Literal["mode6", "absolute"] = "absolute"
     homing_method: int = 35  # CiA 402 homing method (35/37: current position)
     following_error_max_deg: float = Field(1.0, gt=0)
-    quick_stop_decel_deg_s2: float = Field(10000.0, gt=0)  # 0x6085, joint side
+    # 0x6085, joint side; None: the joint's [robot].joint_acc_max_deg_s2 (never less: see
+    # CellFileConfig.quick_stop_decel_deg_s2)
+    quick_stop_decel_deg_s2: float | None = Field(None, gt=0)
     invert: bool = False
 
 
@@ -268,7 +270,24 @@ class CellFileConfig(Section):
             raise ValueError("axes: axis names must be unique")
         if self.can.master_node_id in ids:
             raise ValueError(f"can.master_node_id {self.can.master_node_id} conflicts with an axis node_id")
+        for i, a in enumerate(self.axes):
+            joint = min(i, 3)
+            limit = self.robot.joint_acc_max_deg_s2[joint]
+            if a.quick_stop_decel_deg_s2 is not None and a.quick_stop_decel_deg_s2 < limit:
+                raise ValueError(
+                    f"axes[{i}].quick_stop_decel_deg_s2 {a.quick_stop_decel_deg_s2:g} is below "
+                    f"robot.joint_acc_max_deg_s2[{joint}] {limit:g}: a quick stop would brake more "
+                    "gently than the planned motions and overrun where they stop (onto a part being gripped)")
         return self
+
+    def quick_stop_decel_deg_s2(self, axis_index: int) -> float:
+        """Axis ``axis_index``'s quick-stop deceleration (deg/s^2, joint side): its own setting or,
+        by default, its joint's acceleration limit. Never below that limit (the validator refuses
+        it): a planned motion brakes at up to that limit, so a quick stop at least as hard stops
+        each joint short of where the plan would have (a soak saw the TCP run 5 mm into the part
+        it was descending onto when a stop at half the limit came during the descent)."""
+        own = self.axes[axis_index].quick_stop_decel_deg_s2
+        return own if own is not None else self.robot.joint_acc_max_deg_s2[min(axis_index, 3)]
 
     def resolve(self, relative: str) -> Path:
         """A path from the config made absolute against the config file's folder."""

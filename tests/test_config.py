@@ -41,3 +41,19 @@ def test_malformed_toml(tmp_path):
 def test_missing_file(tmp_path):
     with pytest.raises(ConfigError, match="no such config file"):
         load_config(tmp_path / "nope.toml")
+
+
+def test_quick_stop_brakes_at_least_as_hard_as_the_planned_motion():
+    cfg = parse_config({"axes": [{"name": "q0", "node_id": 1}, {"name": "yaw", "node_id": 4},
+                                 {"name": "q2", "node_id": 3, "quick_stop_decel_deg_s2": 50000.0}],
+                        "robot": {"joint_acc_max_deg_s2": [20000, 21000, 22000, 30000]}})
+    assert cfg.quick_stop_decel_deg_s2(0) == 20000  # by default: the joint's acceleration limit
+    assert cfg.quick_stop_decel_deg_s2(1) == 21000
+    assert cfg.quick_stop_decel_deg_s2(2) == 50000  # harder is fine
+
+
+def test_a_quick_stop_gentler_than_the_planned_motion_is_refused():
+    axes = [{"name": "q0", "node_id": 1, "quick_stop_decel_deg_s2": 10000.0}]
+    with pytest.raises(ConfigError, match=r"axes\[0\]\.quick_stop_decel_deg_s2 10000 is below "
+                                          r"robot\.joint_acc_max_deg_s2\[0\] 20000"):
+        parse_config({"axes": axes})

@@ -24,7 +24,8 @@ def axis_specs(config: "CellFileConfig", eds_override: str | None = None) -> lis
     return [AxisSpec(name=a.name, node_id=a.node_id, eds=config.resolve(eds_override or a.eds),
                      counts_per_rev=a.counts_per_rev, gear_ratio=a.gear_ratio, homing=a.homing,
                      homing_method=a.homing_method, following_error_max_deg=a.following_error_max_deg,
-                     quick_stop_decel_deg_s2=a.quick_stop_decel_deg_s2, invert=a.invert) for a in config.axes]
+                     quick_stop_decel_deg_s2=config.quick_stop_decel_deg_s2(i), invert=a.invert)
+            for i, a in enumerate(config.axes)]
 
 
 def bus_spec(config: "CellFileConfig") -> BusSpec:
