@@ -1217,8 +1217,9 @@ class CellController:
         ahead of every normal process, behind the bus path, so image -> motion does not wait
         for the machine's other work. The process's other threads at normal priority (the
         monitor, the chuck poller, API threads) run at DECISION_PRIORITY in the window too:
-        the worker waits for the GIL whenever one of them holds it, and one preempted by a
-        normal process while holding it kept the worker waiting for ms (bench/cell.py: 'slept')."""
+        the worker waits whenever one of them holds the GIL or the bus client's call lock (the
+        monitor's bus.read()), and one preempted by a normal process while holding it kept the
+        worker waiting for ms (bench/cell.py: 'slept')."""
         self._gc_held = gc.isenabled()
         gc.disable()
         if promote_current_thread(DECISION_PRIORITY):
