@@ -142,6 +142,13 @@ class CyclicLoop:
         self._head = 0
         self.queued = 0
         self._qlock = threading.Lock()
+        #: cycles in which the queue ran dry while the setpoints were moving (the drives then hold
+        #: the last setpoint and chase the next one: a following error that is the host's, not the
+        #: drive's); the last few, for the fault text
+        self.underruns = 0
+        self._underrun_cycles: collections.deque[int] = collections.deque(maxlen=64)
+        self._moving = False  # the last two rows popped differ
+        self._last_row: np.ndarray | None = None
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._hb_every = max(1, int(round(heartbeat_period_s / period_s)))
@@ -211,6 +218,14 @@ class CyclicLoop:
     # ------------------------------------------------------------------ setpoints
     def _send_setpoints(self) -> None:
         row = self._pop_row() if self.streaming else None
+        if row is not None:
+            self._moving = self._last_row is not None and bool(np.any(row != self._last_row))
+            self._last_row = row
+        elif self._moving:
+            self._moving = False
+            if self.streaming:
+                self.underruns += 1
+                self._underrun_cycles.append(self.cycle)
         for i, axis in enumerate(self.axes):
             if axis.track_actual:
                 axis.setpoint = axis.position
@@ -243,6 +258,7 @@ class CyclicLoop:
             self._queue.clear()
             self._head = 0
             self.queued = 0
+            self._moving = False  # emptied on purpose: not an underrun
 
     # ------------------------------------------------------------------ faults
     def latch(self, reason: str) -> None:
@@ -276,9 +292,15 @@ class CyclicLoop:
                 elif abs(axis.following_error_units) > axis.following_error_max_deg * axis.scale.units_per_deg:
                     fe = abs(axis.scale.to_deg(axis.following_error_units))
                     self._fault(axis, f"{label}: following error {fe:.3f} deg exceeds "
-                                      f"{axis.following_error_max_deg:g} deg")
+                                      f"{axis.following_error_max_deg:g} deg{self._underrun_note()}")
             if self.fault is not None:
                 return
+
+    def _underrun_note(self, window_s: float = 1.0) -> str:
+        """' (...)' when the setpoint queue ran dry while moving within the last ``window_s``."""
+        recent = sum(1 for c in self._underrun_cycles if self.cycle - c <= window_s / self.period_s)
+        return f" (the setpoint queue ran dry while moving {recent} time(s) in the last {window_s:g} s)" \
+            if recent else ""
 
     def _fault(self, axis: AxisChannel, reason: str) -> None:
         axis.errors.append(reason)
