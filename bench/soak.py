@@ -1,7 +1,7 @@
 """Soak: N cycles of the whole simulated cell with faults injected at random and reset.
 
     python bench/soak.py [--cycles 200] [--fault-rate 0.3] [--seed 0] [--out bench/out] [--json]
-                         [--checkpoint-every 10] [--trace-every 0]
+                         [--checkpoint-every 10] [--trace-every 0] [--no-tracemalloc]
 
 One simulated cell (CiA 402 drive emulators behind the real driver, pty chuck, rendered
 camera) and one CellController for the whole run, served through the real daemon API
@@ -24,7 +24,10 @@ tenth of the run). OUT/soak_memory.png: memory over cycles, drawn at the end (``
 draws it from OUT/soak.json of a run cut short). ``--trace-every K``: every K
 cycles after the warm-up, the allocations that grew since the warm-up (tracemalloc,
 grouped by traceback) and the object counts by type that grew (gc) go to
-OUT/soak_memory_growth.txt (slower: 12-frame tracebacks).
+OUT/soak_memory_growth.txt (slower: 12-frame tracebacks). Per cycle the records also carry
+malloc's own view (in use / free / mmapped), SQLite's memory, the thread count and the RSS by
+kind of mapping, to tell a leak from fragmentation; ``--no-tracemalloc`` leaves the Python heap
+untraced (tracemalloc's own tables are part of the RSS measured).
 """
 from __future__ import annotations
 
@@ -157,6 +160,8 @@ def stats(values) -> dict:
 
 def growth(series: list[float], warmup: int) -> float | None:
     """Relative growth (%) of the median of the last tenth over the first tenth after ``warmup``."""
+    if any(v is None for v in series):  # not measured (--no-tracemalloc)
+        return None
     s = np.asarray(series[warmup:], float)
     if s.size < 10:
         return None
@@ -226,7 +231,8 @@ def _drill_record(r: DrillResult) -> dict:
 
 
 def soak(cycles: int, fault_rate: float, seed: int, config_path: Path | None, state_dir: Path, out: Path,
-         progress: bool = True, checkpoint_every: int = 10, trace_every: int = 0) -> dict:
+         progress: bool = True, checkpoint_every: int = 10, trace_every: int = 0,
+         trace_python_heap: bool = True) -> dict:
     """Run the soak (see the module doc); returns the final summary (also in OUT/soak.json)."""
     from tqdm import tqdm
 
@@ -238,7 +244,8 @@ def soak(cycles: int, fault_rate: float, seed: int, config_path: Path | None, st
     tracer = GrowthTracer(out / "soak_memory_growth.txt") if trace_every > 0 else None
     if tracer is not None:
         tracer.path.write_text("")
-    tracemalloc.start(12 if tracer is not None else 1)
+    if trace_python_heap:
+        tracemalloc.start(12 if tracer is not None else 1)
     cell = open_drill_cell(config_path, state_dir)
     app, api = _api_client(cell.ctl, cell.config)
     begun: list[int] = []  # cycle rows the controller opened during the current cycle (drained per cycle)
@@ -281,7 +288,8 @@ def soak(cycles: int, fault_rate: float, seed: int, config_path: Path | None, st
                 rec["t_s"] = round(time.monotonic() - t_start, 2)
                 rec["rss_mb"] = round(rss_mb(), 2)
                 rec["children_rss_mb"] = round(sum(rss_mb(p) for p in descendants()), 2)
-                rec["tracemalloc_mb"] = round(tracemalloc.get_traced_memory()[0] / 1e6, 3)
+                rec["tracemalloc_mb"] = round(tracemalloc.get_traced_memory()[0] / 1e6, 3) \
+                    if trace_python_heap else None
                 rec["malloc_mb"] = malloc_mb()
                 rec["sqlite_mb"] = sqlite_mb()
                 rec["rss_by_mapping_mb"] = rss_by_mapping_mb()
@@ -405,7 +413,7 @@ def summarize(journal: Path, meta: dict, world: dict | None, state_dir: Path, fi
         "children_rss_mb": {"first": child[0], "last": child[-1], "max": max(child)} if child else None,
         "rss_growth_pct": growth(rss, warmup), "children_rss_growth_pct": growth(child, warmup),
         "tracemalloc_growth_pct": growth(traced, warmup),
-        "tracemalloc_mb": {"first": traced[0], "last": traced[-1]} if traced else None,
+        "tracemalloc_mb": {"first": traced[0], "last": traced[-1]} if traced and None not in traced else None,
         "memory_measured": f"median of the last tenth against the first tenth after cycle {warmup}",
         "final_state": final_state,
         "series": {"rss_mb": rss, "children_rss_mb": child, "tracemalloc_mb": traced},
@@ -434,7 +442,8 @@ def plot_memory(summary: dict, out: Path) -> None:
     ax.plot(s["rss_mb"], label="RSS, this process (MB)")
     ax.plot(s["children_rss_mb"], label="RSS, child processes (MB)")
     ax2 = ax.twinx()
-    ax2.plot(s["tracemalloc_mb"], color="tab:red", label="Python heap, tracemalloc (MB)")
+    if None not in s["tracemalloc_mb"]:
+        ax2.plot(s["tracemalloc_mb"], color="tab:red", label="Python heap, tracemalloc (MB)")
     ax.axvline(summary["warmup_cycles"], color="grey", lw=0.8, ls=":")
     ax.set_xlabel("cycle")
     ax.set_ylabel("RSS (MB)")
@@ -458,6 +467,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--checkpoint-every", type=int, default=10, help="write OUT/soak.json every N cycles")
     p.add_argument("--trace-every", type=int, default=0,
                    help="every N cycles after the warm-up, write the allocation growth (0: off)")
+    p.add_argument("--no-tracemalloc", action="store_true",
+                   help="do not trace the Python heap (tracemalloc's own tables live in the RSS measured)")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.add_argument("--no-progress", action="store_true")
     p.add_argument("--replot", action="store_true",
@@ -476,6 +487,9 @@ def main(argv: list[str] | None = None) -> int:
         print("soak: --cycles and --checkpoint-every must be >= 1, --trace-every >= 0, --fault-rate in [0, 1]",
               file=sys.stderr)
         return 2
+    if args.no_tracemalloc and args.trace_every:
+        print("soak: --trace-every needs tracemalloc (drop --no-tracemalloc)", file=sys.stderr)
+        return 2
     args.out.mkdir(parents=True, exist_ok=True)
     state = args.state_dir or Path(tempfile.mkdtemp(prefix="deltacell-soak-"))
     state.mkdir(parents=True, exist_ok=True)
@@ -486,7 +500,8 @@ def main(argv: list[str] | None = None) -> int:
         config = portable_config(state / "sim.toml", overrides={
             "can": {"heartbeat_period_ms": 100, "heartbeat_timeout_factor": 5.0}})
     summary = soak(args.cycles, args.fault_rate, args.seed, config, state, args.out, progress=not args.no_progress,
-                   checkpoint_every=args.checkpoint_every, trace_every=args.trace_every)
+                   checkpoint_every=args.checkpoint_every, trace_every=args.trace_every,
+                   trace_python_heap=not args.no_tracemalloc)
     shown = {k: v for k, v in summary.items() if k != "series"}
     if args.json:
         print(json.dumps(shown, indent=1))

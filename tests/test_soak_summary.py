@@ -3,6 +3,8 @@ import importlib.util
 import json
 from pathlib import Path
 
+import numpy as np
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -86,3 +88,14 @@ def test_a_verify_aimed_drill_preempted_by_an_unrelated_fault_tested_nothing():
     assert preempted("stale_frame", "VERIFY", text) is None  # at the capture: a wrong reaction, counted
     assert preempted("stale_frame", "EXECUTE", "camera: stale frame (sequence 7 again)") is None
     assert preempted("heartbeat_loss", "EXECUTE", text) is None  # acts at once: never pre-empted
+
+
+def test_memory_growth_from_the_series_and_an_untraced_heap(tmp_path):
+    soak = _soak()
+    rss = [100.0] * 10 + [100.0 + i * 0.1 for i in range(100)]
+    assert soak.growth(rss, 10) == round(100 * (np.median(rss[-10:]) - np.median(rss[10:20])) / np.median(rss[10:20]), 2)
+    assert soak.growth([None] * 40, 4) is None  # --no-tracemalloc: not measured, not 0
+    summary = {"series": {"rss_mb": rss, "children_rss_mb": rss, "tracemalloc_mb": [None] * len(rss)},
+               "warmup_cycles": 10, "cycles_done": len(rss), "rss_growth_pct": 9.0, "tracemalloc_growth_pct": None}
+    soak.plot_memory(summary, tmp_path / "m.png")
+    assert (tmp_path / "m.png").stat().st_size > 1000
