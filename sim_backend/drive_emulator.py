@@ -512,21 +512,35 @@ class DriveEmulator:
         with self._lock:
             now = time.monotonic()
             self._produce_heartbeat(now)
+            seen = self._bus_seen_until(now)
             lost = [n for n, limit in self._consumers.items()
-                    if n in self._heard and now - self._heard[n] > limit]
+                    if n in self._heard and seen - self._heard[n] > limit]
             if "bus_off" in self._faults and self._consumers:
                 lost = list(self._consumers)
             if lost and not self._master_lost:
                 self._master_lost = True
                 self._react_to_master_loss()
             period = self._interpolation_period()
-            if now - self._last_sync > 3 * period and now - self._last_step >= period:
+            if seen - self._last_sync > 3 * period and now - self._last_step >= period:
                 dt = min(now - self._last_step, 0.05)
                 self._last_step = now
                 if self._state in (DriveState.QUICK_STOP_ACTIVE, DriveState.FAULT_REACTION_ACTIVE):
                     self._advance(dt)
                 elif self._state == DriveState.OPERATION_ENABLED:  # SYNC lost: hold the last demand
                     self._motor = step(self._motor, self._demand, 0.0, dt, self.motor_params)
+
+    def _bus_seen_until(self, now: float) -> float:
+        """The time up to which this emulator has received every frame sent on the bus: a real
+        drive's CAN controller takes each frame as it passes, this emulator when its process gets
+        a core. The watchdogs (heartbeat consumer, SYNC loss) judge silence up to here, so a host
+        held off its cores does not take the master's late-delivered frames for lost ones (the
+        soaks' spurious EMCY 0x8130 and the motor held at its last demand, then a following
+        error). ``now`` where the receiver hands frames over at once (in-process virtual bus)."""
+        notifier = getattr(self._network, "notifier", None)
+        caught_up = getattr(notifier, "caught_up_s", None)
+        if caught_up is None or not getattr(notifier, "running", True):  # a deaf receiver hears nothing
+            return now
+        return min(now, caught_up)
 
     def _react_to_master_loss(self) -> None:
         option = self._option(0x6007, 1) if 0x6007 in self.od else 1

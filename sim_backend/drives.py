@@ -95,7 +95,9 @@ def start_sim_drives(config, eds_override: str | Path | None = None, start: bool
     c = config.can
     bus = open_can_bus(c.interface, c.channel, c.bitrate, c.udp_port)
     network = canopen.Network(bus)
-    network.NOTIFIER_CYCLE = 0.1  # the notifier's recv timeout: how long closing waits
+    # the receiver's wait for frames: how long closing waits, and how stale the emulators' view of a
+    # silent bus may be (DriveEmulator._bus_seen_until)
+    network.NOTIFIER_CYCLE = 0.02
     connect_network(network)
     emulators: dict[str, DriveEmulator] = {}
     try:

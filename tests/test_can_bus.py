@@ -133,6 +133,37 @@ def test_a_network_gets_every_frame_in_order_and_survives_a_failing_callback(gro
         peer.shutdown()
 
 
+def test_the_receiver_says_up_to_when_it_has_delivered_every_frame(group):
+    network, peer = connected(group), MulticastCanBus(*group)
+    seen_at, done = [], threading.Event()
+
+    def on_sync(can_id, data, timestamp):
+        seen_at.append(network.notifier.caught_up_s)
+        done.set()
+
+    try:
+        network.subscribe(0x80, on_sync)
+        sent_at = time.monotonic()
+        peer.send(can.Message(arbitration_id=0x80, data=b"", is_extended_id=False))
+        assert done.wait(5.0)
+        assert seen_at[0] is None or seen_at[0] < sent_at  # not before the frame's batch is delivered
+        assert wait_until(lambda: (network.notifier.caught_up_s or 0.0) >= sent_at)
+        later = network.notifier.caught_up_s
+        assert wait_until(lambda: network.notifier.caught_up_s > later)  # a silent bus: still caught up
+    finally:
+        network.disconnect()
+        peer.shutdown()
+
+
+def wait_until(cond, timeout_s: float = 2.0) -> bool:
+    t_end = time.monotonic() + timeout_s
+    while time.monotonic() < t_end:
+        if cond():
+            return True
+        time.sleep(0.01)
+    return cond()
+
+
 def test_the_receive_thread_ends_quietly_when_the_bus_closes_under_it(group):
     network = connected(group)
     notifier = network.notifier

@@ -1,5 +1,6 @@
 """The CiA 402 drive emulator seen from a plain canopen master, and its motor model."""
 import threading
+import time
 
 import pytest
 
@@ -86,6 +87,24 @@ def test_drive_watches_the_master_heartbeat_and_reacts_per_0x6007(drive):
     assert wait_for(lambda: emulator.drive_state != DriveState.OPERATION_ENABLED, 1.0)
     assert wait_for(lambda: any(e.code == 0x8130 for e in received))
     assert emulator.drive_state in (DriveState.QUICK_STOP_ACTIVE, DriveState.SWITCH_ON_DISABLED)
+
+
+def test_the_watchdogs_judge_silence_only_up_to_the_frames_received(drive):
+    """While the emulator's receiver is behind (frames wait in its socket), a heartbeat consumer
+    time that passed on the clock is no loss yet; once the receiver has caught up, it is."""
+    emulator, network, node, monitor, sim = drive
+    node.sdo[0x1016][1].raw = 127 << 16 | 60  # watch node 127, 60 ms
+    node.sdo[0x6007].raw = 3  # quick stop
+    for cw in (sm.CW_SHUTDOWN, sm.CW_SWITCH_ON, sm.CW_ENABLE_OPERATION):
+        node.sdo[0x6040].raw = cw
+    network.send_message(0x77F, b"\x05")
+    assert wait_for(lambda: 127 in emulator._heard, 1.0)
+    receiver = sim.network.notifier
+    receiver.caught_up_s = time.monotonic()  # the receiver stops catching up from here
+    time.sleep(0.3)  # five consumer times on the clock
+    assert emulator.drive_state == DriveState.OPERATION_ENABLED
+    receiver.caught_up_s = time.monotonic()  # caught up: still no heartbeat in 300 ms
+    assert wait_for(lambda: emulator.drive_state != DriveState.OPERATION_ENABLED, 1.0)
 
 
 @pytest.mark.skipif(not TECHNOSOFT.is_file(), reason="vendor EDS not present")

@@ -203,6 +203,10 @@ class BatchNotifier:
     def __init__(self, bus: MulticastCanBus, network: canopen.Network, timeout_s: float) -> None:
         self.bus, self.network, self.timeout_s = bus, network, timeout_s
         self.exception: BaseException | None = None
+        #: time.monotonic() up to which every frame on the bus has been delivered (None: not yet).
+        #: A watchdog in this process judges silence up to here, not up to now: while the
+        #: process is held off a core, frames that were on time on the bus wait in the socket
+        self.caught_up_s: float | None = None
         self._running = True
         self._thread = threading.Thread(target=self._run, name=f"CAN receive {bus.channel_info}", daemon=True)
         self._thread.start()
@@ -211,13 +215,16 @@ class BatchNotifier:
         notify, recv_frames = self.network.notify, self.bus.recv_frames
         try:
             while self._running:
-                for frame in recv_frames(self.timeout_s):
+                frames = recv_frames(self.timeout_s)
+                drained = time.monotonic()  # the socket was empty just now: these are all sent before
+                for frame in frames:
                     if frame.is_error_frame or frame.is_remote_frame:
                         continue
                     try:
                         notify(frame.can_id, frame.data, frame.timestamp)
                     except Exception as exc:  # noqa: BLE001 - a callback's failure must not stop receiving
                         logger.error("CAN frame 0x%03X: %s", frame.can_id, exc)
+                self.caught_up_s = drained
         except Exception as exc:  # noqa: BLE001 - kept for Network.check, as can.Notifier does
             if self._running and not self.bus._is_shutdown:
                 self.exception = exc
