@@ -155,6 +155,22 @@ def test_the_receiver_says_up_to_when_it_has_delivered_every_frame(group):
         peer.shutdown()
 
 
+def test_a_batch_cut_short_is_not_caught_up(group, monkeypatch):
+    from drivers.cia402 import can_bus
+
+    monkeypatch.setattr(can_bus, "MAX_BATCH", 8)
+    a, b = MulticastCanBus(*group), MulticastCanBus(*group)
+    try:
+        for msg in frames(18):
+            a.send(msg)
+        time.sleep(0.2)
+        assert len(b.recv_frames(1.0)) == 8 and not b.drained  # more wait in the socket
+        assert len(receive_all(b, 10)) == 10 and b.drained
+    finally:
+        a.shutdown()
+        b.shutdown()
+
+
 def wait_until(cond, timeout_s: float = 2.0) -> bool:
     t_end = time.monotonic() + timeout_s
     while time.monotonic() < t_end:

@@ -111,6 +111,7 @@ class MulticastCanBus(can.BusABC):
         self._pending: collections.deque[can.Message] = collections.deque()
         self._can_protocol = can.CanProtocol.CAN_FD
         self.own_dropped = 0  # own datagrams that reached this process (none with the kernel filter)
+        self.drained = False  # the last receive found the socket empty (not cut at MAX_BATCH)
         self.channel = channel
         self.channel_info = f"udp_multicast {channel} port {port}"
         super().__init__(channel, **kwargs)  # last, as python-can's buses do: it marks the bus open
@@ -137,13 +138,16 @@ class MulticastCanBus(can.BusABC):
         """Wait up to ``timeout`` s (None: for ever) for a datagram, then read every one queued
         (at most MAX_BATCH), without this bus's own."""
         if not self._poll.poll(-1 if timeout is None else max(0, int(timeout * 1000))):
+            self.drained = True
             return []
         received: list[bytes] = []
         recvfrom, own = self._rx.recvfrom, self.own_port
+        self.drained = False
         for _ in range(MAX_BATCH):
             try:
                 data, address = recvfrom(MAX_DATAGRAM)
             except BlockingIOError:
+                self.drained = True
                 break
             if address[1] == own:
                 self.own_dropped += 1
@@ -216,7 +220,8 @@ class BatchNotifier:
         try:
             while self._running:
                 frames = recv_frames(self.timeout_s)
-                drained = time.monotonic()  # the socket was empty just now: these are all sent before
+                # the socket was empty just now (unless the batch was cut): these are all sent before
+                drained = time.monotonic() if self.bus.drained else None
                 for frame in frames:
                     if frame.is_error_frame or frame.is_remote_frame:
                         continue
@@ -224,7 +229,8 @@ class BatchNotifier:
                         notify(frame.can_id, frame.data, frame.timestamp)
                     except Exception as exc:  # noqa: BLE001 - a callback's failure must not stop receiving
                         logger.error("CAN frame 0x%03X: %s", frame.can_id, exc)
-                self.caught_up_s = drained
+                if drained is not None:
+                    self.caught_up_s = drained
         except Exception as exc:  # noqa: BLE001 - kept for Network.check, as can.Notifier does
             if self._running and not self.bus._is_shutdown:
                 self.exception = exc
