@@ -43,7 +43,7 @@ def trim_free_memory() -> bool:
     middle of the heap too). A cycle's large temporaries (images, paths: MBs) leave free
     chunks between live ones that malloc keeps; the soak saw the RSS step up by ~2.5 MB with
     malloc's free bytes growing by as much and its in-use bytes flat. Called when a cycle
-    ends, off the image -> motion path (it walks the arenas: ~1 ms). False without glibc."""
+    ends, off the image -> motion path (it walks every arena). False without glibc."""
     libc = _glibc()
     if libc is None:
         return False
@@ -58,14 +58,7 @@ def limit_malloc_arenas(n: int = ARENAS) -> bool:
     the operator's setting wins."""
     if n < 1:
         raise ValueError(f"malloc arenas: need at least 1, got {n}")
-    if os.environ.get("MALLOC_ARENA_MAX"):
-        return False
-    libc = _glibc()  # mallopt exists elsewhere with other options
-    if libc is None:
-        return False
-    mallopt = libc.mallopt
-    mallopt.argtypes, mallopt.restype = (ctypes.c_int, ctypes.c_int), ctypes.c_int
-    return mallopt(_M_ARENA_MAX, int(n)) == 1
+    return _mallopt(_M_ARENA_MAX, n, "MALLOC_ARENA_MAX")
 
 
 def fix_mmap_threshold(n_bytes: int = MMAP_THRESHOLD) -> bool:
@@ -78,10 +71,16 @@ def fix_mmap_threshold(n_bytes: int = MMAP_THRESHOLD) -> bool:
     is set (the operator's setting wins)."""
     if n_bytes < 0:
         raise ValueError(f"mmap threshold: need >= 0 bytes, got {n_bytes}")
-    if os.environ.get("MALLOC_MMAP_THRESHOLD_"):
+    return _mallopt(_M_MMAP_THRESHOLD, n_bytes, "MALLOC_MMAP_THRESHOLD_")
+
+
+def _mallopt(option: int, value: int, env: str) -> bool:
+    """glibc mallopt(option, value), unless the environment variable ``env`` (glibc's own
+    tunable for it) is set: the operator's setting wins. False when not done."""
+    if os.environ.get(env):
         return False
-    libc = _glibc()
+    libc = _glibc()  # mallopt exists elsewhere with other options: glibc only
     if libc is None:
         return False
     libc.mallopt.argtypes, libc.mallopt.restype = (ctypes.c_int, ctypes.c_int), ctypes.c_int
-    return libc.mallopt(_M_MMAP_THRESHOLD, int(n_bytes)) == 1
+    return libc.mallopt(option, int(value)) == 1
