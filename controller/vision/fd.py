@@ -70,19 +70,22 @@ def fourier_descriptors(contours: "Sequence[np.ndarray]", harmonics: int = FD_HA
     """
     if not contours:
         return np.zeros((0, 2 * harmonics - 1))
-    closed = [np.asarray(c, float) for c in contours]
-    closed = [np.vstack([c, c[:1]]) for c in closed]
-    ends = np.cumsum([len(c) for c in closed])
-    z = np.concatenate(closed)
-    z = z[:, 0] + 1j * z[:, 1]
+    p = np.concatenate([np.asarray(c, float).reshape(-1, 2) for c in contours])
+    sizes = np.array([len(c) for c in contours]) + 1  # with the closing point (the first again)
+    ends = np.cumsum(sizes)
+    # point j of the chain is the input point j - (contours before it); each closing point the first
+    idx = np.arange(ends[-1]) - np.repeat(np.arange(len(sizes)), sizes)
+    idx[ends - 1] = ends - sizes - np.arange(len(sizes))
+    z = np.empty(len(idx), complex)
+    z.real, z.imag = p[idx, 0], p[idx, 1]
     step = np.abs(np.diff(z))
     step[ends[:-1] - 1] = 1.0  # from one contour's closing point to the next contour's start
     s = np.zeros(len(z))
     np.cumsum(step, out=s[1:])
-    start, length = s[ends - np.array([len(c) for c in closed])], s[ends - 1]
+    start, length = s[ends - sizes], s[ends - 1]
     length = length - start
     t = start[:, None] + length[:, None] * (np.arange(points) / points)[None, :]
-    zs = np.interp(t.ravel(), s, z).reshape(len(closed), points)
+    zs = np.interp(t.ravel(), s, z).reshape(len(sizes), points)
     # y down: positive shoelace = increasing phase = F(1) dominant; shoelace = Im(sum conj(z_i) z_i+1) / 2
     clockwise = (np.conj(zs) * np.roll(zs, -1, axis=1)).sum(axis=1).imag < 0
     zs[clockwise] = zs[clockwise, ::-1]

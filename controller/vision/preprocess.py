@@ -153,20 +153,29 @@ def estimate_background(med: np.ndarray, otsu: int) -> tuple[Background, np.ndar
     step = max(1, min(h, w) // 64)
     small = med[::step, ::step]
     bg = ((small > otsu) if light else (small <= otsu)) & (small > 0) & (small < 255)  # saturated: off the plane
-    bg = cv2.erode(bg.astype(np.uint8), _K3).astype(bool)
-    ys, xs = np.nonzero(bg)
-    if len(xs) < 3:
+    bg = cv2.erode(bg.astype(np.uint8), _K3)
+    n = cv2.countNonZero(bg)
+    if n < 3:
         plane = (float(np.median(border)), 0.0, 0.0)
     else:
-        a = np.stack([np.ones_like(xs), xs * step, ys * step], axis=1).astype(np.float64)
-        g = small[ys, xs].astype(np.float64)
-        # least squares by the 3x3 normal equations (a quarter of lstsq's cost); lstsq when the
-        # background points are (nearly) collinear, e.g. one row of them
-        gram = a.T @ a
+        # least squares by the 3x3 normal equations (a quarter of lstsq's cost), their sums from
+        # the mask's row/column profiles in int64: exact, so the same matrix as a.T @ a of the
+        # points; lstsq when the background points are (nearly) collinear, e.g. one row of them
+        x = np.arange(bg.shape[1], dtype=np.int64) * step
+        y = np.arange(bg.shape[0], dtype=np.int64) * step
+        bg64 = bg.astype(np.int64)
+        g64 = small * bg64  # gray on the background points, 0 elsewhere
+        cols, rows = bg64.sum(axis=0), bg64.sum(axis=1)
+        sx, sy, sxy = int(cols @ x), int(rows @ y), int(y @ (bg64 @ x))
+        gram = np.array([[n, sx, sy], [sx, int(cols @ (x * x)), sxy], [sy, sxy, int(rows @ (y * y))]],
+                        dtype=np.float64)
         if np.linalg.cond(gram) < 1e10:
-            coef = np.linalg.solve(gram, a.T @ g)
+            rhs = np.array([int(g64.sum()), int(g64.sum(axis=0) @ x), int(g64.sum(axis=1) @ y)], dtype=np.float64)
+            coef = np.linalg.solve(gram, rhs)
         else:
-            coef = np.linalg.lstsq(a, g, rcond=None)[0]
+            ys, xs = np.nonzero(bg)
+            a = np.stack([np.ones_like(xs), xs * step, ys * step], axis=1).astype(np.float64)
+            coef = np.linalg.lstsq(a, small[ys, xs].astype(np.float64), rcond=None)[0]
         plane = tuple(float(v) for v in coef)
     background = Background(light, plane)
     level = plane_image(plane, w, h)
