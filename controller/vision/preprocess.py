@@ -260,16 +260,17 @@ def _looks_merged(mask_u8: np.ndarray, area: float, blobs: np.ndarray | None = N
     return int(np.count_nonzero(blobs >= max(120.0, 0.15 * area))) >= 2
 
 
-def _silhouettes(component: np.ndarray, min_area_px: float) -> list[np.ndarray]:
-    """Opening then closing (3x3) of one filled component's crop; its filled parts of at least min_area."""
+def _silhouettes(component: np.ndarray, min_area_px: float) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Opening then closing (3x3) of one filled component's crop; its filled parts of at least min_area,
+    each with its outer contour (all pixels, cv2's (N, 1, 2) int32: the filled part's own outer contour)."""
     clean = cv2.morphologyEx(cv2.morphologyEx(component, cv2.MORPH_OPEN, _K3), cv2.MORPH_CLOSE, _K3)
-    contours, _ = cv2.findContours(clean, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+    contours, _ = cv2.findContours(clean, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
     out = []
     for c in contours:
         if cv2.contourArea(c) >= min_area_px:
             filled = np.zeros_like(component)
             cv2.drawContours(filled, [c], -1, 1, thickness=cv2.FILLED)
-            out.append(filled)
+            out.append((filled, c))
     return out
 
 
@@ -303,12 +304,12 @@ def _measure(gray: np.ndarray, fg: np.ndarray, filled: np.ndarray, x0: int, y0: 
 
 
 def _flags(filled: np.ndarray, x0: int, y0: int, image_shape: tuple[int, int], area: float,
-           blobs: np.ndarray | None = None) -> tuple[str, ...]:
+           blobs: np.ndarray | None = None, outline: np.ndarray | None = None) -> tuple[str, ...]:
     """"touches_border" and "touching_parts" of a filled silhouette (crop at x0, y0) of ``area`` px
-    (``blobs``: its ``_neck_blobs``, when already at hand)."""
+    (``blobs``: its ``_neck_blobs``, ``outline``: its outer contour, when already at hand)."""
     h, w = image_shape
     flags = []
-    bx, by, bw, bh = cv2.boundingRect(filled)
+    bx, by, bw, bh = cv2.boundingRect(filled if outline is None else outline)
     if y0 + by == 0 or x0 + bx == 0 or y0 + by + bh == h or x0 + bx + bw == w:
         flags.append("touches_border")
     if _looks_merged(filled, area, blobs):
@@ -317,25 +318,29 @@ def _flags(filled: np.ndarray, x0: int, y0: int, image_shape: tuple[int, int], a
 
 
 def coarse_region(filled: np.ndarray, x0: int, y0: int, image_shape: tuple[int, int],
-                  min_area_px: float, blobs: np.ndarray | None = None) -> Region | None:
+                  min_area_px: float, blobs: np.ndarray | None = None,
+                  outline: np.ndarray | None = None) -> Region | None:
     """A Region from one filled silhouette's pixels alone (crop at x0, y0), or None below min_area:
     coverage = the binary mask, contour = its outer pixel centres (counter-clockwise on screen),
     centroid and area of the mask; radius + 0.5 px (the pixel-centre contour lies inside the edge).
-    ``blobs``: the silhouette's ``_neck_blobs``, when already at hand."""
+    ``blobs``: the silhouette's ``_neck_blobs``, ``outline``: its outer contour (``_silhouettes``),
+    when already at hand."""
     ch, cw = filled.shape
     mb = cv2.moments(filled, binaryImage=True)
     area = float(mb["m00"])
     if area < min_area_px:
         return None
     cx, cy = x0 + mb["m10"] / area, y0 + mb["m01"] / area
-    contours, _ = cv2.findContours(filled, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
-    line = max(contours, key=len).reshape(-1, 2).astype(np.float64)
+    if outline is None:
+        contours, _ = cv2.findContours(filled, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+        outline = max(contours, key=len)
+    line = outline.reshape(-1, 2).astype(np.float64)
     if shoelace(line) > 0:  # clockwise on screen (y down)
         line = line[::-1].copy()
     contour = line + (x0, y0)
     radius = float(np.hypot(contour[:, 0] - cx, contour[:, 1] - cy).max()) + 0.5
     return Region((x0, y0, cw, ch), filled.astype(bool), filled.astype(np.float32), contour, (cx, cy), area,
-                  radius, (cx, cy), _flags(filled, x0, y0, image_shape, area, blobs))
+                  radius, (cx, cy), _flags(filled, x0, y0, image_shape, area, blobs, outline))
 
 
 def neck_ratio(region: Region) -> float:
@@ -378,19 +383,19 @@ def segment(gray: np.ndarray, *, min_area_px: float = 60.0, name: str = "image",
         # morphology per filled component crop: cheaper than on the whole image, same use
         component = np.zeros((y1 - y0, x1 - x0), np.uint8)
         cv2.drawContours(component, [c], -1, 1, thickness=cv2.FILLED, offset=(-x0, -y0))
-        pieces += [(filled, x0, y0, x1, y1) for filled in _silhouettes(component, min_area_px)]
+        pieces += [(filled, x0, y0, x1, y1, outline) for filled, outline in _silhouettes(component, min_area_px)]
     if precise is None:  # (piece, its region when kept coarse, its coarse region, its neck blobs)
         todo = [(piece, None, None, None) for piece in pieces]
     else:  # coarse regions first, then the wanted ones measured in full (one call: a batch)
         coarse = []
         for piece in pieces:
             blobs = _neck_blobs(piece[0])
-            r = coarse_region(piece[0], piece[1], piece[2], (h, w), min_area_px, blobs)
+            r = coarse_region(piece[0], piece[1], piece[2], (h, w), min_area_px, blobs, piece[5])
             if r is not None:
                 coarse.append((piece, r, blobs))
         todo = [(piece, None if full else r, r, blobs)
                 for (piece, r, blobs), full in zip(coarse, precise([r for _, r, _ in coarse]))]
-    for (filled, x0, y0, x1, y1), kept, r, blobs in todo:
+    for (filled, x0, y0, x1, y1, _), kept, r, blobs in todo:
         region = kept if kept is not None else _measure(gray[y0:y1, x0:x1], fg[y0:y1, x0:x1], filled, x0, y0,
                                                         background, (h, w), min_area_px, r, blobs)
         if region is not None:

@@ -15,6 +15,7 @@ version, the classes and the fusion weights. Using a model needs numpy only. A f
 """
 from __future__ import annotations
 
+import contextlib
 import functools
 import io
 import json
@@ -22,7 +23,7 @@ import os
 import zipfile
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import Any, Callable, Iterator, Sequence
 
 import numpy as np
 
@@ -161,20 +162,29 @@ class FastRbf:
         (14 x 360 x 452) over its threads, and on a loaded 2-core machine the main thread then
         waits for a starved worker (measured: 0.2 ms CPU, 27 ms wall median; 1 ms on one thread).
         """
-        from scipy.special import softmax
-
         z = (x - self.mean) / self.scale
-        with _blas_controller().limit(limits=1, user_api="blas"):
+        with _one_blas_thread():
             cross = z @ self.support.T
         d2 = (z**2).sum(axis=1)[:, None] + self.support_sq[None, :] - 2.0 * cross
         decision = np.exp(-self.gamma * np.maximum(d2, 0.0)) @ self.pair_weights + self.intercept
         if len(self.classes) == 2:  # temperature scaling of a binary decision: logits (-d, d)
-            return softmax(self.beta * np.hstack([-decision, decision]), axis=1)
+            return _softmax(self.beta * np.hstack([-decision, decision]))
         first_wins = decision > 0
-        votes = first_wins @ self.first + (~first_wins) @ self.second
-        confidence = decision @ self.first - decision @ self.second
+        votes = first_wins @ self.first + (~first_wins) @ self.second  # counts: exact
+        confidence = decision @ self._first_minus_second
         ovr = votes + confidence / (3.0 * (np.abs(confidence) + 1.0))
-        return softmax(self.beta * ovr, axis=1)
+        return _softmax(self.beta * ovr)
+
+    @functools.cached_property
+    def _first_minus_second(self) -> np.ndarray:
+        """(n_pairs, k) first - second: decision @ it = each class's summed pair confidence (once per model)."""
+        return self.first - self.second
+
+
+def _softmax(x: np.ndarray) -> np.ndarray:
+    """Row softmax (scipy.special.softmax's formula, without its per-call overhead)."""
+    e = np.exp(x - x.max(axis=1, keepdims=True))
+    return e / e.sum(axis=1, keepdims=True)
 
 
 @functools.lru_cache(maxsize=1)
@@ -183,6 +193,23 @@ def _blas_controller() -> Any:
     from threadpoolctl import ThreadpoolController
 
     return ThreadpoolController()
+
+
+@contextlib.contextmanager
+def _one_blas_thread() -> Iterator[None]:
+    """The BLAS libraries on one thread inside the block, their thread counts restored after
+    (threadpoolctl's ``limit`` without the limiter object it builds per call, ~40 us)."""
+    libs = [lib for lib in _blas_controller().lib_controllers if lib.user_api == "blas"]
+    before = [lib.get_num_threads() for lib in libs]
+    try:
+        for lib, n in zip(libs, before):
+            if n != 1:
+                lib.set_num_threads(1)
+        yield
+    finally:
+        for lib, n in zip(libs, before):
+            if n != 1:
+                lib.set_num_threads(n)
 
 
 @dataclass(frozen=True)
