@@ -249,8 +249,9 @@ def _subpixel_contour(coverage: np.ndarray) -> np.ndarray:
 def _neck_blobs(mask_u8: np.ndarray) -> np.ndarray:
     """Areas (px) of the blobs the silhouette falls into once eroded by SPLIT_RADIUS_PX."""
     eroded = cv2.erode(mask_u8, _K_SPLIT)
-    _, _, stats, _ = cv2.connectedComponentsWithStats(eroded, connectivity=8)
-    return stats[1:, cv2.CC_STAT_AREA]
+    # the labels' pixel counts: connectedComponentsWithStats' areas at half its cost
+    n, labels = cv2.connectedComponents(eroded, connectivity=8)
+    return np.bincount(labels.ravel(), minlength=n)[1:]
 
 
 def _looks_merged(mask_u8: np.ndarray, area: float, blobs: np.ndarray | None = None) -> bool:
