@@ -1,7 +1,8 @@
 """Soak: N cycles of the whole simulated cell with faults injected at random and reset.
 
     python bench/soak.py [--cycles 200] [--fault-rate 0.3] [--seed 0] [--out bench/out] [--json]
-                         [--checkpoint-every 10] [--trace-every 0] [--no-tracemalloc]
+                         [--checkpoint-every 10] [--trace-every 0] [--allocator malloc|pymalloc]
+                         [--no-tracemalloc]
 
 One simulated cell (CiA 402 drive emulators behind the real driver, pty chuck, rendered
 camera) and one CellController for the whole run, served through the real daemon API
@@ -22,11 +23,12 @@ store read back from disk), memory growth (RSS of this process and of its childr
 tracemalloc; median of the last tenth against the first tenth after a warm-up of a
 tenth of the run). OUT/soak_memory.png: memory over cycles, drawn at the end (``--replot``
 draws it from OUT/soak.json of a run cut short). ``--trace-every K``: every K
-cycles after the warm-up, the allocations that grew since the warm-up (tracemalloc,
-grouped by traceback) and the object counts by type that grew (gc) go to
-OUT/soak_memory_growth.txt (slower: 12-frame tracebacks). Per cycle the records also carry
-malloc's own view (in use / free / mmapped), SQLite's memory, the thread count and the RSS by
-kind of mapping, to tell a leak from fragmentation; ``--no-tracemalloc`` leaves the Python heap
+cycles after the warm-up, the pymalloc blocks and the object counts by type (gc) that grew
+since the warm-up, and with tracemalloc the allocations that grew (by traceback and by line), go
+to OUT/soak_memory_growth.txt (with tracemalloc, slower: 12-frame tracebacks). Per cycle the
+records also carry malloc's own view (in use / free / mmapped), pymalloc's (arenas, live and
+free blocks), SQLite's memory, the thread count and the RSS by kind of mapping, to tell a leak
+from fragmentation; ``--no-tracemalloc`` leaves the Python heap
 untraced (tracemalloc's own tables are part of the RSS measured).
 """
 from __future__ import annotations
@@ -110,6 +112,42 @@ def rss_by_mapping_mb(pid: int | str = "self") -> dict[str, float]:
     except (OSError, ValueError, IndexError):
         return {}
     return {k: round(v / 1e3, 2) for k, v in sorted(kinds.items())}
+
+
+_PYMALLOC_FIELDS = {"# arenas allocated current": "arenas", "# bytes in allocated blocks": "in_use_mb",
+                    "# bytes in available blocks": "free_blocks_mb"}
+
+
+def pymalloc_mb() -> dict | None:
+    """pymalloc's own view (sys._debugmallocstats, read through a redirected stderr): arenas held,
+    bytes in live blocks and in free blocks inside used pools, and unused pools (MB). Live blocks
+    that grow are a leak; free blocks or arenas that grow while live blocks stay are fragmentation."""
+    if not hasattr(sys, "_debugmallocstats"):
+        return None
+    sys.stderr.flush()
+    saved = os.dup(2)
+    try:
+        with tempfile.TemporaryFile() as tmp:
+            os.dup2(tmp.fileno(), 2)
+            try:
+                sys._debugmallocstats()
+            finally:
+                os.dup2(saved, 2)
+            tmp.seek(0)
+            text = tmp.read().decode(errors="replace")
+    finally:
+        os.close(saved)
+    out: dict = {}
+    for line in text.splitlines():
+        key, _, value = line.partition("=")
+        key = key.strip()
+        if key in _PYMALLOC_FIELDS:
+            n = int(value.strip().replace(",", ""))
+            name = _PYMALLOC_FIELDS[key]
+            out[name] = n if name == "arenas" else round(n / 1e6, 3)
+        elif "unused pools *" in key:
+            out["unused_pools_mb"] = round(int(value.strip().replace(",", "")) / 1e6, 3)
+    return out or None
 
 
 def sqlite_mb() -> float | None:
@@ -201,6 +239,7 @@ class GrowthTracer:
     def __init__(self, path: Path) -> None:
         self.path = path
         self._base = None
+        self._blocks = 0
         self._types: collections.Counter = collections.Counter()
 
     @staticmethod
@@ -209,20 +248,31 @@ class GrowthTracer:
         return collections.Counter(type(o).__qualname__ for o in gc.get_objects())
 
     def baseline(self) -> None:
-        self._base = tracemalloc.take_snapshot().filter_traces([tracemalloc.Filter(False, tracemalloc.__file__)])
+        if tracemalloc.is_tracing():
+            self._base = tracemalloc.take_snapshot().filter_traces([tracemalloc.Filter(False, tracemalloc.__file__)])
         self._types = self._type_counts()
+        self._blocks = sys.getallocatedblocks()
 
     def report(self, cycle: int, top: int = 12) -> None:
-        snap = tracemalloc.take_snapshot().filter_traces([tracemalloc.Filter(False, tracemalloc.__file__)])
-        lines = [f"===== cycle {cycle}: growth since the baseline"]
-        for st in snap.compare_to(self._base, "traceback")[:top]:
-            lines.append(f"+{st.size_diff / 1e3:.1f} kB in {st.count_diff:+d} blocks")
-            lines.extend("    " + s for s in st.traceback.format(most_recent_first=True)[:24])
+        grown_blocks = sys.getallocatedblocks() - self._blocks
+        lines = [f"===== cycle {cycle}: growth since the baseline: {grown_blocks:+d} pymalloc blocks"]
+        if self._base is not None:
+            self._traced(lines, top)
         counts = self._type_counts()
         grown = sorted(((counts[k] - self._types.get(k, 0), k) for k in counts), reverse=True)[:20]
         lines.append("objects by type: " + ", ".join(f"{k} {d:+d}" for d, k in grown if d > 0))
         with self.path.open("a") as f:
             f.write("\n".join(lines) + "\n")
+
+    def _traced(self, lines: list[str], top: int) -> None:
+        snap = tracemalloc.take_snapshot().filter_traces([tracemalloc.Filter(False, tracemalloc.__file__)])
+        for st in snap.compare_to(self._base, "traceback")[:top]:
+            lines.append(f"+{st.size_diff / 1e3:.1f} kB in {st.count_diff:+d} blocks")
+            lines.extend("    " + s for s in st.traceback.format(most_recent_first=True)[:24])
+        by_count = sorted(snap.compare_to(self._base, "lineno"), key=lambda st: st.count_diff, reverse=True)
+        lines.append("most blocks gained, by line: " + "; ".join(
+            f"{st.traceback[0].filename.rsplit('/', 2)[-1]}:{st.traceback[0].lineno} {st.count_diff:+d}"
+            for st in by_count[:top] if st.count_diff > 0))
         del snap
 
 
@@ -259,7 +309,8 @@ def soak(cycles: int, fault_rate: float, seed: int, config_path: Path | None, st
     warmup = max(1, cycles // 10)
     pending_recovery = False
     t_start = time.monotonic()
-    meta = {"cycles": cycles, "seed": seed, "fault_rate": fault_rate, "warmup_cycles": warmup}
+    meta = {"cycles": cycles, "seed": seed, "fault_rate": fault_rate, "warmup_cycles": warmup,
+            "python_allocator": os.environ.get("PYTHONMALLOC") or "pymalloc"}
     world = None
     try:
         with journal.open("a") as jf:
@@ -292,6 +343,8 @@ def soak(cycles: int, fault_rate: float, seed: int, config_path: Path | None, st
                     if trace_python_heap else None
                 rec["malloc_mb"] = malloc_mb()
                 rec["sqlite_mb"] = sqlite_mb()
+                rec["pymalloc_mb"] = pymalloc_mb()
+                rec["pymalloc_blocks"] = sys.getallocatedblocks()
                 rec["rss_by_mapping_mb"] = rss_by_mapping_mb()
                 rec["threads"] = threading.active_count()
                 jf.write(json.dumps(rec) + "\n")
@@ -467,6 +520,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--checkpoint-every", type=int, default=10, help="write OUT/soak.json every N cycles")
     p.add_argument("--trace-every", type=int, default=0,
                    help="every N cycles after the warm-up, write the allocation growth (0: off)")
+    p.add_argument("--allocator", choices=("malloc", "pymalloc"), default="malloc",
+                   help="Python's allocator for the controller in this process: malloc (default, as "
+                        "`deltacell daemon` runs: re-executes with PYTHONMALLOC=malloc unless it is set) or "
+                        "pymalloc (Python's default)")
     p.add_argument("--no-tracemalloc", action="store_true",
                    help="do not trace the Python heap (tracemalloc's own tables live in the RSS measured)")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
@@ -483,12 +540,13 @@ def main(argv: list[str] | None = None) -> int:
         plot_memory(summary, args.out / "soak_memory.png")
         print(f"wrote {args.out / 'soak_memory.png'}")
         return 0
+    if args.allocator == "malloc" and argv is None:  # run as a script: the daemon's allocator (see
+        from controller.malloc_arenas import reexec_on_system_malloc  # controller.malloc_arenas)
+
+        reexec_on_system_malloc()
     if args.cycles < 1 or not 0.0 <= args.fault_rate <= 1.0 or args.checkpoint_every < 1 or args.trace_every < 0:
         print("soak: --cycles and --checkpoint-every must be >= 1, --trace-every >= 0, --fault-rate in [0, 1]",
               file=sys.stderr)
-        return 2
-    if args.no_tracemalloc and args.trace_every:
-        print("soak: --trace-every needs tracemalloc (drop --no-tracemalloc)", file=sys.stderr)
         return 2
     args.out.mkdir(parents=True, exist_ok=True)
     state = args.state_dir or Path(tempfile.mkdtemp(prefix="deltacell-soak-"))

@@ -1,5 +1,14 @@
-"""glibc malloc settings for the controller's long-running process: a bound on its arenas,
-a fixed mmap threshold, and trimming free pages after each cycle (the soak's memory target).
+"""glibc malloc settings for the controller's long-running process: Python's small objects on
+glibc malloc instead of pymalloc, a bound on malloc's arenas, a fixed mmap threshold, and
+trimming free pages after each cycle (the soak's memory target).
+
+pymalloc keeps each 1 MiB arena until every object in it is freed, and hands no page of it
+back meanwhile: over the soak its arenas grew by one every ~40 cycles while its live blocks
+stayed flat (bench/soak.py's per-cycle pymalloc records, 120 cycles: 45 -> 48 arenas, 45.7 ->
+45.8 MB live, 0.3 -> 3.1 MB of empty pools pinned), ~25 KB a cycle, most of the RSS growth.
+On glibc malloc the same objects sit in pages that malloc_trim hands back; the decision
+path's CPU was the same within the noise (bench/decision.py, interleaved runs: it is numpy
+and OpenCV work, not small-object churn).
 
 glibc gives a thread its own malloc arena (up to 8 per core) when it first allocates
 while the existing ones are taken. The controller's process starts short-lived threads
@@ -17,7 +26,10 @@ from __future__ import annotations
 import ctypes
 import functools
 import os
+import sys
 
+#: the Python allocator the controller's process runs on (the PYTHONMALLOC environment variable)
+PYTHON_ALLOCATOR = "malloc"
 #: mallopt's M_ARENA_MAX (glibc malloc.h)
 _M_ARENA_MAX = -8
 #: the controller's default bound (MALLOC_ARENA_MAX in the environment takes precedence)
@@ -84,3 +96,16 @@ def _mallopt(option: int, value: int, env: str) -> bool:
         return False
     libc.mallopt.argtypes, libc.mallopt.restype = (ctypes.c_int, ctypes.c_int), ctypes.c_int
     return libc.mallopt(option, int(value)) == 1
+
+
+def reexec_on_system_malloc() -> None:
+    """Run this process again, the same command line and pid (execve), with PYTHONMALLOC=malloc:
+    Python reads the allocator only at start-up. Returns without doing anything when
+    PYTHONMALLOC is already set (the operator's setting wins, e.g. ``pymalloc``) or without
+    glibc (no malloc_trim to hand pages back). Call it first thing, before any file, socket
+    or thread is opened: nothing of this process survives the exec but its open descriptors."""
+    if os.environ.get("PYTHONMALLOC") or _glibc() is None:
+        return
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os.execve(sys.executable, list(sys.orig_argv), {**os.environ, "PYTHONMALLOC": PYTHON_ALLOCATOR})

@@ -21,6 +21,8 @@ from typing import Any
 from controller.errors import UserError
 
 DB_NAME = "deltacell.sqlite3"
+#: SQLite page cache of the store's connection (KiB)
+PAGE_CACHE_KIB = 512
 
 MIGRATIONS: tuple[str, ...] = (
     # 0 -> 1
@@ -101,6 +103,9 @@ class Store:
                 raise StoreError(f"{self.path}: cannot use WAL journal (got {mode})")
             self._db.execute("PRAGMA synchronous=FULL")
             self._db.execute("PRAGMA foreign_keys=ON")
+            # a bounded page cache (KiB): the cycle log grows every cycle and would fill SQLite's
+            # default 2 MB with pages read once (the soak's memory target); reads are of recent rows
+            self._db.execute(f"PRAGMA cache_size=-{PAGE_CACHE_KIB}")
             self._migrate()
         except sqlite3.DatabaseError as exc:
             raise StoreError(f"{self.path}: not a usable deltacell database: {exc}") from None

@@ -44,6 +44,9 @@ def test_comes_up_disabled_private_files_loopback_only(daemon, capsys):
         info = c.get("/api/info")
     assert info["sim"] is True
     assert listening_addresses(info["tcp_port"]) == ["0100007F"]
+    if not os.environ.get("PYTHONMALLOC"):  # re-executed on glibc malloc (controller.malloc_arenas), same pid
+        with open(f"/proc/{proc.pid}/environ", "rb") as f:
+            assert b"PYTHONMALLOC=malloc" in f.read().split(b"\0")
 
 
 def test_operator_session_power_teach_points_estop_reset(daemon, capsys):

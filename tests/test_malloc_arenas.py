@@ -130,3 +130,32 @@ def test_the_operator_mmap_threshold_wins(monkeypatch):
 
     monkeypatch.setenv("MALLOC_MMAP_THRESHOLD_", "65536")
     assert fix_mmap_threshold() is False
+
+
+REEXEC = r"""
+import os, sys
+from controller.malloc_arenas import reexec_on_system_malloc
+print(os.getpid(), os.environ.get("PYTHONMALLOC", "-"), sys.getallocatedblocks() > 0, *sys.argv[1:], flush=True)
+reexec_on_system_malloc()
+print("went-on")
+"""
+
+
+def _reexec(**env: str) -> list[list[str]]:
+    base = {k: v for k, v in os.environ.items() if k != "PYTHONMALLOC"}
+    out = subprocess.run([sys.executable, "-c", REEXEC, "a", "b c"], capture_output=True, text=True, timeout=60,
+                         env={**base, "PYTHONPATH": str(ROOT), **env}, check=True).stdout
+    return [line.split(" ", 3) for line in out.splitlines()]
+
+
+@pytest.mark.skipif(platform.libc_ver()[0] != "glibc", reason="glibc malloc only")
+def test_reexec_runs_the_same_command_again_on_glibc_malloc():
+    first, second, last = _reexec()
+    assert first[1:] == ["-", "True", "a b c"]  # pymalloc: blocks counted
+    assert second == [first[0], "malloc", "False", "a b c"]  # same pid and arguments, no pymalloc blocks
+    assert last == ["went-on"]
+
+
+def test_reexec_leaves_the_operator_allocator(monkeypatch):
+    lines = _reexec(PYTHONMALLOC="pymalloc")
+    assert len(lines) == 2 and lines[0][1] == "pymalloc" and lines[1] == ["went-on"]

@@ -8,7 +8,7 @@ import time
 
 import pytest
 
-from controller.store import SCHEMA_VERSION, Store, StoreError, default_state_dir, resolve_state_dir
+from controller.store import PAGE_CACHE_KIB, SCHEMA_VERSION, Store, StoreError, default_state_dir, resolve_state_dir
 
 
 def test_schema_version_and_wal(tmp_path):
@@ -16,6 +16,11 @@ def test_schema_version_and_wal(tmp_path):
     assert st.schema_version == SCHEMA_VERSION >= 1
     mode = sqlite3.connect(tmp_path / "s.db").execute("PRAGMA journal_mode").fetchone()[0]
     assert mode == "wal"
+
+
+def test_page_cache_is_bounded(tmp_path):
+    st = Store(tmp_path / "s.db")  # the cycle log grows without end; the cache it is read through does not
+    assert st._db.execute("PRAGMA cache_size").fetchone()[0] == -PAGE_CACHE_KIB
 
 
 def test_newer_schema_refused(tmp_path):

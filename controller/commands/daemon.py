@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import gc
 import logging
+import sys
 from pathlib import Path
 
 from controller.api.paths import add_state_dir_option
@@ -33,6 +34,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from controller.api.logs import logging_configured
+    from controller.malloc_arenas import reexec_on_system_malloc
+
+    if sys.argv[1:2] == ["daemon"]:  # this process was started as `deltacell daemon` (not an in-process main())
+        reexec_on_system_malloc()  # Python's small objects on glibc malloc: see controller.malloc_arenas
 
     # the log set-up is undone on return: an in-process main(["daemon", ...]) leaves no handler behind
     with logging_configured(json_lines=args.log_json, level=args.log_level):
