@@ -16,7 +16,7 @@ from typing import Mapping, Sequence
 
 import numpy as np
 
-from controller.calibration import Calibration
+from controller.calibration import Calibration, jacobian
 from controller.errors import UserError
 
 
@@ -99,11 +99,18 @@ def robot_parts(acq: dict, cal: Calibration, heights: Mapping[str, float],
                 unknown_height_mm: float, ctx: CycleContext | None = None,
                 grip_offsets: Mapping[str, tuple[float, float]] | None = None) -> list[RobotPart]:
     """Every region of ``acq`` as a RobotPart (heights: library, stack top, or unknown)."""
-    out = []
-    for i, p in enumerate(acq.get("parts", [])):
-        u, v = p["centroid_px"]
-        x, y = (float(c) for c in cal.to_table(u, v))
-        j_scale = math.sqrt(abs(np.linalg.det(_jac(cal, u, v))))
+    out: list[RobotPart] = []
+    regions = acq.get("parts", [])
+    if not regions:
+        return out
+    uv = [p["centroid_px"] for p in regions]
+    # every centroid through the homography in one call (the same products and sums per point)
+    table = cal.to_table(np.array([c[0] for c in uv], float), np.array([c[1] for c in uv], float)).tolist()
+    for i, p in enumerate(regions):
+        u, v = uv[i]
+        x, y = table[i]
+        (j00, j01), (j10, j11) = jacobian(cal.homography, u, v).tolist()
+        j_scale = math.sqrt(abs(j00 * j11 - j01 * j10))  # sqrt of the 2x2 Jacobian's det (mm/px)
         label = p.get("label")
         height = float(heights.get(label, unknown_height_mm)) if label else unknown_height_mm
         for other in p.get("candidates") or ():  # a contour-only label: the tallest look-alike
@@ -118,12 +125,6 @@ def robot_parts(acq: dict, cal: Calibration, heights: Mapping[str, float],
                              score=float(p.get("score") or 0.0), index=i,
                              grip_offset_mm=tuple((grip_offsets or {}).get(label, (0.0, 0.0)))))
     return out
-
-
-def _jac(cal: Calibration, u: float, v: float) -> np.ndarray:
-    from controller.calibration import jacobian
-
-    return jacobian(cal.homography, u, v)
 
 
 def find_part(parts: Sequence[RobotPart], label: str, role: str, ctx: CycleContext | None = None,

@@ -60,30 +60,45 @@ class RotaryDelta:
         Joint limits are not applied here (see ``reachable``).
         """
         p = _as_rows(xyz, 3, "xyz")
+        return np.rad2deg(self._ik_rad(p), out=np.empty((len(p), 3)))
+
+    def _ik_rad(self, p: np.ndarray) -> np.ndarray:
+        """``ik`` of rows (n,3) in radians wrapped to [-pi, pi) (in-place arithmetic on temporaries)."""
         # each arm in its own vertical plane: x_l radial, y_l tangential
-        x_l = p @ _U.T  # (n,3): radial coordinate of the platform centre for each arm
+        a = p @ _U.T  # (n,3): radial coordinate of the platform centre for each arm ...
         y_l = p @ _V.T
-        z = (p[:, 2] + self.tool_length)[:, None]  # platform joint plane
-        a = x_l + self.platform_radius - self.base_radius
+        z = p[:, 2:3] + self.tool_length  # (n,1) platform joint plane
+        a += self.platform_radius  # ... less the base radius (R - r in the arm plane)
+        a -= self.base_radius
         la, l = self.upper_arm, self.forearm
         # |C - B|^2 = l^2 with B = (R + La cos q, -La sin q) in the arm plane:
         #   A cos q + B sin q = K
-        big_a = -2.0 * a * la
-        big_b = 2.0 * z * la
-        k = l * l - a * a - y_l * y_l - z * z - la * la
-        rho = np.hypot(big_a, big_b)
+        big_a = a * -2.0
+        big_a *= la
+        big_b = z * 2.0
+        big_b *= la
+        k = a * a  # K = l^2 - a^2 - y_l^2 - z^2 - La^2, term by term in that order
+        np.subtract(l * l, k, out=k)
+        y_l *= y_l
+        k -= y_l
+        k -= z * z
+        k -= la * la
         with np.errstate(invalid="ignore", divide="ignore"):
-            c = k / rho
-            q = np.arctan2(big_b, big_a) + np.arccos(c)  # '+' root: knee-out
-        q = np.where(np.abs(c) <= 1.0, q, np.nan)
-        q = (q + np.pi) % (2.0 * np.pi) - np.pi  # wrap to [-180, 180)
-        return np.rad2deg(q)
+            k /= np.hypot(big_a, big_b)  # cos of the angle past atan2(B, A): |.| > 1 unreachable
+            q = np.arccos(k)  # NaN where |K / rho| > 1 (or not a number): the pose is out of reach
+        q += np.arctan2(big_b, big_a)  # '+' root: knee-out
+        q += np.pi  # wrap to [-pi, pi)
+        q %= 2.0 * np.pi
+        q -= np.pi
+        return q
 
     def ik_pose(self, xyz: np.ndarray, yaw_deg: np.ndarray | float = 0.0) -> np.ndarray:
         """Joint vector (n,4) deg [q0, q1, q2, q3 = yaw] for TCP positions (n,3) mm and yaw deg."""
-        q = self.ik(xyz)
-        yaw = np.broadcast_to(np.asarray(yaw_deg, dtype=float), (q.shape[0],))
-        return np.column_stack([q, yaw])
+        p = _as_rows(xyz, 3, "xyz")
+        out = np.empty((len(p), 4))
+        np.rad2deg(self._ik_rad(p), out=out[:, :3])
+        out[:, 3] = yaw_deg
+        return out
 
     # ------------------------------------------------------------------ FK
     def elbows(self, q_deg: np.ndarray) -> np.ndarray:

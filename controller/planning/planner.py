@@ -141,8 +141,16 @@ def _check_pose(kin: RotaryDelta, lim: Limits, pose: Pose, what: str) -> None:
 
 
 def _check_clear(pose: Pose, solids: Solids, movers: Movers, clearance: float, what: str) -> None:
-    hit = first_collision(np.array([pose.xyz]), solids, movers, clearance)
+    _check_clear_all(((pose, what),), solids, movers, clearance)
+
+
+def _check_clear_all(poses: tuple[tuple[Pose, str], ...], solids: Solids, movers: Movers,
+                     clearance: float) -> None:
+    """``_check_clear`` of each (pose, what) in turn (one collision matrix for all: the first pose
+    that is not clear is the one named)."""
+    hit = first_collision(np.array([pose.xyz for pose, _ in poses]), solids, movers, clearance)
     if hit is not None:
+        pose, what = poses[hit[0]]
         raise PlanningError(f"{what} ({pose.x:g}, {pose.y:g}, {pose.z:g}) mm is not clear: {hit[1]} "
                             f"(clearance {clearance:g} mm)")
 
@@ -381,10 +389,9 @@ class Planner:
             if label.startswith("obstacle") and math.hypot(s0.x[i] - s0.x[pick_part], s0.y[i] - s0.y[pick_part]) \
                     < s0.radius[i] + s0.radius[pick_part]:
                 raise PlanningError(f"pick ({scene.pick.x:g}, {scene.pick.y:g}) mm lies inside {label}")
-        _check_clear(home, s0, m0, world.clearance, "home")
-        _check_clear(pick, s0, m0, world.clearance, "pick")
-        _check_clear(pick, s1, m1, world.clearance, "pick")  # the part itself must stand clear to leave
-        _check_clear(place, s1, m1, world.clearance, "place")
+        _check_clear_all(((home, "home"), (pick, "pick")), s0, m0, world.clearance)
+        # the part itself must stand clear to leave
+        _check_clear_all(((pick, "pick"), (place, "place")), s1, m1, world.clearance)
         common = dict(clearance=world.clearance, table_z=world.table_z, strategy=strategy)
         steps = [step_geometry("home->pick", home, pick, s0, m0, lift_start=0.0, lift_goal=scene.lift_mm, **common),
                  step_geometry("pick->place", pick, place, s1, m1, lift_start=scene.lift_mm, lift_goal=scene.lift_mm,

@@ -6,7 +6,7 @@ one ``at_time`` call each. Units follow the caller (mm or deg, seconds).
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from itertools import accumulate
 
 import numpy as np
@@ -28,30 +28,50 @@ class Profile1D:
     coef: np.ndarray
     duration: float
     end: float
+    #: what ``position`` looks up: one (5, m) table [t0; coef], so that a single take per call fetches a
+    #: sample's phase start and coefficients (built from t0 and coef when not given)
+    table: np.ndarray | None = field(default=None, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        if self.table is None:
+            object.__setattr__(self, "table", np.vstack([self.t0[None, :], self.coef]))
+
+    @classmethod
+    def _of_table(cls, table: np.ndarray, duration: float, end: float) -> "Profile1D":
+        """From a (5, m) table [t0; coef] (t0 and coef are views of it)."""
+        return cls(table[0], table[1:], duration, end, table)
 
     @classmethod
     def of(cls, t: list[float], p: list[float], v: list[float], a: list[float], j: list[float],
            duration: float) -> "Profile1D":
         """From ruckig's phase durations t (7,) and the position, velocity, acceleration at each phase
-        start (8,: the last is the end) and jerk (7,): plain lists, two small arrays built once."""
-        t0 = np.array(list(accumulate(t[:6], initial=0.0)))
-        coef = np.array([p[:7], v[:7], [x * 0.5 for x in a[:7]], [x / 6.0 for x in j]])
-        return cls(t0, coef, float(duration), float(p[7]))
+        start (8,: the last is the end) and jerk (7,): plain lists, one small array built once."""
+        return cls._of_table(np.array([list(accumulate(t[:6], initial=0.0)), p[:7], v[:7],
+                                       [x * 0.5 for x in a[:7]], [x / 6.0 for x in j]]), float(duration), float(p[7]))
 
     def position(self, t: np.ndarray) -> np.ndarray:
         """Position at times t (clamped to [0, duration])."""
         t = np.minimum(np.maximum(t, 0.0), self.duration)
         k = self.t0[1:].searchsorted(t, side="right")  # the last phase starting at or before t
-        tau = t - self.t0[k]
-        c = self.coef[:, k]
-        return c[0] + tau * (c[1] + tau * (c[2] + tau * c[3]))
+        t0, c0, c1, c2, c3 = self.table.take(k, axis=1)
+        tau = t - t0
+        # c0 + tau (c1 + tau (c2 + tau c3)), in place (the same operations in the same order)
+        out = c3 * tau
+        out += c2
+        out *= tau
+        out += c1
+        out *= tau
+        out += c0
+        return out
 
     def then(self, other: "Profile1D", start: float) -> "Profile1D":
         """This profile, held at its end, then ``other`` from time ``start`` (>= duration) on: one
         profile, so that a chain is evaluated in one pass."""
-        hold = np.array([[self.end], [0.0], [0.0], [0.0]])
-        return Profile1D(np.concatenate([self.t0, [self.duration], start + other.t0]),
-                         np.concatenate([self.coef, hold, other.coef], axis=1), start + other.duration, other.end)
+        hold = np.array([[self.duration], [self.end], [0.0], [0.0], [0.0]])
+        later = other.table.copy()
+        later[0] += start
+        return Profile1D._of_table(np.concatenate([self.table, hold, later], axis=1), start + other.duration,
+                                   other.end)
 
 
 class ProfileMaker:

@@ -107,14 +107,20 @@ def step_limit_ratios(xyz: np.ndarray, q: np.ndarray, starts: np.ndarray, lim: L
     d3 = d2[1:] - d2[:-1]
     x1 = xyz[1:] - xyz[:-1]
     x2 = x1[1:] - x1[:-1]
-    idx = np.minimum(starts, len(d3) - 1)
-    worst = lambda a: np.maximum.reduceat(np.abs(a[:len(d3)]), idx, axis=0)
-    r = np.column_stack([(worst(d1) / dt / lim.q_vel).max(axis=1),
-                         np.sqrt((worst(d2) / dt ** 2 / lim.q_acc).max(axis=1)),
-                         np.cbrt((worst(d3) / dt ** 3 / lim.q_jerk).max(axis=1)),
-                         worst(np.sqrt((x1 * x1).sum(axis=1))) / dt / lim.tcp_speed,
-                         np.sqrt(worst(np.sqrt((x2 * x2).sum(axis=1))) / dt ** 2 / lim.tcp_acc)])
-    r = r.max(axis=1)
+    n, m = len(d3), q.shape[1]
+    idx = np.minimum(starts, n - 1)
+    # |d1| |d2| |d3| per joint and the two TCP norms side by side: one reduceat gives each run's worst
+    a = np.empty((n, 3 * m + 2))
+    np.abs(d1[:n], out=a[:, :m])
+    np.abs(d2[:n], out=a[:, m:2 * m])
+    np.abs(d3, out=a[:, 2 * m:3 * m])
+    a[:, 3 * m] = np.sqrt((x1 * x1).sum(axis=1))[:n]
+    a[:, 3 * m + 1] = np.sqrt((x2 * x2).sum(axis=1))[:n]
+    w = np.maximum.reduceat(a, idx, axis=0)
+    r = np.maximum((w[:, :m] / dt / lim.q_vel).max(axis=1), np.sqrt((w[:, m:2 * m] / dt ** 2 / lim.q_acc).max(axis=1)))
+    r = np.maximum(r, np.cbrt((w[:, 2 * m:3 * m] / dt ** 3 / lim.q_jerk).max(axis=1)))
+    r = np.maximum(r, w[:, 3 * m] / dt / lim.tcp_speed)
+    r = np.maximum(r, np.sqrt(w[:, 3 * m + 1] / dt ** 2 / lim.tcp_acc))
     # the last differences (beyond len(d3)) belong to the last run
     tail = limit_ratio(xyz[-4:], q[-4:], lim)
     r[-1] = max(r[-1], tail)
@@ -210,8 +216,8 @@ class ArchTimer:
         tau = np.arange(0.0, across.duration + fine, fine)
         need = geom.required_z(across.position(tau))
         # an interval may begin between two grid times: ask for its height one grid step early and late
-        need[1:] = np.maximum(need[1:], need[:-1].copy())
-        need[:-1] = np.maximum(need[:-1], need[1:].copy())
+        need[1:] = np.maximum(need[1:], need[:-1])  # (the ufunc writes a new array, then it is copied in)
+        need[:-1] = np.maximum(need[:-1], need[1:])
         return tau, need
 
     def _arch(self, geom: StepGeometry, blend: bool, z_share: float, delay: float, across: Profile1D,
@@ -232,9 +238,14 @@ class ArchTimer:
         vertical = up.then(down, t_down)
 
         def evaluate(t: np.ndarray) -> np.ndarray:
-            z = vertical.position(t)
             s = across.position(t - t_across)
-            return np.column_stack([x0 + s * ux, y0 + s * uy, z])
+            out = np.empty((len(s), 3))
+            np.multiply(s, ux, out=out[:, 0])
+            out[:, 0] += x0
+            np.multiply(s, uy, out=out[:, 1])
+            out[:, 1] += y0
+            out[:, 2] = vertical.position(t)
+            return out
 
         return evaluate, total, overlaps
 
