@@ -64,6 +64,7 @@ from controller.config import AssemblyStep, CellFileConfig
 from controller.cycle import (CycleContext, StepError, build_scene, find_part, grip_edges, robot_parts,
                               verify_placement)
 from controller.errors import CellFault, UserError
+from controller.job_thread import JobThread
 from controller.malloc_arenas import trim_free_memory
 from controller.motion import JOG_ACC, cartesian_jog_rows, joint_jog_rows, ramp, rows_at
 from controller.services import Motion
@@ -128,7 +129,7 @@ class CellController:
         self._stop_req = threading.Event()
         self._pause_req = threading.Event()
         self._resume_req = threading.Event()
-        self._worker: threading.Thread | None = None
+        self._worker = JobThread("cell-worker")
         self._subs: list[queue.Queue] = []
         self._subs_lock = threading.Lock()
         self._seq = 0
@@ -213,14 +214,11 @@ class CellController:
 
     def busy(self) -> bool:
         """True while the worker runs a cycle, a goto or a jog."""
-        worker = self._worker
-        return worker is not None and worker.is_alive()
+        return self._worker.busy()
 
     def wait(self, timeout_s: float | None = None) -> CellState:
         """Block until the worker (cycle, goto, jog) has finished; returns the state then."""
-        worker = self._worker
-        if worker is not None:
-            worker.join(timeout_s)
+        self._worker.join(timeout_s)
         return self.state
 
     # ------------------------------------------------------------ power
@@ -373,9 +371,8 @@ class CellController:
         """
         if self._sm.state not in LATCHED_STATES:
             raise StateError(f"reset: nothing to reset in state {self._sm.state.value}")
-        worker = self._worker
-        if worker is not None and worker is not threading.current_thread():
-            worker.join(10.0)
+        if not self._worker.is_current():
+            self._worker.join(10.0)
         bus = self.backend.bus
         try:
             bus.fault_reset()
@@ -656,9 +653,8 @@ class CellController:
             self._jog = None
             if self._sm.state in BUSY_STATES:
                 self._quick_stop()
-        worker = self._worker
-        if worker is not None:
-            worker.join(10.0)
+        self._worker.join(10.0)
+        self._worker.close()
         self._closed.set()
         self._monitor.join(2.0)
         self._chuck_poller.join(2.0)
@@ -737,8 +733,7 @@ class CellController:
                 with self._sm.lock:
                     self._jog = None
 
-        self._worker = threading.Thread(target=body, name="cell-worker", daemon=True)
-        self._worker.start()
+        self._worker.submit(body)
 
     def _jog_speed(self, speed: float | None) -> float:
         limit = self.config.robot.jog_speed_max
