@@ -272,7 +272,14 @@ class DriveEmulator:
 
     def _on_heartbeat(self, can_id: int, data: bytes, timestamp: float) -> None:
         if "bus_off" not in self._faults:
-            self._heard[can_id - 0x700] = time.monotonic()
+            node = can_id - 0x700
+            self._heard[node] = time.monotonic()
+            if node in self._consumers:
+                # the consumer re-arms on the watched node's next heartbeat (CiA 301): without
+                # this, a drive that had reacted once (quick stop, no FAULT to reset) never reacted
+                # to a later loss, and a bus-off drill saw its motor creep on to the last demand
+                # while the master was latched
+                self._master_lost = False
 
     # ------------------------------------------------------------------ object access
     def _factor(self) -> float:

@@ -89,6 +89,23 @@ def test_drive_watches_the_master_heartbeat_and_reacts_per_0x6007(drive):
     assert emulator.drive_state in (DriveState.QUICK_STOP_ACTIVE, DriveState.SWITCH_ON_DISABLED)
 
 
+def test_the_heartbeat_consumer_re_arms_when_the_master_is_heard_again(drive):
+    """A quick stop (0x6007 = 3) needs no fault reset; the next heartbeat re-arms the consumer,
+    so a second loss of the master stops the drive again (CiA 301)."""
+    emulator, network, node, _, _ = drive
+    node.sdo[0x1016][1].raw = 127 << 16 | 60  # watch node 127, 60 ms
+    node.sdo[0x6007].raw = 3
+    received = []
+    node.emcy.add_callback(received.append)
+    for loss in (1, 2):
+        network.send_message(0x77F, b"\x05")  # the master is heard (again)
+        for cw in (sm.CW_SHUTDOWN, sm.CW_SWITCH_ON, sm.CW_ENABLE_OPERATION):
+            node.sdo[0x6040].raw = cw
+        assert emulator.drive_state == DriveState.OPERATION_ENABLED
+        assert wait_for(lambda: emulator.drive_state != DriveState.OPERATION_ENABLED, 1.0), f"loss {loss}"
+        assert wait_for(lambda: sum(e.code == 0x8130 for e in received) == loss)
+
+
 def test_the_watchdogs_judge_silence_only_up_to_the_frames_received(drive):
     """While the emulator's receiver is behind (frames wait in its socket), a heartbeat consumer
     time that passed on the clock is no loss yet; once the receiver has caught up, it is."""
