@@ -23,9 +23,16 @@ SYMMETRY_TOLERANCE = 0.025  # energy fraction of the harmonics a k-fold symmetry
 MIRROR_TOLERANCE = 0.015
 
 
-@functools.lru_cache(maxsize=256)
 def _polar_grid(n_theta: int, n_rho: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Offsets rho*cos(theta), rho*sin(theta) (n_theta, n_rho) float32 and the area weights rho*d_rho."""
+    """Offsets rho*cos(theta), rho*sin(theta) (n_theta, n_rho) float32 and the area weights rho*d_rho:
+    views of the grid cached for the next power of two of ``n_rho`` (element (i, j) does not depend
+    on the grid's size), so the daemon keeps a few grids whatever radii it measures, not one per radius."""
+    dx, dy, weight = _polar_grid_pow2(n_theta, 1 << max(0, int(n_rho) - 1).bit_length())
+    return dx[:, :n_rho], dy[:, :n_rho], weight[:n_rho]
+
+
+@functools.lru_cache(maxsize=16)
+def _polar_grid_pow2(n_theta: int, n_rho: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     theta = np.arange(n_theta) * (2 * np.pi / n_theta)
     rho = np.arange(n_rho) * D_RHO_PX
     dx = (np.cos(theta)[:, None] * rho[None, :]).astype(np.float32)
