@@ -160,6 +160,7 @@ class CellController:
         self._read_devices()
         self._monitor.start()
         self._chuck_poller.start()
+        self._worker.start()  # from here, at normal priority (a thread inherits its creator's policy)
 
     # ------------------------------------------------------------------ state
     @property

@@ -29,17 +29,26 @@ class JobThread:
         self._thread: threading.Thread | None = None
         self._closed = False
 
+    def start(self) -> None:
+        """Start the thread now (it inherits the caller's scheduling policy: start it from a
+        thread at normal priority); ``submit`` starts it otherwise."""
+        with self._lock:
+            self._start_locked()
+
+    def _start_locked(self) -> None:
+        if self._closed:
+            raise RuntimeError(f"{self.name}: closed")
+        if self._thread is None or not self._thread.is_alive():
+            self._thread = threading.Thread(target=self._run, name=self.name, daemon=True)
+            self._thread.start()
+
     def submit(self, job: Callable[[], None]) -> None:
         """Queue ``job``; it runs after the jobs queued before it. Its exceptions are logged.
         RuntimeError after ``close``."""
         with self._lock:
-            if self._closed:
-                raise RuntimeError(f"{self.name}: closed")
+            self._start_locked()
             self._pending += 1
             self._idle.clear()
-            if self._thread is None or not self._thread.is_alive():
-                self._thread = threading.Thread(target=self._run, name=self.name, daemon=True)
-                self._thread.start()
             self._jobs.put(job)
 
     def busy(self) -> bool:

@@ -37,3 +37,13 @@ def test_close_without_a_job_and_join_when_idle():
     jobs = JobThread("t")
     assert jobs.join(0.0) and not jobs.busy()
     jobs.close()
+
+
+def test_started_ahead_the_thread_is_the_one_jobs_run_on():
+    jobs = JobThread("t-started")
+    jobs.start()
+    started = [t for t in threading.enumerate() if t.name == "t-started"]
+    seen = []
+    jobs.submit(lambda: seen.append(threading.current_thread()))
+    assert jobs.join(5.0) and seen == started
+    jobs.close()
