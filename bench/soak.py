@@ -494,15 +494,17 @@ def plot_memory(summary: dict, out: Path) -> None:
     fig, ax = plt.subplots(figsize=(8, 4))
     ax.plot(s["rss_mb"], label="RSS, this process (MB)")
     ax.plot(s["children_rss_mb"], label="RSS, child processes (MB)")
-    ax2 = ax.twinx()
-    if None not in s["tracemalloc_mb"]:
+    traced = None not in s["tracemalloc_mb"]
+    if traced:
+        ax2 = ax.twinx()
         ax2.plot(s["tracemalloc_mb"], color="tab:red", label="Python heap, tracemalloc (MB)")
+        ax2.set_ylabel("tracemalloc (MB)")
     ax.axvline(summary["warmup_cycles"], color="grey", lw=0.8, ls=":")
     ax.set_xlabel("cycle")
     ax.set_ylabel("RSS (MB)")
-    ax2.set_ylabel("tracemalloc (MB)")
-    ax.set_title(f"soak: {summary['cycles_done']} cycles, RSS growth {summary['rss_growth_pct']} %, "
-                 f"heap growth {summary['tracemalloc_growth_pct']} %", fontsize=9)
+    heap = f"heap growth {summary['tracemalloc_growth_pct']} %" if traced else "heap not traced"
+    ax.set_title(f"soak: {summary['cycles_done']} cycles ({summary.get('python_allocator', 'pymalloc')}), "
+                 f"RSS growth {summary['rss_growth_pct']} %, {heap}", fontsize=9)
     fig.legend(loc="lower right", fontsize=8)
     fig.tight_layout()
     fig.savefig(out, dpi=100)
