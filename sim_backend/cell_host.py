@@ -93,13 +93,16 @@ class WorldHost:
         self._armed_loss = None  # (chuck emulator, z where the part was gripped or None)
         self._arm_lock = threading.Lock()
         self._server = None
+        self._renderer = None
         self.camera = None
         self.camera_socket = camera_socket
         self.park_at_home()
         if camera_socket:
+            from sim_backend.render_process import ProcessRenderer
             from sim_backend.sim_camera import FrameServer, SimCamera
 
-            self.camera = SimCamera.from_config(self.world, config)
+            self._renderer = ProcessRenderer()
+            self.camera = SimCamera.from_config(self.world, config, renderer=self._renderer)
             self._server = FrameServer(self.camera, camera_socket).start()
         self._glue = threading.Thread(target=self._glue_loop, name="sim-cell-world", daemon=True)
         self._glue.start()
@@ -184,6 +187,9 @@ class WorldHost:
         if self._server is not None:
             self._server.close()
             self._server = None
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
 
 
 class CellHost:

@@ -31,6 +31,7 @@ import socket
 import socketserver
 import threading
 from dataclasses import dataclass
+from typing import Callable
 
 import cv2
 import numpy as np
@@ -120,8 +121,10 @@ class SimCamera(CameraBase):
     """``drivers.interfaces.Camera`` rendering the world through ``scene_render.render_scene``."""
 
     def __init__(self, world: World, view: CameraView, *, noise_sigma: float = 2.0, light_gradient: float = 0.1,
-                 seed: int = 0, background: str = "light") -> None:
+                 seed: int = 0, background: str = "light",
+                 renderer: Callable[..., RenderedScene] = render_scene) -> None:
         super().__init__()
+        self.renderer = renderer  # render_scene, or render_process.ProcessRenderer in the cell host
         self.world = world
         self.view = view
         self.size_px = view.size_px
@@ -137,11 +140,13 @@ class SimCamera(CameraBase):
         self.last_indices: list[int] = []
 
     @classmethod
-    def from_config(cls, world: World, config) -> "SimCamera":
+    def from_config(cls, world: World, config,
+                    renderer: Callable[..., RenderedScene] = render_scene) -> "SimCamera":
         """From a CellFileConfig with a [sim] section: its camera pose, noise and light; [camera] size."""
         sim = config.sim
         view = camera_view(sim.camera, (config.camera.width_px, config.camera.height_px))
-        return cls(world, view, noise_sigma=sim.noise_sigma, light_gradient=sim.light_gradient, seed=sim.seed)
+        return cls(world, view, noise_sigma=sim.noise_sigma, light_gradient=sim.light_gradient, seed=sim.seed,
+                   renderer=renderer)
 
     def inject(self, fault: SimCameraFault | str, count: int | None = 1, after: int = 0) -> None:
         """Switch a fault on for ``count`` captures (None: until cleared), from the capture after
@@ -166,7 +171,7 @@ class SimCamera(CameraBase):
         if self._faults.take(SimCameraFault.CAMERA_FAIL):
             raise DriverError("sim camera: camera failure (injected)")
         placements, order = world_placements(self.world, self.view)
-        scene = render_scene(placements, self.view.size_px, mm_per_px=self.view.mm_per_px,
+        scene = self.renderer(placements, self.view.size_px, mm_per_px=self.view.mm_per_px,
                              background=self.background, light_gradient=self.light_gradient,
                              noise_sigma=self.noise_sigma, seed=self.seed + self._sequence)
         self.last_scene, self.last_indices = scene, order

@@ -70,9 +70,20 @@ def test_two_cells_at_once_each_on_a_bus_of_its_own(tmp_path):
         a.close()
 
 
+def _children(pid: int) -> list[int]:
+    """The child processes of ``pid`` (Linux /proc)."""
+    found = []
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        found += [int(c) for c in (task / "children").read_text().split()]
+    return found
+
+
 def test_close_leaves_no_process_or_file_and_refuses_bad_injections(tmp_path):
     cell = SimCell(_config(tmp_path))
     host_pid, bus_pid, work = cell._proc.pid, cell.bus._proc.pid, Path(cell._dir.name)
+    # the camera's render worker (sim_backend.render_process) and multiprocessing's resource tracker
+    renderers = _children(host_pid)
+    assert len(renderers) == 2
     try:
         assert (work / "camera.sock").exists()
         with pytest.raises(UserError, match="axis=9 is not a configured axis"):
@@ -80,7 +91,7 @@ def test_close_leaves_no_process_or_file_and_refuses_bad_injections(tmp_path):
         assert cell.world.to_json()["parts"] and "gear6" in cell.world.geometry
     finally:
         cell.close()
-    assert not _alive(host_pid) and not _alive(bus_pid)
+    assert not _alive(host_pid) and not _alive(bus_pid) and not any(map(_alive, renderers))
     assert not work.exists()
     with pytest.raises(DriverError, match="closed"):
         cell.joints_deg()
@@ -100,10 +111,11 @@ def test_the_child_dies_with_its_parent(tmp_path):
                              env={**os.environ, "PYTHONPATH": str(ROOT)})
     try:
         host_pid, bus_pid = map(int, owner.stdout.readline().split())
-        assert _alive(host_pid) and _alive(bus_pid)
+        renderers = _children(host_pid)  # the render worker and multiprocessing's resource tracker
+        assert _alive(host_pid) and _alive(bus_pid) and len(renderers) == 2
         owner.send_signal(signal.SIGKILL)  # no close(), no atexit: only the pipes and ppid tell
         owner.wait(10)
-        assert wait_for(lambda: not _alive(host_pid) and not _alive(bus_pid), 15.0, 0.1)
+        assert wait_for(lambda: not any(map(_alive, (host_pid, bus_pid, *renderers))), 15.0, 0.1)
     finally:
         if owner.poll() is None:
             owner.kill()
