@@ -5,6 +5,7 @@ import logging
 import os
 import socket
 import stat
+import threading
 
 import httpx
 import pytest
@@ -249,3 +250,48 @@ def test_a_blocked_status_does_not_hold_up_an_estop(short_dir):
         finally:
             release.set()
             slow.join(20)
+
+
+def _fifo_permitted() -> bool:
+    from controller.api.server import _lower_loop_thread, _raise_loop_thread
+
+    ok: list[bool] = []
+
+    def probe() -> None:
+        ok.append(_raise_loop_thread())
+        _lower_loop_thread()
+
+    t = threading.Thread(target=probe)
+    t.start()
+    t.join()
+    return ok == [True]
+
+
+@pytest.mark.skipif(not _fifo_permitted(), reason="SCHED_FIFO not permitted here")
+def test_api_loop_runs_above_the_decision_window_and_its_threads_normally(short_dir):
+    """The event loop's thread runs under SCHED_FIFO above controller.cell.DECISION_PRIORITY (the
+    image -> motion window raises the process's normal threads to that priority, and a FIFO
+    thread is not preempted by one of its own priority); threads it starts are normal ones."""
+    from controller.api.server import API_LOOP_PRIORITY, _lower_loop_thread, _raise_loop_thread
+    from controller.cell import DECISION_PRIORITY
+
+    assert API_LOOP_PRIORITY > DECISION_PRIORITY
+    with ServedFake(short_dir) as served, DaemonClient(short_dir) as client:
+        assert client.status()["state"] == "DISABLED"
+        tid = served._thread.native_id
+        assert os.sched_getscheduler(tid) & ~os.SCHED_RESET_ON_FORK == os.SCHED_FIFO
+        assert os.sched_getparam(tid).sched_priority == API_LOOP_PRIORITY
+    seen = []
+
+    def loop_thread() -> None:
+        _raise_loop_thread()
+        child = threading.Thread(target=lambda: seen.append(os.sched_getscheduler(0)))
+        child.start()
+        child.join()
+        _lower_loop_thread()
+        seen.append(os.sched_getscheduler(0))
+
+    t = threading.Thread(target=loop_thread)
+    t.start()
+    t.join()
+    assert seen == [os.SCHED_OTHER, os.SCHED_OTHER]

@@ -27,6 +27,26 @@ from controller.errors import UserError
 log = logging.getLogger("deltacell.daemon")
 
 SOCKET_MODE = 0o660
+#: SCHED_FIFO priority of the thread running the event loop (where permitted): above the cell's
+#: image -> motion window (controller.cell.DECISION_PRIORITY = 10, in which every other normal
+#: thread of the process is raised to 10 too, and a FIFO thread is not preempted by one of its own
+#: priority: the loop then waited for the worker's whole decision, 30-45 ms, bench/api.py), below
+#: the simulated cell's host (20) and the bus path (30-50). Threads it starts run normally.
+API_LOOP_PRIORITY = 12
+
+
+def _raise_loop_thread() -> bool:
+    """The calling thread under SCHED_FIFO at API_LOOP_PRIORITY, the threads it starts not; False where not permitted."""
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO | os.SCHED_RESET_ON_FORK, os.sched_param(API_LOOP_PRIORITY))
+        return True
+    except (AttributeError, PermissionError, OSError):
+        return False
+
+
+def _lower_loop_thread() -> None:
+    with contextlib.suppress(AttributeError, PermissionError, OSError):
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
 
 
 def bind_unix(path: Path, mode: int = SOCKET_MODE) -> socket.socket:
@@ -135,5 +155,10 @@ def serve(app: ASGIApp, sockets: list[socket.socket], on_started: Callable[[], N
             for sig in signals:
                 loop.remove_signal_handler(sig)
 
-    with asyncio.Runner(loop_factory=server.config.get_loop_factory()) as runner:  # uvloop when installed
-        runner.run(main())
+    raised = _raise_loop_thread()
+    try:
+        with asyncio.Runner(loop_factory=server.config.get_loop_factory()) as runner:  # uvloop when installed
+            runner.run(main())
+    finally:
+        if raised:
+            _lower_loop_thread()
