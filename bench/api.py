@@ -1,7 +1,7 @@
 """API latency while the cell works: 10 clients poll GET /api/status at 50 Hz during assembly cycles.
 
     python bench/api.py [--clients 10] [--rate 50] [--seconds 20] [--cycles 20] [--tcp]
-                        [--client raw|httpx] [--procs 1] [--out bench/out]
+                        [--client raw|httpx] [--procs 1] [--client-priority 0] [--out bench/out]
 
 Starts `deltacell daemon --sim` (a copy of config/sim.toml; the drives'
 heartbeat tolerance is raised to 2 s so that a loaded machine does not fault
@@ -12,7 +12,10 @@ keep-alive HTTP/1.1 connection over the Unix socket (``--tcp``: 127.0.0.1):
 parses the answer with httptools (uvicorn's C parser), ``--client httpx`` uses
 httpx.AsyncClient (~10x the client CPU per request: at 500 requests/s a single
 Python process of httpx clients needs a good part of a core and becomes what is
-measured). ``--procs N`` spreads the clients over N processes.
+measured). ``--procs N`` spreads the clients over N processes. ``--client-priority N``
+runs them under SCHED_FIFO N (1-11, below the daemon's API loop): a normal
+observer on a loaded 2-core machine waits for a core (measured: 625 ms of run-queue
+wait per second with the cell cycling), and that wait is counted as latency.
 Printed: latency median, p95, p99, max (ms), the requests answered, the states
 seen while polling (how much of it a cycle was running), and the CPU the
 clients and the daemon process used meanwhile (% of one core). Written:
@@ -154,8 +157,13 @@ async def poll(client_id: int, where: str, kind: str, token: str, rate_hz: float
 
 
 def poll_process(ids: list[int], where: str, kind: str, token: str, rate_hz: float,
-                 until: float) -> tuple[list, collections.Counter, float]:
-    """Clients ``ids`` in this process (its own event loop): (samples, states, CPU s used)."""
+                 until: float, priority: int = 0) -> tuple[list, collections.Counter, float]:
+    """Clients ``ids`` in this process (its own event loop): (samples, states, CPU s used).
+    ``priority`` > 0: the process's threads under SCHED_FIFO at it (where permitted)."""
+    if priority > 0:
+        import os
+
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))  # PermissionError reaches main
     samples: list = []
     states: collections.Counter = collections.Counter()
     cpu0 = time.process_time()
@@ -225,8 +233,15 @@ def main() -> int:
     ap.add_argument("--client", choices=("raw", "httpx"), default="raw",
                     help="raw: asyncio stream + httptools parser (light); httpx: httpx.AsyncClient")
     ap.add_argument("--procs", type=int, default=1, help="spread the clients over this many processes")
+    ap.add_argument("--client-priority", type=int, default=0,
+                    help="run the polling processes under SCHED_FIFO at this priority (1-11, below the "
+                         "daemon's API loop at 12; 0: normal). On a loaded 2-core machine a normal "
+                         "observer waits for a core and that wait is measured as latency")
     ap.add_argument("--out", type=Path, default=ROOT / "bench" / "out")
     args = ap.parse_args()
+    if not 0 <= args.client_priority <= 11:
+        print(f"bench/api.py: --client-priority {args.client_priority}: must be 0..11", file=sys.stderr)
+        return 2
     from concurrent.futures import ProcessPoolExecutor
 
     from tqdm import tqdm
@@ -259,7 +274,8 @@ def main() -> int:
                 pool.submit(time.sleep, 0).result()  # the workers are up before the clock starts
                 until = time.perf_counter() + 1.0 + args.seconds
                 daemon_cpu0, t_start = process_cpu_s(daemon.proc.pid), time.perf_counter()
-                futures = [pool.submit(poll_process, ids, where, args.client, token, args.rate, until)
+                futures = [pool.submit(poll_process, ids, where, args.client, token, args.rate, until,
+                                       args.client_priority)
                            for ids in groups if ids]
 
                 async def events_and_progress() -> None:
@@ -291,7 +307,8 @@ def main() -> int:
     total = sum(states.values())
     busy = sum(n for s, n in states.items() if s in CYCLE_STATES)
     print(f"GET /api/status over {'127.0.0.1' if args.tcp else 'the Unix socket'}: {args.clients} {args.client} "
-          f"clients in {len(groups)} process(es) x {args.rate:g} Hz for {args.seconds:g} s: {len(ms)} answers "
+          f"clients ({f'SCHED_FIFO {args.client_priority}' if args.client_priority else 'normal priority'}) "
+          f"in {len(groups)} process(es) x {args.rate:g} Hz for {args.seconds:g} s: {len(ms)} answers "
           f"({len(ms) / wall_s:.0f}/s); load average before {load_before}")
     print(f"CPU meanwhile (% of one core): the clients {100 * client_cpu_s / wall_s:.0f}%, "
           f"the daemon process {100 * daemon_cpu_s / wall_s:.0f}% "
