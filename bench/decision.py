@@ -112,7 +112,7 @@ def main() -> int:
             for _ in range(20):
                 calls[args.profile]()
             prof.disable()
-            pstats.Stats(prof).sort_stats("tottime").print_stats(20)
+            pstats.Stats(prof).sort_stats(__import__("os").environ.get("PSORT", "tottime")).print_stats(int(__import__("os").environ.get("PN", "20")))
         key = f"{step.pick}-{step.place}"
         parts = state["acq"]["parts"]
         results[key + ":labels"] = np.array([json.dumps([p["label"], p.get("candidates", []), p["flags"]])
