@@ -1,6 +1,7 @@
 """The cell's decision path in isolation: acquire and plan CPU per step, no sim cell running.
 
-    python bench/decision.py [--repeat 40] [--method fused] [--profile acquire|plan] [--dump PATH]
+    python bench/decision.py [--repeat 40] [--method fused] [--profile acquire|plan] [--profile-sort tottime|cumtime]
+                             [--profile-lines 20] [--dump PATH]
                              [--compare PATH]
 
 Renders the default simulated cell's workspace (config/sim.toml, the world as it starts),
@@ -52,6 +53,8 @@ def main() -> int:
     ap.add_argument("--repeat", type=int, default=40)
     ap.add_argument("--method", default=None, help="recognition method (default: [cell].method)")
     ap.add_argument("--profile", choices=PHASES, default=None)
+    ap.add_argument("--profile-sort", choices=("tottime", "cumtime"), default="tottime")
+    ap.add_argument("--profile-lines", type=int, default=20)
     ap.add_argument("--dump", type=Path, default=None, help="write the results to this .npz")
     ap.add_argument("--compare", type=Path, default=None, help="compare the results with this .npz")
     args = ap.parse_args()
@@ -112,7 +115,7 @@ def main() -> int:
             for _ in range(20):
                 calls[args.profile]()
             prof.disable()
-            pstats.Stats(prof).sort_stats(__import__("os").environ.get("PSORT", "tottime")).print_stats(int(__import__("os").environ.get("PN", "20")))
+            pstats.Stats(prof).sort_stats(args.profile_sort).print_stats(args.profile_lines)
         key = f"{step.pick}-{step.place}"
         parts = state["acq"]["parts"]
         results[key + ":labels"] = np.array([json.dumps([p["label"], p.get("candidates", []), p["flags"]])
