@@ -1,11 +1,10 @@
 """The simulated camera's renderer in a process of its own, under normal scheduling.
 
 The cell host runs under SCHED_FIFO so that its drive emulators keep the bus's time. A real
-camera is hardware of its own; rendering its frame in the host (17-50 ms of CPU, twice a
-cycle) took a core from the controller at real-time priority, and every client of the
-daemon's API saw it as a latency burst. ``ProcessRenderer`` renders in one long-lived worker
-process started with ``spawn`` and returned to SCHED_OTHER, so the renders compete with the
-controller as equals and never with the emulators for the host's GIL.
+camera is hardware of its own; rendered in the host, a frame (17-50 ms of CPU, twice a
+cycle) ran ahead of every normal-priority thread of the machine, the controller's among
+them, and held the host's GIL against the emulators. ``ProcessRenderer`` renders in one
+long-lived worker process started with ``spawn`` and returned to SCHED_OTHER.
 """
 from __future__ import annotations
 
@@ -14,7 +13,7 @@ import multiprocessing
 import os
 import threading
 import time
-from typing import Sequence
+from collections.abc import Sequence
 
 from sim_backend.scene_render import Placement, RenderedScene, render_scene
 

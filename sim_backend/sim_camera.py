@@ -172,8 +172,8 @@ class SimCamera(CameraBase):
             raise DriverError("sim camera: camera failure (injected)")
         placements, order = world_placements(self.world, self.view)
         scene = self.renderer(placements, self.view.size_px, mm_per_px=self.view.mm_per_px,
-                             background=self.background, light_gradient=self.light_gradient,
-                             noise_sigma=self.noise_sigma, seed=self.seed + self._sequence)
+                              background=self.background, light_gradient=self.light_gradient,
+                              noise_sigma=self.noise_sigma, seed=self.seed + self._sequence)
         self.last_scene, self.last_indices = scene, order
         image = scene.image
         if self._faults.take(SimCameraFault.CORRUPT_FRAME):

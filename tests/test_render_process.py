@@ -25,7 +25,7 @@ def _fifo_permitted() -> bool:
 
 
 PLACEMENTS = [Placement("gear6", (180.0, 200.0), 30.0), Placement("bracket", (320.0, 260.0), -75.0, True)]
-OPTIONS = dict(mm_per_px=1.0, background="light", light_gradient=0.1, noise_sigma=2.0, seed=7)
+OPTIONS = {"mm_per_px": 1.0, "background": "light", "light_gradient": 0.1, "noise_sigma": 2.0, "seed": 7}
 
 
 def test_renders_what_render_scene_renders_in_another_process():
