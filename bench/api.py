@@ -17,8 +17,10 @@ runs them under SCHED_FIFO N (1-11, below the daemon's API loop): a normal
 observer on a loaded 2-core machine waits for a core (measured: 625 ms of run-queue
 wait per second with the cell cycling), and that wait is counted as latency.
 Printed: latency median, p95, p99, max (ms), the requests answered, the states
-seen while polling (how much of it a cycle was running), and the CPU the
-clients and the daemon process used meanwhile (% of one core). Written:
+seen while polling (how much of it a cycle was running), the CPU the
+clients and the daemon process used meanwhile (% of one core), and the cell's
+own image -> motion of the steps done meanwhile (from the /api/events cycle
+events: what the polling costs the decision path). Written:
 api_latency.png (histogram and latency over time). Target: p99 <= 20 ms.
 """
 from __future__ import annotations
@@ -26,6 +28,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import collections
+import json
 import sys
 import tempfile
 import time
@@ -183,8 +186,9 @@ def process_cpu_s(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
-async def follow_events(where: str, token: str, until: float, stamps: list) -> None:
-    """Record the arrival time of every ``status`` event on /api/events until ``until``."""
+async def follow_events(where: str, token: str, until: float, stamps: list, image_to_motion: list) -> None:
+    """Record the arrival time of every ``status`` event on /api/events until ``until``, and the
+    image -> motion ms of every step of the ``cycle`` events meanwhile (the cell's own figure)."""
     import httpx
 
     transport = httpx.AsyncHTTPTransport(uds=where) if not where.startswith("http://") else None
@@ -197,6 +201,9 @@ async def follow_events(where: str, token: str, until: float, stamps: list) -> N
                     event = line[6:].strip()
                 elif line.startswith("data:") and event == "status":
                     stamps.append(time.perf_counter())
+                elif line.startswith("data:") and event == "cycle":
+                    steps = json.loads(line[5:]).get("steps") or []
+                    image_to_motion += [s["image_to_motion_ms"] for s in steps if s.get("image_to_motion_ms")]
                 if time.perf_counter() >= until:
                     return
 
@@ -269,6 +276,7 @@ def main() -> int:
             samples: list = []
             states: collections.Counter = collections.Counter()
             event_stamps: list = []
+            image_to_motion: list = []
             groups = [list(range(args.clients))[k::args.procs] for k in range(max(1, args.procs))]
             with ProcessPoolExecutor(len(groups)) as pool:
                 pool.submit(time.sleep, 0).result()  # the workers are up before the clock starts
@@ -279,7 +287,7 @@ def main() -> int:
                            for ids in groups if ids]
 
                 async def events_and_progress() -> None:
-                    task = asyncio.create_task(follow_events(where, token, until, event_stamps))
+                    task = asyncio.create_task(follow_events(where, token, until, event_stamps, image_to_motion))
                     with tqdm(total=int(args.seconds) + 1, unit="s", desc="polling") as bar:
                         while not task.done():
                             await asyncio.sleep(1.0)
@@ -326,6 +334,10 @@ def main() -> int:
         print(f"/api/events (one subscriber meanwhile): {len(event_stamps) / args.seconds:.1f} status events/s; "
               f"gap ms median {np.median(gaps):.1f}  p95 {np.percentile(gaps, 95):.1f}  max {gaps.max():.1f}"
               f"   (target >= 10/s)")
+    if image_to_motion:
+        itm = np.array(image_to_motion)
+        print(f"image -> motion of the {itm.size} steps done while polling (the cell's timing_ms): median "
+              f"{np.median(itm):.1f}  p95 {np.percentile(itm, 95):.1f}  max {itm.max():.1f} ms")
     if final.get("fault"):
         print(f"fault: {final['fault']['kind']}: {final['fault']['text']}")
     print(f"after: {final['state']}, cycles done {final['counters']['cycles_done']}, steps done "
