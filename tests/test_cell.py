@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 import cellfakes as cf
+from fifo import fifo_permitted
 from controller.cell import CellController, CellState, StateError
 from controller.config import parse_config
 from controller.errors import CellFault, UserError
@@ -542,25 +543,6 @@ def test_tiny_jog_steps_move_exactly(cell):
     assert ctl.backend.bus.read().axes[0].position_deg == pytest.approx(1e-9, abs=1e-12)
 
 
-def _may_run_fifo() -> bool:
-    import os
-    import threading
-
-    ok = []
-
-    def probe():
-        try:
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(1))
-            ok.append(True)
-        except (AttributeError, PermissionError, OSError):
-            pass
-
-    t = threading.Thread(target=probe)
-    t.start()
-    t.join()
-    return bool(ok)
-
-
 def _watched_cycle(tmp_path, watch, after=None):
     """One fake cycle whose acquire and plan calls record ("acquire" | "plan", watch()); returns
     (those records, the cycle's stored record, after() called before the controller shuts down)."""
@@ -592,7 +574,7 @@ def _watched_cycle(tmp_path, watch, after=None):
         ctl.shutdown()
 
 
-@pytest.mark.skipif(not _may_run_fifo(), reason="SCHED_FIFO not permitted here")
+@pytest.mark.skipif(not fifo_permitted(), reason="SCHED_FIFO not permitted here")
 def test_image_to_motion_runs_under_sched_fifo_until_the_motion_starts(tmp_path):
     """Capture to first setpoint: the worker at DECISION_PRIORITY with the GC held off; the verify
     acquisition after the motion at normal priority with the GC back on."""
@@ -607,7 +589,7 @@ def test_image_to_motion_runs_under_sched_fifo_until_the_motion_starts(tmp_path)
     assert seen == [("acquire", fifo), ("plan", fifo), ("acquire", (os.SCHED_OTHER, 0, True))]
 
 
-@pytest.mark.skipif(not _may_run_fifo(), reason="SCHED_FIFO not permitted here")
+@pytest.mark.skipif(not fifo_permitted(), reason="SCHED_FIFO not permitted here")
 def test_the_other_threads_run_at_the_decision_priority_in_the_window(tmp_path):
     """While the worker decides (acquire, plan), the process's other normal threads (here the
     monitor, the chuck poller and a bystander) run at DECISION_PRIORITY too, so one holding the

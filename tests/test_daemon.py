@@ -11,6 +11,7 @@ import httpx
 import pytest
 
 from _fake_cell import ServedFake, listening_addresses
+from fifo import fifo_permitted
 from controller.api.auth import TokenStore, read_token
 from controller.api.logs import configure_logging, logging_configured
 from controller.api.server import bind_loopback, bind_unix
@@ -252,28 +253,14 @@ def test_a_blocked_status_does_not_hold_up_an_estop(short_dir):
             slow.join(20)
 
 
-def _fifo_permitted() -> bool:
-    from controller.api.server import _lower_loop_thread, _raise_loop_thread
-
-    ok: list[bool] = []
-
-    def probe() -> None:
-        ok.append(_raise_loop_thread())
-        _lower_loop_thread()
-
-    t = threading.Thread(target=probe)
-    t.start()
-    t.join()
-    return ok == [True]
-
-
-@pytest.mark.skipif(not _fifo_permitted(), reason="SCHED_FIFO not permitted here")
+@pytest.mark.skipif(not fifo_permitted(), reason="SCHED_FIFO not permitted here")
 def test_api_loop_runs_above_the_decision_window_and_its_threads_normally(short_dir):
     """The event loop's thread runs under SCHED_FIFO above controller.cell.DECISION_PRIORITY (the
     image -> motion window raises the process's normal threads to that priority, and a FIFO
     thread is not preempted by one of its own priority); threads it starts are normal ones."""
-    from controller.api.server import API_LOOP_PRIORITY, _lower_loop_thread, _raise_loop_thread
+    from controller.api.server import API_LOOP_PRIORITY
     from controller.cell import DECISION_PRIORITY
+    from drivers.cia402.realtime import demote_current_thread, promote_current_thread
 
     assert API_LOOP_PRIORITY > DECISION_PRIORITY
     with ServedFake(short_dir) as served, DaemonClient(short_dir) as client:
@@ -284,11 +271,11 @@ def test_api_loop_runs_above_the_decision_window_and_its_threads_normally(short_
     seen = []
 
     def loop_thread() -> None:
-        _raise_loop_thread()
+        promote_current_thread(API_LOOP_PRIORITY, reset_on_fork=True)  # as serve() does
         child = threading.Thread(target=lambda: seen.append(os.sched_getscheduler(0)))
         child.start()
         child.join()
-        _lower_loop_thread()
+        demote_current_thread()
         seen.append(os.sched_getscheduler(0))
 
     t = threading.Thread(target=loop_thread)

@@ -4,24 +4,10 @@ import threading
 
 import numpy as np
 import pytest
+from fifo import fifo_permitted
 
 from sim_backend.render_process import ProcessRenderer
 from sim_backend.scene_render import Placement, render_scene
-
-
-def _fifo_permitted() -> bool:
-    from drivers.cia402.realtime import demote_current_thread, promote_current_thread
-
-    ok = []
-
-    def probe():
-        ok.append(promote_current_thread(1))
-        demote_current_thread()
-
-    t = threading.Thread(target=probe)
-    t.start()
-    t.join()
-    return ok == [True]
 
 
 PLACEMENTS = [Placement("gear6", (180.0, 200.0), 30.0), Placement("bracket", (320.0, 260.0), -75.0, True)]
@@ -45,7 +31,7 @@ def test_renders_what_render_scene_renders_in_another_process():
         renderer.close()  # twice is safe
 
 
-@pytest.mark.skipif(not _fifo_permitted(), reason="SCHED_FIFO not permitted here")
+@pytest.mark.skipif(not fifo_permitted(), reason="SCHED_FIFO not permitted here")
 def test_worker_runs_normally_when_started_from_a_real_time_thread():
     from drivers.cia402.realtime import demote_current_thread, promote_current_thread
 

@@ -23,6 +23,7 @@ from starlette.types import ASGIApp
 
 from controller.api.paths import MAX_SOCKET_PATH_BYTES
 from controller.errors import UserError
+from drivers.cia402.realtime import demote_current_thread, promote_current_thread
 
 log = logging.getLogger("deltacell.daemon")
 
@@ -33,20 +34,6 @@ SOCKET_MODE = 0o660
 #: priority: the loop then waited for the worker's whole decision, 30-45 ms, bench/api.py), below
 #: the simulated cell's host (20) and the bus path (30-50). Threads it starts run normally.
 API_LOOP_PRIORITY = 12
-
-
-def _raise_loop_thread() -> bool:
-    """The calling thread under SCHED_FIFO at API_LOOP_PRIORITY, the threads it starts not; False where not permitted."""
-    try:
-        os.sched_setscheduler(0, os.SCHED_FIFO | os.SCHED_RESET_ON_FORK, os.sched_param(API_LOOP_PRIORITY))
-        return True
-    except (AttributeError, PermissionError, OSError):
-        return False
-
-
-def _lower_loop_thread() -> None:
-    with contextlib.suppress(AttributeError, PermissionError, OSError):
-        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
 
 
 def bind_unix(path: Path, mode: int = SOCKET_MODE) -> socket.socket:
@@ -155,10 +142,10 @@ def serve(app: ASGIApp, sockets: list[socket.socket], on_started: Callable[[], N
             for sig in signals:
                 loop.remove_signal_handler(sig)
 
-    raised = _raise_loop_thread()
+    raised = promote_current_thread(API_LOOP_PRIORITY, reset_on_fork=True)
     try:
         with asyncio.Runner(loop_factory=server.config.get_loop_factory()) as runner:  # uvloop when installed
             runner.run(main())
     finally:
         if raised:
-            _lower_loop_thread()
+            demote_current_thread()

@@ -17,14 +17,16 @@ _MCL_CURRENT, _MCL_FUTURE = 1, 2
 _CLOCK_MONOTONIC, _TIMER_ABSTIME = 1, 1
 
 
-def promote_current_thread(priority: int) -> bool:
+def promote_current_thread(priority: int, reset_on_fork: bool = False) -> bool:
     """Run the calling thread under SCHED_FIFO at ``priority``; False where not permitted.
+    ``reset_on_fork``: threads and processes it starts run normally (SCHED_RESET_ON_FORK).
 
     On Linux pid 0 names the calling thread. Needs CAP_SYS_NICE (root here); elsewhere the
     thread keeps its normal priority.
     """
     try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+        policy = os.SCHED_FIFO | (os.SCHED_RESET_ON_FORK if reset_on_fork else 0)
+        os.sched_setscheduler(0, policy, os.sched_param(priority))
         return True
     except (AttributeError, PermissionError, OSError):
         return False
