@@ -58,6 +58,7 @@ from pydantic import ValidationError
 from controller import calibration
 from controller.acquisition_frames import AcquisitionFrames
 from controller.backend import Backend
+from controller.decision_cpu import Reservation, process_tree_threads, reserve as reserve_cpu
 from controller.cell_states import (BUSY_STATES, LATCHED_STATES, MOTION_STATES, CellState, Event,
                                     StateError, StateMachine, Transition, allowed_events, next_state)
 from controller.config import AssemblyStep, CellFileConfig
@@ -148,6 +149,11 @@ class CellController:
         self._gc_held = False  # the worker disabled the cyclic GC until the motion starts
         self._promoted: int | None = None  # the thread running image -> motion at DECISION_PRIORITY
         self._promoted_others: list[int] = []  # the other threads (native ids) raised with it
+        #: image -> motion on a CPU of its own (controller.decision_cpu): the cell's other threads
+        #: and child processes kept off the worker's CPU from the capture to the first setpoint
+        self.reserve_decision_cpu = True
+        self._tree_threads: list[int] | None = None
+        self._decision_cpu: Reservation | None = None
         self._holding = threading.Event()  # the chuck holds a part (vacuum must stay up)
         #: called with (Motion, scene dict) for every plan made (run --plots, benches)
         self.plan_listeners: list = []
@@ -1221,6 +1227,8 @@ class CellController:
         if promote_current_thread(DECISION_PRIORITY):
             self._promoted = threading.get_ident()
             self._promoted_others = promote_other_threads(DECISION_PRIORITY)
+        # listed before the capture, reserved after it (the render worker renders on any CPU)
+        self._tree_threads = process_tree_threads() if self.reserve_decision_cpu else None
         try:
             return self._step(step, method, ctx)
         finally:
@@ -1231,6 +1239,9 @@ class CellController:
         if self._gc_held:
             self._gc_held = False
             gc.enable()
+        if self._decision_cpu is not None and self._decision_cpu.holder == threading.get_native_id():
+            self._decision_cpu.release()
+            self._decision_cpu = None
         if self._promoted is not None and self._promoted == threading.get_ident():
             self._promoted = None
             demote_current_thread()
@@ -1242,6 +1253,9 @@ class CellController:
         cfg = self.config.cell
         frame = self._capture()
         clock = _StepClock(frame.timestamp_s)
+        if self._tree_threads is not None:
+            self._decision_cpu = reserve_cpu(threads=self._tree_threads)
+            self._tree_threads = None
         self._checkpoint(Event.CAPTURED, step)
         clock.mark("captured")
         acq, parts = self._see(frame, step, method, ctx, "acquire")

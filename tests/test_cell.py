@@ -1,5 +1,6 @@
 """CellController on fake devices: cycle, guards, latch, pause/stop, jog, teach, goto, calibration."""
 import math
+import os
 import time
 
 import numpy as np
@@ -629,6 +630,40 @@ def test_the_other_threads_run_at_the_decision_priority_in_the_window(tmp_path):
     window = {"cell-monitor": raised, "cell-chuck": raised, "normal": raised, "rt": rt}
     assert seen[:2] == [("acquire", window), ("plan", window)]
     assert seen[2] == ("acquire", {**{n: (os.SCHED_OTHER, 0) for n in window}, "rt": rt})  # the verify
+    assert after == seen[2][1]
+
+
+@pytest.mark.skipif(len(os.sched_getaffinity(0)) < 2, reason="needs two CPUs allowed")
+def test_image_to_motion_has_a_cpu_of_its_own_until_the_motion_starts(tmp_path):
+    """From the capture to the first setpoint the worker is alone on its CPU: the process's other
+    threads (the monitor, a bystander) and a child process's are kept off it; after the motion
+    started (the verify acquisition) every one is back on every CPU it had."""
+    import subprocess
+    import sys
+    import threading
+
+    everything = set(os.sched_getaffinity(0))
+    stop = threading.Event()
+    bystander = threading.Thread(target=stop.wait, daemon=True)
+    bystander.start()
+    child = subprocess.Popen([sys.executable, "-c", "import sys; sys.stdin.read()"], stdin=subprocess.PIPE)
+
+    def cpus() -> dict[str, set[int]]:
+        monitor = next(t.native_id for t in threading.enumerate() if t.name == "cell-monitor")
+        return {"worker": set(os.sched_getaffinity(0)), "monitor": set(os.sched_getaffinity(monitor)),
+                "bystander": set(os.sched_getaffinity(bystander.native_id)),
+                "child": set(os.sched_getaffinity(child.pid))}
+
+    try:
+        seen, _, after = _watched_cycle(tmp_path, cpus, after=cpus)
+    finally:
+        stop.set()
+        child.stdin.close()
+        child.wait(10)
+    for phase, window in seen[:2]:
+        (cpu,) = window["worker"]
+        assert all(window[name] == everything - {cpu} for name in ("monitor", "bystander", "child")), (phase, window)
+    assert seen[2] == ("acquire", {name: everything for name in ("worker", "monitor", "bystander", "child")})
     assert after == seen[2][1]
 
 

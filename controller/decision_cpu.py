@@ -1,0 +1,132 @@
+"""A CPU of its own for the image -> motion window (Linux CPU affinity; a no-op elsewhere).
+
+Measured on the 2-vCPU sim cell: the decision path (acquire + plan) costs 6-7 + 3 ms of CPU
+alone, and 11-13.5 + 5-7 ms with the holding cell's threads sharing its CPU (bench/decision.py
+at SCHED_FIFO 10 beside an idle daemon): the bus process and the sim host wake thousands of
+times a second, each wake-up preempts the worker and spoils its caches. With the cell's
+processes kept on the other CPU the path is back at its own cost.
+
+``reserve(cpu)`` takes ``cpu`` for the calling thread alone for a while: every other thread of
+this process and of its descendant processes (the bus process; on the sim cell the cell host
+and its render worker) is kept off it, each one's own affinity saved; ``Reservation.release()``
+restores them. A thread that starts or a process that is spawned meanwhile is not moved.
+Affinity needs no privilege for one's own processes. With fewer than two CPUs allowed, or
+where affinity cannot be set, the reservation is empty and moves nothing.
+"""
+from __future__ import annotations
+
+import ctypes
+import ctypes.util
+import functools
+import os
+import threading
+from dataclasses import dataclass, field
+
+
+@functools.lru_cache(maxsize=1)
+def _sched_getcpu():
+    name = ctypes.util.find_library("c")
+    try:
+        fn = ctypes.CDLL(name).sched_getcpu if name else None
+    except (OSError, AttributeError):
+        return None
+    if fn is not None:
+        fn.restype = ctypes.c_int
+    return fn
+
+
+def current_cpu() -> int | None:
+    """The CPU the calling thread runs on now (glibc's sched_getcpu), None where unknown."""
+    fn = _sched_getcpu()
+    if fn is None:
+        return None
+    cpu = int(fn())
+    return cpu if cpu >= 0 else None
+
+
+def _tids(pid: int) -> list[int]:
+    try:
+        return [int(t) for t in os.listdir(f"/proc/{pid}/task")]
+    except (OSError, ValueError):
+        return []
+
+
+def _children(pid: int, tids: list[int]) -> list[int]:
+    """The child processes of ``pid`` (from each thread's /proc children list)."""
+    out: list[int] = []
+    for tid in tids:
+        try:
+            with open(f"/proc/{pid}/task/{tid}/children") as f:
+                out += [int(c) for c in f.read().split()]
+        except (OSError, ValueError):
+            continue
+    return out
+
+
+def process_tree_threads(root: int | None = None) -> list[int]:
+    """Native ids of every thread of process ``root`` (default: this one) and of its descendants."""
+    todo, seen, threads = [os.getpid() if root is None else root], set(), []
+    while todo:
+        pid = todo.pop()
+        if pid in seen:
+            continue
+        seen.add(pid)
+        tids = _tids(pid)
+        threads += tids
+        todo += _children(pid, tids)
+    return threads
+
+
+@dataclass
+class Reservation:
+    """What ``reserve`` changed: each moved thread's affinity before, to put back."""
+
+    cpu: int | None = None
+    holder: int | None = None  # native id of the thread the CPU is reserved for
+    saved: dict[int, frozenset[int]] = field(default_factory=dict)
+
+    @property
+    def active(self) -> bool:
+        return self.cpu is not None
+
+    def release(self) -> None:
+        """Every thread moved back to the affinity it had (those still alive); idempotent."""
+        for tid, cpus in self.saved.items():
+            try:
+                os.sched_setaffinity(tid, cpus)
+            except OSError:  # gone meanwhile
+                continue
+        self.saved = {}
+        self.cpu = self.holder = None
+
+
+def reserve(cpu: int | None = None, threads: list[int] | None = None) -> Reservation:
+    """Reserve ``cpu`` (default: the one the caller runs on) for the calling thread: it is pinned
+    there and every thread of ``threads`` (default: this process tree's, ``process_tree_threads``)
+    is moved off it. An empty Reservation where that is not possible (fewer than two CPUs, no
+    affinity API, ``cpu`` not allowed here)."""
+    try:
+        me = threading.get_native_id()
+        allowed = frozenset(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        return Reservation()
+    cpu = current_cpu() if cpu is None else cpu
+    if cpu is None or cpu not in allowed or len(allowed) < 2:
+        return Reservation()
+    res = Reservation(cpu=cpu, holder=me)
+    for tid in process_tree_threads() if threads is None else threads:
+        if tid == me:
+            continue
+        try:
+            before = frozenset(os.sched_getaffinity(tid))
+            if cpu in before and len(before) > 1:
+                os.sched_setaffinity(tid, before - {cpu})
+                res.saved[tid] = before
+        except OSError:  # gone meanwhile, or not ours
+            continue
+    try:
+        res.saved[me] = allowed
+        os.sched_setaffinity(0, {cpu})
+    except OSError:
+        pass
+    return res

@@ -1,0 +1,123 @@
+"""controller.decision_cpu: a CPU reserved for one thread, the process tree kept off it, restored after."""
+import os
+import subprocess
+import sys
+import threading
+import time
+
+import pytest
+
+from controller.decision_cpu import current_cpu, process_tree_threads, reserve
+
+ALLOWED = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []
+needs_two = pytest.mark.skipif(len(ALLOWED) < 2 or current_cpu() is None,
+                               reason="needs Linux affinity and two CPUs allowed")
+
+CHILD = """
+import threading, time, sys
+t = threading.Thread(target=time.sleep, args=(60,), daemon=True)
+t.start()
+print("ready", flush=True)
+sys.stdin.readline()
+"""
+
+
+def _affinity(tid: int) -> set[int]:
+    return set(os.sched_getaffinity(tid))
+
+
+@pytest.fixture()
+def child():
+    """A child process with two threads, waiting on stdin."""
+    proc = subprocess.Popen([sys.executable, "-c", CHILD], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    assert proc.stdout.readline().strip() == "ready"
+    yield proc
+    proc.stdin.close()
+    proc.wait(10)
+
+
+def test_the_tree_lists_this_process_threads_and_a_child_s():
+    stop = threading.Event()
+    t = threading.Thread(target=stop.wait)
+    t.start()
+    proc = subprocess.Popen([sys.executable, "-c", CHILD], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout.readline().strip() == "ready"
+        tids = set(process_tree_threads())
+        assert {threading.get_native_id(), t.native_id} <= tids
+        assert set(int(x) for x in os.listdir(f"/proc/{proc.pid}/task")) <= tids
+    finally:
+        stop.set()
+        t.join()
+        proc.stdin.close()
+        proc.wait(10)
+
+
+@needs_two
+def test_the_caller_gets_the_cpu_alone_and_everything_comes_back(child):
+    stop = threading.Event()
+    other = threading.Thread(target=stop.wait)
+    other.start()
+    child_tids = [int(x) for x in os.listdir(f"/proc/{child.pid}/task")]
+    before = {tid: _affinity(tid) for tid in [other.native_id, *child_tids]}
+    mine = _affinity(0)
+    try:
+        res = reserve()
+        assert res.active
+        cpu = res.cpu
+        assert _affinity(0) == {cpu}
+        for tid in [other.native_id, *child_tids]:
+            assert cpu not in _affinity(tid), tid
+            assert _affinity(tid) == before[tid] - {cpu}
+        res.release()
+        assert _affinity(0) == mine
+        for tid in [other.native_id, *child_tids]:
+            assert _affinity(tid) == before[tid]
+        assert not res.active
+        res.release()  # idempotent
+        assert _affinity(0) == mine
+    finally:
+        stop.set()
+        other.join()
+
+
+@needs_two
+def test_a_thread_already_on_one_cpu_is_left_there():
+    """A thread pinned to the CPU alone (nowhere else to go) is not moved, and not restored either."""
+    cpu = ALLOWED[0]
+    pinned = threading.Event()
+    stop = threading.Event()
+
+    def run() -> None:
+        os.sched_setaffinity(0, {cpu})
+        pinned.set()
+        stop.wait()
+
+    t = threading.Thread(target=run)
+    t.start()
+    pinned.wait(5)
+    try:
+        res = reserve(cpu)
+        assert t.native_id not in res.saved
+        assert _affinity(t.native_id) == {cpu}
+        res.release()
+    finally:
+        stop.set()
+        t.join()
+
+
+def test_a_cpu_not_allowed_reserves_nothing():
+    mine = _affinity(0) if ALLOWED else None
+    res = reserve(cpu=10_000)
+    assert not res.active and res.saved == {}
+    if mine is not None:
+        assert _affinity(0) == mine
+
+
+def test_a_thread_gone_meanwhile_is_skipped():
+    t = threading.Thread(target=time.sleep, args=(0,))
+    t.start()
+    t.join()
+    res = reserve(threads=[t.native_id])  # no such thread any more
+    assert t.native_id not in res.saved
+    res.release()
