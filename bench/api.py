@@ -1,7 +1,8 @@
 """API latency while the cell works: 10 clients poll GET /api/status at 50 Hz during assembly cycles.
 
     python bench/api.py [--clients 10] [--rate 50] [--seconds 20] [--cycles 20] [--tcp]
-                        [--client raw|httpx] [--procs 1] [--client-priority 0] [--out bench/out]
+                        [--client raw|httpx] [--procs 1] [--client-priority 0] [--no-decision-cpu]
+                        [--out bench/out]
 
 Starts `deltacell daemon --sim` (a copy of config/sim.toml; the drives'
 heartbeat tolerance is raised to 2 s so that a loaded machine does not fault
@@ -203,7 +204,7 @@ async def follow_events(where: str, token: str, until: float, stamps: list, imag
                     stamps.append(time.perf_counter())
                 elif line.startswith("data:") and event == "cycle":
                     steps = json.loads(line[5:]).get("steps") or []
-                    image_to_motion += [s["image_to_motion_ms"] for s in steps if s.get("image_to_motion_ms")]
+                    image_to_motion += [s["timing_ms"] for s in steps if (s.get("timing_ms") or {}).get("image_to_motion")]
                 if time.perf_counter() >= until:
                     return
 
@@ -244,6 +245,8 @@ def main() -> int:
                     help="run the polling processes under SCHED_FIFO at this priority (1-11, below the "
                          "daemon's API loop at 12; 0: normal). On a loaded 2-core machine a normal "
                          "observer waits for a core and that wait is measured as latency")
+    ap.add_argument("--no-decision-cpu", action="store_true",
+                    help="[cell] decision_cpu = false in the daemon's config (to compare)")
     ap.add_argument("--out", type=Path, default=ROOT / "bench" / "out")
     args = ap.parse_args()
     if not 0 <= args.client_priority <= 11:
@@ -258,7 +261,8 @@ def main() -> int:
     with tempfile.TemporaryDirectory(prefix="dcb") as tmp:
         state = Path(tmp)
         cfg_path = portable_config(state / "sim.toml", overrides={
-            "can": {"heartbeat_period_ms": 200, "heartbeat_timeout_factor": 10.0}})
+            "can": {"heartbeat_period_ms": 200, "heartbeat_timeout_factor": 10.0},
+            **({"cell": {"decision_cpu": False}} if args.no_decision_cpu else {})})
         config = load_config(cfg_path)
         log = open(state / "daemon.log", "w+")
         with DaemonProcess(state, config=cfg_path, tcp_port=0 if args.tcp else None, log=log) as daemon:
@@ -335,9 +339,14 @@ def main() -> int:
               f"gap ms median {np.median(gaps):.1f}  p95 {np.percentile(gaps, 95):.1f}  max {gaps.max():.1f}"
               f"   (target >= 10/s)")
     if image_to_motion:
-        itm = np.array(image_to_motion)
+        itm = np.array([t["image_to_motion"] for t in image_to_motion])
         print(f"image -> motion of the {itm.size} steps done while polling (the cell's timing_ms): median "
               f"{np.median(itm):.1f}  p95 {np.percentile(itm, 95):.1f}  max {itm.max():.1f} ms")
+        phases = ("captured", "acquire", "acquire_cpu", "acquire_runq", "scene", "plan", "plan_cpu", "plan_runq",
+                  "checks", "planned", "to_setpoint")
+        print("  per phase, wall ms median / max: " + ", ".join(
+            f"{k} {np.median([t.get(k, np.nan) for t in image_to_motion]):.1f} / "
+            f"{np.nanmax([t.get(k, np.nan) for t in image_to_motion]):.1f}" for k in phases))
     if final.get("fault"):
         print(f"fault: {final['fault']['kind']}: {final['fault']['text']}")
     print(f"after: {final['state']}, cycles done {final['counters']['cycles_done']}, steps done "

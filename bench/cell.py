@@ -1,6 +1,6 @@
 """Cell benchmark: image -> motion start, and placement of A on B as the world measures it.
 
-    python bench/cell.py [--cycles 10] [--method fd] [--out bench/out] [--api]
+    python bench/cell.py [--cycles 10] [--method fd] [--no-decision-cpu] [--out bench/out] [--api]
 
 Runs ``--cycles`` assembly cycles of the default simulated cell (config/sim.toml:
 drive emulators behind the CiA 402 driver, pty chuck, rendered camera) through
@@ -12,7 +12,8 @@ the CellController, as ``deltacell run --sim`` does, and prints:
 - placement error of each step (pick on place) as the world model measures it:
   median / p95 / max in mm and deg (targets <= 1 mm, <= 0.5 deg);
 - collisions and faults.
-Writes bench/out/cell_timing.png and bench/out/cell_placement.png.
+``--no-decision-cpu`` runs with ``[cell] decision_cpu = false`` (the cell's child processes
+free to share the worker's CPU in the window; to compare). Writes bench/out/cell_timing.png and bench/out/cell_placement.png.
 ``--api`` then runs bench/api.py (the daemon colleague's: 10 clients polling status
 at 50 Hz during cycles, target p99 <= 20 ms) and relays its figures.
 """
@@ -51,6 +52,8 @@ def main() -> int:
     ap.add_argument("--cycles", type=int, default=10)
     ap.add_argument("--method", choices=("fd", "svm", "fused"), default=None)
     ap.add_argument("--out", type=Path, default=ROOT / "bench" / "out")
+    ap.add_argument("--no-decision-cpu", action="store_true",
+                    help="[cell] decision_cpu = false: do not keep the child processes off the worker's CPU")
     ap.add_argument("--api", action="store_true", help="also run bench/api.py (API p99 during cycles)")
     args = ap.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
@@ -65,8 +68,13 @@ def main() -> int:
             tqdm.write(line)
 
     with tempfile.TemporaryDirectory() as state:
-        report = run_sim(RunOptions(cycles=args.cycles, method=args.method, state_dir=Path(state)),
-                         progress=progress)
+        config = None
+        if args.no_decision_cpu:
+            from controller.api.spawn import portable_config
+
+            config = portable_config(Path(state) / "sim.toml", overrides={"cell": {"decision_cpu": False}})
+        report = run_sim(RunOptions(config_path=config, cycles=args.cycles, method=args.method,
+                                    state_dir=Path(state)), progress=progress)
     bar.close()
     steps = [s for c in report["cycles"] for s in c["steps"] if s.get("timing_ms")]  # steps that ran
     timing = [s.get("timing_ms") or {} for s in steps]

@@ -149,9 +149,9 @@ class CellController:
         self._gc_held = False  # the worker disabled the cyclic GC until the motion starts
         self._promoted: int | None = None  # the thread running image -> motion at DECISION_PRIORITY
         self._promoted_others: list[int] = []  # the other threads (native ids) raised with it
-        #: image -> motion on a CPU of its own (controller.decision_cpu): the cell's other threads
-        #: and child processes kept off the worker's CPU from the capture to the first setpoint
-        self.reserve_decision_cpu = True
+        #: image -> motion on a CPU of its own ([cell].decision_cpu, controller.decision_cpu): the
+        #: controller's child processes kept off the worker's CPU from the capture to the first setpoint
+        self.reserve_decision_cpu = config.cell.decision_cpu
         self._tree_threads: list[int] | None = None
         self._decision_cpu: Reservation | None = None
         self._holding = threading.Event()  # the chuck holds a part (vacuum must stay up)
@@ -1228,7 +1228,7 @@ class CellController:
             self._promoted = threading.get_ident()
             self._promoted_others = promote_other_threads(DECISION_PRIORITY)
         # listed before the capture, reserved after it (the render worker renders on any CPU)
-        self._tree_threads = process_tree_threads() if self.reserve_decision_cpu else None
+        self._tree_threads = process_tree_threads(own=False) if self.reserve_decision_cpu else None
         try:
             return self._step(step, method, ctx)
         finally:

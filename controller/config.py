@@ -208,6 +208,9 @@ class CellConfig(Section):
     grip_time_s: float = Field(0.035, ge=0)
     release_time_s: float = Field(0.035, ge=0)
     unknown_part_height_mm: float = Field(100.0, gt=0)  # obstacle height of a region no part matches
+    #: image -> motion on a CPU of its own: the controller's child processes (bus process, sim
+    #: host) kept off the cycle worker's CPU from the capture to the first setpoint (controller/decision_cpu.py)
+    decision_cpu: bool = True
     tasks: list[AssemblyStep] = []
 
 

@@ -63,16 +63,19 @@ def _children(pid: int, tids: list[int]) -> list[int]:
     return out
 
 
-def process_tree_threads(root: int | None = None) -> list[int]:
-    """Native ids of every thread of process ``root`` (default: this one) and of its descendants."""
-    todo, seen, threads = [os.getpid() if root is None else root], set(), []
+def process_tree_threads(root: int | None = None, *, own: bool = True) -> list[int]:
+    """Native ids of every thread of process ``root`` (default: this one) and of its descendants;
+    ``own`` False: of the descendants only."""
+    root = os.getpid() if root is None else root
+    todo, seen, threads = [root], set(), []
     while todo:
         pid = todo.pop()
         if pid in seen:
             continue
         seen.add(pid)
         tids = _tids(pid)
-        threads += tids
+        if own or pid != root:
+            threads += tids
         todo += _children(pid, tids)
     return threads
 
