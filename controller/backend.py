@@ -64,7 +64,10 @@ def build_backend(config: CellFileConfig, sim: bool) -> Backend:
             raise UserError("--sim needs a [sim] section in the config (see config/sim.toml)")
         from sim_backend.sim_cell import SimCell
 
-        cell = SimCell(config)
+        try:
+            cell = SimCell(config)
+        except DriverConfigError as exc:  # e.g. an axis's EDS file missing: the config's fault
+            raise UserError(str(exc)) from None
         backend = Backend(camera=cell.camera, bus=cell.bus, chuck=cell.chuck, sim=cell,
                           prepare_cycle=cell.prepare_cycle, _closers=[cell.close])
     else:

@@ -15,7 +15,7 @@ import tomllib
 from pathlib import Path
 from typing import Annotated, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, StrictBool, ValidationError, model_validator
 
 from controller import CONFIG_DIR
 from controller.errors import UserError
@@ -92,7 +92,7 @@ class AxisConfig(Section):
     # 0x6085, joint side; None: the joint's [robot].joint_acc_max_deg_s2 (never less: see
     # CellFileConfig.quick_stop_decel_deg_s2)
     quick_stop_decel_deg_s2: float | None = Field(None, gt=0)
-    invert: bool = False
+    invert: StrictBool = False
 
 
 class CanConfig(Section):
@@ -163,7 +163,7 @@ class CameraConfig(Section):
     driver: Literal["sim", "opencv", "folder"] = "sim"
     device: str = "0"  # opencv: device index (/dev/videoN) or URL / video file
     folder: str = ""  # folder camera: images replayed in name order
-    loop: bool = True  # folder camera: start again after the last image
+    loop: StrictBool = True  # folder camera: start again after the last image
     width_px: int = Field(500, gt=0)  # opencv: requested, and every frame must have it
     height_px: int = Field(500, gt=0)
     open_timeout_s: float = Field(5.0, gt=0)  # opencv: network streams
@@ -177,7 +177,7 @@ class CalibrationConfig(Section):
 
     homography: list[list[float]] | None = None
     yaw_offset_deg: float = 0.0
-    mirror: bool = False  # true when the image is mirrored w.r.t. the table (det < 0)
+    mirror: StrictBool = False  # true when the image is mirrored w.r.t. the table (det < 0)
     rms_residual_mm: float | None = None
     points: int = 0
 
@@ -210,7 +210,7 @@ class CellConfig(Section):
     unknown_part_height_mm: float = Field(100.0, gt=0)  # obstacle height of a region no part matches
     #: image -> motion on a CPU of its own: the controller's child processes (bus process, sim
     #: host) kept off the cycle worker's CPU from the capture to the first setpoint (controller/decision_cpu.py)
-    decision_cpu: bool = True
+    decision_cpu: StrictBool = True
     tasks: list[AssemblyStep] = []
 
 
@@ -219,7 +219,7 @@ class SimPart(Section):
     x: float  # mm, table frame
     y: float
     yaw_deg: float = 0.0
-    flipped: bool = False
+    flipped: StrictBool = False
 
 
 class SimCameraTruth(Section):
@@ -229,7 +229,7 @@ class SimCameraTruth(Section):
     center_y: float = 0.0
     mm_per_px: float = Field(2.0, gt=0)
     yaw_deg: float = 0.0
-    mirror: bool = True  # image y points down while table y points up
+    mirror: StrictBool = True  # image y points down while table y points up
 
 
 class SimConfig(Section):

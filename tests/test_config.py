@@ -20,6 +20,14 @@ def test_wrong_type_is_named():
         parse_config({"can": {"sync_period_ms": "fast"}})
 
 
+@pytest.mark.parametrize("value", ["yes", 1, "false"])
+def test_a_switch_takes_true_or_false_only(value):
+    """A TOML string or number for an on/off key is refused, not read as a truth value."""
+    with pytest.raises(ConfigError, match=r"cell\.decision_cpu: Input should be a valid boolean"):
+        parse_config({"cell": {"decision_cpu": value}})
+    assert parse_config({"cell": {"decision_cpu": False}}).cell.decision_cpu is False
+
+
 def test_soft_limits_outside_mechanical_refused():
     with pytest.raises(ConfigError, match="outside the mechanical"):
         parse_config({"robot": {"joint_max_deg": [200, 100, 100, 360]}})

@@ -94,3 +94,13 @@ def test_bad_config_refused_naming_the_key(tmp_path, capsys):
                                                    '{ pick = "gear6", place = 7 }'))
     assert main(["run", "--sim", "--config", str(cfg_dir / "sim.toml"), "--state-dir", str(tmp_path / "s")]) == 2
     assert "cell.tasks[0].place" in capsys.readouterr().err
+
+
+def test_a_sim_config_whose_eds_file_is_missing_is_refused_in_one_line(tmp_path, capsys):
+    """The sim host cannot read an axis's EDS: exit 2 naming the file, no traceback, nothing started."""
+    cfg_dir = tmp_path / "cfg"
+    shutil.copytree(CONFIG_DIR, cfg_dir, ignore=shutil.ignore_patterns("eds"))  # the SVM model kept
+    assert main(["run", "--sim", "--config", str(cfg_dir / "sim.toml"), "--state-dir", str(tmp_path / "s")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "Traceback" not in err
+    assert err.splitlines()[-1].endswith("deltacell_sim_drive.eds: no such EDS file")
