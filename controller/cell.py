@@ -152,7 +152,7 @@ class CellController:
         #: image -> motion on a CPU of its own ([cell].decision_cpu, controller.decision_cpu): the
         #: controller's child processes kept off the worker's CPU from the capture to the first setpoint
         self.reserve_decision_cpu = config.cell.decision_cpu
-        self._tree_threads: list[int] | None = None
+        self._tree_threads: list[tuple[int, int]] | None = None
         self._decision_cpu: Reservation | None = None
         self._holding = threading.Event()  # the chuck holds a part (vacuum must stay up)
         #: called with (Motion, scene dict) for every plan made (run --plots, benches)

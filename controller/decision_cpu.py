@@ -6,12 +6,14 @@ at SCHED_FIFO 10 beside an idle daemon): the bus process and the sim host wake t
 times a second, each wake-up preempts the worker and spoils its caches. With the cell's
 processes kept on the other CPU the path is back at its own cost.
 
-``reserve(cpu)`` takes ``cpu`` for the calling thread alone for a while: every other thread of
-this process and of its descendant processes (the bus process; on the sim cell the cell host
-and its render worker) is kept off it, each one's own affinity saved; ``Reservation.release()``
-restores them. A thread that starts or a process that is spawned meanwhile is not moved.
-Affinity needs no privilege for one's own processes. With fewer than two CPUs allowed, or
-where affinity cannot be set, the reservation is empty and moves nothing.
+``reserve(cpu, threads)`` pins the calling thread to ``cpu`` and keeps the listed threads off
+it, each one's own affinity saved; ``Reservation.release()`` restores them. The cell lists its
+child processes' threads (``process_tree_threads(own=False)``: the bus process; on the sim cell
+the cell host and its render worker), not its own: one of its own holding the GIL on the other
+CPU, preempted there by the children's real-time threads, kept the worker waiting for it. A
+thread that starts or a process that is spawned meanwhile is not moved. Affinity needs no
+privilege for one's own processes. With fewer than two CPUs allowed, or where affinity cannot
+be set, the reservation is empty and moves nothing.
 """
 from __future__ import annotations
 
@@ -63,9 +65,9 @@ def _children(pid: int, tids: list[int]) -> list[int]:
     return out
 
 
-def process_tree_threads(root: int | None = None, *, own: bool = True) -> list[int]:
-    """Native ids of every thread of process ``root`` (default: this one) and of its descendants;
-    ``own`` False: of the descendants only."""
+def process_tree_threads(root: int | None = None, *, own: bool = True) -> list[tuple[int, int]]:
+    """(pid, native thread id) of every thread of process ``root`` (default: this one) and of its
+    descendants; ``own`` False: of the descendants only."""
     root = os.getpid() if root is None else root
     todo, seen, threads = [root], set(), []
     while todo:
@@ -75,7 +77,7 @@ def process_tree_threads(root: int | None = None, *, own: bool = True) -> list[i
         seen.add(pid)
         tids = _tids(pid)
         if own or pid != root:
-            threads += tids
+            threads += [(pid, tid) for tid in tids]
         todo += _children(pid, tids)
     return threads
 
@@ -103,11 +105,12 @@ class Reservation:
         self.cpu = self.holder = None
 
 
-def reserve(cpu: int | None = None, threads: list[int] | None = None) -> Reservation:
+def reserve(cpu: int | None = None, threads: list[tuple[int, int]] | None = None) -> Reservation:
     """Reserve ``cpu`` (default: the one the caller runs on) for the calling thread: it is pinned
-    there and every thread of ``threads`` (default: this process tree's, ``process_tree_threads``)
-    is moved off it. An empty Reservation where that is not possible (fewer than two CPUs, no
-    affinity API, ``cpu`` not allowed here)."""
+    there and every thread of ``threads`` ((pid, tid) pairs; default: this process tree's,
+    ``process_tree_threads``) is moved off it. A pair whose thread has gone is skipped (its id may
+    name another thread by now). An empty Reservation where that is not possible (fewer than two
+    CPUs, no affinity API, ``cpu`` not allowed here)."""
     try:
         me = threading.get_native_id()
         allowed = frozenset(os.sched_getaffinity(0))
@@ -117,8 +120,8 @@ def reserve(cpu: int | None = None, threads: list[int] | None = None) -> Reserva
     if cpu is None or cpu not in allowed or len(allowed) < 2:
         return Reservation()
     res = Reservation(cpu=cpu, holder=me)
-    for tid in process_tree_threads() if threads is None else threads:
-        if tid == me:
+    for pid, tid in process_tree_threads() if threads is None else threads:
+        if tid == me or not os.path.exists(f"/proc/{pid}/task/{tid}"):
             continue
         try:
             before = frozenset(os.sched_getaffinity(tid))

@@ -635,9 +635,10 @@ def test_the_other_threads_run_at_the_decision_priority_in_the_window(tmp_path):
 
 @pytest.mark.skipif(len(os.sched_getaffinity(0)) < 2, reason="needs two CPUs allowed")
 def test_image_to_motion_has_a_cpu_of_its_own_until_the_motion_starts(tmp_path):
-    """From the capture to the first setpoint the worker is alone on its CPU: the process's other
-    threads (the monitor, a bystander) and a child process's are kept off it; after the motion
-    started (the verify acquisition) every one is back on every CPU it had."""
+    """From the capture to the first setpoint the worker is pinned to its CPU and a child process's
+    threads are kept off it; the process's own other threads (the monitor, a bystander) are not
+    moved (one holding the GIL must not wait behind the children's real-time threads); after the
+    motion started (the verify acquisition) every one is back on every CPU it had."""
     import subprocess
     import sys
     import threading
@@ -662,7 +663,8 @@ def test_image_to_motion_has_a_cpu_of_its_own_until_the_motion_starts(tmp_path):
         child.wait(10)
     for phase, window in seen[:2]:
         (cpu,) = window["worker"]
-        assert all(window[name] == everything - {cpu} for name in ("monitor", "bystander", "child")), (phase, window)
+        assert window["child"] == everything - {cpu}, (phase, window)
+        assert window["monitor"] == window["bystander"] == everything, (phase, window)
     assert seen[2] == ("acquire", {name: everything for name in ("worker", "monitor", "bystander", "child")})
     assert after == seen[2][1]
 

@@ -3,7 +3,6 @@ import os
 import subprocess
 import sys
 import threading
-import time
 
 import pytest
 
@@ -36,21 +35,20 @@ def child():
     proc.wait(10)
 
 
-def test_the_tree_lists_this_process_threads_and_a_child_s():
+def test_the_tree_lists_this_process_threads_and_a_child_s(child):
     stop = threading.Event()
     t = threading.Thread(target=stop.wait)
     t.start()
-    proc = subprocess.Popen([sys.executable, "-c", CHILD], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
     try:
-        assert proc.stdout.readline().strip() == "ready"
-        tids = set(process_tree_threads())
-        assert {threading.get_native_id(), t.native_id} <= tids
-        assert set(int(x) for x in os.listdir(f"/proc/{proc.pid}/task")) <= tids
+        mine = {(os.getpid(), threading.get_native_id()), (os.getpid(), t.native_id)}
+        childs = {(child.pid, int(x)) for x in os.listdir(f"/proc/{child.pid}/task")}
+        tree = set(process_tree_threads())
+        assert mine | childs <= tree
+        descendants = set(process_tree_threads(own=False))
+        assert childs <= descendants and not mine & descendants
     finally:
         stop.set()
         t.join()
-        proc.stdin.close()
-        proc.wait(10)
 
 
 @needs_two
@@ -115,9 +113,12 @@ def test_a_cpu_not_allowed_reserves_nothing():
 
 
 def test_a_thread_gone_meanwhile_is_skipped():
-    t = threading.Thread(target=time.sleep, args=(0,))
-    t.start()
-    t.join()
-    res = reserve(threads=[t.native_id])  # no such thread any more
-    assert t.native_id not in res.saved
+    """Listed, then its process ended: skipped (its id may name another thread by now)."""
+    proc = subprocess.Popen([sys.executable, "-c", CHILD], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    assert proc.stdout.readline().strip() == "ready"
+    listed = [(proc.pid, int(x)) for x in os.listdir(f"/proc/{proc.pid}/task")]
+    proc.stdin.close()
+    proc.wait(10)
+    res = reserve(threads=listed)
+    assert not any(tid in res.saved for _, tid in listed)
     res.release()
