@@ -88,7 +88,7 @@ class Reservation:
 
     cpu: int | None = None
     holder: int | None = None  # native id of the thread the CPU is reserved for
-    saved: dict[int, frozenset[int]] = field(default_factory=dict)
+    saved: dict[tuple[int, int], frozenset[int]] = field(default_factory=dict)  # (pid, tid): CPUs
 
     @property
     def active(self) -> bool:
@@ -96,7 +96,9 @@ class Reservation:
 
     def release(self) -> None:
         """Every thread moved back to the affinity it had (those still alive); idempotent."""
-        for tid, cpus in self.saved.items():
+        for (pid, tid), cpus in self.saved.items():
+            if not _alive(pid, tid):
+                continue
             try:
                 os.sched_setaffinity(tid, cpus)
             except OSError:  # gone meanwhile
@@ -121,18 +123,23 @@ def reserve(cpu: int | None = None, threads: list[tuple[int, int]] | None = None
         return Reservation()
     res = Reservation(cpu=cpu, holder=me)
     for pid, tid in process_tree_threads() if threads is None else threads:
-        if tid == me or not os.path.exists(f"/proc/{pid}/task/{tid}"):
+        if tid == me or not _alive(pid, tid):
             continue
         try:
             before = frozenset(os.sched_getaffinity(tid))
             if cpu in before and len(before) > 1:
                 os.sched_setaffinity(tid, before - {cpu})
-                res.saved[tid] = before
+                res.saved[pid, tid] = before
         except OSError:  # gone meanwhile, or not ours
             continue
     try:
-        res.saved[me] = allowed
+        res.saved[os.getpid(), me] = allowed
         os.sched_setaffinity(0, {cpu})
     except OSError:
         pass
     return res
+
+
+def _alive(pid: int, tid: int) -> bool:
+    """Thread ``tid`` still runs in process ``pid`` (ids are reused once a thread has gone)."""
+    return os.path.exists(f"/proc/{pid}/task/{tid}")

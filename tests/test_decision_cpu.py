@@ -96,7 +96,7 @@ def test_a_thread_already_on_one_cpu_is_left_there():
     pinned.wait(5)
     try:
         res = reserve(cpu)
-        assert t.native_id not in res.saved
+        assert (os.getpid(), t.native_id) not in res.saved
         assert _affinity(t.native_id) == {cpu}
         res.release()
     finally:
@@ -120,5 +120,20 @@ def test_a_thread_gone_meanwhile_is_skipped():
     proc.stdin.close()
     proc.wait(10)
     res = reserve(threads=listed)
-    assert not any(tid in res.saved for _, tid in listed)
+    assert not any(pair in res.saved for pair in listed)
     res.release()
+
+
+@needs_two
+def test_a_thread_that_ends_during_the_reservation_is_not_restored():
+    """Its id may name another thread by the release: nothing is set on it."""
+    proc = subprocess.Popen([sys.executable, "-c", CHILD], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    assert proc.stdout.readline().strip() == "ready"
+    listed = [(proc.pid, int(x)) for x in os.listdir(f"/proc/{proc.pid}/task")]
+    mine = _affinity(0)
+    res = reserve(threads=listed)
+    assert all(pair in res.saved for pair in listed)
+    proc.stdin.close()
+    proc.wait(10)
+    res.release()  # the child's threads have gone: skipped, no error
+    assert _affinity(0) == mine and res.saved == {}
