@@ -11,9 +11,11 @@ the CellController, as ``deltacell run --sim`` does, and prints:
 - the vision's own acquire time and the planner's plan_ms (median / p95 / max);
 - placement error of each step (pick on place) as the world model measures it:
   median / p95 / max in mm and deg (targets <= 1 mm, <= 0.5 deg);
-- collisions and faults.
+- collisions and faults; how busy the machine was meanwhile and the share of its CPU time the
+  hypervisor stole (/proc/stat: a shared VM's figures move with its neighbours' load).
 ``--no-decision-cpu`` runs with ``[cell] decision_cpu = false`` (the cell's child processes
-free to share the worker's CPU in the window; to compare). Writes bench/out/cell_timing.png and bench/out/cell_placement.png.
+free to share the worker's CPU in the window; to compare).
+Writes bench/out/cell_timing.png and bench/out/cell_placement.png.
 ``--api`` then runs bench/api.py (the daemon colleague's: 10 clients polling status
 at 50 Hz during cycles, target p99 <= 20 ms) and relays its figures.
 """
@@ -38,6 +40,15 @@ PHASES = (("captured", "frame checks + CAPTURED"), ("acquire", "vision + robot-f
           ("scene", "targets, scene, ACQUIRED"), ("plan", "the planner"),
           ("checks", "resample, limits, approach"), ("planned", "last plan kept, PLANNED"),
           ("to_setpoint", "to the first setpoints streamed"))
+
+
+def _cpu_ticks() -> list[int] | None:
+    """The machine's CPU time by kind (/proc/stat's first line, ticks), None where not Linux."""
+    try:
+        with open("/proc/stat") as f:
+            return [int(x) for x in f.readline().split()[1:9]]
+    except (OSError, ValueError):
+        return None
 
 
 def stats(values) -> str:
@@ -67,6 +78,7 @@ def main() -> int:
         elif "FAULT" in line or "ESTOP" in line:
             tqdm.write(line)
 
+    stat0 = _cpu_ticks()
     with tempfile.TemporaryDirectory() as state:
         config = None
         if args.no_decision_cpu:
@@ -76,12 +88,18 @@ def main() -> int:
         report = run_sim(RunOptions(config_path=config, cycles=args.cycles, method=args.method,
                                     state_dir=Path(state)), progress=progress)
     bar.close()
+    stat1 = _cpu_ticks()
     steps = [s for c in report["cycles"] for s in c["steps"] if s.get("timing_ms")]  # steps that ran
     timing = [s.get("timing_ms") or {} for s in steps]
     print(f"\n{len(report['cycles'])} cycles, {len(steps)} steps, method {args.method or 'per step'}; "
           f"ok={report['ok']}, collisions={report['collisions']}, faults={len(report['faults'])}")
     for f in report["faults"]:
         print(f"  fault: {f['kind']} -> {f.get('detected_as')}")
+    if stat0 is not None and stat1 is not None:
+        d = [b - a for a, b in zip(stat0, stat1)]
+        # /proc/stat cpu: user nice system idle iowait irq softirq steal; the hypervisor's share is steal
+        print(f"machine meanwhile: busy {100 * (sum(d) - d[3] - d[4] - d[7]) / max(sum(d), 1):.0f} %, "
+              f"stolen by the host {100 * d[7] / max(sum(d), 1):.1f} % of all CPUs' time")
     print("\nimage -> motion start (ms), target <= 20:")
     print(f"  total               {stats(t.get('image_to_motion') for t in timing)}")
     print(f"  capture -> acquired {stats(t.get('capture_to_acquired') for t in timing)}")
