@@ -1,6 +1,7 @@
 """The cell's decision path in isolation: acquire and plan CPU per step, no sim cell running.
 
-    python bench/decision.py [--repeat 40] [--method fused] [--profile acquire|plan] [--profile-sort tottime|cumtime]
+    python bench/decision.py [--repeat 40] [--pause 0] [--method fused] [--profile acquire|plan]
+                             [--profile-sort tottime|cumtime]
                              [--profile-lines 20] [--dump PATH]
                              [--compare PATH]
 
@@ -12,8 +13,10 @@ the first setpoint: ``Services.acquire`` (focused on A and B), robot-frame parts
 wall and thread-CPU milliseconds, min / median / p95 / max over ``--repeat`` calls (after 5
 warm-up calls; on a shared machine the CPU time of the same work grows with the load, the
 others' use of the caches and the core's sibling: compare versions by interleaved runs, and by
-the min as well as the median). ``--profile`` prints cProfile's top functions of one phase. ``--dump`` writes the
-results (labels, poses, plan arrays) to an .npz; ``--compare`` checks them against such a
+the min as well as the median). ``--pause S`` sleeps S seconds before each round of the phases, as
+the cell's worker waits ~1 s between two decisions: on this VM that alone took acquire from ~7 to
+~12 ms of CPU with nothing else running (the caches are cold after the sleep). ``--profile``
+prints cProfile's top functions of one phase. ``--dump`` writes the results (labels, poses, plan arrays) to an .npz; ``--compare`` checks them against such a
 file written by another version of the code (labels equal, numbers within printed deltas).
 """
 from __future__ import annotations
@@ -51,6 +54,7 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--config", type=Path, default=ROOT / "config" / "sim.toml")
     ap.add_argument("--repeat", type=int, default=40)
+    ap.add_argument("--pause", type=float, default=0.0, help="seconds slept before each round (cold caches)")
     ap.add_argument("--method", default=None, help="recognition method (default: [cell].method)")
     ap.add_argument("--profile", choices=PHASES, default=None)
     ap.add_argument("--profile-sort", choices=("tottime", "cumtime"), default="tottime")
@@ -98,6 +102,8 @@ def main() -> int:
         calls = dict(zip(PHASES, (do_acquire, do_scene, do_plan, do_resample)))
         times = {p: ([], []) for p in PHASES}
         for i in range(5 + args.repeat):
+            if args.pause > 0:
+                time.sleep(args.pause)
             for phase, fn in calls.items():
                 t, c = time.perf_counter(), time.thread_time()
                 fn()
