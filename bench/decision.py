@@ -14,8 +14,8 @@ wall and thread-CPU milliseconds, min / median / p95 / max over ``--repeat`` cal
 warm-up calls; on a shared machine the CPU time of the same work grows with the load, the
 others' use of the caches and the core's sibling: compare versions by interleaved runs, and by
 the min as well as the median). ``--pause S`` sleeps S seconds before each round of the phases, as
-the cell's worker waits ~1 s between two decisions: on this VM that alone took acquire from ~7 to
-~12 ms of CPU with nothing else running (the caches are cold after the sleep). ``--profile``
+the cell's worker waits ~1 s between two decisions (caches and the vCPU's host core are cold
+after it; on this VM the machine's own drift from one minute to the next is as large). ``--profile``
 prints cProfile's top functions of one phase. ``--dump`` writes the results (labels, poses, plan arrays) to an .npz; ``--compare`` checks them against such a
 file written by another version of the code (labels equal, numbers within printed deltas).
 """
