@@ -187,9 +187,10 @@ def process_cpu_s(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
-async def follow_events(where: str, token: str, until: float, stamps: list, image_to_motion: list) -> None:
+async def follow_events(where: str, token: str, until: float, stamps: list, step_timings: list) -> None:
     """Record the arrival time of every ``status`` event on /api/events until ``until``, and the
-    image -> motion ms of every step of the ``cycle`` events meanwhile (the cell's own figure)."""
+    ``timing_ms`` (image -> motion and its phases, the cell's own figures) of every step of the
+    ``cycle`` events meanwhile."""
     import httpx
 
     transport = httpx.AsyncHTTPTransport(uds=where) if not where.startswith("http://") else None
@@ -204,7 +205,7 @@ async def follow_events(where: str, token: str, until: float, stamps: list, imag
                     stamps.append(time.perf_counter())
                 elif line.startswith("data:") and event == "cycle":
                     steps = json.loads(line[5:]).get("steps") or []
-                    image_to_motion += [s["timing_ms"] for s in steps if (s.get("timing_ms") or {}).get("image_to_motion")]
+                    step_timings += [s["timing_ms"] for s in steps if (s.get("timing_ms") or {}).get("image_to_motion")]
                 if time.perf_counter() >= until:
                     return
 
@@ -280,7 +281,7 @@ def main() -> int:
             samples: list = []
             states: collections.Counter = collections.Counter()
             event_stamps: list = []
-            image_to_motion: list = []
+            step_timings: list = []
             groups = [list(range(args.clients))[k::args.procs] for k in range(max(1, args.procs))]
             with ProcessPoolExecutor(len(groups)) as pool:
                 pool.submit(time.sleep, 0).result()  # the workers are up before the clock starts
@@ -291,7 +292,7 @@ def main() -> int:
                            for ids in groups if ids]
 
                 async def events_and_progress() -> None:
-                    task = asyncio.create_task(follow_events(where, token, until, event_stamps, image_to_motion))
+                    task = asyncio.create_task(follow_events(where, token, until, event_stamps, step_timings))
                     with tqdm(total=int(args.seconds) + 1, unit="s", desc="polling") as bar:
                         while not task.done():
                             await asyncio.sleep(1.0)
@@ -338,15 +339,15 @@ def main() -> int:
         print(f"/api/events (one subscriber meanwhile): {len(event_stamps) / args.seconds:.1f} status events/s; "
               f"gap ms median {np.median(gaps):.1f}  p95 {np.percentile(gaps, 95):.1f}  max {gaps.max():.1f}"
               f"   (target >= 10/s)")
-    if image_to_motion:
-        itm = np.array([t["image_to_motion"] for t in image_to_motion])
+    if step_timings:
+        itm = np.array([t["image_to_motion"] for t in step_timings])
         print(f"image -> motion of the {itm.size} steps done while polling (the cell's timing_ms): median "
               f"{np.median(itm):.1f}  p95 {np.percentile(itm, 95):.1f}  max {itm.max():.1f} ms")
         phases = ("captured", "acquire", "acquire_cpu", "acquire_runq", "scene", "plan", "plan_cpu", "plan_runq",
                   "checks", "planned", "to_setpoint")
         print("  per phase, wall ms median / max: " + ", ".join(
-            f"{k} {np.median([t.get(k, np.nan) for t in image_to_motion]):.1f} / "
-            f"{np.nanmax([t.get(k, np.nan) for t in image_to_motion]):.1f}" for k in phases))
+            f"{k} {np.median([t.get(k, np.nan) for t in step_timings]):.1f} / "
+            f"{np.nanmax([t.get(k, np.nan) for t in step_timings]):.1f}" for k in phases))
     if final.get("fault"):
         print(f"fault: {final['fault']['kind']}: {final['fault']['text']}")
     print(f"after: {final['state']}, cycles done {final['counters']['cycles_done']}, steps done "
