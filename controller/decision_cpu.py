@@ -18,20 +18,17 @@ be set, the reservation is empty and moves nothing.
 from __future__ import annotations
 
 import ctypes
-import ctypes.util
 import functools
 import os
 import threading
 from dataclasses import dataclass, field
 
+from drivers.cia402.realtime import libc
+
 
 @functools.lru_cache(maxsize=1)
 def _sched_getcpu():
-    name = ctypes.util.find_library("c")
-    try:
-        fn = ctypes.CDLL(name).sched_getcpu if name else None
-    except (OSError, AttributeError):
-        return None
+    fn = getattr(libc(), "sched_getcpu", None)
     if fn is not None:
         fn.restype = ctypes.c_int
     return fn

@@ -79,7 +79,8 @@ def demote_threads(tids: list[int], priority: int) -> None:
             continue
 
 
-def _libc() -> ctypes.CDLL | None:
+def libc() -> ctypes.CDLL | None:
+    """The C library (errno kept for ctypes.get_errno), None where it cannot be loaded."""
     name = ctypes.util.find_library("c")
     try:
         return ctypes.CDLL(name, use_errno=True) if name else None
@@ -91,10 +92,10 @@ def lock_memory() -> bool:
     """mlockall(MCL_CURRENT | MCL_FUTURE): no page of this process is paged out or faulted in
     lazily later (a page fault on the bus path costs a trip through the kernel). False where not
     permitted (needs CAP_IPC_LOCK or a large enough RLIMIT_MEMLOCK) or not Linux."""
-    libc = _libc()
-    if libc is None or not hasattr(libc, "mlockall"):
+    lib = libc()
+    if lib is None or not hasattr(lib, "mlockall"):
         return False
-    return libc.mlockall(_MCL_CURRENT | _MCL_FUTURE) == 0
+    return lib.mlockall(_MCL_CURRENT | _MCL_FUTURE) == 0
 
 
 class PromoteOnce:
@@ -134,8 +135,8 @@ class CycleTimer:
         self.missed = 0
         self.deadline = time.monotonic()  # the grid: the next wait() is due one period after it
         self.due = self.deadline  # the due time of the last wait(), before any skip
-        libc = _libc() if absolute_sleep else None
-        self._nanosleep = getattr(libc, "clock_nanosleep", None) if libc is not None else None
+        lib = libc() if absolute_sleep else None
+        self._nanosleep = getattr(lib, "clock_nanosleep", None) if lib is not None else None
         self._ts = _Timespec()
         self._ts_ref = ctypes.byref(self._ts)
 
