@@ -49,8 +49,10 @@ import queue
 import re
 import threading
 import time
+from concurrent.futures import Future
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 from pydantic import ValidationError
@@ -83,6 +85,7 @@ METHODS = ("fd", "svm", "fused")
 _CHUNK_S = 0.05  # setpoints are streamed in chunks of this many seconds ...
 _LOOKAHEAD_S = 0.2  # ... keeping this much queued: a stall of the process shorter than it starves nothing
 _PAUSE_RAMP_S = 0.25  # pause/resume ramp of the path rate
+_REST_PLAN_TIMEOUT_S = 5.0  # a staged plan's rest, once the robot is at the pick
 _AT_START_DEG = 0.05  # closer than this to a motion's first row: no approach move needed
 #: SCHED_FIFO priority of the cycle worker from the capture to the first setpoint streamed (image ->
 #: motion), below every thread of the bus path and of the sim host (drivers.cia402.realtime)
@@ -131,6 +134,9 @@ class CellController:
         self._pause_req = threading.Event()
         self._resume_req = threading.Event()
         self._worker = JobThread("cell-worker")
+        #: plans the rest of a pick-and-place while the robot goes home -> pick (_RestPlan)
+        self._planner_thread = JobThread("cell-planner")
+        self._rest_plan: _RestPlan | None = None
         self._subs: list[queue.Queue] = []
         self._subs_lock = threading.Lock()
         self._seq = 0
@@ -167,6 +173,7 @@ class CellController:
         self._monitor.start()
         self._chuck_poller.start()
         self._worker.start()  # from here, at normal priority (a thread inherits its creator's policy)
+        self._planner_thread.start()
 
     # ------------------------------------------------------------------ state
     @property
@@ -662,6 +669,7 @@ class CellController:
                 self._quick_stop()
         self._worker.join(10.0)
         self._worker.close()
+        self._planner_thread.close()
         self._closed.set()
         self._monitor.join(2.0)
         self._chuck_poller.join(2.0)
@@ -819,7 +827,8 @@ class CellController:
         """A cycle/goto step that cannot go on and moved nothing: -> IDLE with the reason."""
         with self._sm.lock:
             self._last_error = reason
-            if self._sm.state in (CellState.CAPTURE, CellState.ACQUIRE, CellState.PLAN, CellState.VERIFY):
+            if self._sm.state in (CellState.CAPTURE, CellState.ACQUIRE, CellState.PLAN, CellState.EXECUTE,
+                                  CellState.VERIFY):
                 self._sm.fire(Event.ABORT)
         self._log(logging.WARNING, f"aborted: {reason}")
 
@@ -894,6 +903,10 @@ class CellController:
                 if self._first_setpoint_at is None:
                     self._first_setpoint_at = time.monotonic()
                     self._release_gc()
+                    if self._rest_plan is not None:
+                        # after the first setpoint: the planner's thread would compete for the GIL
+                        self._rest_plan.submit(self._planner_thread)
+                        self._rest_plan = None
             except DriverError as exc:
                 fault = str(exc)
         if "fault" in locals():
@@ -1004,10 +1017,11 @@ class CellController:
         self._stream(rows)
         return i
 
-    def _execute(self, motion: Motion) -> None:
-        """Stream the motion; grip/release at the trajectory's grip edges (GRIP/RELEASE)."""
-        q = motion.q
-        edges = grip_edges(motion.grip)
+    def _execute(self, motion: Motion, start: int = 0) -> None:
+        """Stream the motion from row ``start`` on; grip/release at the trajectory's grip edges
+        (GRIP/RELEASE)."""
+        q = motion.q[start:]
+        edges = grip_edges(motion.grip[start:])
         bounds = [0] + [i for i, _ in edges] + [len(q)]
         actions = [a for _, a in edges] + [None]
         for k in range(len(bounds) - 1):
@@ -1016,7 +1030,7 @@ class CellController:
                 self._play(piece)
             action = actions[k]
             if action is not None:
-                self._tool_errors[action] = self._pose_error(q[bounds[k + 1] - 1])
+                self._tool_errors[action] = self._pose_error(q[max(bounds[k + 1] - 1, 0)])
             if action == "grip":
                 self._chuck_act(Event.GRIP, Event.GRIPPED, True)
             elif action == "release":
@@ -1232,6 +1246,7 @@ class CellController:
         try:
             return self._step(step, method, ctx)
         finally:
+            self._rest_plan = None  # (one left when the motion never started)
             self._release_gc()
 
     def _release_gc(self) -> None:
@@ -1251,6 +1266,11 @@ class CellController:
     def _step(self, step: dict, method: str, ctx: CycleContext) -> dict:
         pick_label, place_label = step["pick"], step["place"]
         cfg = self.config.cell
+        # where the axes hold: read before the capture, off the image -> motion path (nothing
+        # streams setpoints between here and this step's first one: CAPTURE, ACQUIRE and PLAN
+        # are not motion states)
+        self._read_devices()
+        q_start = self._joints.copy()
         frame = self._capture()
         clock = _StepClock(frame.timestamp_s)
         if self._tree_threads is not None:
@@ -1270,26 +1290,37 @@ class CellController:
                             clearance_mm=cfg.clearance_mm)
         self._checkpoint(Event.ACQUIRED, step)
         clock.mark("scene")
+        staged = self.services.plan_pick_place_staged
         try:
-            motion = self.services.plan_pick_place(scene)
+            if staged is not None:  # home -> pick now, the rest while the robot is on its way
+                motion, rest = staged(scene)
+            else:
+                motion, rest = self.services.plan_pick_place(scene), None
             clock.mark("plan")
             motion = motion.resampled(self.backend.bus.cycle_period_s)
             self._check_motion(motion, "plan")
-            approach = self._approach_motion(motion, [p.to_json() for p in parts])
+            approach = self._approach_motion(motion, [p.to_json() for p in parts], q_start)
         except UserError as exc:
             raise self._step_abort(step, f"plan: {exc}")
         clock.mark("checks")
         with self._sm.lock:
-            self._set_last_plan(motion, scene)
+            if rest is None:
+                self._set_last_plan(motion, scene)
             self._check_abort()
             self._sm.fire(Event.PLANNED, expect=CellState.PLAN)
         clock.mark("planned")
         t_exec = time.monotonic()
         self._tool_errors = {}
         self._first_setpoint_at = None
+        whole = self._rest_plan = _RestPlan(rest) if rest is not None else None
         if approach is not None:
             self._play(approach.q)
-        self._execute(motion)
+        if whole is None:
+            self._execute(motion)
+        else:
+            self._play(motion.q)  # home -> pick; the rest is planned from the first setpoint on
+            first, motion = motion, self._rest_of(whole, motion, scene, step)
+            self._execute(motion, start=len(first.q) - 1)
         timing_ms = clock.timing_ms(self._first_setpoint_at or t_exec)
         with self._sm.lock:
             self._check_abort()
@@ -1330,10 +1361,8 @@ class CellController:
                                                        "sequence": frame.sequence}})
         return acq, parts
 
-    def _approach_motion(self, motion: Motion, obstacles: list[dict]) -> Motion | None:
-        """A plan_move to the motion's first row when the robot is not there (None if it is)."""
-        self._read_devices()
-        q_now = self._joints.copy()
+    def _approach_motion(self, motion: Motion, obstacles: list[dict], q_now: np.ndarray) -> Motion | None:
+        """A plan_move from joints ``q_now`` to the motion's first row when they differ (None if not)."""
         if float(np.max(np.abs(q_now - motion.q[0]))) <= _AT_START_DEG:
             return None
         to_pose = lambda q: dict(zip(("x", "y", "z", "yaw_deg"), (float(v) for v in self.services.fk(q))))
@@ -1341,6 +1370,27 @@ class CellController:
         approach = approach.resampled(self.backend.bus.cycle_period_s)
         self._check_motion(approach, "approach")
         return approach
+
+    def _rest_of(self, rest: "_RestPlan", first: Motion, scene: dict, step: dict) -> Motion:
+        """The whole pick-and-place, planned while the robot went home -> pick (``first``; it is
+        at the pick now and the chuck has not acted). When the rest has no valid plan the robot
+        goes back along ``first`` (a validated path, reversed: the same limits) and the step
+        aborts; nothing was gripped."""
+        try:
+            motion = rest.result(_REST_PLAN_TIMEOUT_S).resampled(self.backend.bus.cycle_period_s)
+            self._check_motion(motion, "plan")
+            n = len(first.q)
+            if len(motion.q) <= n or not np.array_equal(motion.q[:n], first.q):
+                raise UserError("the rest of the plan does not continue home -> pick")
+        except UserError as exc:
+            reason = str(exc)
+        else:
+            with self._sm.lock:
+                self._set_last_plan(motion, scene)
+            return motion
+        self._log(logging.WARNING, f"{step['pick']} -> {step['place']}: plan: {reason}; back along home -> pick")
+        self._play(first.q[::-1].copy())
+        raise self._step_abort(step, f"plan: {reason}")
 
     def _checkpoint(self, event: Event, step: dict) -> None:
         """Fire a cycle event unless aborted (raise) or a stop is pending before any motion."""
@@ -1404,6 +1454,31 @@ def draw_acquisition(image: np.ndarray, acq: dict) -> np.ndarray:
 def _cycle_info(cycle_id: int, index: int, of: int, steps: list[dict]) -> dict:
     return {"id": cycle_id, "index": index, "of": of, "step_index": 0, "steps": len(steps),
             "pick": steps[0]["pick"], "place": steps[0]["place"], "started_at": time.time()}
+
+
+class _RestPlan:
+    """The rest of a staged pick-and-place plan (``Services.plan_pick_place_staged``), run on
+    the cell's planner thread once the motion has started."""
+
+    def __init__(self, plan: "Callable[[], Motion]") -> None:
+        self._plan = plan
+        self._future: Future = Future()
+
+    def submit(self, thread: JobThread) -> None:
+        def job() -> None:
+            try:
+                self._future.set_result(self._plan())
+            except BaseException as exc:  # noqa: BLE001 - handed to the worker
+                self._future.set_exception(exc)
+
+        thread.submit(job)
+
+    def result(self, timeout_s: float) -> Motion:
+        """The whole Motion; UserError when it has no valid plan or did not come in time."""
+        try:
+            return self._future.result(timeout_s)
+        except TimeoutError:
+            raise UserError(f"the rest of the plan took longer than {timeout_s:g} s") from None
 
 
 class _StepClock:

@@ -62,7 +62,8 @@ class Event(str, enum.Enum):
     ARRIVED = "arrived"  # goto trajectory done -> idle
     NEXT_STEP = "next_step"  # verified; capture for the next step
     DONE = "done"  # verified; no more steps/cycles (or a stop was requested)
-    ABORT = "abort"  # a step that cannot proceed and moved nothing (part not found, no plan)
+    ABORT = "abort"  # a step that cannot proceed (part not found, no plan): it moved nothing, or
+    # (EXECUTE) the robot went back along the home -> pick it had begun before the rest had no plan
     STOP = "stop"  # operator stop while nothing moves (before EXECUTE or while PAUSED)
     PAUSE = "pause"
     RESUME = "resume"
@@ -101,6 +102,7 @@ _table: dict[tuple[CellState, Event], CellState] = {
     (S.VERIFY, E.NEXT_STEP): S.CAPTURE,
     (S.VERIFY, E.DONE): S.IDLE,
     (S.EXECUTE, E.PAUSE): S.PAUSED,
+    (S.EXECUTE, E.ABORT): S.IDLE,
     (S.PAUSED, E.RESUME): S.EXECUTE,
     (S.PAUSED, E.STOP): S.IDLE,
 }

@@ -12,6 +12,10 @@ Shapes:
 - ``plan_pick_place(scene_json) -> Motion``; ``plan_move(start, goal, obstacles) -> Motion``
   with start/goal {x, y, z, yaw_deg} and obstacles [{x, y, radius_mm, height_mm}].
   Both raise UserError (PlanningError) with the reason when no plan exists.
+- ``plan_pick_place_staged(scene_json) -> (first, rest)`` (optional): ``first`` the Motion
+  home -> pick, validated on its own; ``rest()``, callable from another thread, the whole
+  pick-and-place Motion beginning with ``first``'s rows exactly (UserError when it has no
+  valid plan). The cell starts ``first`` and plans the rest while the robot moves.
 - ``fk(q4_deg) -> (x, y, z, yaw_deg)`` (NaNs when not closing); ``ik(x, y, z, yaw_deg) -> q4_deg``
   (NaNs when unreachable).
 """
@@ -74,6 +78,7 @@ class Services:
     overlay: Callable[[np.ndarray, dict], np.ndarray] | None = None  # draw an acquisition
     #: label -> where the chuck grips, in the part's reference frame (mm; x right, y down)
     grip_offsets: Mapping[str, tuple[float, float]] = field(default_factory=dict)
+    plan_pick_place_staged: Callable[[dict], tuple[Motion, Callable[[], Motion]]] | None = None
 
 
 def motion_from_plan(plan: Any, period_s: float) -> Motion:
@@ -145,6 +150,12 @@ def default_services(config: CellFileConfig, methods: tuple[str, ...] = ()) -> S
                                     grip_s=cell.grip_time_s, release_s=cell.release_time_s)
         return motion_from_plan(plan, period)
 
+    def plan_pick_place_staged(scene: dict) -> tuple[Motion, Callable[[], Motion]]:
+        first = planner().pick_place_first(planning.Scene.from_json(scene), interp=cell.interp,
+                                           grip_s=cell.grip_time_s, release_s=cell.release_time_s)
+        # rest: on the calling thread's own Planner
+        return motion_from_plan(first.plan, period), lambda: motion_from_plan(planner().pick_place_rest(first), period)
+
     def plan_move(start: dict, goal: dict, obstacles: list[dict]) -> Motion:
         obstacles = [{k: o[k] for k in ("x", "y", "radius_mm", "height_mm")} for o in obstacles]
         plan = planner().move(start, goal, obstacles, interp=cell.interp, table_z=cell.table_z,
@@ -169,7 +180,8 @@ def default_services(config: CellFileConfig, methods: tuple[str, ...] = ()) -> S
     heights = {p.name: float(p.height_mm) for p in library.parts}
     grips = {p.name: (float(p.grip_offset_mm[0]), float(p.grip_offset_mm[1])) for p in library.parts}
     return Services(acquire=acquire, plan_pick_place=plan_pick_place, plan_move=plan_move, fk=fk,
-                    ik=ik, part_heights=heights, overlay=overlay, grip_offsets=grips)
+                    ik=ik, part_heights=heights, overlay=overlay, grip_offsets=grips,
+                    plan_pick_place_staged=plan_pick_place_staged)
 
 
 def _warm_up(acquirer: Any, library: Any) -> None:

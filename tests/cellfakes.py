@@ -225,7 +225,7 @@ class FakeCamera(_Dev, Camera):
         return Frame(img, time.monotonic(), self.seq)
 
 
-def fake_services(world: World, plan_error: str | None = None) -> Services:
+def fake_services(world: World, plan_error: str | None = None, rest_error: str | None = None) -> Services:
     from controller.errors import UserError
 
     def acquire(image, targets, method):
@@ -281,13 +281,30 @@ def fake_services(world: World, plan_error: str | None = None) -> Services:
                  (pl["x"], pl["y"], lift, rot), home]
         return motion(poses, grip_on=(2, 5))
 
+    def plan_pick_place_staged(scene):
+        """As the real one: home -> pick (every row up to the pick pose, no grip) now, the whole
+        plan (or UserError(rest_error)) from rest()."""
+        whole = plan_pick_place(scene)
+        n = int(np.argmax(whole.grip)) + 1
+        first = Motion(t=whole.t[:n], q=whole.q[:n], xyz=whole.xyz[:n], yaw=whole.yaw[:n],
+                       grip=np.zeros(n, bool), segments=({"name": "home->pick", "t_start": 0.0,
+                                                          "t_end": float(whole.t[n - 1])},),
+                       period_s=PERIOD, summary=dict(whole.summary))
+
+        def rest():
+            if rest_error:
+                raise UserError(rest_error)
+            return whole
+
+        return first, rest
+
     def plan_move(start, goal, obstacles):
         a = (start["x"], start["y"], start["z"], start["yaw_deg"])
         b = (goal["x"], goal["y"], goal["z"], goal["yaw_deg"])
         return motion([a, b])
 
     return Services(acquire=acquire, plan_pick_place=plan_pick_place, plan_move=plan_move, fk=fk, ik=ik,
-                    part_heights=HEIGHTS)
+                    part_heights=HEIGHTS, plan_pick_place_staged=plan_pick_place_staged)
 
 
 def fake_backend(world: World) -> Backend:

@@ -1,6 +1,7 @@
 """CellController on fake devices: cycle, guards, latch, pause/stop, jog, teach, goto, calibration."""
 import math
 import os
+import threading
 import time
 
 import numpy as np
@@ -23,12 +24,12 @@ def _config(tasks=(("a", "b"),), **cell):
 def cell(tmp_path):
     made = []
 
-    def make(parts=None, tasks=(("a", "b"),), plan_error=None, calibrate=True, **cell_kw):
+    def make(parts=None, tasks=(("a", "b"),), plan_error=None, calibrate=True, rest_error=None, **cell_kw):
         world = cf.World(parts or {"a": (-300.0, 100.0, 10.0), "b": (300.0, -100.0, 40.0),
                                    "c": (0.0, 0.0, 0.0)})
         backend = cf.fake_backend(world)
         ctl = CellController(_config(tasks, **cell_kw), backend, Store(tmp_path / f"s{len(made)}.db"),
-                             services=cf.fake_services(world, plan_error))
+                             services=cf.fake_services(world, plan_error, rest_error))
         made.append(ctl)
         if calibrate:
             ctl.calibrate(cf.identity_calibration_rows())
@@ -236,6 +237,61 @@ def test_plan_failure_aborts_without_motion(cell):
     assert ctl.wait(10) is CellState.IDLE
     assert ctl.backend.bus.streamed_rows == 0
     assert "no clearance" in ctl.status()["last_error"]
+
+
+def test_a_staged_plan_whose_rest_fails_comes_back_along_home_to_pick_and_aborts(cell):
+    """The motion starts on the validated home -> pick; when the rest then has no plan the robot
+    turns back along the same path to where it began, the chuck never acts, the step aborts."""
+    ctl = cell(rest_error="place: no clearance over obstacle 2")
+    ctl.power_on()
+    home = ctl.backend.bus.read().axes
+    ctl.start()
+    assert ctl.wait(20) is CellState.IDLE, ctl.status()
+    bus = ctl.backend.bus
+    assert bus.streamed_rows > 0  # it did move ...
+    assert [a.position_deg for a in bus.read().axes] == pytest.approx([a.position_deg for a in home], abs=1e-6)
+    assert ctl.backend.chuck.commanded == "none" and ctl.world.held is None
+    assert ctl.world.parts["a"]["x"] == -300.0 and ctl.world.parts["a"]["z"] == 0.0  # A not moved
+    assert "no clearance over obstacle 2" in ctl.status()["last_error"]
+    record = ctl.recent_cycles(1)[0]
+    assert record["ok"] is False
+
+
+def test_the_rest_of_a_staged_plan_is_planned_on_another_thread_once_the_motion_started(tmp_path):
+    """rest() runs on the cell's planner thread, after the first setpoint reached the bus, and
+    the motion executed is the whole plan (A ends on B)."""
+    import dataclasses
+
+    world = cf.World({"a": (-300.0, 100.0, 10.0), "b": (300.0, -100.0, 40.0)})
+    fake = cf.fake_services(world)
+    seen = []
+    ctl = None
+
+    def staged(scene):
+        first, rest = fake.plan_pick_place_staged(scene)
+
+        def watched_rest():
+            seen.append((threading.current_thread().name, ctl.backend.bus.streamed_rows))
+            return rest()
+
+        return first, watched_rest
+
+    ctl = CellController(_config(), cf.fake_backend(world), Store(tmp_path / "s.db"),
+                         services=dataclasses.replace(fake, plan_pick_place_staged=staged))
+    try:
+        ctl.calibrate(cf.identity_calibration_rows())
+        ctl.power_on()
+        ctl.start(cycles=1)
+        assert ctl.wait(30) is CellState.IDLE, ctl.status()
+        assert ctl.recent_cycles(1)[0]["ok"] is True
+        assert len(seen) == 1
+        thread, rows_before = seen[0]
+        assert thread == "cell-planner" and rows_before > 0
+        assert world.parts["a"]["x"] == pytest.approx(300.0, abs=1.0)
+        assert ctl.last_plan()["segments"] == [{"name": "all", "t_start": 0.0,
+                                                "t_end": pytest.approx(7 * 40 * cf.PERIOD)}]
+    finally:
+        ctl.shutdown()
 
 
 def _paused_cell(cell):
@@ -562,7 +618,8 @@ def _watched_cycle(tmp_path, watch, after=None):
         return fake.plan_pick_place(scene)
 
     ctl = CellController(_config(), cf.fake_backend(world), Store(tmp_path / "s.db"),
-                         services=dataclasses.replace(fake, acquire=acquire, plan_pick_place=plan))
+                         services=dataclasses.replace(fake, acquire=acquire, plan_pick_place=plan,
+                                                      plan_pick_place_staged=None))
     try:
         ctl.calibrate(cf.identity_calibration_rows())
         ctl.power_on()

@@ -19,7 +19,8 @@ EXPECTED = {
     (S.EXECUTE, E.EXECUTED): S.VERIFY, (S.EXECUTE, E.ARRIVED): S.IDLE,
     (S.VERIFY, E.NEXT_STEP): S.CAPTURE, (S.VERIFY, E.DONE): S.IDLE,
     (S.EXECUTE, E.PAUSE): S.PAUSED, (S.PAUSED, E.RESUME): S.EXECUTE, (S.PAUSED, E.STOP): S.IDLE,
-    **{(s, E.ABORT): S.IDLE for s in (S.CAPTURE, S.ACQUIRE, S.PLAN, S.VERIFY)},
+    # EXECUTE: a staged plan's rest found no plan; the robot came back along home -> pick
+    **{(s, E.ABORT): S.IDLE for s in (S.CAPTURE, S.ACQUIRE, S.PLAN, S.EXECUTE, S.VERIFY)},
     **{(s, E.STOP): S.IDLE for s in (S.CAPTURE, S.ACQUIRE, S.PLAN, S.VERIFY)},
     **{(s, E.FAULT): S.FAULT for s in S if s not in (S.FAULT, S.ESTOP)},
     **{(s, E.ESTOP): S.ESTOP for s in S},

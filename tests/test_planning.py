@@ -9,8 +9,9 @@ from hypothesis import strategies as st
 
 from controller.config import RobotConfig
 from controller.kinematics import RotaryDelta
-from controller.planning import (PlanningError, Scene, SceneError, Trajectory, plan_move, plan_pick_place,
-                                 validate)
+from controller.planning import (Planner, PlanningError, Scene, SceneError, Trajectory, plan_move,
+                                 plan_pick_place, validate)
+from controller.planning.planner import INTERPS
 
 ROBOT = RobotConfig()
 KIN = RotaryDelta.from_config(ROBOT)
@@ -257,6 +258,47 @@ def test_refusals_name_the_reason(changes, reason):
     with pytest.raises(PlanningError) as exc:
         plan_pick_place(Scene.from_json(scene_with(**changes)), ROBOT)
     assert reason in str(exc.value) and "\n" not in str(exc.value)
+
+
+@pytest.mark.parametrize("changes, reason", [
+    ({"pick.x": 3000}, "pick (3000, 100, -1760) mm unreachable"),
+    ({"place.y": -2500}, "place (350, -2500, -1700) mm unreachable"),
+    ({"obstacles": [{"x": -290, "y": 110, "radius_mm": 30, "height_mm": 20}]}, "lies inside obstacle 0"),
+    ({"obstacles": [{"x": -300, "y": 176, "radius_mm": 30, "height_mm": 150}]}, "pick (-300, 100, -1760) mm is not clear"),
+])
+def test_a_staged_plan_refuses_before_the_first_leg_what_needs_no_timing(changes, reason):
+    """pick_place_first: a place out of reach or an endpoint not clear is refused before anything
+    is returned to execute, with pick_place's reason."""
+    with pytest.raises(PlanningError) as exc:
+        Planner(ROBOT).pick_place_first(Scene.from_json(scene_with(**changes)))
+    assert reason in str(exc.value)
+
+
+def test_a_staged_plan_whose_rest_cannot_be_lifted_fails_in_the_rest():
+    scene = Scene.from_json(scene_with(obstacles=[{"x": 190, "y": -15, "radius_mm": 40, "height_mm": 550}]))
+    first = Planner(ROBOT).pick_place_first(scene)
+    assert [s.name for s in first.plan.segments] == ["home->pick"]
+    with pytest.raises(PlanningError, match="pick->place: the lift to z="):
+        Planner(ROBOT).pick_place_rest(first)
+
+
+@pytest.mark.parametrize("interp", INTERPS)
+@pytest.mark.parametrize("strategy", ["smart", "liftover"])
+def test_a_staged_plan_is_the_whole_plan_and_begins_with_its_first_leg(interp, strategy):
+    """pick_place_first + pick_place_rest (another Planner, as on another thread) give pick_place's
+    trajectory sample for sample; the first leg alone is valid in the scene before the grip."""
+    scene = Scene.from_json(EXAMPLE)
+    first = Planner(ROBOT).pick_place_first(scene, interp=interp, strategy=strategy)
+    whole = Planner(ROBOT).pick_place_rest(first)
+    ref = plan_pick_place(scene, ROBOT, interp=interp, strategy=strategy)
+    leg = first.plan.trajectory
+    n = len(leg)
+    assert not leg.grip.any() and np.array_equal(whole.trajectory.q[:n], leg.q)
+    assert np.allclose(leg.xyz[-1], scene.pick_pose.xyz, atol=1e-6)
+    for key in ("t", "xyz", "yaw", "q", "grip"):
+        assert np.array_equal(getattr(whole.trajectory, key), getattr(ref.trajectory, key)), key
+    assert [s.name for s in whole.segments] == [s.name for s in ref.segments]
+    assert validate(whole.trajectory, scene, ROBOT) == []
 
 
 def _required_cruise(a, b, z_a, z_b, scene, carrying, strategy, lift_a, lift_b):

@@ -15,6 +15,8 @@ Units mm, degrees, seconds. The stable API (the cell controller and the GUI use 
     planner = Planner(robot)              # the same, keeping kinematics, limits and Ruckig objects between
     planner.pick_place(scene, interp=..., strategy=..., blend=..., grip_s=..., release_s=...)   # plans
     planner.move(start, goal, obstacles, interp=..., ...)
+    first = planner.pick_place_first(scene, ...)   # the same keywords; first.plan: home -> pick only
+    plan = other_planner.pick_place_rest(first)    # the whole plan, its home -> pick = first.plan's
 
 ``Plan``: ``trajectory`` (``Trajectory``: t (n,) s, xyz (n,3) mm, yaw (n,) deg, q (n,4) deg,
 grip (n,) bool -- sampled at ``robot.control_period_s``), ``segments`` (``Segment`` name,
@@ -46,9 +48,10 @@ allowed), the chuck (``end_effector``: radius, length up from the TCP), the plat
 (platform radius + 25 mm, 40 mm thick, ``tool_length`` above the TCP) and, between grip and
 release, the carried part hanging below the TCP; the lowest envelope never goes below the table.
 """
-from controller.planning.planner import Plan, Planner, PlanningError, Segment, StepInfo, plan_move, plan_pick_place
+from controller.planning.planner import (FirstLeg, Plan, Planner, PlanningError, Segment, StepInfo, plan_move,
+                                        plan_pick_place)
 from controller.planning.scene import Cylinder, EndEffector, Pose, Scene, SceneError, Target
 from controller.planning.validate import Trajectory, validate
 
-__all__ = ["Cylinder", "EndEffector", "Plan", "Planner", "PlanningError", "Pose", "Scene", "SceneError", "Segment",
+__all__ = ["Cylinder", "EndEffector", "FirstLeg", "Plan", "Planner", "PlanningError", "Pose", "Scene", "SceneError", "Segment",
            "StepInfo", "Target", "Trajectory", "plan_move", "plan_pick_place", "validate"]

@@ -280,12 +280,14 @@ class _StepPlanner:
 
 
 def _time_steps(planner: _StepPlanner, steps: list[StepGeometry], world: World, grips: tuple[bool, ...],
-                build, poses: tuple[tuple[Pose, str], ...]
+                build, poses: tuple[tuple[Pose, str], ...], phases: tuple | None = None
                 ) -> tuple[list[StepGeometry], list[Sampled], Trajectory, tuple[Segment, ...]]:
-    """Time every step with its preferred variant and validate the whole; if that fails, say why:
-    an end pose out of reach, no cruise height whose path stays in the workspace, or replan step by
-    step (each validated on its own, falling back to gentler variants and other cruise heights).
-    Returns the step geometries used (their cruise heights may differ from ``steps``')."""
+    """Time every step with its preferred variant and validate the whole (``build(timed)`` against
+    ``world``); if that fails, say why: an end pose out of reach, no cruise height whose path stays
+    in the workspace, or replan step by step (each validated on its own, falling back to gentler
+    variants and other cruise heights). ``phases``: each step's (solids, movers), by default
+    ``world.phases``. Returns the step geometries used (their cruise heights may differ from ``steps``')."""
+    phases = world.phases if phases is None else phases
     try:
         timed = planner.first_all(steps)
         trajectory, segments = build(timed)
@@ -295,9 +297,9 @@ def _time_steps(planner: _StepPlanner, steps: list[StepGeometry], world: World, 
         pass
     for pose, what in poses:
         _check_pose(planner.kin, planner.lim, pose, what)
-    heights = [_cruise_heights(planner.kin, geom, *phase) for geom, phase in zip(steps, world.phases)]
+    heights = [_cruise_heights(planner.kin, geom, *phase) for geom, phase in zip(steps, phases)]
     used, timed = [], []
-    for geom, phase, grip, zs in zip(steps, world.phases, grips, heights):  # one phase per step
+    for geom, phase, grip, zs in zip(steps, phases, grips, heights):  # one phase per step
         refusal = None
         for z in zs[:MAX_HEIGHTS_TRIED]:
             try:
@@ -341,6 +343,45 @@ def _dwell(pose: Pose, q: np.ndarray, seconds: float, dt: float):
     return np.repeat(np.array([pose.xyz]), n, axis=0), np.full(n, q[3]), np.repeat(q[None], n, axis=0)
 
 
+def _pick_place_pieces(poses: tuple[tuple[Pose, str], ...], timed: list[Sampled], grip_s: float,
+                       release_s: float, dt: float) -> list[tuple]:
+    """The five pieces of a pick-and-place from its three timed steps (home, pick, place poses)."""
+    (_, _), (pick, _), (place, _) = poses
+    return [("home->pick", timed[0].xyz, timed[0].yaw, timed[0].q, False),
+            ("grip", *_dwell(pick, timed[0].q[-1], grip_s, dt), True),
+            ("pick->place", timed[1].xyz, timed[1].yaw, timed[1].q, True),
+            ("release", *_dwell(place, timed[1].q[-1], release_s, dt), False),
+            ("place->home", timed[2].xyz, timed[2].yaw, timed[2].q, False)]
+
+
+def _plan_of(trajectory: Trajectory, segments: tuple[Segment, ...], steps: list[StepGeometry],
+             timed: list[Sampled], planner: _StepPlanner, interp: str, strategy: str, blend: bool,
+             t0: float, c0: float) -> Plan:
+    infos = tuple(StepInfo(g.name, g.via_points(), g.z_top, float(s.time_scale)) for g, s in zip(steps, timed))
+    return Plan(trajectory, segments, float(trajectory.t[-1]), (time.perf_counter() - t0) * 1e3,
+                planner.lim.to_json(), True, interp, strategy, blend, infos, (time.thread_time() - c0) * 1e3)
+
+
+@dataclass(frozen=True)
+class _PickPlaceSetup:
+    planner: _StepPlanner
+    world: World
+    poses: tuple[tuple[Pose, str], ...]  # home, pick, place (yaw unwrapped)
+    steps: list[StepGeometry]  # home->pick, pick->place, place->home
+
+
+@dataclass(frozen=True)
+class FirstLeg:
+    """``Planner.pick_place_first``'s result: ``plan`` (home -> pick, validated) and what
+    ``pick_place_rest`` needs to plan the rest from it."""
+
+    plan: Plan
+    scene: Scene
+    leg: Sampled
+    step: StepGeometry  # its geometry as timed (the cruise height may differ from the planned one)
+    options: dict
+
+
 # ---------------------------------------------------------------- public
 class Planner:
     """Plans for one RobotConfig, keeping what does not change between plans (kinematics, limits,
@@ -360,13 +401,10 @@ class Planner:
             self._planners[interp, blend] = _StepPlanner(robot, interp, blend)
         return self._planners[interp, blend]
 
-    def pick_place(self, scene: Scene, *, interp: str = "ruckig", strategy: str = "smart", blend: bool = True,
-                   grip_s: float = 0.035, release_s: float = 0.035) -> Plan:
-        """A validated collision-free pick-and-place: home -> pick, grip, pick -> place, release, place -> home.
-
-        Raises PlanningError (a UserError) with the reason when no valid plan exists.
-        """
-        t0, c0 = time.perf_counter(), time.thread_time()
+    def _pick_place_setup(self, scene: Scene, interp: str, strategy: str, blend: bool) -> "_PickPlaceSetup":
+        """What every stage of a pick-and-place needs: this thread's step planner, the world, the
+        three poses (checked: yaw range, pick clear of obstacles, every pose clear in its phases)
+        and the three steps' geometries."""
         if interp not in INTERPS:
             raise PlanningError(f"interp: must be one of {', '.join(INTERPS)}, got {interp!r}")
         if strategy not in STRATEGIES:
@@ -397,19 +435,66 @@ class Planner:
                  step_geometry("pick->place", pick, place, s1, m1, lift_start=scene.lift_mm, lift_goal=scene.lift_mm,
                                **common),
                  step_geometry("place->home", place, home, s2, m2, lift_start=scene.lift_mm, lift_goal=0.0, **common)]
-        dt = lim.period_s
+        return _PickPlaceSetup(planner, world, poses, steps)
+
+    def pick_place(self, scene: Scene, *, interp: str = "ruckig", strategy: str = "smart", blend: bool = True,
+                   grip_s: float = 0.035, release_s: float = 0.035) -> Plan:
+        """A validated collision-free pick-and-place: home -> pick, grip, pick -> place, release, place -> home.
+
+        Raises PlanningError (a UserError) with the reason when no valid plan exists.
+        """
+        t0, c0 = time.perf_counter(), time.thread_time()
+        setup = self._pick_place_setup(scene, interp, strategy, blend)
+        planner, world = setup.planner, setup.world
+        dt = planner.lim.period_s
 
         def build(timed: list[Sampled]):
-            return _assemble([("home->pick", timed[0].xyz, timed[0].yaw, timed[0].q, False),
-                              ("grip", *_dwell(pick, timed[0].q[-1], grip_s, dt), True),
-                              ("pick->place", timed[1].xyz, timed[1].yaw, timed[1].q, True),
-                              ("release", *_dwell(place, timed[1].q[-1], release_s, dt), False),
-                              ("place->home", timed[2].xyz, timed[2].yaw, timed[2].q, False)], dt)
+            return _assemble(_pick_place_pieces(setup.poses, timed, grip_s, release_s, dt), dt)
 
-        steps, timed, trajectory, segments = _time_steps(planner, steps, world, (False, True, False), build, poses)
-        infos = tuple(StepInfo(g.name, g.via_points(), g.z_top, float(s.time_scale)) for g, s in zip(steps, timed))
-        return Plan(trajectory, segments, float(trajectory.t[-1]), (time.perf_counter() - t0) * 1e3,
-                    lim.to_json(), True, interp, strategy, blend, infos, (time.thread_time() - c0) * 1e3)
+        steps, timed, trajectory, segments = _time_steps(planner, setup.steps, world, (False, True, False), build,
+                                                         setup.poses)
+        return _plan_of(trajectory, segments, steps, timed, planner, interp, strategy, blend, t0, c0)
+
+    def pick_place_first(self, scene: Scene, *, interp: str = "ruckig", strategy: str = "smart",
+                         blend: bool = True, grip_s: float = 0.035, release_s: float = 0.035) -> "FirstLeg":
+        """Stage one of a pick-and-place planned in two stages: home -> pick, timed and validated on
+        its own (``FirstLeg.plan``: one segment "home->pick", ready to execute), after the checks
+        that need no timing (the place in reach, every pose clear in its phases).
+        ``pick_place_rest`` (on any thread's Planner) plans the rest while the robot is on its way;
+        whether the rest has a valid plan is known only then.
+        """
+        t0, c0 = time.perf_counter(), time.thread_time()
+        setup = self._pick_place_setup(scene, interp, strategy, blend)
+        planner, world = setup.planner, setup.world
+        _check_pose(planner.kin, planner.lim, *setup.poses[2])  # (home and pick: by the leg's validation)
+        dt = planner.lim.period_s
+        build = lambda timed: _assemble([("home->pick", timed[0].xyz, timed[0].yaw, timed[0].q, False)], dt)  # noqa: E731
+        (step,), (leg,), trajectory, segments = _time_steps(
+            planner, setup.steps[:1], World(world.phases[:1], world.table_z, world.clearance), (False,), build,
+            setup.poses[:2])
+        plan = _plan_of(trajectory, segments, [step], [leg], planner, interp, strategy, blend, t0, c0)
+        return FirstLeg(plan, scene, leg, step, dict(interp=interp, strategy=strategy, blend=blend,
+                                                           grip_s=grip_s, release_s=release_s))
+
+    def pick_place_rest(self, first: "FirstLeg") -> Plan:
+        """Stage two: the whole pick-and-place, beginning with ``first``'s home -> pick exactly
+        (the same samples), then grip, pick -> place, release, place -> home; validated as a whole
+        as ``pick_place`` validates its plan. PlanningError when the rest has no valid plan."""
+        t0, c0 = time.perf_counter(), time.thread_time()
+        opts = first.options
+        setup = self._pick_place_setup(first.scene, opts["interp"], opts["strategy"], opts["blend"])
+        planner, world = setup.planner, setup.world
+        dt = planner.lim.period_s
+
+        def build(timed: list[Sampled]):
+            return _assemble(_pick_place_pieces(setup.poses, [first.leg, *timed], opts["grip_s"],
+                                                opts["release_s"], dt), dt)
+
+        steps, timed, trajectory, segments = _time_steps(planner, setup.steps[1:], world, (True, False), build,
+                                                         setup.poses[1:], phases=world.phases[1:])
+        steps = [first.step, *steps]
+        return _plan_of(trajectory, segments, steps, [first.leg, *timed], planner, opts["interp"],
+                        opts["strategy"], opts["blend"], t0, c0)
 
     def move(self, start: Any, goal: Any, obstacles: Iterable[Any], *, interp: str = "ruckig", strategy: str = "smart",
              blend: bool = True, table_z: float = -1800.0, clearance_mm: float = 10.0,
