@@ -8,7 +8,8 @@ the CellController, as ``deltacell run --sim`` does, and prints:
 - image -> motion start per step (frame timestamp to the first setpoints streamed:
   acquire + robot-frame poses + scene + plan + checks), split into capture ->
   acquired and acquired -> motion, median / p95 / max (target <= 20 ms);
-- the vision's own acquire time and the planner's plan_ms (median / p95 / max);
+- the vision's own acquire time and the planner's plan_ms (median / p95 / max): the plan made
+  before the motion starts (home -> pick), and plan_rest_ms, the rest planned while it moves;
 - placement error of each step (pick on place) as the world model measures it:
   median / p95 / max in mm and deg (targets <= 1 mm, <= 0.5 deg);
 - collisions and faults; how busy the machine was meanwhile and the share of its CPU time the
@@ -105,7 +106,8 @@ def main() -> int:
     print(f"  capture -> acquired {stats(t.get('capture_to_acquired') for t in timing)}")
     print(f"  acquired -> motion  {stats(t.get('acquired_to_motion') for t in timing)}")
     print(f"  vision acquire_ms   {stats(s.get('acquire_ms') for s in steps)}")
-    print(f"  planner plan_ms     {stats(s.get('plan_ms') for s in steps)}")
+    print(f"  planner plan_ms     {stats(s.get('plan_ms') for s in steps)}   (before the motion: home -> pick)")
+    print(f"  plan_rest_ms        {stats(s.get('plan_rest_ms') for s in steps)}   (the rest, while moving)")
     print("  the split per phase, wall; the cell thread's own CPU; its run-queue wait (runnable, no core:"
           " higher-priority threads had both); the rest it slept (the GIL, a lock, I/O):")
     for phase, what in PHASES:

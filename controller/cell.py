@@ -41,6 +41,7 @@ bounded (oldest items dropped).
 """
 from __future__ import annotations
 
+import dataclasses
 import gc
 import logging
 import math
@@ -788,6 +789,7 @@ class CellController:
             listener(motion, scene)
         self._publish({"type": "plan", "data": {"duration_s": motion.duration_s,
                                                 "plan_ms": motion.summary.get("plan_ms"),
+                                                "plan_rest_ms": motion.summary.get("plan_rest_ms"),
                                                 "segments": list(motion.segments)}})
 
     # ---------------------------------------------------------- faults
@@ -1339,13 +1341,14 @@ class CellController:
                 "timing_ms": timing_ms,
                 "grip_tcp_error": self._tool_errors.get("grip"),  # (mm, deg): axes vs plan at grip
                 "release_tcp_error": self._tool_errors.get("release"),
-                "plan_ms": motion.summary.get("plan_ms"), "motion_s": motion.duration_s,
+                "plan_ms": motion.summary.get("plan_ms"), "plan_rest_ms": motion.summary.get("plan_rest_ms"),
+                "motion_s": motion.duration_s,
                 "executed_s": executed_s, "pick_pose": a.to_json(), "place_pose": b.to_json(),
                 "acquire_ms": acq.get("elapsed_ms"),
                 "acquisition": {"method": acq.get("method"), "pose": acq.get("pose"),
                                 "parts": [p.to_json() for p in parts]},
                 "plan": {k: motion.summary.get(k) for k in ("interp", "strategy", "duration_s", "plan_ms",
-                                                             "collision_free", "segments")},
+                                                             "plan_rest_ms", "collision_free", "segments")},
                 "scene": scene}
 
     def _see(self, frame: Frame, step: dict, method: str, ctx: CycleContext, what: str):
@@ -1385,6 +1388,9 @@ class CellController:
         except UserError as exc:
             reason = str(exc)
         else:
+            # plan_ms: the planning before the motion (the first leg), plan_rest_ms: the rest's
+            motion = dataclasses.replace(motion, summary={**motion.summary, "plan_ms": first.summary.get("plan_ms"),
+                                                          "plan_rest_ms": motion.summary.get("plan_ms")})
             with self._sm.lock:
                 self._set_last_plan(motion, scene)
             return motion

@@ -187,15 +187,18 @@ def _follow(ctl, events: queue.Queue, t0: float, timeout_s: float, progress) -> 
                 if cyc["index"] != last_cycle:
                     last_cycle = cyc["index"]
                     progress(f"cycle {cyc['index'] + 1}/{cyc['of']} (id {cyc['id']})")
-            if d["to"] == "EXECUTE" and d["from"] == "PLAN" and cyc:
-                progress(f"  t={t:6.2f} s  step {cyc['step_index'] + 1}/{cyc['steps']}: "
-                         f"{cyc['pick']} -> {cyc['place']}: planned {plan.get('duration_s', 0):.2f} s "
-                         f"of motion in {plan.get('plan_ms') or 0:.1f} ms")
-            elif d["to"] in ("FAULT", "ESTOP"):
+            if d["to"] in ("FAULT", "ESTOP"):
                 f = ctl.status()["fault"] or {}
                 progress(f"  t={t:6.2f} s  {d['to']}: {f.get('kind')}: {f.get('text')}")
         elif item["type"] == "plan":
             plan = item["data"]
+            cyc = ctl.status()["cycle"]
+            if cyc:
+                rest = plan.get("plan_rest_ms")
+                how = (f"home -> pick in {plan.get('plan_ms') or 0:.1f} ms, the rest while moving in {rest:.1f} ms"
+                       if rest is not None else f"in {plan.get('plan_ms') or 0:.1f} ms")
+                progress(f"  t={t:6.2f} s  step {cyc['step_index'] + 1}/{cyc['steps']}: "
+                         f"{cyc['pick']} -> {cyc['place']}: planned {plan.get('duration_s', 0):.2f} s of motion, {how}")
         elif item["type"] == "log" and item["data"]["level"] == "WARNING":
             progress(f"  t={t:6.2f} s  {item['data']['message']}")
         elif item["type"] == "cycle":

@@ -269,10 +269,12 @@ def test_the_rest_of_a_staged_plan_is_planned_on_another_thread_once_the_motion_
 
     def staged(scene):
         first, rest = fake.plan_pick_place_staged(scene)
+        first = dataclasses.replace(first, summary={**first.summary, "plan_ms": 1.5})
 
         def watched_rest():
             seen.append((threading.current_thread().name, ctl.backend.bus.streamed_rows))
-            return rest()
+            whole = rest()
+            return dataclasses.replace(whole, summary={**whole.summary, "plan_ms": 2.5})
 
         return first, watched_rest
 
@@ -288,8 +290,10 @@ def test_the_rest_of_a_staged_plan_is_planned_on_another_thread_once_the_motion_
         thread, rows_before = seen[0]
         assert thread == "cell-planner" and rows_before > 0
         assert world.parts["a"]["x"] == pytest.approx(300.0, abs=1.0)
-        assert ctl.last_plan()["segments"] == [{"name": "all", "t_start": 0.0,
-                                                "t_end": pytest.approx(7 * 40 * cf.PERIOD)}]
+        last = ctl.last_plan()
+        assert last["segments"] == [{"name": "all", "t_start": 0.0, "t_end": pytest.approx(7 * 40 * cf.PERIOD)}]
+        # plan_ms: the planning before the motion; plan_rest_ms: the rest's
+        assert (last["plan_ms"], last["plan_rest_ms"]) == (1.5, 2.5)
     finally:
         ctl.shutdown()
 
