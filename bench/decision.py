@@ -8,8 +8,12 @@
 Renders the default simulated cell's workspace (config/sim.toml, the world as it starts),
 calibrates as ``deltacell run --sim`` does (nine simulated teach points, no noise), and for
 each task step (pick A, place on B) runs what the cell worker runs between the capture and
-the first setpoint: ``Services.acquire`` (focused on A and B), robot-frame parts + the scene,
-``Services.plan_pick_place`` and the resampling to the bus period. Printed per step and phase:
+the first setpoint: ``Services.acquire`` focused on A (B by its contour), robot-frame parts +
+the scene, ``Services.plan_pick_place_staged`` (home -> pick) and the resampling to the bus
+period; then, as phases after the motion started ("later: ..."), what the cell's planner
+thread does meanwhile: the acquisition of A and B in full and the rest of the plan.
+``--unstaged``: the decision as before the staging (acquire focused on A and B, the whole
+plan before the motion). Printed per step and phase:
 wall and thread-CPU milliseconds, min / median / p95 / max over ``--repeat`` calls (after 5
 warm-up calls; on a shared machine the CPU time of the same work grows with the load, the
 others' use of the caches and the core's sibling: compare versions by interleaved runs, and by
@@ -42,7 +46,7 @@ from controller.sim_run import sim_correspondences  # noqa: E402
 from sim_backend.sim_camera import SimCamera  # noqa: E402
 from sim_backend.world import World  # noqa: E402
 
-PHASES = ("acquire", "scene", "plan", "resample")
+PHASES = ("acquire", "scene", "plan", "resample", "later: acquire", "later: plan")
 
 
 def figures(v: list[float]) -> str:
@@ -56,6 +60,7 @@ def main() -> int:
     ap.add_argument("--repeat", type=int, default=40)
     ap.add_argument("--pause", type=float, default=0.0, help="seconds slept before each round (cold caches)")
     ap.add_argument("--method", default=None, help="recognition method (default: [cell].method)")
+    ap.add_argument("--unstaged", action="store_true", help="acquire A and B, plan the whole before the motion")
     ap.add_argument("--profile", choices=PHASES, default=None)
     ap.add_argument("--profile-sort", choices=("tottime", "cumtime"), default="tottime")
     ap.add_argument("--profile-lines", type=int, default=20)
@@ -81,26 +86,43 @@ def main() -> int:
         targets = (step.pick, step.place)
         state: dict = {}
 
-        def do_acquire() -> None:
-            state["acq"] = svc.acquire(image, targets, method)
-
-        def do_scene() -> None:
-            parts = robot_parts(state["acq"], cal, svc.part_heights, cell.unknown_part_height_mm, None,
-                                svc.grip_offsets)
+        def scene_of(acq: dict, pick=None):
+            """(scene, A): with ``pick`` (the first acquisition's A) as the cell plans the rest."""
+            parts = robot_parts(acq, cal, svc.part_heights, cell.unknown_part_height_mm, None, svc.grip_offsets)
             a = find_part(parts, step.pick, "pick")
             b = find_part(parts, step.place, "place", exclude=a)
-            state["scene"] = build_scene(a, b, [p for p in parts if p is not a and p is not b],
-                                         home=cell.home.model_dump(), table_z=cell.table_z,
-                                         clearance_mm=cell.clearance_mm)
+            return build_scene(pick or a, b, [p for p in parts if p is not a and p is not b],
+                               home=cell.home.model_dump(), table_z=cell.table_z,
+                               clearance_mm=cell.clearance_mm), a
+
+        def do_acquire() -> None:
+            state["acq"] = svc.acquire(image, targets if args.unstaged else targets[:1], method)
+
+        def do_scene() -> None:
+            state["scene"], state["pick"] = scene_of(state["acq"])
 
         def do_plan() -> None:
-            state["motion"] = svc.plan_pick_place(state["scene"])
+            if args.unstaged:
+                state["motion"], state["rest"] = svc.plan_pick_place(state["scene"]), None
+            else:
+                state["motion"], state["rest"] = svc.plan_pick_place_staged(state["scene"])
 
         def do_resample() -> None:
             state["rows"] = state["motion"].resampled(period)
 
-        calls = dict(zip(PHASES, (do_acquire, do_scene, do_plan, do_resample)))
-        times = {p: ([], []) for p in PHASES}
+        def do_later_acquire() -> None:
+            if not args.unstaged:
+                state["acq_full"] = svc.acquire(image, targets, method)
+                state["scene_full"], _ = scene_of(state["acq_full"], state["pick"])
+
+        def do_later_plan() -> None:
+            if not args.unstaged:
+                state["whole"] = state["rest"](state["scene_full"])
+
+        calls = dict(zip(PHASES, (do_acquire, do_scene, do_plan, do_resample, do_later_acquire, do_later_plan)))
+        if args.unstaged:
+            calls = {k: f for k, f in calls.items() if not k.startswith("later")}
+        times = {p: ([], []) for p in calls}
         for i in range(5 + args.repeat):
             if args.pause > 0:
                 time.sleep(args.pause)
@@ -110,11 +132,12 @@ def main() -> int:
                 if i >= 5:
                     times[phase][0].append((time.perf_counter() - t) * 1e3)
                     times[phase][1].append((time.thread_time() - c) * 1e3)
+        whole = state["motion"] if args.unstaged else state["whole"]
         print(f"\n{step.pick} -> {step.place}: {len(state['acq']['parts'])} regions, "
-              f"plan {state['motion'].duration_s:.3f} s")
-        for phase in PHASES:
+              f"plan {whole.duration_s:.3f} s ({'unstaged' if args.unstaged else 'staged'})")
+        for phase in calls:
             wall, cpu = times[phase]
-            print(f"  {phase:9s} cpu {figures(cpu)}   wall {figures(wall)}")
+            print(f"  {phase:14s} cpu {figures(cpu)}   wall {figures(wall)}")
         if args.profile:
             prof = cProfile.Profile()
             prof.enable()
@@ -123,6 +146,8 @@ def main() -> int:
             prof.disable()
             pstats.Stats(prof).sort_stats(args.profile_sort).print_stats(args.profile_lines)
         key = f"{step.pick}-{step.place}"
+        if not args.unstaged:  # what the step executes and records: the full acquisition, the whole plan
+            state["acq"], state["motion"] = state["acq_full"], state["whole"]
         parts = state["acq"]["parts"]
         results[key + ":labels"] = np.array([json.dumps([p["label"], p.get("candidates", []), p["flags"]])
                                              for p in parts])

@@ -87,6 +87,7 @@ _CHUNK_S = 0.05  # setpoints are streamed in chunks of this many seconds ...
 _LOOKAHEAD_S = 0.2  # ... keeping this much queued: a stall of the process shorter than it starves nothing
 _PAUSE_RAMP_S = 0.25  # pause/resume ramp of the path rate
 _REST_PLAN_TIMEOUT_S = 5.0  # a staged plan's rest, once the robot is at the pick
+_SAME_PICK_MM, _SAME_PICK_DEG = 0.05, 0.05  # A in the full acquisition against the staged one
 _AT_START_DEG = 0.05  # closer than this to a motion's first row: no approach move needed
 #: SCHED_FIFO priority of the cycle worker from the capture to the first setpoint streamed (image ->
 #: motion), below every thread of the bus path and of the sim host (drivers.cia402.realtime)
@@ -1280,33 +1281,14 @@ class CellController:
             self._tree_threads = None
         self._checkpoint(Event.CAPTURED, step)
         clock.mark("captured")
-        acq, parts = self._see(frame, step, method, ctx, "acquire")
-        clock.mark("acquire")
+        staged = self.services.plan_pick_place_staged is not None
         try:
-            a = find_part(parts, pick_label, "pick", ctx)
-            b = find_part(parts, place_label, "place", ctx, exclude=a)
-        except StepError as exc:
-            raise self._step_abort(step, str(exc))
-        others = [p for p in parts if p is not a and p is not b]
-        scene = build_scene(a, b, others, home=cfg.home.model_dump(), table_z=cfg.table_z,
-                            clearance_mm=cfg.clearance_mm)
-        self._checkpoint(Event.ACQUIRED, step)
-        clock.mark("scene")
-        staged = self.services.plan_pick_place_staged
-        try:
-            if staged is not None:  # home -> pick now, the rest while the robot is on its way
-                motion, rest = staged(scene)
-            else:
-                motion, rest = self.services.plan_pick_place(scene), None
-            clock.mark("plan")
-            motion = motion.resampled(self.backend.bus.cycle_period_s)
-            self._check_motion(motion, "plan")
-            approach = self._approach_motion(motion, [p.to_json() for p in parts], q_start)
-        except UserError as exc:
-            raise self._step_abort(step, f"plan: {exc}")
-        clock.mark("checks")
+            d = self._decide(frame, step, method, ctx, clock, q_start, staged)
+        except _Undecided:  # the staged decision refused (B by its contour, say): decide on the full acquisition
+            d = self._decide(frame, step, method, ctx, clock, q_start, False)
+        acq, parts, a, b, scene, motion = d.acq, d.parts, d.pick, d.place, d.scene, d.motion
         with self._sm.lock:
-            if rest is None:
+            if d.rest is None:
                 self._set_last_plan(motion, scene)
             self._check_abort()
             self._sm.fire(Event.PLANNED, expect=CellState.PLAN)
@@ -1314,14 +1296,24 @@ class CellController:
         t_exec = time.monotonic()
         self._tool_errors = {}
         self._first_setpoint_at = None
-        whole = self._rest_plan = _RestPlan(rest) if rest is not None else None
-        if approach is not None:
-            self._play(approach.q)
+        if d.rest is not None:
+            whole = self._rest_plan = _RestPlan(lambda: self._plan_rest(d, frame, step, method, ctx))
+        else:
+            whole = None
+        if d.approach is not None:
+            self._play(d.approach.q)
         if whole is None:
             self._execute(motion)
         else:
             self._play(motion.q)  # home -> pick; the rest is planned from the first setpoint on
-            first, motion = motion, self._rest_of(whole, motion, scene, step)
+            first = motion
+            rest = self._rest_of(whole, first, step)
+            motion, scene = rest.motion, rest.scene
+            if rest.acq is not None:  # B measured in full: the place and the step's record from it
+                acq, parts, b = rest.acq, rest.parts, rest.place
+                self._last_acq = self._acq_frames.add(frame, "acquire", {**acq, "robot_parts": [p.to_json() for p in parts]})
+            with self._sm.lock:
+                self._set_last_plan(motion, scene)
             self._execute(motion, start=len(first.q) - 1)
         timing_ms = clock.timing_ms(self._first_setpoint_at or t_exec)
         with self._sm.lock:
@@ -1351,15 +1343,19 @@ class CellController:
                                                              "plan_rest_ms", "collision_free", "segments")},
                 "scene": scene}
 
-    def _see(self, frame: Frame, step: dict, method: str, ctx: CycleContext, what: str):
-        """Acquire ``frame`` with the step's targets: (acquire JSON, robot-frame parts)."""
+    def _see(self, frame: Frame, step: dict, method: str, ctx: CycleContext, what: str,
+             targets: tuple[str, ...] | None = None, quiet: bool = False):
+        """Acquire ``frame`` for ``targets`` (default: the step's A and B): (acquire JSON,
+        robot-frame parts). ``quiet``: not kept as the last acquisition (a staged decision's, which
+        the full one replaces)."""
         try:
-            acq = self.services.acquire(frame.image, (step["pick"], step["place"]), method)
+            acq = self.services.acquire(frame.image, targets or (step["pick"], step["place"]), method)
         except UserError as exc:
             raise self._step_abort(step, f"{what}: {exc}")
         parts = robot_parts(acq, self._calibration, self.services.part_heights,
                             self.config.cell.unknown_part_height_mm, ctx, self.services.grip_offsets)
-        self._last_acq = self._acq_frames.add(frame, what, {**acq, "robot_parts": [p.to_json() for p in parts]})
+        if not quiet:
+            self._last_acq = self._acq_frames.add(frame, what, {**acq, "robot_parts": [p.to_json() for p in parts]})
         self._publish({"type": "acquisition", "data": {"parts": len(parts), "method": method, "for": what,
                                                        "sequence": frame.sequence}})
         return acq, parts
@@ -1374,13 +1370,76 @@ class CellController:
         self._check_motion(approach, "approach")
         return approach
 
-    def _rest_of(self, rest: "_RestPlan", first: Motion, scene: dict, step: dict) -> Motion:
+    def _decide(self, frame: Frame, step: dict, method: str, ctx: CycleContext, clock: "_StepClock",
+                q_start: np.ndarray, staged: bool) -> "_Decision":
+        """From the image to a motion the axes may start (ACQUIRE -> PLAN). ``staged``: only A is
+        acquired in full and only home -> pick planned (the rest: ``_plan_rest``); B is taken by
+        its contour (flag contour_only: a coarse centroid and radius, no yaw), which is all the
+        first leg needs of it. A staged decision that refuses raises _Undecided: the caller
+        decides again on the full acquisition, whose refusals abort the step."""
+        pick_label, place_label = step["pick"], step["place"]
+        cfg = self.config.cell
+        targets = (pick_label,) if staged else (pick_label, place_label)
+        acq, parts = self._see(frame, step, method, ctx, "acquire", targets, quiet=staged)
+        clock.mark("acquire")
+        try:
+            a = find_part(parts, pick_label, "pick", ctx)
+            b = find_part(parts, place_label, "place", ctx, exclude=a)
+        except StepError as exc:
+            if staged:
+                raise _Undecided() from None
+            raise self._step_abort(step, str(exc))
+        others = [p for p in parts if p is not a and p is not b]
+        scene = build_scene(a, b, others, home=cfg.home.model_dump(), table_z=cfg.table_z,
+                            clearance_mm=cfg.clearance_mm)
+        if self._sm.state is CellState.ACQUIRE:  # (not again when deciding a second time)
+            self._checkpoint(Event.ACQUIRED, step)
+        clock.mark("scene")
+        try:
+            if self.services.plan_pick_place_staged is not None:  # home -> pick now, the rest while moving
+                motion, rest = self.services.plan_pick_place_staged(scene)
+            else:
+                motion, rest = self.services.plan_pick_place(scene), None
+            clock.mark("plan")
+            motion = motion.resampled(self.backend.bus.cycle_period_s)
+            self._check_motion(motion, "plan")
+            approach = self._approach_motion(motion, [p.to_json() for p in parts], q_start)
+        except UserError as exc:
+            if staged:
+                raise _Undecided() from None
+            raise self._step_abort(step, f"plan: {exc}")
+        clock.mark("checks")
+        return _Decision(acq, parts, a, b, scene, motion, rest, approach, refine=staged)
+
+    def _plan_rest(self, d: "_Decision", frame: Frame, step: dict, method: str, ctx: CycleContext) -> "_Rest":
+        """On the planner thread, while the robot goes home -> pick: when the decision took B by its
+        contour, acquire the same frame with A and B in full, the place from that B; then the rest
+        of the plan. A must come out where the first acquisition put it (the first leg ends there)."""
+        if not d.refine:
+            return _Rest(d.rest(None), d.scene)
+        cfg = self.config.cell
+        acq = self.services.acquire(frame.image, (step["pick"], step["place"]), method)
+        parts = robot_parts(acq, self._calibration, self.services.part_heights, cfg.unknown_part_height_mm,
+                            ctx, self.services.grip_offsets)
+        a = find_part(parts, step["pick"], "pick", ctx)
+        b = find_part(parts, step["place"], "place", ctx, exclude=a)
+        moved_mm = math.hypot(a.x - d.pick.x, a.y - d.pick.y)
+        turned = abs((a.yaw_deg - d.pick.yaw_deg + 180.0) % 360.0 - 180.0)
+        if moved_mm > _SAME_PICK_MM or turned > _SAME_PICK_DEG:
+            raise UserError(f"A measured {moved_mm:.3f} mm, {turned:.3f} deg off the first acquisition's")
+        others = [p for p in parts if p is not a and p is not b]
+        scene = build_scene(d.pick, b, others, home=cfg.home.model_dump(), table_z=cfg.table_z,
+                            clearance_mm=cfg.clearance_mm)
+        return _Rest(d.rest(scene), scene, acq, parts, b)
+
+    def _rest_of(self, rest: "_RestPlan", first: Motion, step: dict) -> "_Rest":
         """The whole pick-and-place, planned while the robot went home -> pick (``first``; it is
         at the pick now and the chuck has not acted). When the rest has no valid plan the robot
         goes back along ``first`` (a validated path, reversed: the same limits) and the step
         aborts; nothing was gripped."""
         try:
-            motion = rest.result(_REST_PLAN_TIMEOUT_S).resampled(self.backend.bus.cycle_period_s)
+            out = rest.result(_REST_PLAN_TIMEOUT_S)
+            motion = out.motion.resampled(self.backend.bus.cycle_period_s)
             self._check_motion(motion, "plan")
             n = len(first.q)
             if len(motion.q) <= n or not np.array_equal(motion.q[:n], first.q):
@@ -1391,9 +1450,7 @@ class CellController:
             # plan_ms: the planning before the motion (the first leg), plan_rest_ms: the rest's
             motion = dataclasses.replace(motion, summary={**motion.summary, "plan_ms": first.summary.get("plan_ms"),
                                                           "plan_rest_ms": motion.summary.get("plan_ms")})
-            with self._sm.lock:
-                self._set_last_plan(motion, scene)
-            return motion
+            return dataclasses.replace(out, motion=motion)
         self._log(logging.WARNING, f"{step['pick']} -> {step['place']}: plan: {reason}; back along home -> pick")
         self._play(first.q[::-1].copy())
         raise self._step_abort(step, f"plan: {reason}")
@@ -1462,11 +1519,42 @@ def _cycle_info(cycle_id: int, index: int, of: int, steps: list[dict]) -> dict:
             "pick": steps[0]["pick"], "place": steps[0]["place"], "started_at": time.time()}
 
 
+class _Undecided(Exception):
+    """A staged decision refused; decide again on the full acquisition."""
+
+
+@dataclass(frozen=True)
+class _Decision:
+    """What ``_decide`` made of one frame."""
+
+    acq: dict
+    parts: list
+    pick: object  # RobotPart A
+    place: object  # RobotPart B (by its contour alone when ``refine``)
+    scene: dict
+    motion: Motion  # home -> pick (staged) or the whole pick-and-place
+    rest: "Callable | None"  # the staged plan's rest(scene or None) -> Motion
+    approach: Motion | None
+    refine: bool  # B to be acquired in full before the rest is planned
+
+
+@dataclass(frozen=True)
+class _Rest:
+    """``_plan_rest``'s result: the whole motion, its scene and, when B was acquired in full, that
+    acquisition, its parts and B."""
+
+    motion: Motion
+    scene: dict
+    acq: dict | None = None
+    parts: list | None = None
+    place: object = None
+
+
 class _RestPlan:
     """The rest of a staged pick-and-place plan (``Services.plan_pick_place_staged``), run on
     the cell's planner thread once the motion has started."""
 
-    def __init__(self, plan: "Callable[[], Motion]") -> None:
+    def __init__(self, plan: "Callable[[], _Rest]") -> None:
         self._plan = plan
         self._future: Future = Future()
 
@@ -1479,8 +1567,8 @@ class _RestPlan:
 
         thread.submit(job)
 
-    def result(self, timeout_s: float) -> Motion:
-        """The whole Motion; UserError when it has no valid plan or did not come in time."""
+    def result(self, timeout_s: float) -> "_Rest":
+        """The rest's result; UserError when it has no valid plan or did not come in time."""
         try:
             return self._future.result(timeout_s)
         except TimeoutError:

@@ -13,9 +13,12 @@ Shapes:
   with start/goal {x, y, z, yaw_deg} and obstacles [{x, y, radius_mm, height_mm}].
   Both raise UserError (PlanningError) with the reason when no plan exists.
 - ``plan_pick_place_staged(scene_json) -> (first, rest)`` (optional): ``first`` the Motion
-  home -> pick, validated on its own; ``rest()``, callable from another thread, the whole
-  pick-and-place Motion beginning with ``first``'s rows exactly (UserError when it has no
-  valid plan). The cell starts ``first`` and plans the rest while the robot moves.
+  home -> pick, validated on its own; ``rest(scene_json | None)``, callable from another
+  thread, the whole pick-and-place Motion beginning with ``first``'s rows exactly, in the
+  scene given (the same home and pick; B and the obstacles as measured in full) or the first
+  one (UserError when it has no valid plan). The cell starts ``first`` and plans the rest
+  while the robot moves.
+- ``acquire`` may be called from two threads (the cell's worker and its planner): one at a time.
 - ``fk(q4_deg) -> (x, y, z, yaw_deg)`` (NaNs when not closing); ``ik(x, y, z, yaw_deg) -> q4_deg``
   (NaNs when unreachable).
 """
@@ -122,6 +125,7 @@ def default_services(config: CellFileConfig, methods: tuple[str, ...] = ()) -> S
     acquirers: dict[str, Acquirer] = {}
     last: dict[str, Any] = {}
     lock = threading.Lock()
+    acquiring = threading.Lock()
     per_thread = threading.local()  # a Planner keeps its set-up between plans but is not thread-safe
 
     def planner() -> "planning.Planner":
@@ -138,7 +142,8 @@ def default_services(config: CellFileConfig, methods: tuple[str, ...] = ()) -> S
     def acquire(image: np.ndarray, targets: tuple[str, ...], method: str) -> dict:
         check_targets(targets, library)
         # focus: only A and B need a pose and (fused) their appearance; the rest are obstacles
-        acq = acquirer(method)(image[..., 1] if image.ndim == 3 else image, "frame", focus=targets)
+        with acquiring:  # an Acquirer's recogniser keeps per-call state
+            acq = acquirer(method)(image[..., 1] if image.ndim == 3 else image, "frame", focus=targets)
         last["acq"] = acq
         out = acq.to_json("frame")
         for part in out["parts"]:
@@ -150,11 +155,15 @@ def default_services(config: CellFileConfig, methods: tuple[str, ...] = ()) -> S
                                     grip_s=cell.grip_time_s, release_s=cell.release_time_s)
         return motion_from_plan(plan, period)
 
-    def plan_pick_place_staged(scene: dict) -> tuple[Motion, Callable[[], Motion]]:
+    def plan_pick_place_staged(scene: dict) -> tuple[Motion, Callable[[dict | None], Motion]]:
         first = planner().pick_place_first(planning.Scene.from_json(scene), interp=cell.interp,
                                            grip_s=cell.grip_time_s, release_s=cell.release_time_s)
-        # rest: on the calling thread's own Planner
-        return motion_from_plan(first.plan, period), lambda: motion_from_plan(planner().pick_place_rest(first), period)
+
+        def rest(scene2: dict | None = None) -> Motion:  # on the calling thread's own Planner
+            plan = planner().pick_place_rest(first, None if scene2 is None else planning.Scene.from_json(scene2))
+            return motion_from_plan(plan, period)
+
+        return motion_from_plan(first.plan, period), rest
 
     def plan_move(start: dict, goal: dict, obstacles: list[dict]) -> Motion:
         obstacles = [{k: o[k] for k in ("x", "y", "radius_mm", "height_mm")} for o in obstacles]

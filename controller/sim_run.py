@@ -162,6 +162,13 @@ def _schedule_faults(sim, faults, t0: float, progress) -> list[dict]:
     return out
 
 
+def _cycle_header(cyc: dict, last_cycle: int | None, progress) -> int:
+    """Print "cycle i/n" once per cycle; returns the cycle index printed last."""
+    if cyc["index"] != last_cycle:
+        progress(f"cycle {cyc['index'] + 1}/{cyc['of']} (id {cyc['id']})")
+    return cyc["index"]
+
+
 def _follow(ctl, events: queue.Queue, t0: float, timeout_s: float, progress) -> None:
     """Print progress from the controller's events until the worker is done."""
     deadline = t0 + timeout_s
@@ -181,12 +188,9 @@ def _follow(ctl, events: queue.Queue, t0: float, timeout_s: float, progress) -> 
         t = time.monotonic() - t0
         if item["type"] == "transition":
             d = item["data"]
-            st = ctl.status()
-            cyc = st["cycle"]
+            cyc = ctl.status()["cycle"]
             if cyc and d["to"] == "CAPTURE" and d["from"] in ("IDLE", "VERIFY"):
-                if cyc["index"] != last_cycle:
-                    last_cycle = cyc["index"]
-                    progress(f"cycle {cyc['index'] + 1}/{cyc['of']} (id {cyc['id']})")
+                last_cycle = _cycle_header(cyc, last_cycle, progress)
             if d["to"] in ("FAULT", "ESTOP"):
                 f = ctl.status()["fault"] or {}
                 progress(f"  t={t:6.2f} s  {d['to']}: {f.get('kind')}: {f.get('text')}")
@@ -194,6 +198,8 @@ def _follow(ctl, events: queue.Queue, t0: float, timeout_s: float, progress) -> 
             plan = item["data"]
             cyc = ctl.status()["cycle"]
             if cyc:
+                # (the cycle's first capture may have been seen while the status still showed the last one)
+                last_cycle = _cycle_header(cyc, last_cycle, progress)
                 rest = plan.get("plan_rest_ms")
                 how = (f"home -> pick in {plan.get('plan_ms') or 0:.1f} ms, the rest while moving in {rest:.1f} ms"
                        if rest is not None else f"in {plan.get('plan_ms') or 0:.1f} ms")

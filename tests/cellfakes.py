@@ -283,7 +283,7 @@ def fake_services(world: World, plan_error: str | None = None, rest_error: str |
 
     def plan_pick_place_staged(scene):
         """As the real one: home -> pick (every row up to the pick pose, no grip) now, the whole
-        plan (or UserError(rest_error)) from rest()."""
+        plan (or UserError(rest_error)) from rest(scene2=None), in scene2 when given."""
         whole = plan_pick_place(scene)
         n = int(np.argmax(whole.grip)) + 1
         first = Motion(t=whole.t[:n], q=whole.q[:n], xyz=whole.xyz[:n], yaw=whole.yaw[:n],
@@ -291,10 +291,10 @@ def fake_services(world: World, plan_error: str | None = None, rest_error: str |
                                                           "t_end": float(whole.t[n - 1])},),
                        period_s=PERIOD, summary=dict(whole.summary))
 
-        def rest():
+        def rest(scene2=None):
             if rest_error:
                 raise UserError(rest_error)
-            return whole
+            return whole if scene2 is None else plan_pick_place(scene2)
 
         return first, rest
 

@@ -271,9 +271,9 @@ def test_the_rest_of_a_staged_plan_is_planned_on_another_thread_once_the_motion_
         first, rest = fake.plan_pick_place_staged(scene)
         first = dataclasses.replace(first, summary={**first.summary, "plan_ms": 1.5})
 
-        def watched_rest():
+        def watched_rest(scene2=None):
             seen.append((threading.current_thread().name, ctl.backend.bus.streamed_rows))
-            whole = rest()
+            whole = rest(scene2)
             return dataclasses.replace(whole, summary={**whole.summary, "plan_ms": 2.5})
 
         return first, watched_rest
@@ -294,6 +294,97 @@ def test_the_rest_of_a_staged_plan_is_planned_on_another_thread_once_the_motion_
         assert last["segments"] == [{"name": "all", "t_start": 0.0, "t_end": pytest.approx(7 * 40 * cf.PERIOD)}]
         # plan_ms: the planning before the motion; plan_rest_ms: the rest's
         assert (last["plan_ms"], last["plan_rest_ms"]) == (1.5, 2.5)
+    finally:
+        ctl.shutdown()
+
+
+def _staged_vision_cell(tmp_path, coarse_b):
+    """A cell whose acquisition for A alone (the staged decision's) reports B as ``coarse_b``
+    makes of the true B entry (by its contour: no yaw, say); every call's targets and thread."""
+    import dataclasses
+
+    world = cf.World({"a": (-300.0, 100.0, 10.0), "b": (300.0, -100.0, 40.0)})
+    fake = cf.fake_services(world)
+    calls = []
+
+    def acquire(image, targets, method):
+        calls.append((tuple(targets), threading.current_thread().name))
+        out = fake.acquire(image, targets, method)
+        if tuple(targets) == ("a",):
+            out["parts"] = [coarse_b(p) if p["label"] == "b" else p for p in out["parts"]]
+        return out
+
+    ctl = CellController(_config(), cf.fake_backend(world), Store(tmp_path / "s.db"),
+                         services=dataclasses.replace(fake, acquire=acquire))
+    ctl.calibrate(cf.identity_calibration_rows())
+    ctl.power_on()
+    return ctl, world, calls
+
+
+def _contour_only(p, du=0.0):
+    return {**p, "centroid_px": [p["centroid_px"][0] + du, p["centroid_px"][1]], "angle_deg": None,
+            "flags": ["contour_only"], "candidates": [p["label"]]}
+
+
+def test_a_staged_decision_takes_b_by_its_contour_and_places_on_b_as_measured_in_full(tmp_path):
+    """In the window only A is acquired in full (B by its contour, 1.5 px off and without a yaw);
+    the planner thread acquires the same frame for A and B and plans the rest on that B: A
+    ends on B's true position, and the step's record holds the full acquisition."""
+    ctl, world, calls = _staged_vision_cell(tmp_path, lambda p: _contour_only(p, du=1.5))
+    try:
+        ctl.start(cycles=1)
+        assert ctl.wait(30) is CellState.IDLE, ctl.status()
+        record = ctl.recent_cycles(1)[0]
+        assert record["ok"] is True, record
+        assert calls == [(("a",), "cell-worker"), (("a", "b"), "cell-planner"), (("a", "b"), "cell-worker")]
+        assert world.parts["a"]["x"] == pytest.approx(300.0, abs=0.2)
+        assert world.parts["a"]["y"] == pytest.approx(-100.0, abs=0.2)
+        assert ctl.last_plan()["scene"]["place"]["x"] == pytest.approx(300.0, abs=0.2)
+    finally:
+        ctl.shutdown()
+
+
+def test_a_staged_decision_that_cannot_find_b_by_its_contour_decides_on_the_full_acquisition(tmp_path):
+    """B's contour alone taken for another part: the decision is made again in the window on the
+    acquisition of A and B in full (both on the worker), and the step goes on from it."""
+    ctl, world, calls = _staged_vision_cell(tmp_path, lambda p: {**_contour_only(p), "label": "c"})
+    try:
+        ctl.start(cycles=1)
+        assert ctl.wait(30) is CellState.IDLE, ctl.status()
+        assert ctl.recent_cycles(1)[0]["ok"] is True
+        assert calls == [(("a",), "cell-worker"), (("a", "b"), "cell-worker"), (("a", "b"), "cell-worker")]
+        assert world.parts["a"]["x"] == pytest.approx(300.0, abs=0.2)
+    finally:
+        ctl.shutdown()
+
+
+def test_a_staged_decision_whose_full_acquisition_moves_a_goes_back_and_aborts(tmp_path):
+    """The first leg ends where the staged acquisition put A; when the full acquisition of the
+    same frame puts A elsewhere the robot comes back along home -> pick, nothing gripped."""
+    import dataclasses
+
+    world = cf.World({"a": (-300.0, 100.0, 10.0), "b": (300.0, -100.0, 40.0)})
+    fake = cf.fake_services(world)
+
+    def acquire(image, targets, method):
+        out = fake.acquire(image, targets, method)
+        if threading.current_thread().name == "cell-planner":
+            out["parts"] = [{**p, "centroid_px": [p["centroid_px"][0] + 0.5, p["centroid_px"][1]]}
+                            if p["label"] == "a" else p for p in out["parts"]]
+        return out
+
+    ctl = CellController(_config(), cf.fake_backend(world), Store(tmp_path / "s.db"),
+                         services=dataclasses.replace(fake, acquire=acquire))
+    try:
+        ctl.calibrate(cf.identity_calibration_rows())
+        ctl.power_on()
+        home = [a.position_deg for a in ctl.backend.bus.read().axes]
+        ctl.start(cycles=1)
+        assert ctl.wait(30) is CellState.IDLE, ctl.status()
+        assert ctl.backend.bus.streamed_rows > 0
+        assert [a.position_deg for a in ctl.backend.bus.read().axes] == pytest.approx(home, abs=1e-6)
+        assert ctl.backend.chuck.commanded == "none" and world.held is None
+        assert "off the first acquisition" in ctl.status()["last_error"]
     finally:
         ctl.shutdown()
 

@@ -476,13 +476,19 @@ class Planner:
         return FirstLeg(plan, scene, leg, step, dict(interp=interp, strategy=strategy, blend=blend,
                                                            grip_s=grip_s, release_s=release_s))
 
-    def pick_place_rest(self, first: "FirstLeg") -> Plan:
+    def pick_place_rest(self, first: "FirstLeg", scene: Scene | None = None) -> Plan:
         """Stage two: the whole pick-and-place, beginning with ``first``'s home -> pick exactly
         (the same samples), then grip, pick -> place, release, place -> home; validated as a whole
-        as ``pick_place`` validates its plan. PlanningError when the rest has no valid plan."""
+        as ``pick_place`` validates its plan. ``scene``: the scene to plan and validate it in
+        (default ``first``'s), with ``first``'s home and pick (the place and the obstacles measured
+        better since, say). PlanningError when the rest has no valid plan."""
         t0, c0 = time.perf_counter(), time.thread_time()
         opts = first.options
-        setup = self._pick_place_setup(first.scene, opts["interp"], opts["strategy"], opts["blend"])
+        if scene is None:
+            scene = first.scene
+        elif scene.home != first.scene.home or scene.pick != first.scene.pick:
+            raise PlanningError("the rest's scene has another home or pick than the first leg's")
+        setup = self._pick_place_setup(scene, opts["interp"], opts["strategy"], opts["blend"])
         planner, world = setup.planner, setup.world
         dt = planner.lim.period_s
 
