@@ -367,7 +367,7 @@ class _PickPlaceSetup:
     planner: _StepPlanner
     world: World
     poses: tuple[tuple[Pose, str], ...]  # home, pick, place (yaw unwrapped)
-    steps: list[StepGeometry]  # home->pick, pick->place, place->home
+    steps: list[StepGeometry]  # of the legs asked for: home->pick, pick->place, place->home
 
 
 @dataclass(frozen=True)
@@ -401,10 +401,11 @@ class Planner:
             self._planners[interp, blend] = _StepPlanner(robot, interp, blend)
         return self._planners[interp, blend]
 
-    def _pick_place_setup(self, scene: Scene, interp: str, strategy: str, blend: bool) -> "_PickPlaceSetup":
+    def _pick_place_setup(self, scene: Scene, interp: str, strategy: str, blend: bool,
+                          legs: tuple[int, ...] = (0, 1, 2)) -> "_PickPlaceSetup":
         """What every stage of a pick-and-place needs: this thread's step planner, the world, the
         three poses (checked: yaw range, pick clear of obstacles, every pose clear in its phases)
-        and the three steps' geometries."""
+        and the geometries of the steps ``legs`` (0 home->pick, 1 pick->place, 2 place->home)."""
         if interp not in INTERPS:
             raise PlanningError(f"interp: must be one of {', '.join(INTERPS)}, got {interp!r}")
         if strategy not in STRATEGIES:
@@ -431,10 +432,11 @@ class Planner:
         # the part itself must stand clear to leave
         _check_clear_all(((pick, "pick"), (place, "place")), s1, m1, world.clearance)
         common = dict(clearance=world.clearance, table_z=world.table_z, strategy=strategy)
-        steps = [step_geometry("home->pick", home, pick, s0, m0, lift_start=0.0, lift_goal=scene.lift_mm, **common),
-                 step_geometry("pick->place", pick, place, s1, m1, lift_start=scene.lift_mm, lift_goal=scene.lift_mm,
-                               **common),
-                 step_geometry("place->home", place, home, s2, m2, lift_start=scene.lift_mm, lift_goal=0.0, **common)]
+        lift = scene.lift_mm
+        step_args = (("home->pick", home, pick, s0, m0, 0.0, lift), ("pick->place", pick, place, s1, m1, lift, lift),
+                     ("place->home", place, home, s2, m2, lift, 0.0))
+        steps = [step_geometry(*step_args[i][:5], lift_start=step_args[i][5], lift_goal=step_args[i][6], **common)
+                 for i in legs]
         return _PickPlaceSetup(planner, world, poses, steps)
 
     def pick_place(self, scene: Scene, *, interp: str = "ruckig", strategy: str = "smart", blend: bool = True,
@@ -464,13 +466,13 @@ class Planner:
         whether the rest has a valid plan is known only then.
         """
         t0, c0 = time.perf_counter(), time.thread_time()
-        setup = self._pick_place_setup(scene, interp, strategy, blend)
+        setup = self._pick_place_setup(scene, interp, strategy, blend, legs=(0,))
         planner, world = setup.planner, setup.world
         _check_pose(planner.kin, planner.lim, *setup.poses[2])  # (home and pick: by the leg's validation)
         dt = planner.lim.period_s
         build = lambda timed: _assemble([("home->pick", timed[0].xyz, timed[0].yaw, timed[0].q, False)], dt)  # noqa: E731
         (step,), (leg,), trajectory, segments = _time_steps(
-            planner, setup.steps[:1], World(world.phases[:1], world.table_z, world.clearance), (False,), build,
+            planner, setup.steps, World(world.phases[:1], world.table_z, world.clearance), (False,), build,
             setup.poses[:2])
         plan = _plan_of(trajectory, segments, [step], [leg], planner, interp, strategy, blend, t0, c0)
         return FirstLeg(plan, scene, leg, step, dict(interp=interp, strategy=strategy, blend=blend,
@@ -488,7 +490,7 @@ class Planner:
             scene = first.scene
         elif scene.home != first.scene.home or scene.pick != first.scene.pick:
             raise PlanningError("the rest's scene has another home or pick than the first leg's")
-        setup = self._pick_place_setup(scene, opts["interp"], opts["strategy"], opts["blend"])
+        setup = self._pick_place_setup(scene, opts["interp"], opts["strategy"], opts["blend"], legs=(1, 2))
         planner, world = setup.planner, setup.world
         dt = planner.lim.period_s
 
@@ -496,7 +498,7 @@ class Planner:
             return _assemble(_pick_place_pieces(setup.poses, [first.leg, *timed], opts["grip_s"],
                                                 opts["release_s"], dt), dt)
 
-        steps, timed, trajectory, segments = _time_steps(planner, setup.steps[1:], world, (True, False), build,
+        steps, timed, trajectory, segments = _time_steps(planner, setup.steps, world, (True, False), build,
                                                          setup.poses[1:], phases=world.phases[1:])
         steps = [first.step, *steps]
         return _plan_of(trajectory, segments, steps, [first.leg, *timed], planner, opts["interp"],
