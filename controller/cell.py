@@ -1311,7 +1311,10 @@ class CellController:
             motion, scene = rest.motion, rest.scene
             if rest.acq is not None:  # B measured in full: the place and the step's record from it
                 acq, parts, b = rest.acq, rest.parts, rest.place
-                self._last_acq = self._acq_frames.add(frame, "acquire", {**acq, "robot_parts": [p.to_json() for p in parts]})
+                robot_json = [p.to_json() for p in parts]
+                self._last_acq = self._acq_frames.add(frame, "acquire", {**acq, "robot_parts": robot_json})
+                self._publish({"type": "acquisition", "data": {"parts": len(parts), "method": method, "for": "acquire",
+                                                               "sequence": frame.sequence}})
             with self._sm.lock:
                 self._set_last_plan(motion, scene)
             self._execute(motion, start=len(first.q) - 1)
@@ -1356,8 +1359,8 @@ class CellController:
                             self.config.cell.unknown_part_height_mm, ctx, self.services.grip_offsets)
         if not quiet:
             self._last_acq = self._acq_frames.add(frame, what, {**acq, "robot_parts": [p.to_json() for p in parts]})
-        self._publish({"type": "acquisition", "data": {"parts": len(parts), "method": method, "for": what,
-                                                       "sequence": frame.sequence}})
+            self._publish({"type": "acquisition", "data": {"parts": len(parts), "method": method, "for": what,
+                                                           "sequence": frame.sequence}})
         return acq, parts
 
     def _approach_motion(self, motion: Motion, obstacles: list[dict], q_now: np.ndarray) -> Motion | None:

@@ -344,6 +344,34 @@ def test_a_staged_decision_takes_b_by_its_contour_and_places_on_b_as_measured_in
         ctl.shutdown()
 
 
+def test_every_acquisition_announced_is_kept_by_then(tmp_path):
+    """A client that fetches the acquisition of each "acquisition" event at once (the GUI does)
+    finds it: the staged decision's own acquisition is not announced, the full one is once kept."""
+    ctl, world, calls = _staged_vision_cell(tmp_path, lambda p: _contour_only(p, du=1.5))
+    events = ctl.subscribe()
+    found = []
+
+    def follow():
+        while True:
+            item = events.get()
+            if item is None:
+                return
+            if item["type"] == "acquisition":
+                d = item["data"]
+                found.append((d["for"], ctl.acquisition_at(d["sequence"]) is not None))
+
+    follower = threading.Thread(target=follow, daemon=True)
+    follower.start()
+    try:
+        ctl.start(cycles=1)
+        assert ctl.wait(30) is CellState.IDLE, ctl.status()
+    finally:
+        events.put(None)
+        follower.join(5)
+        ctl.shutdown()
+    assert found == [("acquire", True), ("verify", True)]
+
+
 def test_a_staged_decision_that_cannot_find_b_by_its_contour_decides_on_the_full_acquisition(tmp_path):
     """B's contour alone taken for another part: the decision is made again in the window on the
     acquisition of A and B in full (both on the worker), and the step goes on from it."""

@@ -470,7 +470,10 @@ class Planner:
         planner, world = setup.planner, setup.world
         _check_pose(planner.kin, planner.lim, *setup.poses[2])  # (home and pick: by the leg's validation)
         dt = planner.lim.period_s
-        build = lambda timed: _assemble([("home->pick", timed[0].xyz, timed[0].yaw, timed[0].q, False)], dt)  # noqa: E731
+
+        def build(timed: list[Sampled]):
+            return _assemble([("home->pick", timed[0].xyz, timed[0].yaw, timed[0].q, False)], dt)
+
         (step,), (leg,), trajectory, segments = _time_steps(
             planner, setup.steps, World(world.phases[:1], world.table_z, world.clearance), (False,), build,
             setup.poses[:2])
