@@ -64,8 +64,8 @@ from controller.backend import Backend
 from controller.cell_states import (BUSY_STATES, LATCHED_STATES, MOTION_STATES, CellState, Event,
                                     StateError, StateMachine, Transition, allowed_events, next_state)
 from controller.config import AssemblyStep, CellFileConfig
-from controller.cycle import (CycleContext, StepError, build_scene, find_part, grip_edges, robot_parts,
-                              verify_placement)
+from controller.cycle import (CycleContext, RobotPart, StepError, build_scene, find_part, grip_edges,
+                              robot_parts, verify_placement)
 from controller.decision_cpu import Reservation, process_tree_threads, reserve as reserve_cpu
 from controller.errors import CellFault, UserError
 from controller.job_thread import JobThread
@@ -1531,9 +1531,9 @@ class _Decision:
     """What ``_decide`` made of one frame."""
 
     acq: dict
-    parts: list
-    pick: object  # RobotPart A
-    place: object  # RobotPart B (by its contour alone when ``refine``)
+    parts: list[RobotPart]
+    pick: RobotPart  # A
+    place: RobotPart  # B (by its contour alone when ``refine``)
     scene: dict
     motion: Motion  # home -> pick (staged) or the whole pick-and-place
     rest: "Callable | None"  # the staged plan's rest(scene or None) -> Motion
@@ -1549,8 +1549,8 @@ class _Rest:
     motion: Motion
     scene: dict
     acq: dict | None = None
-    parts: list | None = None
-    place: object = None
+    parts: list[RobotPart] | None = None
+    place: RobotPart | None = None
 
 
 class _RestPlan:
