@@ -1311,10 +1311,7 @@ class CellController:
             motion, scene = rest.motion, rest.scene
             if rest.acq is not None:  # B measured in full: the place and the step's record from it
                 acq, parts, b = rest.acq, rest.parts, rest.place
-                robot_json = [p.to_json() for p in parts]
-                self._last_acq = self._acq_frames.add(frame, "acquire", {**acq, "robot_parts": robot_json})
-                self._publish({"type": "acquisition", "data": {"parts": len(parts), "method": method, "for": "acquire",
-                                                               "sequence": frame.sequence}})
+                self._keep_acquisition(frame, "acquire", acq, parts, method)
             with self._sm.lock:
                 self._set_last_plan(motion, scene)
             self._execute(motion, start=len(first.q) - 1)
@@ -1355,13 +1352,26 @@ class CellController:
             acq = self.services.acquire(frame.image, targets or (step["pick"], step["place"]), method)
         except UserError as exc:
             raise self._step_abort(step, f"{what}: {exc}")
-        parts = robot_parts(acq, self._calibration, self.services.part_heights,
-                            self.config.cell.unknown_part_height_mm, ctx, self.services.grip_offsets)
+        parts = self._robot_parts(acq, ctx)
         if not quiet:
-            self._last_acq = self._acq_frames.add(frame, what, {**acq, "robot_parts": [p.to_json() for p in parts]})
-            self._publish({"type": "acquisition", "data": {"parts": len(parts), "method": method, "for": what,
-                                                           "sequence": frame.sequence}})
+            self._keep_acquisition(frame, what, acq, parts, method)
         return acq, parts
+
+    def _robot_parts(self, acq: dict, ctx: CycleContext) -> list[RobotPart]:
+        cfg = self.config.cell
+        return robot_parts(acq, self._calibration, self.services.part_heights, cfg.unknown_part_height_mm, ctx,
+                           self.services.grip_offsets)
+
+    def _keep_acquisition(self, frame: Frame, what: str, acq: dict, parts: list[RobotPart], method: str) -> None:
+        """The last acquisition (with its frame, for the GUI), then announced: kept before a client asks."""
+        self._last_acq = self._acq_frames.add(frame, what, {**acq, "robot_parts": [p.to_json() for p in parts]})
+        self._publish({"type": "acquisition", "data": {"parts": len(parts), "method": method, "for": what,
+                                                       "sequence": frame.sequence}})
+
+    def _scene(self, a: RobotPart, b: RobotPart, others: list[RobotPart]) -> dict:
+        cfg = self.config.cell
+        return build_scene(a, b, others, home=cfg.home.model_dump(), table_z=cfg.table_z,
+                           clearance_mm=cfg.clearance_mm)
 
     def _approach_motion(self, motion: Motion, obstacles: list[dict], q_now: np.ndarray) -> Motion | None:
         """A plan_move from joints ``q_now`` to the motion's first row when they differ (None if not)."""
@@ -1381,7 +1391,6 @@ class CellController:
         first leg needs of it. A staged decision that refuses raises _Undecided: the caller
         decides again on the full acquisition, whose refusals abort the step."""
         pick_label, place_label = step["pick"], step["place"]
-        cfg = self.config.cell
         targets = (pick_label,) if staged else (pick_label, place_label)
         acq, parts = self._see(frame, step, method, ctx, "acquire", targets, quiet=staged)
         clock.mark("acquire")
@@ -1392,9 +1401,7 @@ class CellController:
             if staged:
                 raise _Undecided() from None
             raise self._step_abort(step, str(exc))
-        others = [p for p in parts if p is not a and p is not b]
-        scene = build_scene(a, b, others, home=cfg.home.model_dump(), table_z=cfg.table_z,
-                            clearance_mm=cfg.clearance_mm)
+        scene = self._scene(a, b, [p for p in parts if p is not a and p is not b])
         if self._sm.state is CellState.ACQUIRE:  # (not again when deciding a second time)
             self._checkpoint(Event.ACQUIRED, step)
         clock.mark("scene")
@@ -1420,19 +1427,15 @@ class CellController:
         of the plan. A must come out where the first acquisition put it (the first leg ends there)."""
         if not d.refine:
             return _Rest(d.rest(None), d.scene)
-        cfg = self.config.cell
         acq = self.services.acquire(frame.image, (step["pick"], step["place"]), method)
-        parts = robot_parts(acq, self._calibration, self.services.part_heights, cfg.unknown_part_height_mm,
-                            ctx, self.services.grip_offsets)
+        parts = self._robot_parts(acq, ctx)
         a = find_part(parts, step["pick"], "pick", ctx)
         b = find_part(parts, step["place"], "place", ctx, exclude=a)
         moved_mm = math.hypot(a.x - d.pick.x, a.y - d.pick.y)
         turned = abs((a.yaw_deg - d.pick.yaw_deg + 180.0) % 360.0 - 180.0)
         if moved_mm > _SAME_PICK_MM or turned > _SAME_PICK_DEG:
             raise UserError(f"A measured {moved_mm:.3f} mm, {turned:.3f} deg off the first acquisition's")
-        others = [p for p in parts if p is not a and p is not b]
-        scene = build_scene(d.pick, b, others, home=cfg.home.model_dump(), table_z=cfg.table_z,
-                            clearance_mm=cfg.clearance_mm)
+        scene = self._scene(d.pick, b, [p for p in parts if p is not a and p is not b])
         return _Rest(d.rest(scene), scene, acq, parts, b)
 
     def _rest_of(self, rest: "_RestPlan", first: Motion, step: dict) -> "_Rest":
