@@ -1244,7 +1244,9 @@ class CellController:
         if promote_current_thread(DECISION_PRIORITY):
             self._promoted = threading.get_ident()
             self._promoted_others = promote_other_threads(DECISION_PRIORITY)
-        # listed before the capture, reserved after it (the render worker renders on any CPU)
+        # reserved in _step just before the capture: the syscalls (~0.5 ms, 3 per thread) were on
+        # image -> motion when made after it. (The sim camera's render worker then renders on the
+        # other CPU: before the frame's timestamp, a real camera's exposure)
         self._tree_threads = process_tree_threads(own=False) if self.reserve_decision_cpu else None
         try:
             return self._step(step, method, ctx)
@@ -1274,11 +1276,11 @@ class CellController:
         # are not motion states)
         self._read_devices()
         q_start = self._joints.copy()
-        frame = self._capture()
-        clock = _StepClock(frame.timestamp_s)
         if self._tree_threads is not None:
             self._decision_cpu = reserve_cpu(threads=self._tree_threads)
             self._tree_threads = None
+        frame = self._capture()
+        clock = _StepClock(frame.timestamp_s)
         self._checkpoint(Event.CAPTURED, step)
         clock.mark("captured")
         staged = self.services.plan_pick_place_staged is not None

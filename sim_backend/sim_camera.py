@@ -26,6 +26,7 @@ from __future__ import annotations
 import enum
 import json
 import math
+import mmap
 import os
 import socket
 import socketserver
@@ -207,6 +208,12 @@ class SimCamera(CameraBase):
 #   INJECT NAME [N [AFTER]] -> {"ok": true} (NAME: camera_fail | corrupt_frame | stale_frame; N
 #                         captures, beginning after the next AFTER ones)
 #   CLEAR | RECOVER    -> {"ok": true}
+#   MAP                -> {"ok": true, "map_bytes": N} with a memfd of N bytes passed alongside
+#                         (SCM_RIGHTS), this connection's frame buffer, as a frame grabber's
+#   FRAME MAPPED       -> FRAME's header with "mapped_bytes": N in place of "raw_bytes", the
+#                         pixels written to the start of the buffer, nothing after the line:
+#                         no 250 kB through the socket in pieces, each piece a wake-up of both
+#                         processes and a wait for each one's GIL (~1 ms of image -> motion)
 # Errors: {"ok": false, "kind": "corrupt" | "fault" | "request", "error": "..."}.
 # time.monotonic() is CLOCK_MONOTONIC, shared by the processes of one host, so
 # timestamps stay comparable.
@@ -217,20 +224,69 @@ MAX_REQUEST_BYTES = 256
 class _FrameRequestHandler(socketserver.StreamRequestHandler):
     server: "FrameServer"
 
+    def setup(self) -> None:
+        super().setup()
+        self.frame_map: mmap.mmap | None = None  # this connection's buffer once it asked to MAP
+
+    def finish(self) -> None:
+        if self.frame_map is not None:
+            self.frame_map.close()
+        super().finish()
+
     def handle(self) -> None:
         while True:
             line = self.rfile.readline(MAX_REQUEST_BYTES)
             if not line:
                 return
+            words, fds = line.decode("ascii", "replace").split(), []
             try:
-                header, payload = self.server.answer(line.decode("ascii", "replace").split())
+                if words == ["MAP"]:
+                    header, payload, fds = self._map()
+                else:
+                    header, payload = self.server.answer(words)
+                    if words[1:] == ["MAPPED"] and header.get("ok") and "raw_bytes" in header:
+                        header, payload = self._mapped(header, payload)
             except Exception as exc:  # noqa: BLE001 - a bad request must not kill the server thread
                 header, payload = {"ok": False, "kind": "request", "error": str(exc)}, b""
             try:
-                self.wfile.write(json.dumps(header).encode() + b"\n" + payload)
-                self.wfile.flush()
+                line = json.dumps(header).encode() + b"\n"
+                if fds:
+                    socket.send_fds(self.request, [line], fds)
+                else:
+                    self.request.sendall(line)
+                if len(payload):
+                    self.request.sendall(payload)
             except OSError:
                 return
+            finally:
+                for fd in fds:
+                    os.close(fd)
+
+    def _map(self) -> tuple[dict, bytes, list[int]]:
+        """A memfd the size of the camera's largest frame (BGR), mapped here and passed to the client."""
+        if not hasattr(os, "memfd_create"):
+            return {"ok": False, "kind": "request", "error": "MAP: no memfd on this system"}, b"", []
+        w, h = self.server.camera.view.size_px
+        size = w * h * 3
+        fd = os.memfd_create("deltacell-frame", os.MFD_CLOEXEC)
+        try:
+            os.ftruncate(fd, size)
+            if self.frame_map is not None:
+                self.frame_map.close()
+            self.frame_map = mmap.mmap(fd, size)
+        except OSError:
+            os.close(fd)
+            raise
+        return {"ok": True, "map_bytes": size}, b"", [fd]
+
+    def _mapped(self, header: dict, pixels) -> tuple[dict, bytes]:
+        """A FRAME reply with its pixels written to this connection's buffer instead of the socket."""
+        n = int(header.pop("raw_bytes"))
+        if self.frame_map is None or n > len(self.frame_map):
+            return {"ok": False, "kind": "request", "error": "FRAME MAPPED: no frame buffer mapped (send MAP first)"}, b""
+        self.frame_map[:n] = pixels
+        header["mapped_bytes"] = n
+        return header, b""
 
 
 class FrameServer(socketserver.ThreadingUnixStreamServer):
@@ -276,7 +332,7 @@ class FrameServer(socketserver.ThreadingUnixStreamServer):
                 pixels = np.ascontiguousarray(frame.image)
                 return {"ok": True, "sequence": frame.sequence, "timestamp_s": frame.timestamp_s,
                         "shape": list(pixels.shape), "dtype": pixels.dtype.str, "raw_bytes": pixels.nbytes}, \
-                    pixels.tobytes()
+                    memoryview(pixels).cast("B")
             ok, png = cv2.imencode(".png", frame.image)
             if not ok:
                 return {"ok": False, "kind": "fault", "error": "sim camera: PNG encoding failed"}, b""
@@ -312,6 +368,12 @@ class SimCameraClient(CameraBase):
         self.name = f"camera.socket '{self.socket_path}'"
         self._sock: socket.socket | None = None
         self._rfile = None
+        self._map: mmap.mmap | None = None  # the frame buffer the sim-cell writes into (MAP), if it can
+
+    @property
+    def mapped(self) -> bool:
+        """True when frames arrive through the shared frame buffer (MAP), False through the socket."""
+        return self._map is not None
 
     def _open(self) -> None:
         if not self.socket_path:
@@ -323,8 +385,34 @@ class SimCameraClient(CameraBase):
         except OSError as exc:
             sock.close()
             raise DriverConfigError(f"{self.name}: no sim-cell serving frames there ({exc.strerror or exc})") from None
-        self._sock, self._rfile = sock, sock.makefile("rb")
+        self._sock = sock
+        self._map = self._map_frames(sock)
+        self._rfile = sock.makefile("rb")
         self._request("RECOVER")  # the remote camera configured, active and clear of faults
+
+    def _map_frames(self, sock: socket.socket) -> mmap.mmap | None:
+        """MAP: the sim-cell's frame buffer for this connection, or None (a server without it: frames
+        through the socket). Read without the buffered reader, whose buffer would not see the fd."""
+        try:
+            sock.sendall(b"MAP\n")
+            data, fds, _, _ = socket.recv_fds(sock, 4096, 1)
+            while data and not data.endswith(b"\n"):
+                more = sock.recv(4096)
+                if not more:
+                    break
+                data += more
+        except OSError as exc:
+            raise DriverConfigError(f"{self.name}: connection to the sim-cell lost ({exc})") from None
+        try:
+            header = json.loads(data or b"null")
+            if not (isinstance(header, dict) and header.get("ok") and len(fds) == 1):
+                return None
+            return mmap.mmap(fds[0], int(header["map_bytes"]), prot=mmap.PROT_READ)
+        except (ValueError, KeyError, TypeError, OSError):
+            return None
+        finally:
+            for fd in fds:
+                os.close(fd)
 
     def _close(self) -> None:
         if self._sock is not None:
@@ -334,6 +422,9 @@ class SimCameraClient(CameraBase):
                 except OSError:
                     pass
             self._sock = self._rfile = None
+        if self._map is not None:
+            self._map.close()
+            self._map = None
 
     def _request(self, line: str) -> tuple[dict, bytes]:
         if self._sock is None:
@@ -343,7 +434,7 @@ class SimCameraClient(CameraBase):
             header = json.loads(self._rfile.readline(1 << 16) or b"null")
             if not isinstance(header, dict):
                 raise DriverError(f"{self.name}: the sim-cell closed the connection")
-            size = int(header.get("raw_bytes", header.get("png_bytes", 0)))
+            size = int(header.get("raw_bytes", header.get("png_bytes", 0)))  # mapped_bytes: none follow
             payload = self._rfile.read(size) if header.get("ok") else b""
         except (OSError, ValueError) as exc:
             raise DriverError(f"{self.name}: connection to the sim-cell lost ({exc})") from None
@@ -353,16 +444,20 @@ class SimCameraClient(CameraBase):
         return header, payload
 
     def _grab(self) -> Frame:
-        header, raw = self._request("FRAME")
+        mapped = self._map
+        header, raw = self._request("FRAME MAPPED" if mapped is not None else "FRAME")
         try:
-            shape, dtype, size = tuple(int(n) for n in header["shape"]), np.dtype(header["dtype"]), int(header["raw_bytes"])
+            shape, dtype = tuple(int(n) for n in header["shape"]), np.dtype(header["dtype"])
+            size = int(header["mapped_bytes"] if mapped is not None else header["raw_bytes"])
         except (KeyError, TypeError, ValueError) as exc:
             raise DriverError(f"{self.name}: malformed frame header ({exc})") from None
         if dtype.kind not in "uif" or len(shape) not in (2, 3):
             raise DriverError(f"{self.name}: not an image: {header['shape']} {header['dtype']}")
-        if len(raw) != size or size != dtype.itemsize * math.prod(shape):
-            raise DriverError(f"{self.name}: frame cut short ({len(raw)} of {size} bytes for {shape} {dtype})")
-        image = np.frombuffer(raw, dtype).reshape(shape).copy()
+        got = min(size, len(mapped)) if mapped is not None else len(raw)
+        if got != size or size != dtype.itemsize * math.prod(shape):
+            raise DriverError(f"{self.name}: frame cut short ({got} of {size} bytes for {shape} {dtype})")
+        # a copy: the buffer holds the next frame after the next request
+        image = np.frombuffer(mapped if mapped is not None else raw, dtype, math.prod(shape)).reshape(shape).copy()
         return Frame(image, float(header["timestamp_s"]), int(header["sequence"]))
 
     def world_json(self) -> dict:

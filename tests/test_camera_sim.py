@@ -207,6 +207,7 @@ def test_frames_from_another_process(socket_dir):
         cam = SimCameraClient(client_config(socket=path))
         cam.configure()
         cam.activate()
+        assert cam.mapped  # the pixels come through the shared frame buffer
         a, b = cam.capture(), cam.capture()
         assert (a.sequence, b.sequence) == (1, 2) and a.image.shape == (400, 500) and a.image.dtype == np.uint8
         assert b.timestamp_s >= a.timestamp_s
@@ -271,5 +272,73 @@ def test_server_refuses_bad_requests_and_survives(geometry, socket_dir):
             header = __import__("json").loads(f.readline())
             png = f.read(header["png_bytes"])
             assert cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_UNCHANGED).shape == (400, 500)
+    finally:
+        server.close()
+
+
+def _serve(geometry, socket_dir):
+    from sim_backend.sim_camera import FrameServer
+
+    world = World([PartPose("gear6", 0.0, 0.0, TABLE_Z, 20.0)], geometry, TABLE_Z)
+    cam = SimCamera(world, camera_view(SimCameraTruth(), SIZE))
+    cam.configure()
+    cam.activate()
+    return cam, FrameServer(cam, f"{socket_dir}/f.sock").start()
+
+
+def test_mapped_frames_are_the_socket_frames(geometry, socket_dir):
+    """MAP passes a memfd; FRAME MAPPED writes the pixels there, with FRAME's header and nothing
+    after it; the same frame (a stale repeat) through the socket is the same pixels."""
+    import json
+    import mmap
+    import os
+    import socket as so
+
+    cam, server = _serve(geometry, socket_dir)
+    try:
+        with so.socket(so.AF_UNIX, so.SOCK_STREAM) as s:
+            s.settimeout(10)
+            s.connect(f"{socket_dir}/f.sock")
+            s.sendall(b"FRAME MAPPED\n")  # before MAP: refused, the server goes on
+            reply = json.loads(s.recv(4096))
+            assert reply["ok"] is False and "send MAP first" in reply["error"]
+            s.sendall(b"MAP\n")
+            data, fds, _, _ = so.recv_fds(s, 4096, 1)
+            header = json.loads(data)
+            assert header["ok"] and header["map_bytes"] == SIZE[0] * SIZE[1] * 3 and len(fds) == 1
+            buf = mmap.mmap(fds[0], header["map_bytes"], prot=mmap.PROT_READ)
+            os.close(fds[0])
+            s.sendall(b"FRAME MAPPED\n")
+            f = s.makefile("rb")
+            header = json.loads(f.readline())
+            assert "raw_bytes" not in header and header["mapped_bytes"] == SIZE[0] * SIZE[1]
+            mapped = np.frombuffer(buf, np.uint8, header["mapped_bytes"]).reshape(header["shape"]).copy()
+            cam.inject("stale_frame")
+            s.sendall(b"FRAME\n")
+            again = json.loads(f.readline())
+            raw = np.frombuffer(f.read(again["raw_bytes"]), np.uint8).reshape(again["shape"])
+            assert again["sequence"] == header["sequence"] and np.array_equal(raw, mapped)
+            assert mapped.std() > 1.0  # a rendered frame, not an empty buffer
+            buf.close()
+    finally:
+        server.close()
+
+
+def test_client_without_mapped_frames_reads_them_from_the_socket(geometry, socket_dir, monkeypatch):
+    """A sim-cell that cannot MAP (no memfd): the client takes the pixels from the socket."""
+    import os
+
+    from sim_backend.sim_camera import SimCameraClient
+
+    monkeypatch.delattr(os, "memfd_create")
+    cam, server = _serve(geometry, socket_dir)
+    try:
+        client = SimCameraClient(client_config(socket=f"{socket_dir}/f.sock"))
+        client.configure()
+        client.activate()
+        assert not client.mapped
+        frame = client.capture()
+        assert frame.image.shape == (SIZE[1], SIZE[0]) and frame.image.std() > 1.0
+        client.shutdown()
     finally:
         server.close()
