@@ -11,7 +11,12 @@ import time
 BUS_LOOP_PRIORITY = 50
 CAN_RECEIVE_PRIORITY = 45
 EMULATOR_PRIORITY = 40
-RPC_PRIORITY = 30  # the bus process's command thread
+#: the bus process's command thread: above the CAN receive threads and the drive emulators
+#: (the simulated cell's, on the same machine), so a call (the first setpoints of a motion,
+#: bus.read()) is answered when it arrives, not after their next burst of frames; it is short
+#: (tenths of a ms). At 30, bench/cell.py's first-setpoint round trip was 0.98-1.91 ms median,
+#: at 46 0.82-1.05 (interleaved runs)
+RPC_PRIORITY = 46
 
 _MCL_CURRENT, _MCL_FUTURE = 1, 2
 _CLOCK_MONOTONIC, _TIMER_ABSTIME = 1, 1
