@@ -34,9 +34,13 @@ PYTHON_ALLOCATOR = "malloc"
 _M_ARENA_MAX = -8
 #: the controller's default bound (MALLOC_ARENA_MAX in the environment takes precedence)
 ARENAS = 2
-#: mallopt's M_MMAP_THRESHOLD, and the controller's fixed value (bytes)
+#: mallopt's M_MMAP_THRESHOLD, and the controller's fixed value (bytes): above the vision's
+#: per-frame temporaries (a part's coverage upsampled for its sub-pixel contour, ~1.3 MB), which
+#: at 256 KiB each took a fresh mapping and its page faults: ~170 faults per acquisition, and
+#: bench/cell.py's acquire 0.7-1.2 ms CPU more (interleaved runs, image -> motion median
+#: 22.1/18.7/19.2 against 18.1/16.6/18.1 ms at 4 MiB); the cycle-end trim hands their pages back
 _M_MMAP_THRESHOLD = -3
-MMAP_THRESHOLD = 256 * 1024
+MMAP_THRESHOLD = 4 * 1024 * 1024
 
 
 @functools.lru_cache(maxsize=1)

@@ -97,7 +97,7 @@ def test_trim_hands_the_free_pages_between_live_blocks_back():
 # block comes from the heap; with the threshold fixed it is mmapped (and handed back when freed)
 MMAP_PROBE = r"""
 import ctypes, sys
-from controller.malloc_arenas import fix_mmap_threshold
+from controller.malloc_arenas import MMAP_THRESHOLD, fix_mmap_threshold
 class MI(ctypes.Structure):
     _fields_ = [(n, ctypes.c_size_t) for n in ("arena", "ordblks", "smblks", "hblks", "hblkhd", "usmblks",
                                                "fsmblks", "uordblks", "fordblks", "keepcost")]
@@ -105,9 +105,9 @@ libc = ctypes.CDLL(None)
 libc.malloc.restype, libc.free.argtypes = ctypes.c_void_p, (ctypes.c_void_p,)
 libc.mallinfo2.restype = MI
 fixed = sys.argv[1] == "fix" and fix_mmap_threshold()
-libc.free(libc.malloc(4 << 20))
+libc.free(libc.malloc(16 << 20))  # the dynamic threshold rises to 16 MB
 before = libc.mallinfo2().hblks
-block = libc.malloc(1 << 20)
+block = libc.malloc(MMAP_THRESHOLD * 2)
 print(fixed, libc.mallinfo2().hblks - before)
 """
 
@@ -121,7 +121,7 @@ def test_a_fixed_mmap_threshold_keeps_large_blocks_off_the_heap():
         return subprocess.run([sys.executable, "-c", MMAP_PROBE, mode], capture_output=True, text=True,
                               env=env, timeout=60, check=True).stdout.split()
 
-    assert probe("fix") == ["True", "1"]  # the 1 MB block has a mapping of its own
+    assert probe("fix") == ["True", "1"]  # the block above the fixed threshold has a mapping of its own
     assert probe("default") == ["False", "0"]  # without: the risen threshold put it on the heap
 
 
