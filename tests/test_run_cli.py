@@ -37,6 +37,8 @@ def test_full_sim_assembly_places_every_step(sim_run):
     for s in cycle["steps"]:
         assert set(s) >= {"pick", "place", "ok", "placement_error_mm", "placement_error_deg"}
         assert s["ok"] and s["placement_error_mm"] <= 1.0 and s["placement_error_deg"] <= 0.5
+        # staged: the plan before the motion and the rest's, planned while it moved
+        assert s["plan_ms"] > 0 and s["plan_rest_ms"] > 0 and s["image_to_motion_ms"] > 0
     # the world agrees: each A lies on its B
     parts = {p["label"]: p for p in rep["world"]["parts"]}
     assert parts["gear6"]["z"] == pytest.approx(parts["flange"]["top_z"])
