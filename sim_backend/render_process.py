@@ -48,5 +48,13 @@ class ProcessRenderer:
         return self._pool.submit(render_scene, list(placements), size_px, **options).result(RENDER_TIMEOUT_S)
 
     def close(self) -> None:
-        """Stop the worker. Safe to call twice."""
+        """Stop the worker, and the resource tracker ``spawn`` started with it. Safe to call twice.
+
+        The tracker otherwise exits on its own only once this process has gone, a few ms later:
+        a process left behind for a moment after the cell closed (tests/test_sim_cell.py saw it)."""
         self._pool.shutdown(wait=True, cancel_futures=True)
+        from multiprocessing import resource_tracker
+
+        stop = getattr(getattr(resource_tracker, "_resource_tracker", None), "_stop", None)  # (private API)
+        if stop is not None:
+            stop()
