@@ -249,11 +249,11 @@ class _FrameRequestHandler(socketserver.StreamRequestHandler):
             except Exception as exc:  # noqa: BLE001 - a bad request must not kill the server thread
                 header, payload = {"ok": False, "kind": "request", "error": str(exc)}, b""
             try:
-                line = json.dumps(header).encode() + b"\n"
+                reply = json.dumps(header).encode() + b"\n"
                 if fds:
-                    socket.send_fds(self.request, [line], fds)
+                    socket.send_fds(self.request, [reply], fds)
                 else:
-                    self.request.sendall(line)
+                    self.request.sendall(reply)
                 if len(payload):
                     self.request.sendall(payload)
             except OSError:
