@@ -1346,12 +1346,16 @@ class CellController:
                 "scene": scene}
 
     def _see(self, frame: Frame, step: dict, method: str, ctx: CycleContext, what: str,
-             targets: tuple[str, ...] | None = None, quiet: bool = False):
+             targets: tuple[str, ...] | None = None, quiet: bool = False, first_leg: bool = False):
         """Acquire ``frame`` for ``targets`` (default: the step's A and B): (acquire JSON,
         robot-frame parts). ``quiet``: not kept as the last acquisition (a staged decision's, which
-        the full one replaces)."""
+        the full one replaces). ``first_leg``: by ``Services.acquire_first_leg`` where there is one
+        (A may be labelled by its contour; the full acquisition confirms it: ``_plan_rest``)."""
+        acquire = self.services.acquire
+        if first_leg and self.services.acquire_first_leg is not None:
+            acquire = self.services.acquire_first_leg
         try:
-            acq = self.services.acquire(frame.image, targets or (step["pick"], step["place"]), method)
+            acq = acquire(frame.image, targets or (step["pick"], step["place"]), method)
         except UserError as exc:
             raise self._step_abort(step, f"{what}: {exc}")
         parts = self._robot_parts(acq, ctx)
@@ -1394,7 +1398,7 @@ class CellController:
         decides again on the full acquisition, whose refusals abort the step."""
         pick_label, place_label = step["pick"], step["place"]
         targets = (pick_label,) if staged else (pick_label, place_label)
-        acq, parts = self._see(frame, step, method, ctx, "acquire", targets, quiet=staged)
+        acq, parts = self._see(frame, step, method, ctx, "acquire", targets, quiet=staged, first_leg=staged)
         clock.mark("acquire")
         try:
             a = find_part(parts, pick_label, "pick", ctx)
@@ -1426,12 +1430,16 @@ class CellController:
     def _plan_rest(self, d: "_Decision", frame: Frame, step: dict, method: str, ctx: CycleContext) -> "_Rest":
         """On the planner thread, while the robot goes home -> pick: when the decision took B by its
         contour, acquire the same frame with A and B in full, the place from that B; then the rest
-        of the plan. A must come out where the first acquisition put it (the first leg ends there)."""
+        of the plan. A must come out where the first acquisition put it (the first leg ends there),
+        labelled A by the full recognition (the first may have labelled it by its contour)."""
         if not d.refine:
             return _Rest(d.rest(None), d.scene)
         acq = self.services.acquire(frame.image, (step["pick"], step["place"]), method)
         parts = self._robot_parts(acq, ctx)
-        a = find_part(parts, step["pick"], "pick", ctx)
+        try:
+            a = find_part(parts, step["pick"], "pick", ctx, near=(d.pick.x, d.pick.y))
+        except StepError as exc:
+            raise UserError(f"the full acquisition does not confirm the first leg's: {exc}") from None
         b = find_part(parts, step["place"], "place", ctx, exclude=a)
         moved_mm = math.hypot(a.x - d.pick.x, a.y - d.pick.y)
         turned = abs((a.yaw_deg - d.pick.yaw_deg + 180.0) % 360.0 - 180.0)

@@ -128,8 +128,9 @@ def robot_parts(acq: dict, cal: Calibration, heights: Mapping[str, float],
 
 
 def find_part(parts: Sequence[RobotPart], label: str, role: str, ctx: CycleContext | None = None,
-              exclude: RobotPart | None = None) -> RobotPart:
-    """The best-scoring region labelled ``label`` (or a stack topped by it); StepError if none."""
+              exclude: RobotPart | None = None, near: tuple[float, float] | None = None) -> RobotPart:
+    """The best-scoring region labelled ``label`` (or a stack topped by it); StepError if none.
+    ``near`` (x, y mm): the one nearest that point instead (the same part found again)."""
     cands = [p for p in parts if p.label == label and p is not exclude]
     if not cands and ctx is not None:  # the label may be on top of a stack seen as another part
         for s in ctx.stacks:
@@ -139,6 +140,8 @@ def find_part(parts: Sequence[RobotPart], label: str, role: str, ctx: CycleConte
                 cands += near
     if not cands:
         raise StepError(f"{role} part '{label}' is not in the image")
+    if near is not None:
+        return min(cands, key=lambda p: math.hypot(p.x - near[0], p.y - near[1]))
     return max(cands, key=lambda p: p.score)
 
 

@@ -18,6 +18,10 @@ Shapes:
   scene given (the same home and pick; B and the obstacles as measured in full) or the first
   one (UserError when it has no valid plan). The cell starts ``first`` and plans the rest
   while the robot moves.
+- ``acquire_first_leg(image, (pick,), method) -> dict`` (optional): the staged decision's
+  acquisition for A alone, as ``acquire`` except that A, when no other library part shares its
+  contour, may be labelled by its contour (flag contour_only; fused recognition's appearance
+  model not run on it): the cell confirms it by the full acquisition during the first leg.
 - ``acquire`` may be called from two threads (the cell's worker and its planner): one at a time.
 - ``fk(q4_deg) -> (x, y, z, yaw_deg)`` (NaNs when not closing); ``ik(x, y, z, yaw_deg) -> q4_deg``
   (NaNs when unreachable).
@@ -82,6 +86,7 @@ class Services:
     #: label -> where the chuck grips, in the part's reference frame (mm; x right, y down)
     grip_offsets: Mapping[str, tuple[float, float]] = field(default_factory=dict)
     plan_pick_place_staged: Callable[[dict], tuple[Motion, Callable[[], Motion]]] | None = None
+    acquire_first_leg: Callable[[np.ndarray, tuple[str, ...], str], dict] | None = None
 
 
 def motion_from_plan(plan: Any, period_s: float) -> Motion:
@@ -139,16 +144,20 @@ def default_services(config: CellFileConfig, methods: tuple[str, ...] = ()) -> S
                 acquirers[method] = Acquirer(library, method, cell.pose)
             return acquirers[method]
 
-    def acquire(image: np.ndarray, targets: tuple[str, ...], method: str) -> dict:
+    def acquire(image: np.ndarray, targets: tuple[str, ...], method: str, defer_unique: bool = False) -> dict:
         check_targets(targets, library)
         # focus: only A and B need a pose and (fused) their appearance; the rest are obstacles
         with acquiring:  # an Acquirer's recogniser keeps per-call state
-            acq = acquirer(method)(image[..., 1] if image.ndim == 3 else image, "frame", focus=targets)
+            acq = acquirer(method)(image[..., 1] if image.ndim == 3 else image, "frame", focus=targets,
+                                   defer_unique=defer_unique)
         last["acq"] = acq
         out = acq.to_json("frame")
         for part in out["parts"]:
             part["role"] = "target" if part["label"] is not None and part["label"] in targets else "obstacle"
         return out
+
+    def acquire_first_leg(image: np.ndarray, targets: tuple[str, ...], method: str) -> dict:
+        return acquire(image, targets, method, defer_unique=True)
 
     def plan_pick_place(scene: dict) -> Motion:
         plan = planner().pick_place(planning.Scene.from_json(scene), interp=cell.interp,
@@ -190,7 +199,7 @@ def default_services(config: CellFileConfig, methods: tuple[str, ...] = ()) -> S
     grips = {p.name: (float(p.grip_offset_mm[0]), float(p.grip_offset_mm[1])) for p in library.parts}
     return Services(acquire=acquire, plan_pick_place=plan_pick_place, plan_move=plan_move, fk=fk,
                     ik=ik, part_heights=heights, overlay=overlay, grip_offsets=grips,
-                    plan_pick_place_staged=plan_pick_place_staged)
+                    plan_pick_place_staged=plan_pick_place_staged, acquire_first_leg=acquire_first_leg)
 
 
 def _warm_up(acquirer: Any, library: Any) -> None:

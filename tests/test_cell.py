@@ -417,6 +417,48 @@ def test_a_staged_decision_whose_full_acquisition_moves_a_goes_back_and_aborts(t
         ctl.shutdown()
 
 
+def test_a_first_leg_towards_a_taken_by_its_contour_goes_back_when_the_full_acquisition_denies_a(tmp_path):
+    """The staged decision acquires by Services.acquire_first_leg (A may be labelled by its
+    contour there); when the full acquisition of the same frame, during the first leg, labels
+    that region otherwise, the robot comes back along home -> pick and nothing is gripped."""
+    import dataclasses
+
+    world = cf.World({"a": (-300.0, 100.0, 10.0), "b": (300.0, -100.0, 40.0)})
+    fake = cf.fake_services(world)
+    calls = []
+
+    def first_leg(image, targets, method):
+        calls.append(("first_leg", tuple(targets), threading.current_thread().name))
+        out = fake.acquire(image, targets, method)
+        out["parts"] = [{**p, "flags": ["contour_only"], "candidates": ["a"]} if p["label"] == "a" else p
+                        for p in out["parts"]]
+        return out
+
+    def acquire(image, targets, method):
+        calls.append(("acquire", tuple(targets), threading.current_thread().name))
+        out = fake.acquire(image, targets, method)
+        if threading.current_thread().name == "cell-planner":  # the appearance says: not A
+            out["parts"] = [{**p, "label": None, "score": 0.0} if p["label"] == "a" else p for p in out["parts"]]
+        return out
+
+    ctl = CellController(_config(), cf.fake_backend(world), Store(tmp_path / "s.db"),
+                         services=dataclasses.replace(fake, acquire=acquire, acquire_first_leg=first_leg))
+    try:
+        ctl.calibrate(cf.identity_calibration_rows())
+        ctl.power_on()
+        home = [a.position_deg for a in ctl.backend.bus.read().axes]
+        ctl.start(cycles=1)
+        assert ctl.wait(30) is CellState.IDLE, ctl.status()
+        assert calls == [("first_leg", ("a",), "cell-worker"), ("acquire", ("a", "b"), "cell-planner")]
+        assert ctl.backend.bus.streamed_rows > 0
+        assert [a.position_deg for a in ctl.backend.bus.read().axes] == pytest.approx(home, abs=1e-6)
+        assert ctl.backend.chuck.commanded == "none" and world.held is None
+        assert "does not confirm" in ctl.status()["last_error"]
+        assert world.parts["a"]["x"] == pytest.approx(-300.0)
+    finally:
+        ctl.shutdown()
+
+
 def _paused_cell(cell):
     """A cell paused in the middle of its first motion."""
     ctl = cell()

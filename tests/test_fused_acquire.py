@@ -178,6 +178,39 @@ def test_focus_decides_the_focus_parts_in_full_and_the_rest_by_contour(setup):
     assert p.role == "obstacle" and p.angle_deg is None
 
 
+def test_defer_unique_labels_a_focus_part_with_a_contour_of_its_own_by_that_contour(setup, monkeypatch):
+    """The cell's first leg (focus=(A,), defer_unique): A, whose contour no other library part
+    shares, is labelled by its contour (no appearance features computed at all) and posed as in
+    full; a focus part with a look-alike is still decided by its appearance."""
+    from controller.vision import features
+    from controller.vision.pipeline import Acquirer
+
+    root, lib_dir, scene = setup
+    seen = []
+    real = features.features_of
+    monkeypatch.setattr(features, "features_of", lambda gray, views, **kw: seen.append(len(views)) or
+                        real(gray, views, **kw))
+    acquirer = Acquirer(load_library(lib_dir), "fused", model=root / "model.npz")
+    full = {p.label: p for p in acquirer(scene.image, focus=("wedge",)).parts}
+    seen.clear()
+    deferred = {p.label: p for p in acquirer(scene.image, focus=("wedge",), defer_unique=True).parts}
+    assert seen == []  # the wedge's region was the only one the appearance model would have seen
+    f, p = full["wedge"], deferred["wedge"]
+    assert "contour_only" not in f.flags and f.candidates == ()
+    assert "contour_only" in p.flags and p.candidates == ("wedge",)
+    assert (p.centroid_px, p.angle_deg, p.flipped, p.scale) == (f.centroid_px, f.angle_deg, f.flipped, f.scale)
+    assert p.angle_deg is not None
+    # a look-alike: tab_knurl shares its contour with tab_anodised, so the appearance decides
+    full = acquirer(scene.image, focus=("tab_knurl",))
+    seen.clear()
+    deferred = acquirer(scene.image, focus=("tab_knurl",), defer_unique=True)
+    assert seen and seen[0] >= 2
+    for f, p in zip(full.parts, deferred.parts):
+        assert (p.label, p.flags, p.centroid_px, p.angle_deg) == (f.label, f.flags, f.centroid_px, f.angle_deg)
+    (knurl,) = [p for p in deferred.parts if p.label == "tab_knurl"]
+    assert "contour_only" not in knurl.flags and knurl.angle_deg is not None
+
+
 def test_a_contour_only_obstacle_stands_as_tall_as_its_tallest_look_alike():
     from controller.calibration import Calibration
     from controller.cycle import robot_parts

@@ -1,5 +1,5 @@
 """The cell's staged decision on the real vision and planner (the simulated cell's workspace):
-acquire A alone (B by its contour), plan home -> pick; then, as the planner thread does, acquire
+acquire A alone (B by its contour; A too when no other part shares its contour), plan home -> pick; then, as the planner thread does, acquire
 A and B in full and plan the rest on that B. It must come out exactly as the unstaged decision."""
 from pathlib import Path
 
@@ -46,8 +46,12 @@ def test_the_staged_decision_is_the_unstaged_one(sim):
         ref_scene, _, _ = _scene(cfg, svc, cal, svc.acquire(image, both, method), step)
         ref = svc.plan_pick_place(ref_scene)
 
-        first_acq = svc.acquire(image, (step.pick,), method)
+        first_acq = svc.acquire_first_leg(image, (step.pick,), method)
         scene1, a, b1 = _scene(cfg, svc, cal, first_acq, step)
+        # the default library has no look-alike of either step's A: labelled by its contour, posed in full
+        a_json = next(p for p in first_acq["parts"] if p["label"] == step.pick)
+        assert a_json["flags"] == ["contour_only"] and a_json["candidates"] == [step.pick]
+        assert a_json["angle_deg"] is not None
         first, rest = svc.plan_pick_place_staged(scene1)
         assert [s["name"] for s in first.segments] == ["home->pick"] and not first.grip.any()
         full_scene, a2, b = _scene(cfg, svc, cal, svc.acquire(image, both, method), step, pick=a)

@@ -69,9 +69,9 @@ def test_services_warm_each_acquirer_up_before_the_first_step(monkeypatch):
     calls = []
     real = pipeline.Acquirer.__call__
 
-    def spy(self, image, name="image", focus=None):
+    def spy(self, image, name="image", focus=None, **kw):
         calls.append((self.method, name, focus))
-        return real(self, image, name, focus=focus)
+        return real(self, image, name, focus=focus, **kw)
 
     monkeypatch.setattr(pipeline.Acquirer, "__call__", spy)
     services = default_services(parse_config({"cell": {"method": "fd"}}))

@@ -129,6 +129,10 @@ def make_batch_recogniser(library, *, model=None, **_options):
     cost) and the SVM only for the regions whose contour shortlist holds a focus part; every
     other region gets a contour-only answer: None when FD vetoes it (as here anyway), else the
     FD-nearest part with its shortlist as ``candidates`` and FD's own score and distances.
+    ``defer_unique`` (with ``focus``): a region whose shortlist holds one part alone, a focus
+    part, gets that contour-only answer too (candidates: that part) and no appearance features:
+    for a caller that confirms it by a full acquisition before acting on it (the cell's staged
+    decision: the robot moves towards A while the full one runs; ~1.5 ms of the window).
     """
     from controller.errors import UserError
     from controller.vision.fd import FD_REJECT_DISTANCE, fd_distance_matrix
@@ -164,7 +168,8 @@ def make_batch_recogniser(library, *, model=None, **_options):
                 d[i] = row
         return d
 
-    def recognise_all(regions, gray: np.ndarray, focus: "tuple[str, ...] | None" = None) -> list[Recognition]:
+    def recognise_all(regions, gray: np.ndarray, focus: "tuple[str, ...] | None" = None,
+                      defer_unique: bool = False) -> list[Recognition]:
         d = distances(regions)
         touching = np.array(["touching_parts" in r.flags for r in regions], dtype=bool)
         rejected = touching | (d.min(axis=1) > veto)
@@ -174,6 +179,8 @@ def make_batch_recogniser(library, *, model=None, **_options):
             shortlist = contour_shortlist(d)
             wanted = [names.index(n) for n in focus if n in names]
             full &= ~rejected & shortlist[:, wanted].any(axis=1)
+            if defer_unique:  # a focus part's own contour: no look-alike for the appearance to rule out
+                full &= shortlist.sum(axis=1) > 1
         p = np.zeros((len(regions), len(names)))
         seen = np.flatnonzero(full)
         if seen.size:

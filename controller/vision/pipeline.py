@@ -17,7 +17,10 @@ apart; an obstacle's height should be the tallest of them); those regions
 are not measured to sub-pixel precision either (preprocess.coarse_region:
 centroid and radius from the binary mask, within about half a pixel). Focus
 parts are labelled and posed as without focus; other labelled regions have
-no pose (angle_deg, scale None). ``options`` go to the recogniser's
+no pose (angle_deg, scale None). ``defer_unique=True`` (with focus, method fused): a focus
+part whose contour no other library part shares is labelled by its contour alone too (flag
+"contour_only", candidates: itself), for a caller that confirms it by a full acquisition
+before acting on it (the cell's first leg). ``options`` go to the recogniser's
 ``make_recogniser`` (e.g. ``model`` = an SVM model path for svm/fused).
 
 A region becomes an unknown obstacle (label None, no pose) when the
@@ -152,15 +155,17 @@ class Acquirer:
             flags.append("contour_only")
         return rec.label, float(rec.score), flags
 
-    def __call__(self, image: np.ndarray, name: str = "image", focus: Sequence[str] | None = None) -> Acquisition:
+    def __call__(self, image: np.ndarray, name: str = "image", focus: Sequence[str] | None = None,
+                 defer_unique: bool = False) -> Acquisition:
         """Acquire a gray image; ``focus``: part names that need a pose (the others: label and
-        cylinder only; see the module docstring)."""
+        cylinder only); ``defer_unique``: see the module docstring."""
         t0 = time.perf_counter()
         gray = check_image(image, name)
         if focus is not None and getattr(self._recognise_all, "focusable", False):
             # only regions that could be a focus part are measured to sub-pixel precision
             regions = segment(gray, name=name, precise=self._recognise_all.precise_for(tuple(focus)))
-            recs = self._recognise_all(regions, gray, focus=tuple(focus))
+            deferred = {"defer_unique": True} if defer_unique else {}
+            recs = self._recognise_all(regions, gray, focus=tuple(focus), **deferred)
         else:
             regions = segment(gray, name=name)
             recs = self._recognise_all(regions, gray)
