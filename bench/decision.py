@@ -8,7 +8,8 @@
 Renders the default simulated cell's workspace (config/sim.toml, the world as it starts),
 calibrates as ``deltacell run --sim`` does (nine simulated teach points, no noise), and for
 each task step (pick A, place on B) runs what the cell worker runs between the capture and
-the first setpoint: ``Services.acquire`` focused on A (B by its contour), robot-frame parts +
+the first setpoint: ``Services.acquire_first_leg`` focused on A (B by its contour; A too where
+no other library part shares it), robot-frame parts +
 the scene, ``Services.plan_pick_place_staged`` (home -> pick) and the resampling to the bus
 period; then, as phases after the motion started ("later: ..."), what the cell's planner
 thread does meanwhile: the acquisition of A and B in full and the rest of the plan.
@@ -96,7 +97,10 @@ def main() -> int:
                                clearance_mm=cell.clearance_mm), a
 
         def do_acquire() -> None:
-            state["acq"] = svc.acquire(image, targets if args.unstaged else targets[:1], method)
+            if args.unstaged:
+                state["acq"] = svc.acquire(image, targets, method)
+            else:  # as the cell's first leg: A by its contour where no other part shares it
+                state["acq"] = svc.acquire_first_leg(image, targets[:1], method)
 
         def do_scene() -> None:
             state["scene"], state["pick"] = scene_of(state["acq"])
