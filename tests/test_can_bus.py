@@ -218,3 +218,66 @@ def test_other_interfaces_keep_python_cans_notifier():
         assert isinstance(network.notifier, can.Notifier)
     finally:
         network.disconnect()
+
+
+def _odd_frames() -> list[can.Message]:
+    return [*frames(5), can.Message(arbitration_id=0x1ABCDEF, data=b"\x01", is_extended_id=True),
+            can.Message(arbitration_id=0x701, is_remote_frame=True, dlc=1, is_extended_id=False),
+            can.Message(arbitration_id=0x80, data=b"", is_extended_id=False, channel="can0", timestamp=12.5),
+            can.Message(arbitration_id=0x123, data=bytes(range(64)), is_fd=True, bitrate_switch=True,
+                        error_state_indicator=True, is_extended_id=False),
+            can.Message(is_error_frame=True)]
+
+
+def test_frames_are_packed_byte_for_byte_as_python_can_packs_them(group):
+    from can.interfaces.udp_multicast.utils import pack_message
+
+    bus = MulticastCanBus(*group)
+    try:
+        for msg in _odd_frames():
+            assert bus.pack(msg) == pack_message(msg)
+        # each sending thread packs with a Packer of its own: the same bytes from several at once
+        expected = [pack_message(m) for m in _odd_frames()]
+        results, go = [], threading.Barrier(4)
+
+        def pack_many():
+            go.wait()
+            results.append(all([bus.pack(m) for m in _odd_frames()] == expected for _ in range(200)))
+
+        threads = [threading.Thread(target=pack_many) for _ in range(4)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+        assert results == [True] * 4
+    finally:
+        bus.shutdown()
+
+
+def test_sending_a_frame_takes_no_large_buffer(group):
+    """msgpack.packb (python-can's pack_message) takes a 256 KiB buffer per frame; at thousands
+    of frames a second, with malloc serving that from mmap under mlockall, the bus loop took the
+    whole CPU (a heartbeat fault at the first cycle whenever MALLOC_TRIM_THRESHOLD_ was set)."""
+    import tracemalloc
+
+    from can.interfaces.udp_multicast.utils import pack_message
+
+    bus = MulticastCanBus(*group)
+    try:
+        sent = frames(50)
+        bus.send(sent[0])  # this thread's Packer made
+        tracemalloc.start()
+        try:
+            for msg in sent:
+                bus.send(msg)
+            ours = tracemalloc.get_traced_memory()[1]
+            tracemalloc.reset_peak()
+            for msg in sent:
+                pack_message(msg)
+            theirs = tracemalloc.get_traced_memory()[1]
+        finally:
+            tracemalloc.stop()
+        assert theirs >= 256 * 1024  # (the probe sees the buffer packb takes)
+        assert ours < 16 * 1024
+    finally:
+        bus.shutdown()

@@ -23,7 +23,6 @@ from typing import NamedTuple
 
 import can
 import canopen
-from can.interfaces.udp_multicast.utils import pack_message
 
 try:
     import msgpack
@@ -39,6 +38,13 @@ MAX_DATAGRAM = 4096
 #: datagrams read per wake-up at most (the rest wait for the next call, in order)
 MAX_BATCH = 256
 SO_ATTACH_FILTER = 26  # Linux <asm-generic/socket.h>
+#: a sending thread's msgpack buffer (bytes; a frame packs to ~150, the Packer grows it if need be).
+#: msgpack.packb, which python-can's pack_message calls, makes a Packer per frame with a 256 KiB
+#: buffer: a 256 KiB malloc and free per frame sent, thousands a second; where malloc serves that
+#: from mmap (its threshold fixed, e.g. by MALLOC_TRIM_THRESHOLD_ in the environment) under
+#: mlockall each one also faulted 64 pages in: the bus loop then took the whole CPU and the
+#: drives' heartbeats went unheard (measured: a heartbeat fault at the first cycle, every run)
+PACK_BUFFER_BYTES = 1024
 
 
 class Frame(NamedTuple):
@@ -108,6 +114,7 @@ class MulticastCanBus(can.BusABC):
             raise
         self._poll = select.poll()
         self._poll.register(self._rx.fileno(), select.POLLIN)
+        self._packers = threading.local()  # one msgpack Packer per sending thread (not thread-safe)
         self._pending: collections.deque[can.Message] = collections.deque()
         self._can_protocol = can.CanProtocol.CAN_FD
         self.own_dropped = 0  # own datagrams that reached this process (none with the kernel filter)
@@ -127,9 +134,21 @@ class MulticastCanBus(can.BusABC):
             return False
 
     # ------------------------------------------------------------------ send
+    def pack(self, msg: can.Message) -> bytes:
+        """``msg`` in python-can's udp_multicast wire format (the bytes of its ``pack_message``),
+        by this thread's reusable Packer."""
+        packer = getattr(self._packers, "packer", None)
+        if packer is None:
+            packer = self._packers.packer = msgpack.Packer(use_bin_type=True, buf_size=PACK_BUFFER_BYTES)
+        return packer.pack({"timestamp": msg.timestamp, "arbitration_id": msg.arbitration_id,
+                            "is_extended_id": msg.is_extended_id, "is_remote_frame": msg.is_remote_frame,
+                            "is_error_frame": msg.is_error_frame, "channel": msg.channel, "dlc": msg.dlc,
+                            "data": msg.data, "is_fd": msg.is_fd, "bitrate_switch": msg.bitrate_switch,
+                            "error_state_indicator": msg.error_state_indicator})
+
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
         try:
-            self._tx.sendto(pack_message(msg), self._destination)
+            self._tx.sendto(self.pack(msg), self._destination)
         except OSError as exc:
             raise can.CanOperationError(f"failed to send via socket: {exc}") from exc
 
