@@ -1496,11 +1496,12 @@ def build_cell(config: CellFileConfig, store, *, sim: bool, config_path: Path | 
     it, glibc's malloc arenas are bounded (controller.malloc_arenas: the threads the process
     keeps starting fragmented one arena each and grew its RSS)."""
     from controller.backend import build_backend
-    from controller.malloc_arenas import fix_mmap_threshold, limit_malloc_arenas
+    from controller.malloc_arenas import fix_mmap_threshold, fix_trim_threshold, limit_malloc_arenas
     from controller.services import default_services
 
     limit_malloc_arenas()
     fix_mmap_threshold()
+    fix_trim_threshold()
     services = default_services(config, methods)
     backend = build_backend(config, sim=sim)
     try:

@@ -1,6 +1,6 @@
 """glibc malloc settings for the controller's long-running process: Python's small objects on
-glibc malloc instead of pymalloc, a bound on malloc's arenas, a fixed mmap threshold, and
-trimming free pages after each cycle (the soak's memory target).
+glibc malloc instead of pymalloc, a bound on malloc's arenas, fixed mmap and trim thresholds,
+and trimming free pages after each cycle (the soak's memory target).
 
 pymalloc keeps each 1 MiB arena until every object in it is freed, and hands no page of it
 back meanwhile: over the soak its arenas grew by one every ~40 cycles while its live blocks
@@ -41,6 +41,13 @@ ARENAS = 2
 #: 22.1/18.7/19.2 against 18.1/16.6/18.1 ms at 4 MiB); the cycle-end trim hands their pages back
 _M_MMAP_THRESHOLD = -3
 MMAP_THRESHOLD = 4 * 1024 * 1024
+#: mallopt's M_TRIM_THRESHOLD, and the controller's fixed value (bytes). Fixing the mmap threshold
+#: leaves glibc's trim threshold at its 128 KiB default: every free that left that much at the top
+#: of a heap handed it back, and the next acquisition faulted it in again (in the cell 115-185
+#: page faults per acquisition, on every step, measured with getrusage; 0 on a cycle's second step
+#: at 32 MiB). The cycle-end trim (trim_free_memory) still hands the free pages back.
+_M_TRIM_THRESHOLD = -1
+TRIM_THRESHOLD = 32 * 1024 * 1024
 
 
 @functools.lru_cache(maxsize=1)
@@ -88,6 +95,15 @@ def fix_mmap_threshold(n_bytes: int = MMAP_THRESHOLD) -> bool:
     if n_bytes < 0:
         raise ValueError(f"mmap threshold: need >= 0 bytes, got {n_bytes}")
     return _mallopt(_M_MMAP_THRESHOLD, n_bytes, "MALLOC_MMAP_THRESHOLD_")
+
+
+def fix_trim_threshold(n_bytes: int = TRIM_THRESHOLD) -> bool:
+    """Keep up to ``n_bytes`` free at the top of a heap instead of handing them back at each free
+    (see TRIM_THRESHOLD). False when not done: no glibc, or MALLOC_TRIM_THRESHOLD_ is set (the
+    operator's setting wins)."""
+    if n_bytes < 0:
+        raise ValueError(f"trim threshold: need >= 0 bytes, got {n_bytes}")
+    return _mallopt(_M_TRIM_THRESHOLD, n_bytes, "MALLOC_TRIM_THRESHOLD_")
 
 
 def _mallopt(option: int, value: int, env: str) -> bool:

@@ -125,6 +125,50 @@ def test_a_fixed_mmap_threshold_keeps_large_blocks_off_the_heap():
     assert probe("default") == ["False", "0"]  # without: the risen threshold put it on the heap
 
 
+# with the mmap threshold fixed (as the controller fixes it), a 2 MB block freed at the top of the
+# heap is handed back at the default 128 KiB trim threshold: the next one faults its pages in
+# again; with the trim threshold fixed too it stays, and the next one faults none
+TRIM_THRESHOLD_PROBE = r"""
+import ctypes, resource, sys
+from controller.malloc_arenas import fix_mmap_threshold, fix_trim_threshold
+libc = ctypes.CDLL(None)
+libc.malloc.restype, libc.free.argtypes = ctypes.c_void_p, (ctypes.c_void_p,)
+fix_mmap_threshold()
+fixed = sys.argv[1] == "fix" and fix_trim_threshold()
+faults = []
+for _ in range(3):
+    f0 = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+    b = libc.malloc(2 << 20)
+    ctypes.memset(b, 1, 2 << 20)
+    faults.append(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - f0)
+    libc.free(b)
+print(fixed, faults[-1])
+"""
+
+
+@pytest.mark.skipif(platform.libc_ver()[0] != "glibc", reason="glibc malloc only")
+def test_a_fixed_trim_threshold_keeps_the_freed_top_of_the_heap():
+    env = {k: v for k, v in os.environ.items() if k not in ("MALLOC_TRIM_THRESHOLD_", "MALLOC_MMAP_THRESHOLD_")}
+    env["PYTHONPATH"] = str(ROOT)
+
+    def probe(mode):
+        out = subprocess.run([sys.executable, "-c", TRIM_THRESHOLD_PROBE, mode], capture_output=True, text=True,
+                             env=env, timeout=60, check=True).stdout.split()
+        return out[0], int(out[1])
+
+    fixed, faults = probe("fix")
+    assert fixed == "True" and faults < 50  # the 512 pages of the block were still there
+    fixed, faults = probe("default")
+    assert fixed == "False" and faults >= 400  # handed back at the free, faulted in again
+
+
+def test_the_operator_trim_threshold_wins(monkeypatch):
+    from controller.malloc_arenas import fix_trim_threshold
+
+    monkeypatch.setenv("MALLOC_TRIM_THRESHOLD_", "65536")
+    assert fix_trim_threshold() is False
+
+
 def test_the_operator_mmap_threshold_wins(monkeypatch):
     from controller.malloc_arenas import fix_mmap_threshold
 
