@@ -90,7 +90,8 @@ def fix_mmap_threshold(n_bytes: int = MMAP_THRESHOLD) -> bool:
     mmapped block freed (up to 32 MB), so after a cycle frees its first images and paths,
     the next ones of that size go to the heap, between long-lived blocks, and leave holes
     the heap keeps (the soak's RSS crept while malloc's free bytes grew). A fixed threshold
-    also fixes the trim threshold. False when not done: no glibc, or MALLOC_MMAP_THRESHOLD_
+    also stops the trim threshold's rise: it stays at 128 KiB unless fixed too
+    (``fix_trim_threshold``). False when not done: no glibc, or MALLOC_MMAP_THRESHOLD_
     is set (the operator's setting wins)."""
     if n_bytes < 0:
         raise ValueError(f"mmap threshold: need >= 0 bytes, got {n_bytes}")
