@@ -386,6 +386,20 @@ def test_a_staged_decision_that_cannot_find_b_by_its_contour_decides_on_the_full
         ctl.shutdown()
 
 
+def _cycle_goes_back_along_home_to_pick(ctl, world, reason: str) -> None:
+    """Calibrate, power on and run one cycle: the robot moved, came back to where it began, the
+    chuck never acted, and the step aborted for ``reason``."""
+    ctl.calibrate(cf.identity_calibration_rows())
+    ctl.power_on()
+    home = [a.position_deg for a in ctl.backend.bus.read().axes]
+    ctl.start(cycles=1)
+    assert ctl.wait(30) is CellState.IDLE, ctl.status()
+    assert ctl.backend.bus.streamed_rows > 0
+    assert [a.position_deg for a in ctl.backend.bus.read().axes] == pytest.approx(home, abs=1e-6)
+    assert ctl.backend.chuck.commanded == "none" and world.held is None
+    assert reason in ctl.status()["last_error"]
+
+
 def test_a_staged_decision_whose_full_acquisition_moves_a_goes_back_and_aborts(tmp_path):
     """The first leg ends where the staged acquisition put A; when the full acquisition of the
     same frame puts A elsewhere the robot comes back along home -> pick, nothing gripped."""
@@ -404,15 +418,7 @@ def test_a_staged_decision_whose_full_acquisition_moves_a_goes_back_and_aborts(t
     ctl = CellController(_config(), cf.fake_backend(world), Store(tmp_path / "s.db"),
                          services=dataclasses.replace(fake, acquire=acquire))
     try:
-        ctl.calibrate(cf.identity_calibration_rows())
-        ctl.power_on()
-        home = [a.position_deg for a in ctl.backend.bus.read().axes]
-        ctl.start(cycles=1)
-        assert ctl.wait(30) is CellState.IDLE, ctl.status()
-        assert ctl.backend.bus.streamed_rows > 0
-        assert [a.position_deg for a in ctl.backend.bus.read().axes] == pytest.approx(home, abs=1e-6)
-        assert ctl.backend.chuck.commanded == "none" and world.held is None
-        assert "off the first acquisition" in ctl.status()["last_error"]
+        _cycle_goes_back_along_home_to_pick(ctl, world, "off the first acquisition")
     finally:
         ctl.shutdown()
 
@@ -444,16 +450,8 @@ def test_a_first_leg_towards_a_taken_by_its_contour_goes_back_when_the_full_acqu
     ctl = CellController(_config(), cf.fake_backend(world), Store(tmp_path / "s.db"),
                          services=dataclasses.replace(fake, acquire=acquire, acquire_first_leg=first_leg))
     try:
-        ctl.calibrate(cf.identity_calibration_rows())
-        ctl.power_on()
-        home = [a.position_deg for a in ctl.backend.bus.read().axes]
-        ctl.start(cycles=1)
-        assert ctl.wait(30) is CellState.IDLE, ctl.status()
+        _cycle_goes_back_along_home_to_pick(ctl, world, "does not confirm")
         assert calls == [("first_leg", ("a",), "cell-worker"), ("acquire", ("a", "b"), "cell-planner")]
-        assert ctl.backend.bus.streamed_rows > 0
-        assert [a.position_deg for a in ctl.backend.bus.read().axes] == pytest.approx(home, abs=1e-6)
-        assert ctl.backend.chuck.commanded == "none" and world.held is None
-        assert "does not confirm" in ctl.status()["last_error"]
         assert world.parts["a"]["x"] == pytest.approx(-300.0)
     finally:
         ctl.shutdown()
