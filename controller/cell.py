@@ -66,7 +66,7 @@ from controller.cell_states import (BUSY_STATES, LATCHED_STATES, MOTION_STATES, 
 from controller.config import AssemblyStep, CellFileConfig
 from controller.cycle import (CycleContext, RobotPart, StepError, build_scene, find_part, grip_edges,
                               robot_parts, verify_placement)
-from controller.decision_cpu import Reservation, process_tree_threads, reserve as reserve_cpu
+from controller.decision_cpu import Reservation, own_threads, process_tree_threads, reserve as reserve_cpu
 from controller.errors import CellFault, UserError
 from controller.job_thread import JobThread
 from controller.malloc_arenas import trim_free_memory
@@ -92,6 +92,9 @@ _AT_START_DEG = 0.05  # closer than this to a motion's first row: no approach mo
 #: SCHED_FIFO priority of the cycle worker from the capture to the first setpoint streamed (image ->
 #: motion), below every thread of the bus path and of the sim host (drivers.cia402.realtime)
 DECISION_PRIORITY = 10
+#: the process's other threads in that window (from normal scheduling), gathered on the worker's
+#: CPU: ahead of every normal process, below the worker, which preempts them whenever it can run
+OTHER_THREADS_PRIORITY = DECISION_PRIORITY - 1
 _JOG_JOINT_ACC = 200.0  # deg/s^2 for joint and yaw hold-to-run jogs
 _CYCLE_STATES = frozenset({CellState.CAPTURE, CellState.ACQUIRE, CellState.PLAN, CellState.EXECUTE,
                            CellState.GRIP, CellState.RELEASE, CellState.VERIFY})
@@ -161,6 +164,7 @@ class CellController:
         #: controller's child processes kept off the worker's CPU from the capture to the first setpoint
         self.reserve_decision_cpu = config.cell.decision_cpu
         self._tree_threads: list[tuple[int, int]] | None = None
+        self._own_threads: list[tuple[int, int]] = []  # gathered on the decision CPU in the window
         self._decision_cpu: Reservation | None = None
         self._holding = threading.Event()  # the chuck holds a part (vacuum must stay up)
         #: called with (Motion, scene dict) for every plan made (run --plots, benches)
@@ -1235,19 +1239,24 @@ class CellController:
         window the worker also runs under SCHED_FIFO at DECISION_PRIORITY (where permitted):
         ahead of every normal process, behind the bus path, so image -> motion does not wait
         for the machine's other work. The process's other threads at normal priority (the
-        monitor, the chuck poller, API threads) run at DECISION_PRIORITY in the window too:
+        monitor, the chuck poller, API threads) run at OTHER_THREADS_PRIORITY in the window:
         the worker waits whenever one of them holds the GIL or the bus client's call lock (the
         monitor's bus.read()), and one preempted by a normal process while holding it kept the
-        worker waiting for ms (bench/cell.py: 'slept')."""
+        worker waiting for ms (bench/cell.py: 'slept'). With the decision CPU reserved they are
+        gathered on it (controller.decision_cpu): they run while the worker blocks, and the
+        worker, above them, takes the CPU back as soon as it can run."""
         self._gc_held = gc.isenabled()
         gc.disable()
         if promote_current_thread(DECISION_PRIORITY):
             self._promoted = threading.get_ident()
-            self._promoted_others = promote_other_threads(DECISION_PRIORITY)
+            self._promoted_others = promote_other_threads(OTHER_THREADS_PRIORITY)
         # reserved in _step just before the capture: the syscalls (~0.5 ms, 3 per thread) were on
         # image -> motion when made after it. (The sim camera's render worker then renders on the
         # other CPU: before the frame's timestamp, a real camera's exposure)
         self._tree_threads = process_tree_threads(own=False) if self.reserve_decision_cpu else None
+        # gathered only under real-time scheduling: at normal priority the worker could not
+        # preempt them on the shared CPU
+        self._own_threads = own_threads() if self._tree_threads is not None and self._promoted is not None else []
         try:
             return self._step(step, method, ctx)
         finally:
@@ -1265,7 +1274,7 @@ class CellController:
         if self._promoted is not None and self._promoted == threading.get_ident():
             self._promoted = None
             demote_current_thread()
-            demote_threads(self._promoted_others, DECISION_PRIORITY)
+            demote_threads(self._promoted_others, OTHER_THREADS_PRIORITY)
             self._promoted_others = []
 
     def _step(self, step: dict, method: str, ctx: CycleContext) -> dict:
@@ -1277,8 +1286,8 @@ class CellController:
         self._read_devices()
         q_start = self._joints.copy()
         if self._tree_threads is not None:
-            self._decision_cpu = reserve_cpu(threads=self._tree_threads)
-            self._tree_threads = None
+            self._decision_cpu = reserve_cpu(threads=self._tree_threads, gather=self._own_threads)
+            self._tree_threads, self._own_threads = None, []
         frame = self._capture()
         clock = _StepClock(frame.timestamp_s)
         self._checkpoint(Event.CAPTURED, step)

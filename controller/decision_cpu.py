@@ -6,12 +6,17 @@ at SCHED_FIFO 10 beside an idle daemon): the bus process and the sim host wake t
 times a second, each wake-up preempts the worker and spoils its caches. With the cell's
 processes kept on the other CPU the path is back at its own cost.
 
-``reserve(cpu, threads)`` pins the calling thread to ``cpu`` and keeps the listed threads off
-it, each one's own affinity saved; ``Reservation.release()`` restores them. The cell lists its
-child processes' threads (``process_tree_threads(own=False)``: the bus process; on the sim cell
-the cell host and its render worker), not its own: one of its own holding the GIL on the other
-CPU, preempted there by the children's real-time threads, kept the worker waiting for it. A
-thread that starts or a process that is spawned meanwhile is not moved. Affinity needs no
+``reserve(cpu, threads, gather)`` pins the calling thread to ``cpu``, keeps the listed threads
+off it and pins the ``gather`` ones onto it, each one's own affinity saved;
+``Reservation.release()`` restores them. The cell keeps its child processes' threads off
+(``process_tree_threads(own=False)``: the bus process; on the sim cell the cell host and its
+render worker) and gathers its own other threads onto the CPU, below the worker's priority:
+they then run only while the worker blocks, and one that holds the GIL when the worker wakes
+is preempted by it and hands the GIL over within the switch interval. Left free to run on the
+other CPU, one holding the GIL there was preempted by the children's real-time threads and
+kept the worker waiting (bench/cell.py: the acquire phase slept 0.3-0.5 ms at the median and
+1.3-3.1 ms at p95; gathered, 0.0). A thread that starts or a process that is spawned
+meanwhile is not moved. Affinity needs no
 privilege for one's own processes. With fewer than two CPUs allowed, or where affinity cannot
 be set, the reservation is empty and moves nothing.
 """
@@ -62,6 +67,12 @@ def _children(pid: int, tids: list[int]) -> list[int]:
     return out
 
 
+def own_threads() -> list[tuple[int, int]]:
+    """(pid, native thread id) of this process's threads, the calling one excepted."""
+    pid, me = os.getpid(), threading.get_native_id()
+    return [(pid, tid) for tid in _tids(pid) if tid != me]
+
+
 def process_tree_threads(root: int | None = None, *, own: bool = True) -> list[tuple[int, int]]:
     """(pid, native thread id) of every thread of process ``root`` (default: this one) and of its
     descendants; ``own`` False: of the descendants only."""
@@ -104,12 +115,14 @@ class Reservation:
         self.cpu = self.holder = None
 
 
-def reserve(cpu: int | None = None, threads: list[tuple[int, int]] | None = None) -> Reservation:
+def reserve(cpu: int | None = None, threads: list[tuple[int, int]] | None = None,
+            gather: list[tuple[int, int]] = ()) -> Reservation:
     """Reserve ``cpu`` (default: the one the caller runs on) for the calling thread: it is pinned
-    there and every thread of ``threads`` ((pid, tid) pairs; default: this process tree's,
-    ``process_tree_threads``) is moved off it. A pair whose thread has gone is skipped (its id may
-    name another thread by now). An empty Reservation where that is not possible (fewer than two
-    CPUs, no affinity API, ``cpu`` not allowed here)."""
+    there, every thread of ``threads`` ((pid, tid) pairs; default: this process tree's,
+    ``process_tree_threads``) is moved off it and every thread of ``gather`` is pinned onto it.
+    A pair whose thread has gone is skipped (its id may name another thread by now). An empty
+    Reservation where that is not possible (fewer than two CPUs, no affinity API, ``cpu`` not
+    allowed here)."""
     try:
         me = threading.get_native_id()
         allowed = frozenset(os.sched_getaffinity(0))
@@ -126,6 +139,16 @@ def reserve(cpu: int | None = None, threads: list[tuple[int, int]] | None = None
             before = frozenset(os.sched_getaffinity(tid))
             if cpu in before and len(before) > 1:
                 os.sched_setaffinity(tid, before - {cpu})
+                res.saved[pid, tid] = before
+        except OSError:  # gone meanwhile, or not ours
+            continue
+    for pid, tid in gather:
+        if tid == me or (pid, tid) in res.saved or not _alive(pid, tid):
+            continue
+        try:
+            before = frozenset(os.sched_getaffinity(tid))
+            if before != {cpu} and cpu in before:
+                os.sched_setaffinity(tid, {cpu})
                 res.saved[pid, tid] = before
         except OSError:  # gone meanwhile, or not ours
             continue

@@ -811,15 +811,18 @@ def test_image_to_motion_runs_under_sched_fifo_until_the_motion_starts(tmp_path)
 
 
 @pytest.mark.skipif(not fifo_permitted(), reason="SCHED_FIFO not permitted here")
-def test_the_other_threads_run_at_the_decision_priority_in_the_window(tmp_path):
+def test_the_other_threads_run_just_below_the_worker_in_the_window(tmp_path):
     """While the worker decides (acquire, plan), the process's other normal threads (here the
-    monitor, the chuck poller and a bystander) run at DECISION_PRIORITY too, so one holding the
-    GIL is not held off a core by normal processes; after the motion started they are back to
-    normal scheduling, and a thread already real-time is left as it was."""
+    monitor, the chuck poller and a bystander) run under SCHED_FIFO one below DECISION_PRIORITY,
+    so one holding the GIL is not held off a core by normal processes and the worker preempts
+    it; after the motion started they are back to normal scheduling, and a thread already
+    real-time is left as it was."""
     import os
     import threading
 
-    from controller.cell import DECISION_PRIORITY
+    from controller.cell import DECISION_PRIORITY, OTHER_THREADS_PRIORITY
+
+    assert OTHER_THREADS_PRIORITY == DECISION_PRIORITY - 1
 
     def policy(tid: int) -> tuple[int, int]:
         return os.sched_getscheduler(tid) & ~os.SCHED_RESET_ON_FORK, os.sched_getparam(tid).sched_priority
@@ -846,7 +849,7 @@ def test_the_other_threads_run_at_the_decision_priority_in_the_window(tmp_path):
         seen, _, after = _watched_cycle(tmp_path, others, after=others)
     finally:
         stop.set()
-    raised, rt = (os.SCHED_FIFO, DECISION_PRIORITY), (os.SCHED_FIFO, 5)
+    raised, rt = (os.SCHED_FIFO, OTHER_THREADS_PRIORITY), (os.SCHED_FIFO, 5)
     window = {"cell-monitor": raised, "cell-chuck": raised, "normal": raised, "rt": rt}
     assert seen[:2] == [("acquire", window), ("plan", window)]
     assert seen[2] == ("acquire", {**{n: (os.SCHED_OTHER, 0) for n in window}, "rt": rt})  # the verify
@@ -856,9 +859,10 @@ def test_the_other_threads_run_at_the_decision_priority_in_the_window(tmp_path):
 @pytest.mark.skipif(len(os.sched_getaffinity(0)) < 2, reason="needs two CPUs allowed")
 def test_image_to_motion_has_a_cpu_of_its_own_until_the_motion_starts(tmp_path):
     """From the capture to the first setpoint the worker is pinned to its CPU and a child process's
-    threads are kept off it; the process's own other threads (the monitor, a bystander) are not
-    moved (one holding the GIL must not wait behind the children's real-time threads); after the
-    motion started (the verify acquisition) every one is back on every CPU it had."""
+    threads are kept off it; the process's own other threads (the monitor, a bystander) are
+    gathered on it where the worker runs real-time (one holding the GIL on the other CPU waited
+    there behind the children's real-time threads), else left where they were; after the motion
+    started (the verify acquisition) every one is back on every CPU it had."""
     import subprocess
     import sys
     import threading
@@ -884,7 +888,8 @@ def test_image_to_motion_has_a_cpu_of_its_own_until_the_motion_starts(tmp_path):
     for phase, window in seen[:2]:
         (cpu,) = window["worker"]
         assert window["child"] == everything - {cpu}, (phase, window)
-        assert window["monitor"] == window["bystander"] == everything, (phase, window)
+        own = {cpu} if fifo_permitted() else everything
+        assert window["monitor"] == window["bystander"] == own, (phase, window)
     assert seen[2] == ("acquire", {name: everything for name in ("worker", "monitor", "bystander", "child")})
     assert after == seen[2][1]
 

@@ -137,3 +137,41 @@ def test_a_thread_that_ends_during_the_reservation_is_not_restored():
     proc.wait(10)
     res.release()  # the child's threads have gone: skipped, no error
     assert _affinity(0) == mine and res.saved == {}
+
+
+@needs_two
+def test_gathered_threads_are_pinned_to_the_cpu_and_restored_after():
+    """``gather``: this process's other threads onto the reserved CPU (one kept off it by its own
+    affinity stays where it is), each back where it was at the release; own_threads lists them."""
+    from controller.decision_cpu import own_threads
+
+    stop, ready = threading.Event(), threading.Barrier(3)
+    cpu, other_cpu = ALLOWED[0], ALLOWED[1]
+
+    def run(pin: set[int] | None) -> None:
+        if pin is not None:
+            os.sched_setaffinity(0, pin)
+        ready.wait()
+        stop.wait()
+
+    free = threading.Thread(target=run, args=(None,))
+    elsewhere = threading.Thread(target=run, args=({other_cpu},))
+    free.start()
+    elsewhere.start()
+    ready.wait()
+    try:
+        listed = own_threads()
+        assert (os.getpid(), threading.get_native_id()) not in listed
+        assert {(os.getpid(), free.native_id), (os.getpid(), elsewhere.native_id)} <= set(listed)
+        before = _affinity(free.native_id)
+        res = reserve(cpu, threads=[], gather=listed)
+        assert _affinity(0) == {cpu}
+        assert _affinity(free.native_id) == {cpu}
+        assert _affinity(elsewhere.native_id) == {other_cpu}  # not allowed on the CPU: left alone
+        res.release()
+        assert _affinity(free.native_id) == before
+        assert _affinity(elsewhere.native_id) == {other_cpu}
+    finally:
+        stop.set()
+        free.join()
+        elsewhere.join()

@@ -51,9 +51,10 @@ def promote_other_threads(priority: int) -> list[int]:
     under SCHED_FIFO at ``priority`` (threads they start get normal scheduling); the thread ids
     promoted, for ``demote_threads``. Threads already under a real-time policy keep it.
 
-    For a window in which the calling thread runs at ``priority`` too: a thread holding the GIL
-    runs no later than it would, instead of behind every normal process of the machine while
-    the caller waits for the GIL. Linux only ([] elsewhere, or without the right)."""
+    For a window in which the calling thread runs real-time at ``priority`` or above (the cell:
+    one above, so that it preempts them on a CPU they share): a thread holding the GIL runs no
+    later than it would, instead of behind every normal process of the machine while the caller
+    waits for the GIL. Linux only ([] elsewhere, or without the right)."""
     try:
         tids = [int(t) for t in os.listdir("/proc/self/task")]
         policy = os.SCHED_FIFO | os.SCHED_RESET_ON_FORK
