@@ -30,8 +30,9 @@ log = logging.getLogger("deltacell.daemon")
 SOCKET_MODE = 0o660
 #: SCHED_FIFO priority of the thread running the event loop (where permitted): above the cell's
 #: image -> motion window (controller.cell.DECISION_PRIORITY = 10, in which every other normal
-#: thread of the process is raised to 10 too, and a FIFO thread is not preempted by one of its own
-#: priority: the loop then waited for the worker's whole decision, 30-45 ms, bench/api.py), below
+#: thread of the process is raised to 9 and gathered on the worker's CPU; a FIFO thread is not
+#: preempted by one of its own priority or below: at 10 the loop waited for the worker's whole
+#: decision, 30-45 ms, bench/api.py), below
 #: the simulated cell's host (20) and the bus path (30-50). Threads it starts run normally.
 API_LOOP_PRIORITY = 12
 
