@@ -135,9 +135,8 @@ def find_part(parts: Sequence[RobotPart], label: str, role: str, ctx: CycleConte
     if not cands and ctx is not None:  # the label may be on top of a stack seen as another part
         for s in ctx.stacks:
             if s.labels[-1] == label:
-                near = [p for p in parts if math.hypot(p.x - s.x, p.y - s.y) <= s.radius_mm
-                        and p is not exclude]
-                cands += near
+                cands += [p for p in parts if math.hypot(p.x - s.x, p.y - s.y) <= s.radius_mm
+                          and p is not exclude]
     if not cands:
         raise StepError(f"{role} part '{label}' is not in the image")
     if near is not None:
