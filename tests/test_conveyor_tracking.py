@@ -280,6 +280,33 @@ def test_fixed_obstacle_in_the_way_is_refused():
     assert e.value.kind == "collision" and "post" in str(e.value)
 
 
+def test_a_plan_over_the_limits_is_slowed_only_where_and_as_far_as_needed():
+    """Arm joints of a third of their acceleration (the planner plans in Cartesian space and does
+    not see them), a short intercept from over the belt and a long transfer to the fixture: only
+    the transfer exceeds the joint limits and only it is slowed; the plan keeps within every limit
+    (limit_ratio <= 1) and takes no longer than the fixed x0.75 step of the whole plan would."""
+    from controller.conveyor.intercept import per_axis_shares
+    from controller.planning.timing import Limits, limit_ratio
+
+    weak = ROBOT.model_copy(update={"joint_acc_max_deg_s2": [7000.0, 7000.0, 7000.0, 30000.0]})
+    start = (-250.0, 0.0, -1740.0, 0.0)
+    target = MovingTarget(-200.0, 0.0, 0.0, 300.0, 0.0, -1780.0, 0.0, 1, 60.0, 20.0)
+    free = plan_pick(ROBOT, start, target, PARAMS, kin=KIN)
+    slowed = plan_pick(weak, start, target, PARAMS, kin=KIN)
+    assert free.slowdowns == 0 and slowed.slowdowns >= 1
+    assert limit_ratio(free.xyz, free.q, Limits.of(weak)) > 1.0
+    assert limit_ratio(slowed.xyz, slowed.q, Limits.of(weak)) <= 1.0
+    seg = lambda plan, name: plan.segment(name).t_end - plan.segment(name).t_start  # noqa: E731
+    for name in ("intercept", "descend", "grip", "lift", "place"):
+        assert seg(slowed, name) == pytest.approx(seg(free, name), abs=1e-9), name
+    assert seg(slowed, "transfer") > seg(free, "transfer")
+    # the old policy: every axis 0.55 of the limits, the whole plan x0.75 until it passes
+    share = 0.55
+    while (old := plan_pick(weak, start, target, PARAMS, kin=KIN, shares=per_axis_shares(share))).slowdowns:
+        share *= 0.75
+    assert slowed.duration_s <= old.duration_s
+
+
 # ---------------------------------------------------------------- calibration
 def test_calibration_recovers_scale_and_direction():
     rng = np.random.default_rng(0)

@@ -19,8 +19,8 @@ profiles, joined to the ruckig segments at their peak velocity, so that nothing 
    rest on the fixture and the next pick's ``leave`` takes it up).
 
 The sampled path (at the control period) is validated: IK of every sample inside the joint
-limits and the conditioning bound, the joint and TCP derivative limits (else the Cartesian
-limits are scaled down and the pick planned again), and collisions of the chuck, the platform
+limits and the conditioning bound, the joint and TCP derivative limits (else each segment over
+them is slowed by the ratio it exceeds them by and the pick planned again; ``Shares``), and collisions of the chuck, the platform
 and the carried part against the other parts on the belt as moving cylinders (checked in the
 belt's frame, where they stand still) and against the fixed obstacles. ``track`` (0..1) per
 sample says how much of the live belt correction the executor adds (0 far from the belt, 1
@@ -33,36 +33,24 @@ from dataclasses import dataclass, field
 from typing import Sequence
 
 import numpy as np
-from ruckig import InputParameter, Result, Ruckig, Trajectory as RuckigTrajectory
 
 from controller.cycle import fold_yaw
 from controller.kinematics import RotaryDelta
 from controller.planning.collision import Solids, collision_matrix, robot_movers
 from controller.planning.planner import Segment
 from controller.planning.profiles import ProfileMaker
-from controller.planning.timing import Limits, limit_ratio
+from controller.conveyor.moves import (MAX_SLOWDOWNS, SLOW_MARGIN, HalfProfile, InterceptError, Shares,
+                                       cart_limits, move_limits, per_axis_shares, ruckig_segment, sample_segment)
+from controller.planning.timing import Limits, limit_ratio, step_limit_ratios
 from ground.config import RobotConfig
-from ground.errors import UserError
+
+__all__ = ["HalfProfile", "InterceptError", "MovingTarget", "Obstacle", "PickParams", "PickPlan", "Shares",
+           "cart_limits", "first_hit", "move_limits", "nearest_yaw", "per_axis_shares", "plan_pick",
+           "ruckig_segment", "sample_segment"]
 
 #: T <- duration(T) iterations at most, and the agreement sought (s)
 MAX_ITERATIONS = 20
 T_TOLERANCE_S = 1e-4
-#: share of the TCP limits given to each Cartesian axis at first, and how often it may be lowered
-FIRST_SHARE = 0.55
-MAX_SLOWDOWNS = 4
-#: the yaw's share relative to the Cartesian axes' (of the yaw joint's own limits): a bracket's turn
-#: (up to 180 deg, and back at the transfer) otherwise bounds the cycle; 0.4 made those 0.54 s each
-YAW_SHARE = 0.8
-
-
-class InterceptError(UserError):
-    """No valid interception: the reason in a few words (``kind``: unreachable | collision | limits)."""
-
-    def __init__(self, message: str, kind: str = "unreachable") -> None:
-        super().__init__(message)
-        self.kind = kind
-
-
 @dataclass(frozen=True)
 class MovingTarget:
     """A part on the belt: grip point (x, y) at plan time ``t_ref`` moving at (vx, vy) mm/s; its top
@@ -147,40 +135,6 @@ class PickPlan:
         return next(s for s in self.segments if s.name == name)
 
 
-def cart_limits(robot: RobotConfig, share: float) -> tuple[list[float], list[float], list[float]]:
-    """Per-DOF (x, y, z, yaw) velocity, acceleration, jerk limits: ``share`` of the TCP norms for each
-    Cartesian axis, of the yaw joint's for the yaw."""
-    y = share * YAW_SHARE
-    v = [robot.tcp_speed_max * share] * 3 + [robot.joint_vel_max_deg_s[3] * y]
-    a = [robot.tcp_acc_max * share] * 3 + [robot.joint_acc_max_deg_s2[3] * y]
-    j = [robot.tcp_jerk_max * share] * 3 + [robot.joint_jerk_max_deg_s3[3] * y]
-    return v, a, j
-
-
-def ruckig_segment(start: Sequence[float], start_v: Sequence[float], goal: Sequence[float], goal_v: Sequence[float],
-                   limits: tuple[list[float], list[float], list[float]]) -> RuckigTrajectory:
-    """Time-optimal jerk-limited (x, y, z, yaw) from a start to a target position and velocity (both
-    at zero acceleration) within per-DOF limits (mm, deg, s); InterceptError when ruckig cannot."""
-    inp = InputParameter(4)
-    inp.current_position = list(start)
-    inp.current_velocity = list(start_v)
-    inp.current_acceleration = [0.0] * 4
-    inp.target_position = list(goal)
-    inp.target_velocity = list(goal_v)
-    inp.target_acceleration = [0.0] * 4
-    inp.max_velocity, inp.max_acceleration, inp.max_jerk = limits
-    traj = RuckigTrajectory(4)
-    result = Ruckig(4).calculate(inp, traj)
-    if result not in (Result.Working, Result.Finished):
-        raise InterceptError(f"ruckig cannot reach the target ({result})", "limits")
-    return traj
-
-
-def sample_segment(traj: RuckigTrajectory, tau: np.ndarray) -> np.ndarray:
-    """Positions (n, 4) of a ruckig trajectory at times tau (s from its start)."""
-    return np.array([traj.at_time(float(x))[0] for x in tau]).reshape(len(tau), 4)
-
-
 def nearest_yaw(current: float, part_yaw: float, symmetry: int) -> float:
     """The tool yaw (deg) nearest ``current`` that lines up with a part at ``part_yaw`` of symmetry k."""
     return current + fold_yaw(part_yaw - current, symmetry)
@@ -188,30 +142,47 @@ def nearest_yaw(current: float, part_yaw: float, symmetry: int) -> float:
 
 def plan_pick(robot: RobotConfig, start: tuple[float, float, float, float], target: MovingTarget,
               params: PickParams, obstacles: Sequence[Obstacle] = (), kin: RotaryDelta | None = None,
-              lim: Limits | None = None, from_release: bool = False, to_release: bool = False) -> PickPlan:
+              lim: Limits | None = None, from_release: bool = False, to_release: bool = False,
+              shares: Shares | None = None) -> PickPlan:
     """The pick of ``target`` from ``start`` (x, y, z, yaw at rest at t = 0); InterceptError when
     none is valid (see the module docstring). ``from_release``: ``start`` is where the last pick
     released its part on the fixture; the plan rises off it (``leave``: the first half of the
     retract) straight into the intercept. ``to_release``: the plan ends at rest after the release,
-    on the fixture (the next pick, or ``retract_move``, takes it up)."""
+    on the fixture (the next pick, or ``retract_move``, takes it up). ``shares``: how much of the
+    limits to plan with at first (default ``Shares()``); a segment whose plan still exceeds the
+    joint or TCP limits is slowed by the ratio it exceeds them by, the others keep their pace."""
     kin = kin or RotaryDelta.from_config(robot)
     lim = lim or Limits.of(robot)
-    share = FIRST_SHARE
-    last: InterceptError | None = None
+    shares = shares or Shares()
     for slowdown in range(MAX_SLOWDOWNS + 1):
-        plan = _plan_once(robot, start, target, params, cart_limits(robot, share), lim.period_s, from_release,
-                          to_release)
+        plan = _plan_once(robot, start, target, params, shares, lim.period_s, from_release, to_release)
         problem = _check(plan, kin, lim, target, params, obstacles)
         if problem is None:
             return PickPlan(**{**plan.__dict__, "slowdowns": slowdown})
-        last = problem
         if problem.kind != "limits":
             raise problem
-        share *= 0.75
-    raise last  # type: ignore[misc]
+        shares = _slow_down(shares, plan, lim)
+    raise problem
 
 
-def _plan_once(robot: RobotConfig, start, target: MovingTarget, p: PickParams, limits, dt: float,
+def _slow_down(shares: Shares, plan: PickPlan, lim: Limits) -> Shares:
+    """``shares`` with each segment over the limits slowed by the ratio it exceeds them by: the
+    ruckig moves each on its own, the vertical moves together (one profile for all of them)."""
+    starts = np.searchsorted(plan.t, [s.t_start for s in plan.segments])
+    ratios = step_limit_ratios(plan.xyz, plan.q, starts, lim)
+    worst: dict[str, float] = {}
+    for seg, r in zip(plan.segments, ratios):
+        name = seg.name if seg.name in ("intercept", "transfer") else "vertical"
+        worst[name] = max(worst.get(name, 0.0), float(r))
+    over = {name: r for name, r in worst.items() if r > 1.0}
+    if not over:  # a difference across a junction: slow both ruckig moves a little
+        over = {"intercept": SLOW_MARGIN, "transfer": SLOW_MARGIN}
+    for name, r in over.items():
+        shares = shares.slowed(name, r * SLOW_MARGIN)
+    return shares
+
+
+def _plan_once(robot: RobotConfig, start, target: MovingTarget, p: PickParams, shares: Shares, dt: float,
                from_release: bool = False, to_release: bool = False) -> PickPlan:
     sx, sy, sz, syaw = start
     v_belt = (target.vx, target.vy)
@@ -221,7 +192,9 @@ def _plan_once(robot: RobotConfig, start, target: MovingTarget, p: PickParams, l
     # the vertical moves are the halves of rest-to-rest profiles over their whole height, joined to the
     # ruckig segments at the half's peak velocity: the descent's and the place's last half, the lift's first
     maker = ProfileMaker()
-    zv, za, zj = limits[0][2], limits[1][2], limits[2][2]
+    kz = shares.k("vertical")
+    zv, za, zj = (robot.tcp_speed_max * shares.vertical / kz, robot.tcp_acc_max * shares.vertical / kz ** 2,
+                  robot.tcp_jerk_max * shares.vertical / kz ** 3)
     down = HalfProfile.of(maker.rest_to_rest(target.top_z + p.approach_mm, target.top_z, zv, za, zj), last=True)
     up = HalfProfile.of(maker.rest_to_rest(target.top_z, target.top_z + p.lift_mm, zv, za, zj), last=False)
     place_z = p.table_z + p.fixture[3] + target.height_mm
@@ -236,6 +209,8 @@ def _plan_once(robot: RobotConfig, start, target: MovingTarget, p: PickParams, l
     big_t, iterations, traj = 0.3, 0, None
     for iterations in range(1, MAX_ITERATIONS + 1):
         gx, gy = target.at(t0 + big_t)
+        limits = move_limits(robot, shares, "intercept", (float(gx) - sx, float(gy) - sy),
+                             max(abs(down.v_half), abs(v0[2])))
         traj = ruckig_segment(s0, v0, (float(gx), float(gy), approach_z, yaw_g),
                               (v_belt[0], v_belt[1], down.v_half, 0.0), limits)
         new_t = float(traj.duration)
@@ -262,7 +237,8 @@ def _plan_once(robot: RobotConfig, start, target: MovingTarget, p: PickParams, l
     lx, ly = target.at(t_lifted)
     transfer = ruckig_segment((float(lx), float(ly), lift_z, yaw_g), (v_belt[0], v_belt[1], up.v_half, 0.0),
                               (px, py, place_z + p.approach_mm / 2.0, yaw_g + turn), (0.0, 0.0, settle.v_half, 0.0),
-                              limits)
+                              move_limits(robot, shares, "transfer", (px - float(lx), py - float(ly)),
+                                          max(abs(up.v_half), abs(settle.v_half))))
     t_place = t_lifted + float(transfer.duration)
     t_release = t_place + settle.t_half
     t_retract = t_release + p.release_s
@@ -310,27 +286,6 @@ def _plan_once(robot: RobotConfig, start, target: MovingTarget, p: PickParams, l
                     iterations, t_grip, t_release, (float(gx0), float(gy0), target.top_z, yaw_g),
                     (px, py, place_z, yaw_g + turn),
                     end_state=(px, py, place_z if to_release else cruise, yaw_g + turn))
-
-
-@dataclass(frozen=True)
-class HalfProfile:
-    """One half of a rest-to-rest 1-DOF profile: the first (rest to the peak velocity ``v_half`` at
-    mid-height) or the last (from it to rest); time from the half's own start (s, mm)."""
-
-    full: object  # planning.profiles.Profile1D
-    last: bool
-    t_half: float
-    v_half: float
-
-    @classmethod
-    def of(cls, full, last: bool) -> "HalfProfile":
-        h = 0.5 * full.duration
-        e = 1e-6
-        v = float(full.position(np.array([h + e]))[0] - full.position(np.array([h - e]))[0]) / (2 * e)
-        return cls(full, last, h, v)
-
-    def position(self, tau: np.ndarray) -> np.ndarray:
-        return self.full.position(np.asarray(tau) + (self.t_half if self.last else 0.0))
 
 
 def _smoothstep(x: np.ndarray) -> np.ndarray:
