@@ -25,13 +25,15 @@ def no_vendor_eds(path: Path) -> str:
 def sim_config(n_axes: int = 2, eds: Path | str | None = None, axis: dict | None = None, **can) -> CellFileConfig:
     """Axes a0..a{n-1} on nodes 1..n, on a virtual channel no other test shares.
 
-    Heartbeats at the default 100 ms (consumer time 300 ms): shorter ones trip on this shared
-    machine's scheduling stalls.
+    Heartbeats at the default 100 ms with a consumer time of 8 periods (800 ms; the config's default
+    is 3): these tests check behaviour, and a busy 2-core machine held the emulators off for
+    330-390 ms at times, which a 300 ms consumer took for a lost drive.
     """
     axes = [{"name": f"a{i}", "node_id": i + 1, **({"eds": str(eds)} if eds else {}), **(axis or {})}
             for i in range(n_axes)]
     can_section = {"interface": "virtual", "channel": f"test-{uuid.uuid4().hex[:10]}",
-                   "heartbeat_period_ms": 100, "boot_timeout_s": 1.0, **can}
+                   "heartbeat_period_ms": 100, "heartbeat_timeout_factor": 8.0,
+                   "boot_timeout_s": 1.0, **can}
     return parse_config({"axes": axes, "can": can_section})
 
 

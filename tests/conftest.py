@@ -7,10 +7,17 @@ defaults would be shared with the other workers and with whoever else uses this 
 state dir (``$XDG_STATE_HOME/deltacell``: the cycle log, tokens, calibration), which each worker
 gets here in a temporary dir of its own; subprocesses (``deltacell`` CLIs, daemons) inherit it.
 No test is rerun: a simulated-cell test that fails, fails.
+
+Hypothesis runs without its per-example deadline: the tests assert behaviour, never timings (a
+200 ms deadline failed a pure codec round trip when the machine was busy).
 """
 import os
 
 import pytest
+from hypothesis import settings
+
+settings.register_profile("deltacell", deadline=None)
+settings.load_profile("deltacell")
 
 
 @pytest.fixture(scope="session", autouse=True)

@@ -45,7 +45,7 @@ def test_process_bus_drives_emulators_and_reports_their_faults():
             assert [a.position_deg for a in bus.read().axes] == pytest.approx([4.0, 4.0], abs=0.01)
             assert sim["a1"].position_user == pytest.approx(4000, abs=10)
             sim["a0"].inject("emcy", code=0x3210)
-            assert wait_for(lambda: bus.read().fault is not None, 2.0)
+            assert wait_for(lambda: bus.read().fault is not None, 5.0)
             assert "0x3210" in bus.read().fault
             with pytest.raises(DriverError, match="fault latched"):
                 bus.stream(ramp(1.0, 10))

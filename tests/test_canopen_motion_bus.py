@@ -55,7 +55,7 @@ def test_enable_refuses_when_a_drive_does_not_confirm(cell):
     sim["a1"].inject("tpdo_frozen")  # the statusword never arrives: nothing can be confirmed
     with pytest.raises(DriverError):
         bus.enable()
-    assert bus.read().fault is not None
+    assert wait_for(lambda: bus.read().fault is not None, 5.0)  # the frozen TPDOs' watch latches it
 
 
 def test_stream_refused_when_not_enabled_or_malformed(cell):
@@ -111,7 +111,7 @@ def test_drive_heartbeat_loss_is_detected_by_the_master(cell):
     bus.enable()
     t0 = time.monotonic()
     sim["a0"].inject("heartbeat_loss")
-    assert wait_for(lambda: bus.read().fault is not None, 2.0)
+    assert wait_for(lambda: bus.read().fault is not None, 5.0)
     detected = time.monotonic() - t0
     assert "heartbeat lost" in bus.read().fault and "a0" in bus.read().fault
     # the other axis got the quick stop
@@ -120,7 +120,7 @@ def test_drive_heartbeat_loss_is_detected_by_the_master(cell):
     with pytest.raises(DriverError, match="heartbeat"):
         bus.fault_reset()  # the cause is still there
     sim["a0"].clear("heartbeat_loss")
-    assert wait_for(lambda: _reset_ok(bus), 2.0)
+    assert wait_for(lambda: _reset_ok(bus), 5.0)
 
 
 def _reset_ok(bus):
@@ -156,9 +156,9 @@ def test_bus_off_latches_a_fault_and_the_drives_stop(cell):
     bus.stream(ramp(0.0, 20.0, 3000))
     time.sleep(0.05)
     sim.inject("bus_off")
-    assert wait_for(lambda: bus.read().fault is not None, 2.0)
+    assert wait_for(lambda: bus.read().fault is not None, 5.0)
     # the drives cannot hear the master any more: their own consumers quick-stop them
-    assert wait_for(lambda: all(sim[a].drive_state != DriveState.OPERATION_ENABLED for a in ("a0", "a1")), 2.0)
+    assert wait_for(lambda: all(sim[a].drive_state != DriveState.OPERATION_ENABLED for a in ("a0", "a1")), 5.0)
 
 
 def test_master_vanishing_mid_move_stops_the_drives():
@@ -170,7 +170,7 @@ def test_master_vanishing_mid_move_stops_the_drives():
         bus.stream(ramp(0.0, 40.0, 5000))
         time.sleep(0.1)
         bus.loop.stop()  # the daemon dies: no SYNC, no setpoints, no heartbeat
-        assert wait_for(lambda: all(sim[a].drive_state != DriveState.OPERATION_ENABLED for a in ("a0", "a1")), 2.0)
+        assert wait_for(lambda: all(sim[a].drive_state != DriveState.OPERATION_ENABLED for a in ("a0", "a1")), 5.0)
         positions = [sim[a].position_user for a in ("a0", "a1")]
         time.sleep(0.2)
         assert [sim[a].position_user for a in ("a0", "a1")] == pytest.approx(positions, abs=200)
@@ -283,7 +283,7 @@ def test_a_drive_that_reboots_mid_operation_latches_a_fault(cell):
     sim, bus = cell
     bus.enable()
     bus._network.send_message(0, bytes([0x81, 2]))  # NMT reset node 2: boot-up, PRE-OPERATIONAL
-    assert wait_for(lambda: bus.read().fault is not None, 2.0)
+    assert wait_for(lambda: bus.read().fault is not None, 5.0)
     assert "a1" in bus.read().fault
     assert wait_for(lambda: sim["a0"].drive_state != DriveState.OPERATION_ENABLED)  # the other axis stops
     with pytest.raises(DriverError, match="OPERATIONAL"):

@@ -95,7 +95,7 @@ def test_node_guarding_watches_both_ways(corner):
         assert [d.plan.master_watch for d in bus.drives] == ["node_guarding"] * 2
         _move_and_check(sim, bus, n=100)
         sim.inject("bus_off", axis="a1")  # the drive stops answering the guard requests
-        assert wait_for(lambda: bus.read().fault is not None, 2.0)
+        assert wait_for(lambda: bus.read().fault is not None, 5.0)
         assert "axis a1 (node 2): node guarding: no reply for" in bus.read().fault
         sim.clear("bus_off", axis="a1")
     config = sim_config(1, eds=corner("node_guarding"))

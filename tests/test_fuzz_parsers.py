@@ -60,9 +60,13 @@ def test_a_corrupted_byte_is_never_taken_for_a_valid_frame(msg, data):
     i = data.draw(st.integers(1, len(frame) - 2))  # not the leading '$' nor the newline
     new = data.draw(st.integers(0, 255).filter(lambda b: b != frame[i] and b not in (ord("\n"), ord("$"))))
     out = proto.decode_line(frame[:i] + bytes([new]) + frame[i + 1:])
-    assert out != msg
-    assert not isinstance(out, proto.Message) or out.seq != msg.seq or out.verb != msg.verb \
-        or out.fields != msg.fields
+    crc_start = frame.rindex(b"*") + 1
+    if crc_start <= i and chr(frame[i]).lower() == chr(new).lower():
+        # a CRC digit in the other case: the same checksum (either case is accepted,
+        # docs/chuck_protocol.md), the same message: nothing false is taken in
+        assert out == msg
+    else:
+        assert not isinstance(out, proto.Message)
 
 
 @FAST
