@@ -45,8 +45,13 @@ def test_bad_input_is_refused_naming_the_key(tmp_path, old, new, key):
     assert len(r.stderr.strip().splitlines()) == 1
 
 
-def test_an_encoder_that_never_boots_is_refused():
-    r = deltacell("run", "--sim", "--conveyor", "--duration", "2", "--inject", "encoder_never_boots", timeout=180)
+#: a device that never boots is waited for [can].boot_timeout_s (5 s by default): 1 s here
+SHORT_BOOT = ("\n[can]\n", "\n[can]\nboot_timeout_s = 1.0\n")
+
+
+def test_an_encoder_that_never_boots_is_refused(tmp_path):
+    r = deltacell("run", "--sim", "--conveyor", "--duration", "2", "--inject", "encoder_never_boots",
+                  "--config", str(config_with(tmp_path, *SHORT_BOOT)), timeout=180)
     assert r.returncode == 2 and "conveyor.encoder" in r.stderr and "never booted" in r.stderr
     assert len(r.stderr.strip().splitlines()) == 1 and "Traceback" not in r.stderr
 
@@ -58,7 +63,9 @@ def test_an_encoder_that_never_boots_is_refused():
      "conveyor.encoder"),
 ])
 def test_calibrate_belt_refuses_bad_input_naming_the_key(tmp_path, old, new, key):
-    r = deltacell("calibrate-belt", "--sim", "--config", str(config_with(tmp_path, old, new)), timeout=180)
+    path = config_with(tmp_path, old, new)
+    path.write_text(path.read_text().replace(*SHORT_BOOT))
+    r = deltacell("calibrate-belt", "--sim", "--config", str(path), timeout=180)
     assert r.returncode == 2, r.stderr
     assert key in r.stderr and "Traceback" not in r.stderr
     assert len(r.stderr.strip().splitlines()) == 1

@@ -174,7 +174,9 @@ def daemon_refusal(tmp_path: Path, config: Path) -> subprocess.CompletedProcess:
     ({"place": {"x": 0.0, "y": 1400.0, "yaw_deg": 0.0, "height_mm": 0.0}}, {}, False, "conveyor.place"),
 ])
 def test_a_bad_conveyor_daemon_is_refused_naming_the_key(tmp_path, conveyor, sim, drop, key):
-    r = daemon_refusal(tmp_path, conveyor_config(tmp_path / "sim.toml", conveyor, sim, drop))
+    # a device that never boots is waited for [can].boot_timeout_s (5 s by default): 1 s here
+    can = {"heartbeat_period_ms": 200, "heartbeat_timeout_factor": 10.0, "boot_timeout_s": 1.0}
+    r = daemon_refusal(tmp_path, conveyor_config(tmp_path / "sim.toml", conveyor, sim, drop, {"can": can}))
     assert r.returncode == 2, r.stderr
     assert r.stderr.strip().splitlines() == [r.stderr.strip()] and key in r.stderr and "Traceback" not in r.stderr
     assert not (tmp_path / "state" / "daemon.sock").exists()

@@ -115,7 +115,8 @@ def test_a_drive_that_never_boots_refuses_the_cell(tmp_path):
     from sim_backend.sim_cell import SimCell
 
     # a bus of its own: the module's cell owns the default virtual channel
-    config = load_config(portable_config(tmp_path / "sim.toml", overrides={"can": {"channel": "noboot"}}), sim=True)
+    config = load_config(portable_config(tmp_path / "sim.toml", overrides={"can": {"channel": "noboot",
+                                                                                      "boot_timeout_s": 1.0}}), sim=True)
     with pytest.raises(DriverConfigError, match=r"q1 .*never booted"):
         SimCell(config, never_boot=("q1",))
 
