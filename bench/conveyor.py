@@ -10,6 +10,10 @@ placement error on the fixture, collisions, faults; writes ``OUT/conveyor.json``
 
     python3 bench/conveyor.py --duration 20 --out bench/out
     python3 bench/conveyor.py --speeds 300 --rates 60,80,100,120   # the most sustained at 300 mm/s
+    python3 bench/conveyor.py --speeds 300 --rates 100,120,140 --parts gear6,bracket   # only pickable ones
+
+``picks_per_min`` counts the parts of a ``[conveyor].pick`` label; the default arrivals also bring
+flanges (obstacles), so each run prints the pickable arrivals per minute beside it.
 
 Figures depend on the machine's load (the simulated devices are real-time processes beside the
 controller): say the load (``uptime``) with them.
@@ -37,6 +41,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--duration", type=float, default=20.0, help="seconds of arrivals per run")
     ap.add_argument("--config", type=Path, default=None)
     ap.add_argument("--timeline", default="300x60", help="the run drawn as a timeline, SPEEDxRATE")
+    ap.add_argument("--parts", type=lambda t: tuple(v.strip() for v in t.split(",") if v.strip()), default=None,
+                    help="labels arriving on the belt, comma-separated (default: [conveyor.sim].parts; "
+                         "e.g. gear6,bracket: only pickable ones, no flanges as obstacles)")
     ap.add_argument("--out", type=Path, default=Path("bench/out"))
     args = ap.parse_args(argv)
 
@@ -51,7 +58,8 @@ def main(argv: list[str] | None = None) -> int:
             t = time.monotonic()
             try:
                 rep = run_conveyor(ConveyorOptions(config_path=args.config, belt_speed_mm_s=speed, rate_per_min=rate,
-                                                   duration_s=args.duration), progress=lambda s: None)
+                                                   duration_s=args.duration, parts=args.parts),
+                                   progress=lambda s: None)
             except UserError as exc:
                 print(f"{speed:5.0f} mm/s {rate:5.0f}/min: refused: {exc}")
                 continue
@@ -64,7 +72,8 @@ def main(argv: list[str] | None = None) -> int:
                  and not r["faults"] and not r["collisions"]]
         best = max(clean, key=lambda r: r["picks_per_min"], default=None)
         print(f"most sustained with 0 missed, 0 faults, 0 collisions at {speed:g} mm/s: " +
-              (f"{best['picks_per_min']:.1f} picks/min ({best['rate_per_min']:g}/min arriving)" if best
+              (f"{best['picks_per_min']:.1f} picks/min ({best['rate_per_min']:g}/min arriving, "
+               f"{best['pickable_per_min']:.1f}/min of them pickable)" if best
                else "none of the rates run"))
     (args.out / "conveyor.json").write_text(json.dumps({"runs": runs}, indent=1, allow_nan=False) + "\n")
     _plot(runs, args.out, args.timeline)
@@ -82,8 +91,15 @@ def _fmt(s: dict, unit: str) -> str:
 def _print_run(r: dict) -> None:
     m = r["missed"]
     missed = ", ".join(f"{k} {v}" for k, v in m.items() if v) or "none"
+    whys: dict[str, int] = {}
+    for p in r["missed_parts"]:  # what "other" was, as the controller or the world saw it
+        if p["reason"] == "other":
+            whys[str(p.get("why"))] = whys.get(str(p.get("why")), 0) + 1
+    if whys:
+        missed += " (other: " + ", ".join(f"{k} {v}" for k, v in sorted(whys.items())) + ")"
     faults = "; ".join(f"{f['kind']}" for f in r["faults"]) or "none"
-    print(f"{r['belt_speed_mm_s']:5.0f} mm/s {r['rate_per_min']:5.0f}/min: arrived {r['arrived']:3d} picked "
+    print(f"{r['belt_speed_mm_s']:5.0f} mm/s {r['rate_per_min']:5.0f}/min ({','.join(r['parts'])}): arrived "
+          f"{r['arrived']:3d} pickable ({r['pickable_per_min']:.1f}/min) picked "
           f"{r['picked']:3d} ({r['picks_per_min']:.1f}/min) missed: {missed}; dup merged {r['duplicates_merged']}; "
           f"collisions {r['collisions']}; gripped outside the window {r['gripped_outside_window']}; "
           f"faults: {faults} (load {r['load_1min']:.1f})")

@@ -308,6 +308,9 @@ class BeltWorld(World):
 
     def on_chuck_event(self, name: str, t_s: float | None = None) -> None:
         with self._lock:  # (the world is as of the last set_tcp: the chuck's hook sets the TCP first)
+            if name == "grip_leaking":  # the cup over the part does not seal: an attempt, nothing held
+                self._log_attempt()
+                return
             if name == "grip":
                 self._log_attempt()
                 index = self.part_under_tool()

@@ -62,6 +62,7 @@ FAULT_KINDS: dict[str, tuple[str, frozenset[str]]] = {
     "chuck_garbage": ("chuck", frozenset({"at", "count"})),
     "chuck_port_gone": ("chuck", frozenset({"at"})),
     "vacuum_loss": ("chuck", frozenset({"at"})),
+    "chuck_leak": ("chuck", frozenset({"at"})),  # until cleared: the cup never seals (torn cup, hose off)
     "camera_fail": ("camera", frozenset({"at", "count", "after"})),
     "corrupt_frame": ("camera", frozenset({"at", "count", "after"})),
     "stale_frame": ("camera", frozenset({"at", "count", "after"})),  # after=N: the next N captures pass
@@ -302,6 +303,8 @@ class CellHost:
                 chuck.inject(ChuckFault.BAD_CHECKSUM, count)
             elif kind == "chuck_port_gone":  # cable pulled: clear_faults() plugs it back
                 chuck.port_gone()
+            elif kind == "chuck_leak":
+                chuck.inject(ChuckFault.LEAK)
             elif self.world_host is not None and self.world_host.world.held_index is None:
                 self.world_host.arm_vacuum_loss(chuck)
             else:

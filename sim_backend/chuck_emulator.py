@@ -9,7 +9,8 @@ nothing, and decays to 0 on release.
 
 The world model hooks in with two callables: ``has_part_under_tool()`` is
 asked on each GRIP (does the cup seal?) and ``on_event(name)`` hears
-"grip", "release" and "vacuum_lost".
+"grip" ("grip_leaking" with a leak switched on: nothing is held), "release" and
+"vacuum_lost".
 
 Faults for the reliability work are switched with ``inject`` / ``clear``;
 ``port_gone()`` closes the pty (the host sees EIO, the link disappears) and
@@ -296,7 +297,8 @@ class PtyChuck(abc.ABC):
                 self._break_at = time.monotonic() + self.vacuum_loss_after_s
             m = self._model
             self._retarget(m.sealed_kpa if self._sealed else m.open_kpa, m.rise_tau_s)
-            events.append("grip")
+            # a leaking cup over a part holds nothing: the world must not attach it ("grip_leaking")
+            events.append("grip_leaking" if ChuckFault.LEAK in self._faults else "grip")
 
     def _cup_release(self, events: list[str], blow_off: bool = True) -> None:
         """Vacuum off (lock held), with a blow-off pulse or (``blow_off`` False) passively, 3x slower."""

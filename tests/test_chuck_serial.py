@@ -204,10 +204,12 @@ def test_vacuum_loss_armed_before_the_grip_breaks_mid_transfer(bench, chuck):
 
 
 def test_leak_never_seals(bench, chuck):
+    """A leaking cup over a part: the grip is not confirmed and the world hears that nothing is held
+    ("grip_leaking": it must not carry the part along)."""
     bench.emu.inject(ChuckFault.LEAK)
     with pytest.raises(DriverError, match="grip not confirmed"):
         chuck.grip(timeout_s=0.1)
-    assert bench.events == ["grip"]
+    assert bench.events == ["grip_leaking"]
 
 
 def test_read_from_another_thread_is_not_held_up_by_a_grip_wait(bench, chuck):

@@ -117,3 +117,39 @@ def test_calibrate_belt_recovers_the_true_scale_and_direction(tmp_path):
     assert res["sightings"] >= 2 and res["rms_residual_mm"] < 1.0
     text = path.read_text()
     assert f"counts_per_mm = {res['counts_per_mm']!r}" in text
+
+
+def test_vacuum_lost_while_carrying_is_latched_with_a_quick_stop(tmp_path):
+    """The next part gripped loses its seal mid-transfer: the tracker's watch of the chuck while it
+    carries sees it and latches, as EXECUTE does (vacuum_loss, quick stop); the part is missed."""
+    out = tmp_path / "report.json"
+    deltacell("run", "--sim", "--conveyor", "--duration", "6", "--inject", "vacuum_loss:at=1.0",
+              "--report", str(out), timeout=300)
+    rep = json.loads(out.read_text())
+    f = rep["faults"][0]
+    assert f["kind"] == "vacuum_loss" and f["detected_as"].startswith("vacuum_loss: vacuum lost while carrying")
+    assert f["detected_at_s"] >= f["injected_at_s"] and f["reaction"] == "quick_stop" and f["state"] == "FAULT"
+    assert rep["picked"] + sum(rep["missed"].values()) == rep["arrived"] and rep["missed"]["other"] >= 1
+
+
+def test_a_grip_not_confirmed_misses_the_part_and_a_leaking_cup_latches(tmp_path):
+    """From 1 s on the cup never seals: a grip not confirmed misses its part (grip_failed) and the
+    cell goes on to the next pick; the third in a row is taken for the cup, not the parts, and
+    latched (a quick stop)."""
+    out = tmp_path / "report.json"
+    deltacell("run", "--sim", "--conveyor", "--duration", "10", "--inject", "chuck_leak:at=1.0",
+              "--report", str(out), timeout=300)
+    rep = json.loads(out.read_text())
+    f = rep["faults"][0]
+    assert f["kind"] == "chuck_leak" and f["reaction"] == "quick_stop" and f["state"] == "FAULT"
+    failed = [m for m in rep["controller_missed"] if m["reason"] == "grip_failed"]
+    assert failed and all("grip not confirmed" in m["detail"] for m in failed)
+    first = next(e["t_s"] for e in rep["timeline"] if e["event"] == "missed" and "grip_failed" in e["detail"])
+    assert any(e["event"] == "pick" and e["t_s"] > first for e in rep["timeline"])  # not latched: on to the next
+    if f["detected_as"].startswith("grip: "):
+        assert "3 grips in a row not confirmed" in f["detected_as"] and len({m["entry"] for m in failed}) == 3
+    else:  # a loaded machine's fault came first (a late position, a stalled bus): latched all the same
+        assert f["detected_as"].split(":")[0] in ("target_lost", "bus", "encoder_lost")
+    # nothing the leaking cup touched was carried off: every part is on the belt's account
+    assert rep["picked"] + sum(rep["missed"].values()) == rep["arrived"]
+    assert all(p["gripped_at_s"] is None or p["gripped_at_s"] < f["injected_at_s"] for p in rep["picks"])

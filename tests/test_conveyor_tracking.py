@@ -6,7 +6,7 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings, strategies as st
+from hypothesis import HealthCheck, example, given, settings, strategies as st
 
 from controller.conveyor.belt import BeltFrame, belt_estimate, count_at_time
 from controller.conveyor.calibrate import BeltCalibrationError, BeltSighting, fit_belt
@@ -171,6 +171,7 @@ def test_interception_meets_the_moving_part(x, y, yaw, speed, direction):
 
 @settings(max_examples=15, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(x=st.floats(-400.0, 100.0), yaw=st.floats(0.0, 360.0), speed=st.sampled_from([100.0, 300.0, 500.0]))
+@example(x=-294.29366514191963, yaw=0.0, speed=300.0)  # ruckig's "error in step 2" on the transfer at 1.0-0.99
 def test_the_vertical_moves_blend_into_the_ruckig_segments(x, yaw, speed):
     """No stop between the intercept and the descent, the lift and the transfer, the transfer and the
     place: the TCP arrives over the part already descending and leaves it already rising, riding with

@@ -26,6 +26,8 @@ class InterceptError(UserError):
 #: still exceeds them may be slowed, and the margin over the ratio it exceeded by
 MAX_SLOWDOWNS = 6
 SLOW_MARGIN = 1.01
+#: the limits' scales (velocity and acceleration, jerk) ruckig_segment tries in turn
+RUCKIG_RETRIES = ((1.0, 1.0), (0.999, 0.999), (1.0, 0.98), (1.0, 0.95), (0.99, 0.9), (0.97, 0.8))
 #: the yaw's share relative to the Cartesian axes' in ``cart_limits`` (the tracker's own moves)
 YAW_SHARE = 0.8
 #: an x-y axis's share of the TCP norms is its component of the move's direction, but at least this
@@ -111,9 +113,13 @@ def ruckig_segment(start: Sequence[float], start_v: Sequence[float], goal: Seque
     traj = RuckigTrajectory(4)
     result: object = None
     # ruckig's synchronisation now and then fails numerically on one exact set of limits (RuckigError
-    # "error in step 2"): the same move within limits a hair lower is as good
-    for scale in (1.0, 0.999, 0.99):
-        inp.max_velocity, inp.max_acceleration, inp.max_jerk = ([x * scale for x in lim] for lim in limits)
+    # "error in step 2", a start or goal velocity on one DOF): the same move within limits a little
+    # lower is as good. (velocity and acceleration scale, jerk scale): the jerk alone first, it costs
+    # the least time (a transfer off the belt at 300 mm/s failed at 1.0-0.99 and passed at jerk 0.98)
+    for sva, sj in RUCKIG_RETRIES:
+        v, a, j = limits
+        inp.max_velocity, inp.max_acceleration = [x * sva for x in v], [x * sva for x in a]
+        inp.max_jerk = [x * sj for x in j]
         try:
             result = Ruckig(4).calculate(inp, traj)
         except RuckigError as e:

@@ -14,8 +14,11 @@ Camera, BeltEncoder), so it is the same on the simulated cell and on hardware:
   sightings are followed while riding with the part. The chuck grips and releases on the plan's
   marks, shifted by the lag;
 - faults latch and stop the axes (quick stop) as in the table cell: the encoder lost (heartbeat
-  or positions), the belt stopped while a pick rides on it, the target lost mid-approach (its
-  grip not confirmed, or it would be gripped past the window's end), a bus fault.
+  or positions), the belt stopped while a pick rides on it, the target lost mid-approach (it
+  would be gripped past the window's end, or is far from where its pick was planned), the vacuum
+  lost while carrying, a chuck fault, a bus fault. A grip not confirmed (the cup did not seal, the
+  chuck fine) misses that part (``grip_failed``) and the cell goes on; the chuck grips only once
+  the drives report the TCP on the part (z and x-y), and not at all if the ride ends first.
 
 ``setpoint_lag_s`` (None in [conveyor]) is measured at start-up on the move to the start pose:
 the delay that best lines the reported joint positions up with the setpoints streamed.
@@ -61,6 +64,13 @@ HELD_MARGIN_MM = 40.0
 GRIP_Z_TOLERANCE_MM = 1.0
 #: at the plan's end of the grip, the chuck grips with the TCP this close (mm) above the part's top
 GRIP_LATE_Z_MM = 5.0
+#: ... and only with the TCP (as the drives report it) this close (mm) to the part's grip point in
+#: x-y: motors late behind the rows under load left it 6-10 mm behind the part, the cup did not seal
+GRIP_XY_TOLERANCE_MM = 3.0
+#: grips not confirmed in a row (no chuck fault) that mean the cup or its vacuum, not the parts
+GRIP_FAILS_LATCH = 3
+#: how often the chuck is read while it carries a part (s)
+VACUUM_POLL_S = 0.01
 #: a part's sighting this close (mm) to the frame's edge along the belt is cut off: not used
 EDGE_PX = 3.0
 
@@ -88,6 +98,9 @@ class PickRecord:
     grip_confirmed: bool | None = None
     released: bool | None = None
     error: str | None = None
+    grip_xy_mm: float | None = None  # the TCP (drives) to the part's grip point at the grip command
+    vacuum_lost: str | None = None  # set by the chuck's watch while carrying
+    carrying: threading.Event = field(default_factory=threading.Event)  # cleared: the watch stops
 
 
 @dataclass
@@ -180,6 +193,7 @@ class TrackingCell:
         self._pose = None  # where the robot stands at rest (x, y, z, yaw)
         self._on_fixture = False  # _pose is a release's, on the fixture: the next pick rises off it
         self._releaser: threading.Thread | None = None  # the last pick's release, still confirming
+        self._grip_fails = 0  # grips not confirmed in a row
         self._blocked: dict[int, str] = {}  # the last collision that kept each entry queued
         self.sync_rate = SyncRate(self.period)
         import collections
@@ -493,6 +507,7 @@ class TrackingCell:
         releaser: threading.Thread | None = None
         ride = plan.segment("descend").t_start, plan.segment("lift").t_end
         grip_end = plan.segment("grip").t_end
+        gave_up = False
         underruns = 0
         start_offset = (0.0, 0.0)
         while True:
@@ -561,18 +576,34 @@ class TrackingCell:
                 i += k
             # the motors late behind the rows (a loaded machine): the grip waits for them, as long as
             # the plan rides with the part (gripping in the air fails the pick)
-            tcp_dz = self._tcp_z(st) - plan.grip_pose[2]
-            if gripper is None and rel >= plan.grip_at_s and (
-                    tcp_dz <= GRIP_Z_TOLERANCE_MM or (rel >= grip_end and tcp_dz <= GRIP_LATE_Z_MM)
-                    or rel >= ride[1]):
-                gripper = self._chuck_thread(rec, "grip")
-                self._event("grip", f"{entry.label} #{entry.id} at plan time {rel:.3f} s; {underruns} underrun(s)")
+            if gripper is None and not gave_up and rel >= plan.grip_at_s:
+                tcp = self._tcp_xyz(st)
+                tcp_dz = tcp[2] - plan.grip_pose[2]
+                live = self._entry(entry.id) or entry
+                gx, gy = self._grip_point(live, *live.at(self.frame, self.est.count_at(st.timestamp_s)))
+                dxy = math.hypot(tcp[0] - gx, tcp[1] - gy)
+                if dxy <= GRIP_XY_TOLERANCE_MM and (
+                        tcp_dz <= GRIP_Z_TOLERANCE_MM or (rel >= grip_end and tcp_dz <= GRIP_LATE_Z_MM)):
+                    rec.grip_xy_mm = dxy
+                    gripper = self._chuck_thread(rec, "grip")
+                    self._event("grip", f"{entry.label} #{entry.id} at plan time {rel:.3f} s, the TCP {dxy:.1f} mm "
+                                        f"from its grip point (x {tcp[0] - gx:+.1f}, y {tcp[1] - gy:+.1f}, "
+                                        f"z {tcp_dz:+.1f}); {underruns} underrun(s)")
+                elif rel >= ride[1]:  # the ride is over and the TCP never got onto the part: no grip
+                    gave_up = True
+                    rec.grip_confirmed = False
+                    rec.error = (f"grip not confirmed: not commanded, the TCP never on the part while riding "
+                                 f"(last {dxy:.1f} mm from its grip point: x {tcp[0] - gx:+.1f}, "
+                                 f"y {tcp[1] - gy:+.1f}, z {tcp_dz:+.1f}; {underruns} underrun(s))")
+            if rec.vacuum_lost is not None and releaser is None:
+                self._mark(entry.id, "missed", "other", rec.vacuum_lost, 0.0)
+                raise TrackingFault("vacuum_loss", rec.vacuum_lost)
             if releaser is None and rel >= plan.release_at_s:
+                rec.carrying.clear()  # the vacuum's watch ends (the grip's thread with it)
                 if gripper is not None:
                     gripper.join(timeout=1.0)
-                if rec.grip_confirmed is False:
-                    self._mark(entry.id, "missed", "other", rec.error or "grip not confirmed", 0.0)
-                    raise TrackingFault("target_lost", f"{entry.label} #{entry.id}: {rec.error}")
+                if rec.grip_confirmed is not True:
+                    self._grip_failed(entry, rec)
                 releaser = self._chuck_thread(rec, "release")
             # the plan ends at rest after the release: the next pick is planned now and streamed on
             # after the rows still queued (no stop between the two)
@@ -582,8 +613,28 @@ class TrackingCell:
         self._releaser = releaser
         self._pose, self._on_fixture = plan.end_state, True
         if rec.grip_confirmed:
+            self._grip_fails = 0
             self._mark(entry.id, "picked", None, "", 0.0)
             self._event("placed", f"{entry.label} #{entry.id}")
+
+    def _grip_failed(self, entry: TrackEntry, rec: PickRecord) -> None:
+        """A grip not confirmed: the part is missed (``grip_failed``) and the cell goes on, the plan
+        carrying on empty to the fixture, unless the chuck reports a fault or failed otherwise
+        (a device fault, latched) or ``GRIP_FAILS_LATCH`` grips in a row failed (the cup or its
+        vacuum, not the parts: latched)."""
+        text = rec.error or "grip not confirmed"
+        try:
+            device = None if "grip not confirmed" in text else text
+            device = device or self.dev.chuck.read().fault
+        except DriverError as exc:
+            device = str(exc)
+        self._mark(entry.id, "missed", "grip_failed", text, 0.0)
+        if device is not None:
+            raise TrackingFault("chuck", f"{entry.label} #{entry.id}: {device}")
+        self._grip_fails += 1
+        if self._grip_fails >= GRIP_FAILS_LATCH:
+            raise TrackingFault("grip", f"{self._grip_fails} grips in a row not confirmed, the last "
+                                        f"{entry.label} #{entry.id}: {text} (the cup, its hose or the vacuum?)")
 
     def _note_tcp(self, state, holding: bool) -> None:
         """Where the drives report the TCP (for the vision: a carried part is no sighting)."""
@@ -599,10 +650,10 @@ class TrackingCell:
         t, x, y, holding = min(log, key=lambda r: abs(r[0] - t_s))
         return (x, y) if holding and abs(t - t_s) < 0.05 else None
 
-    def _tcp_z(self, state) -> float:
-        """The TCP's height as the drives report their positions (mm)."""
+    def _tcp_xyz(self, state) -> np.ndarray:
+        """The TCP (x, y, z mm) as the drives report their positions."""
         q = np.array([a.position_deg for a in state.axes[:3]])
-        return float(self.kin.fk(q[None, :])[0, 2])
+        return self.kin.fk(q[None, :])[0, :3]
 
     def _chuck_thread(self, rec: PickRecord, what: str) -> threading.Thread:
         def run() -> None:
@@ -610,6 +661,7 @@ class TrackingCell:
                 if what == "grip":
                     self.dev.chuck.grip(timeout_s=0.2)
                     rec.grip_confirmed = True
+                    self._watch_vacuum(rec)
                 else:
                     self.dev.chuck.release(timeout_s=0.3)
                     rec.released = True
@@ -620,9 +672,30 @@ class TrackingCell:
                 else:
                     rec.released = False
 
+        if what == "grip":
+            rec.carrying.set()
+        else:
+            rec.carrying.clear()  # the watch stops before the valve turns
         thread = threading.Thread(target=run, name=f"conveyor-{what}", daemon=True)
         thread.start()
         return thread
+
+    def _watch_vacuum(self, rec: PickRecord) -> None:
+        """While the part is carried (until the release): its vacuum read every ``VACUUM_POLL_S``;
+        a seal lost (or a chuck fault) sets ``rec.vacuum_lost``, which the ride latches."""
+        while rec.carrying.wait(0) and not self._fault_event.is_set():
+            try:
+                st = self.dev.chuck.read()
+            except DriverError as exc:
+                rec.vacuum_lost = f"chuck read failed while carrying {rec.label} #{rec.entry_id}: {exc}"
+                return
+            if not rec.carrying.is_set():
+                return
+            if not st.gripped or st.fault is not None:
+                rec.vacuum_lost = (f"vacuum lost while carrying {rec.label} #{rec.entry_id} "
+                                   f"({st.vacuum_kpa:.1f} kPa)" + (f": {st.fault}" if st.fault else ""))
+                return
+            time.sleep(VACUUM_POLL_S)
 
     # ------------------------------------------------------------------ faults and events
     def _latch(self, kind: str, text: str) -> None:

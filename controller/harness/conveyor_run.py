@@ -20,7 +20,10 @@ from dataclasses import dataclass
 
 from ground.errors import UserError
 
-INJECT_KINDS = ("encoder_lost", "belt_stop", "target_lost", "encoder_never_boots")
+INJECT_KINDS = ("encoder_lost", "belt_stop", "target_lost", "encoder_never_boots", "vacuum_loss", "chuck_leak")
+#: those the chuck's emulator makes (sim_backend.cell_host.FAULT_KINDS): vacuum_loss, the next part
+#: gripped loses its seal mid-transfer; chuck_leak, the cup never seals from then on
+CHUCK_KINDS = ("vacuum_loss", "chuck_leak")
 TEACH_NOISE_MM = 0.2
 
 
@@ -34,6 +37,7 @@ class ConveyorOptions:
     method: str | None = None
     seed: int = 0
     drain_s: float | None = None  # None: long enough for the belt to clear
+    parts: tuple[str, ...] | None = None  # the labels arriving on the belt (None: [conveyor.sim].parts)
 
 
 def parse_conveyor_inject(spec: str) -> tuple[str, float]:
@@ -82,6 +86,8 @@ def run_conveyor(opts: ConveyorOptions, progress=print) -> dict:
     cfg = camera_over_belt(config)
     kin = RotaryDelta.from_config(cfg.robot)
     geometry = load_part_geometry(cfg.library_dir)
+    if opts.parts is not None:
+        cfg = _arriving(cfg, opts.parts, geometry)
     radii = {k: g.radius_mm for k, g in geometry.items()}
     heights = {k: g.height_mm for k, g in geometry.items()}
     cal = calmod.fit(sim_correspondences(cfg, TEACH_NOISE_MM, opts.seed), (cfg.camera.width_px, cfg.camera.height_px))
@@ -135,7 +141,8 @@ def run_conveyor(opts: ConveyorOptions, progress=print) -> dict:
             rec = {"kind": kind, "injected_at_s": None, "what": None}
 
             def fire(rec=rec) -> None:
-                rec["what"] = sim.control.call("conveyor_inject", kind=rec["kind"])
+                rec["what"] = sim.control.call("inject", kind=rec["kind"], params={}) if rec["kind"] in CHUCK_KINDS \
+                    else sim.control.call("conveyor_inject", kind=rec["kind"])
                 rec["injected_at_s"] = time.monotonic() - t0
                 progress(f"  t={rec['injected_at_s']:6.2f} s  injected {rec['what']}")
 
@@ -168,6 +175,17 @@ def run_conveyor(opts: ConveyorOptions, progress=print) -> dict:
         sim.close()
 
 
+def _arriving(cfg, parts: tuple[str, ...], geometry: dict):
+    """``cfg`` with ``parts`` arriving on the simulated belt; UserError naming --parts when one is no
+    part of the library or none is given."""
+    unknown = [p for p in parts if p not in geometry]
+    if not parts or unknown:
+        what = f"'{unknown[0]}' is no part of the library ({', '.join(sorted(geometry))})" if unknown else "no label"
+        raise UserError(f"--parts {','.join(parts)}: {what}")
+    sim = cfg.conveyor.sim_truth.model_copy(update={"parts": list(parts)})
+    return cfg.model_copy(update={"conveyor": cfg.conveyor.model_copy(update={"sim": sim})})
+
+
 def _report(cfg, truth: dict, log, missed_truth: dict[int, str], injected, t0: float, speed: float, rate: float,
             opts, ran_s: float) -> dict:
     """DESIGN.md §8's report from the tracker's log and the belt world's truth (``truth_json``)."""
@@ -189,9 +207,10 @@ def _report(cfg, truth: dict, log, missed_truth: dict[int, str], injected, t0: f
         reason = missed_truth.get(a)
         if reason is None:
             reason = "other" if a in gripped or a in taken or a in on_belt else "unrecognised"
+        why = reason
         reason = reason if reason in missed else "other"
         missed[reason] += 1
-        missed_parts.append({"arrival": a, "label": stream[a]["label"], "reason": reason})
+        missed_parts.append({"arrival": a, "label": stream[a]["label"], "reason": reason, "why": why})
     recs = sorted(log.picks, key=lambda r: r.started_s)
     ux, uy = cfg.conveyor.unit
     win = cfg.conveyor.window
@@ -220,6 +239,9 @@ def _report(cfg, truth: dict, log, missed_truth: dict[int, str], injected, t0: f
             "arrived": len(arrived), "picked": picked, "duplicates_merged": log.duplicates_merged,
             "missed": missed, "missed_parts": missed_parts,
             "picks_per_min": _r(picked * 60.0 / opts.duration_s), "picks": picks,
+            "parts": list(cfg.conveyor.sim_truth.parts),
+            # over the arrivals' time the run had (one ended by a fault had less than --duration)
+            "pickable_per_min": _r(len(arrived) * 60.0 / max(1e-9, min(opts.duration_s, ran_s))),
             "grip_error_mm": _stats([p["grip_error_mm"] for p in picks if p["grip_error_mm"] is not None]),
             "grip_error_deg": _stats([p["grip_error_deg"] for p in picks if p["grip_error_deg"] is not None]),
             "placement_error_mm": _stats([p["placement_error_mm"] for p in picks]),
