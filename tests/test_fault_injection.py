@@ -47,8 +47,13 @@ def cell(tmp_path_factory):
     c.close()
 
 
+#: injected kinds drilled elsewhere: chuck_leak (the cup never seals from then on) shows at the next
+#: grip, not while a part is carried: tests/test_conveyor_run.py drills it on the belt
+DRILLED_ELSEWHERE = {"chuck_leak"}
+
+
 def test_every_inject_kind_has_a_drill():
-    assert set(SPECS) == set(FAULT_KINDS) == set(PHASE)
+    assert set(SPECS) | DRILLED_ELSEWHERE == set(FAULT_KINDS) and set(SPECS) == set(PHASE)
 
 
 @pytest.mark.parametrize("kind", list(SPECS))

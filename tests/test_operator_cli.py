@@ -171,7 +171,7 @@ def test_viewer_only_state_dir_with_socket_symlink(daemon, tmp_path_factory, cap
 
 def test_start_wait_follows_the_transitions(daemon, capsys):
     cli(daemon, "power", "on")
-    daemon.cell.cycle_s = 0.3
+    daemon.cell.cycle_s = 2.0  # the CLI subscribes once the start is answered: a 0.3 s cycle had ended by then under load
     capsys.readouterr()
     assert cli(daemon, "start", "--wait") == 0
     out = capsys.readouterr().out
