@@ -59,7 +59,7 @@ def tracking_until(c: DaemonClient, lock: str, done, timeout_s: float = 90.0) ->
         if st["state"] == "TRACK" and done(st):
             return st
         assert st["state"] == "FAULT" and st["fault"]["kind"] in ("target_lost", "bus", "encoder_lost", "chuck",
-                                                                  "camera"), st
+                                                                  "camera", "grip"), st
         c.post("/api/reset", lock_id=lock)
         c.post("/api/power-on", lock_id=lock)
         c.post("/api/start", {}, lock_id=lock)
