@@ -47,6 +47,9 @@ def test_bad_input_is_refused_naming_the_key(tmp_path, old, new, key):
 
 #: a device that never boots is waited for [can].boot_timeout_s (5 s by default): 1 s here
 SHORT_BOOT = ("\n[can]\n", "\n[can]\nboot_timeout_s = 1.0\n")
+#: the heartbeats watched 8 periods (800 ms), as tests/cia402_sim.py does: the runs share this machine
+#: with the whole suite (3 periods were lost at start-up there, the run refused before it began)
+LOADED = ("\n[can]\n", "\n[can]\nheartbeat_timeout_factor = 8.0\n")
 
 
 def test_an_encoder_that_never_boots_is_refused(tmp_path):
@@ -76,7 +79,7 @@ def test_a_short_tracking_run_accounts_for_every_part(tmp_path):
     picks were gripped on the moving part (the world's truth) and placed on the fixture."""
     out = tmp_path / "report.json"
     r = deltacell("run", "--sim", "--conveyor", "--belt-speed", "200", "--rate", "40", "--duration", "8",
-                  "--report", str(out), timeout=300)
+                  "--config", str(config_with(tmp_path, *LOADED)), "--report", str(out), timeout=300)
     assert out.exists(), r.stderr
     rep = json.loads(out.read_text())
     assert rep["mode"] == "conveyor" and rep["belt_speed_mm_s"] == 200.0
@@ -96,8 +99,9 @@ def test_a_short_tracking_run_accounts_for_every_part(tmp_path):
 
 def test_encoder_lost_is_latched_with_a_quick_stop(tmp_path):
     out = tmp_path / "report.json"
-    deltacell("run", "--sim", "--conveyor", "--duration", "6", "--inject", "encoder_lost:at=2.0",
-              "--report", str(out), timeout=300)
+    r = deltacell("run", "--sim", "--conveyor", "--duration", "6", "--inject", "encoder_lost:at=2.0",
+                  "--config", str(config_with(tmp_path, *LOADED)), "--report", str(out), timeout=300)
+    assert out.exists(), r.stderr
     rep = json.loads(out.read_text())
     f = rep["faults"][0]
     assert f["kind"] == "encoder_lost" and f["injected_at_s"] is not None
@@ -123,8 +127,9 @@ def test_vacuum_lost_while_carrying_is_latched_with_a_quick_stop(tmp_path):
     """The next part gripped loses its seal mid-transfer: the tracker's watch of the chuck while it
     carries sees it and latches, as EXECUTE does (vacuum_loss, quick stop); the part is missed."""
     out = tmp_path / "report.json"
-    deltacell("run", "--sim", "--conveyor", "--duration", "6", "--inject", "vacuum_loss:at=1.0",
-              "--report", str(out), timeout=300)
+    r = deltacell("run", "--sim", "--conveyor", "--duration", "6", "--inject", "vacuum_loss:at=1.0",
+                  "--config", str(config_with(tmp_path, *LOADED)), "--report", str(out), timeout=300)
+    assert out.exists(), r.stderr
     rep = json.loads(out.read_text())
     f = rep["faults"][0]
     assert f["kind"] == "vacuum_loss" and f["detected_as"].startswith("vacuum_loss: vacuum lost while carrying")
@@ -137,8 +142,9 @@ def test_a_grip_not_confirmed_misses_the_part_and_a_leaking_cup_latches(tmp_path
     cell goes on to the next pick; the third in a row is taken for the cup, not the parts, and
     latched (a quick stop)."""
     out = tmp_path / "report.json"
-    deltacell("run", "--sim", "--conveyor", "--duration", "10", "--inject", "chuck_leak:at=1.0",
-              "--report", str(out), timeout=300)
+    r = deltacell("run", "--sim", "--conveyor", "--duration", "10", "--inject", "chuck_leak:at=1.0",
+                  "--config", str(config_with(tmp_path, *LOADED)), "--report", str(out), timeout=300)
+    assert out.exists(), r.stderr
     rep = json.loads(out.read_text())
     f = rep["faults"][0]
     assert f["kind"] == "chuck_leak" and f["reaction"] == "quick_stop" and f["state"] == "FAULT"

@@ -246,18 +246,16 @@ class TrackingCell:
             raise UserError("conveyor: the move to the start pose above the fixture leaves the workspace")
         bus = self.dev.bus
         fe: list[tuple[float, float]] = []
-        i = 0
+        # a fixed move is queued whole: nothing corrects it on the way, and a loop that streamed it
+        # LOOKAHEAD_ROWS ahead let the queue run dry on a loaded machine (a following error latched)
+        bus.stream(q)
         while True:
             st = bus.read()
             if st.fault is not None:
                 raise TrackingFault("bus", st.fault)
-            if i < len(q) and st.queued < LOOKAHEAD_ROWS:
-                k = min(len(q) - i, CHUNK_ROWS)
-                bus.stream(q[i:i + k])
-                i += k
             if record:
                 fe.extend((a.velocity_deg_s, a.following_error_deg) for a in st.axes[:3])
-            if i >= len(q) and st.queued == 0:
+            if st.queued == 0:
                 break
             time.sleep(self.period)
         if not record:
