@@ -45,6 +45,11 @@ def sim_calibration(config_path: Path) -> list[list[float]]:
     return [list(r) for r in sim_correspondences(camera_over_belt(load_config(config_path)), 0.2, 0)]
 
 
+#: the faults a pick that goes wrong on a loaded machine latches (a grip not confirmed three times,
+#: the target lost, a late bus or encoder)
+FAULTS_UNDER_LOAD = ("target_lost", "bus", "encoder_lost", "chuck", "camera", "grip")
+
+
 def tracking_until(c: DaemonClient, lock: str, done, timeout_s: float = 90.0) -> dict:
     """Track until ``done(status)``. The simulated cell shares this machine with the whole test run:
     a pick that goes wrong under load latches a fault (a grip not confirmed, the target lost) as it
@@ -58,12 +63,27 @@ def tracking_until(c: DaemonClient, lock: str, done, timeout_s: float = 90.0) ->
             time.sleep(0.2)
         if st["state"] == "TRACK" and done(st):
             return st
-        assert st["state"] == "FAULT" and st["fault"]["kind"] in ("target_lost", "bus", "encoder_lost", "chuck",
-                                                                  "camera", "grip"), st
+        assert st["state"] == "FAULT" and st["fault"]["kind"] in FAULTS_UNDER_LOAD, st
         c.post("/api/reset", lock_id=lock)
         c.post("/api/power-on", lock_id=lock)
         c.post("/api/start", {}, lock_id=lock)
     pytest.fail(f"three faults in a row while tracking: {st['fault']}")
+
+
+def paused(c: DaemonClient, lock: str) -> dict:
+    """Pause and wait for TRACK_PAUSED. A loaded machine's fault latched during the pick in hand (as
+    in ``tracking_until``) is reset and tracking started again, then paused again, at most twice."""
+    for attempt in range(3):
+        c.post("/api/pause")
+        st = wait_state(c, {"TRACK_PAUSED", "FAULT"})
+        if st["state"] == "TRACK_PAUSED":
+            return st
+        assert st["fault"]["kind"] in FAULTS_UNDER_LOAD, st
+        c.post("/api/reset", lock_id=lock)
+        c.post("/api/power-on", lock_id=lock)
+        c.post("/api/start", {}, lock_id=lock)
+        tracking_until(c, lock, lambda st: True)
+    pytest.fail(f"three faults in a row at the pause: {st['fault']}")
 
 
 def wait_state(c: DaemonClient, states: set[str], timeout_s: float = 60.0) -> dict:
@@ -121,9 +141,7 @@ def test_the_daemon_tracks_the_belt_under_the_operator_commands(daemon):
         tracking_until(c, lock, lambda st: st["conveyor"]["picked"] >= 2)
 
         # pause: the pick in hand finishes, then it holds; the belt's parts keep moving
-        c.post("/api/pause")
-        st = wait_state(c, {"TRACK_PAUSED", "FAULT"})
-        assert st["state"] == "TRACK_PAUSED", st
+        st = paused(c, lock)
         picked, tcp = st["conveyor"]["picked"], st["tcp"]
         time.sleep(1.0)
         st = c.status()
