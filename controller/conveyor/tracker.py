@@ -490,6 +490,8 @@ class TrackingCell:
             self._ride(entry, plan, planned, planned_at, plan_ms, speed)
         finally:
             self.target = None
+            if self.log.picks:  # however the ride ended (a fault, a device error): its vacuum watch stops
+                self.log.picks[-1].carrying.clear()
 
     def _ride(self, entry: TrackEntry, plan: PickPlan, planned: MovingTarget, planned_at: float,
               plan_ms: float, speed: float) -> None:
