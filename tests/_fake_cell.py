@@ -196,8 +196,10 @@ class FakeCell:
     def record_acquisition(self, image: np.ndarray, sequence: int, what: str, acq: dict) -> dict:
         """Keep ``acq`` as made from ``image`` (capture ``sequence``) and publish it, as the cell does."""
         self._acq = self.frames.add(Frame(image, time.monotonic(), sequence), what, acq)
+        cycle = getattr(self, "_cycle", None)
         self._publish({"type": "acquisition", "data": {"parts": len(acq.get("parts", [])), "method": acq.get("method"),
-                                                       "for": what, "sequence": sequence}})
+                                                       "for": what, "sequence": sequence,
+                                                       "cycle": dict(cycle) if cycle else None}})
         return self._acq
 
     def last_acquisition(self):

@@ -358,7 +358,8 @@ def test_every_acquisition_announced_is_kept_by_then(tmp_path):
                 return
             if item["type"] == "acquisition":
                 d = item["data"]
-                found.append((d["for"], ctl.acquisition_at(d["sequence"]) is not None))
+                found.append((d["for"], ctl.acquisition_at(d["sequence"]) is not None, d["cycle"]["id"],
+                              d["cycle"]["step_index"]))
 
     follower = threading.Thread(target=follow, daemon=True)
     follower.start()
@@ -369,7 +370,8 @@ def test_every_acquisition_announced_is_kept_by_then(tmp_path):
         events.put(None)
         follower.join(5)
         ctl.shutdown()
-    assert found == [("acquire", True), ("verify", True)]
+    # each names the step it was made for (the GUI labels its frame with it, whatever the status says)
+    assert found == [("acquire", True, 1, 0), ("verify", True, 1, 0)]
 
 
 def test_a_staged_decision_that_cannot_find_b_by_its_contour_decides_on_the_full_acquisition(tmp_path):

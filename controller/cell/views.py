@@ -36,8 +36,10 @@ class CellViews:
     def keep_acquisition(self, frame: Frame, what: str, acq: dict, parts: list[RobotPart], method: str) -> None:
         """The last acquisition (with its frame, for the GUI), then announced: kept before a client asks."""
         self.last_acq = self._acq_frames.add(frame, what, {**acq, "robot_parts": [p.to_json() for p in parts]})
+        cycle = self.ctx.cycle  # the step it was made for (a status pushed later may still be on its way)
         self.ctx.events.publish({"type": "acquisition", "data": {"parts": len(parts), "method": method,
-                                                                 "for": what, "sequence": frame.sequence}})
+                                                                 "for": what, "sequence": frame.sequence,
+                                                                 "cycle": dict(cycle) if cycle else None}})
 
     def set_last_plan(self, motion: Motion, scene: dict) -> None:
         """A plan made: kept, handed to the plan listeners and announced."""

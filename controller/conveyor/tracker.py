@@ -37,14 +37,14 @@ import numpy as np
 from controller.conveyor.belt import BeltFrame, belt_estimate, count_at_time
 from controller.conveyor.intercept import (MovingTarget, Obstacle, PickParams, PickPlan, cart_limits, plan_pick,
                                            ruckig_segment, sample_segment)
+from controller.conveyor.lookahead import Lookahead
 from controller.conveyor.queue import Sighting, TrackEntry, merge, prune
 from controller.conveyor.window import Window, choose
 from controller.cycle import robot_parts
 from drivers.interfaces import DriverError
 from ground.errors import UserError
 
-#: setpoints kept queued ahead of the bus (rows; 2 ms each)
-LOOKAHEAD_ROWS = 40
+#: setpoints streamed at a time (rows; how many are kept queued: controller.conveyor.lookahead)
 CHUNK_ROWS = 5
 #: a live correction larger than this (mm) means the pick's target is not where it was planned
 MAX_CORRECTION_MM = 40.0
@@ -194,6 +194,7 @@ class TrackingCell:
         self._on_fixture = False  # _pose is a release's, on the fixture: the next pick rises off it
         self._releaser: threading.Thread | None = None  # the last pick's release, still confirming
         self._grip_fails = 0  # grips not confirmed in a row
+        self.lookahead = Lookahead(self.period)  # rows queued ahead while riding
         self._blocked: dict[int, str] = {}  # the last collision that kept each entry queued
         self.sync_rate = SyncRate(self.period)
         import collections
@@ -247,7 +248,7 @@ class TrackingCell:
         bus = self.dev.bus
         fe: list[tuple[float, float]] = []
         # a fixed move is queued whole: nothing corrects it on the way, and a loop that streamed it
-        # LOOKAHEAD_ROWS ahead let the queue run dry on a loaded machine (a following error latched)
+        # 80 ms ahead let the queue run dry on a loaded machine (a following error latched)
         bus.stream(q)
         while True:
             st = bus.read()
@@ -511,6 +512,8 @@ class TrackingCell:
         underruns = 0
         start_offset = (0.0, 0.0)
         while True:
+            # (the first turn of a ride follows the planning or a wait for the target: not a stall)
+            ahead = self.lookahead.turn(resting=i == 0)
             st = bus.read()
             if st.fault is not None:
                 raise TrackingFault("bus", st.fault)
@@ -527,8 +530,8 @@ class TrackingCell:
             if i == 0 and first < planned_at - 0.5 * row_s:
                 time.sleep(min(planned_at - first, 0.05))
                 continue
-            if i < n and st.queued < LOOKAHEAD_ROWS:
-                k = min(n - i, max(CHUNK_ROWS, LOOKAHEAD_ROWS - st.queued))
+            if i < n and st.queued < ahead:
+                k = min(n - i, max(CHUNK_ROWS, ahead - st.queued))
                 if i == 0:
                     rec.started_s = first
                     late = (first - planned_at) * 1000.0

@@ -134,9 +134,10 @@ gui.playback = playback;
  * overlay is drawn on the acquisition's own frame, never on a later capture.
  */
 const STEP_MOVING = new Set(["ACQUIRE", "PLAN", "EXECUTE", "GRIP", "RELEASE", "PAUSED"]);
-async function loadAcquisition(kind = null, sequence = null, origin = kind ? "event" : "last") {
-  const step = gui.status && gui.status.cycle ? { cycle: gui.status.cycle.id, index: gui.status.cycle.step_index + 1,
-    of: gui.status.cycle.steps, pick: gui.status.cycle.pick, place: gui.status.cycle.place } : null;
+async function loadAcquisition(kind = null, sequence = null, origin = kind ? "event" : "last", cycle = null) {
+  // the event's own cycle: the status that says so can come after the event (seen under load)
+  const c = cycle || (gui.status && gui.status.cycle);
+  const step = c ? { cycle: c.id, index: c.step_index + 1, of: c.steps, pick: c.pick, place: c.place } : null;
   const framed = sequence === null ? null : api.acquisitionFrame(sequence); // both at once
   const acq = await optional(api.acquisition(sequence));
   const seq = acq && acq.frame ? acq.frame.sequence : null;
@@ -330,8 +331,8 @@ const link = new LiveLink(api, {
   },
   onEvent(kind, data) {
     if (kind === "acquisition") {
-      loadAcquisition(data && data.for === "verify" ? "verify" : "acquire", Number.isInteger(data && data.sequence) ? data.sequence : null)
-        .catch(showError);
+      loadAcquisition(data && data.for === "verify" ? "verify" : "acquire", Number.isInteger(data && data.sequence) ? data.sequence : null,
+        "event", (data && data.cycle) || null).catch(showError);
     }
     else if (kind === "plan") loadPlan().catch(showError);
     else if (kind === "cycle") loadCycles().catch(showError);
