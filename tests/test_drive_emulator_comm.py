@@ -179,10 +179,10 @@ def test_guard_replies_carry_the_nmt_state_and_an_alternating_toggle_bit(tmp_pat
 def test_life_guarding_expiry_sends_emcy_8130_and_reacts_per_6007(tmp_path):
     with drives_on(write_corner("node_guarding", tmp_path)) as (sim, network, node, emcys):
         emulator = sim["a0"]
-        # guard time, ms, and life time factor: 300 ms life time (shorter ones trip on this
-        # shared machine's scheduling stalls of the test's own guard thread)
+        # guard time, ms, and life time factor: 800 ms life time (300 ms tripped on this shared
+        # machine's scheduling stalls of the test's own guard thread, at load 9)
         node.sdo[0x100C].raw = 100
-        node.sdo[0x100D].raw = 3
+        node.sdo[0x100D].raw = 8
         node.sdo[0x6007].raw = 3  # quick stop on a lost master
         enable(node)
         guard = GuardReplies(network)
@@ -200,12 +200,12 @@ def test_life_guarding_expiry_sends_emcy_8130_and_reacts_per_6007(tmp_path):
         finally:
             stop.set()
             thread.join()
-        assert wait_for(lambda: any(e.code == EMCY_HEARTBEAT for e in emcys), 2.0)
+        assert wait_for(lambda: any(e.code == EMCY_HEARTBEAT for e in emcys), 5.0)
         assert emulator.drive_state in (DriveState.QUICK_STOP_ACTIVE, DriveState.SWITCH_ON_DISABLED)
         # the next request re-arms it: a second loss is seen again
         enable(node)
         guard.request()
-        assert wait_for(lambda: sum(e.code == EMCY_HEARTBEAT for e in emcys) == 2, 2.0)
+        assert wait_for(lambda: sum(e.code == EMCY_HEARTBEAT for e in emcys) == 2, 5.0)
 
 
 def test_a_drive_without_guarding_objects_does_not_answer_guard_requests(tmp_path):
