@@ -141,9 +141,10 @@ def run_conveyor(opts: ConveyorOptions, progress=print) -> dict:
             rec = {"kind": kind, "injected_at_s": None, "what": None}
 
             def fire(rec=rec) -> None:
+                at = time.monotonic() - t0  # the call's time: the fault may be found before it returns
                 rec["what"] = sim.control.call("inject", kind=rec["kind"], params={}) if rec["kind"] in CHUCK_KINDS \
                     else sim.control.call("conveyor_inject", kind=rec["kind"])
-                rec["injected_at_s"] = time.monotonic() - t0
+                rec["injected_at_s"] = at
                 progress(f"  t={rec['injected_at_s']:6.2f} s  injected {rec['what']}")
 
             timer = threading.Timer(at, fire)

@@ -160,8 +160,10 @@ def _schedule_faults(sim, faults, t0: float, progress) -> list[dict]:
 
         def fire(rec=rec) -> None:
             try:
+                # the time the call went out: the fault can take effect (and be found) before it returns
+                at = time.monotonic() - t0
                 rec["what"] = sim.inject(rec["spec"])
-                rec["injected_at_s"] = time.monotonic() - t0
+                rec["injected_at_s"] = at
                 progress(f"  t={rec['injected_at_s']:6.2f} s  injected {rec['what']}")
             except UserError as exc:
                 rec["what"] = f"not injected: {exc}"
