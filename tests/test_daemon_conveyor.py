@@ -160,6 +160,11 @@ def test_the_daemon_tracks_the_belt_under_the_operator_commands(daemon):
         # stop: the pick in hand finishes, then IDLE; jog works as in the table cell
         c.post("/api/stop")
         st = wait_state(c, {"IDLE", "FAULT"})
+        if st["state"] == "FAULT":  # a loaded machine's fault in the pick the stop let finish: reset, power on
+            assert st["fault"]["kind"] in FAULTS_UNDER_LOAD, st
+            c.post("/api/reset", lock_id=lock)
+            c.post("/api/power-on", lock_id=lock)
+            st = wait_state(c, {"IDLE", "FAULT"})
         assert st["state"] == "IDLE" and st["cycle"] is None, st
         c.post("/api/jog", {"mode": "cartesian", "axis": "z", "delta": 10.0}, lock_id=lock)
         assert wait_state(c, {"IDLE"})["state"] == "IDLE"

@@ -240,6 +240,14 @@ class TrackingCell:
         rows = sample_segment(traj, np.minimum(t, traj.duration))
         return t, rows[:, :3], rows[:, 3]
 
+    def _stream(self, q: np.ndarray) -> None:
+        """Queue setpoint rows; a fault the bus latched since its last read is a TrackingFault
+        (latched, reported), not a device error that ends the run without a report."""
+        try:
+            self.dev.bus.stream(q)
+        except DriverError as exc:
+            raise TrackingFault("bus", str(exc)) from None
+
     def _stream_fixed(self, t, xyz, yaw, record: bool) -> float | None:
         """Stream a fixed move; with ``record``, the measured setpoint -> motor lag (s, ``setpoint_lag``)."""
         q = self.kin.ik_pose(xyz, yaw)
@@ -249,7 +257,7 @@ class TrackingCell:
         fe: list[tuple[float, float]] = []
         # a fixed move is queued whole: nothing corrects it on the way, and a loop that streamed it
         # 80 ms ahead let the queue run dry on a loaded machine (a following error latched)
-        bus.stream(q)
+        self._stream(q)
         while True:
             st = bus.read()
             if st.fault is not None:
@@ -575,7 +583,7 @@ class TrackingCell:
                     if ga > self.window.downstream_mm + 20.0:
                         raise TrackingFault("target_lost", f"{entry.label} #{entry.id} would be gripped at "
                                                            f"{ga:.0f} mm, past the window")
-                bus.stream(q)
+                self._stream(q)
                 i += k
             # the motors late behind the rows (a loaded machine): the grip waits for them, as long as
             # the plan rides with the part (gripping in the air fails the pick)
