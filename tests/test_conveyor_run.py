@@ -52,6 +52,16 @@ SHORT_BOOT = ("\n[can]\n", "\n[can]\nboot_timeout_s = 1.0\n")
 LOADED = ("\n[can]\n", "\n[can]\nheartbeat_timeout_factor = 8.0\n")
 
 
+def tracking_run(tmp_path: Path, *args: str) -> tuple[subprocess.CompletedProcess, dict]:
+    """`deltacell run --sim --conveyor ARGS` on the sim config with LOADED's heartbeat watch; the
+    process and its report (its stderr said when it wrote none)."""
+    out = tmp_path / "report.json"
+    r = deltacell("run", "--sim", "--conveyor", *args, "--config", str(config_with(tmp_path, *LOADED)),
+                  "--report", str(out), timeout=300)
+    assert out.exists(), r.stderr
+    return r, json.loads(out.read_text())
+
+
 def test_an_encoder_that_never_boots_is_refused(tmp_path):
     r = deltacell("run", "--sim", "--conveyor", "--duration", "2", "--inject", "encoder_never_boots",
                   "--config", str(config_with(tmp_path, *SHORT_BOOT)), timeout=180)
@@ -77,11 +87,7 @@ def test_calibrate_belt_refuses_bad_input_naming_the_key(tmp_path, old, new, key
 def test_a_short_tracking_run_accounts_for_every_part(tmp_path):
     """Every part of a pick label that entered the window is picked or missed by one reason; the
     picks were gripped on the moving part (the world's truth) and placed on the fixture."""
-    out = tmp_path / "report.json"
-    r = deltacell("run", "--sim", "--conveyor", "--belt-speed", "200", "--rate", "40", "--duration", "8",
-                  "--config", str(config_with(tmp_path, *LOADED)), "--report", str(out), timeout=300)
-    assert out.exists(), r.stderr
-    rep = json.loads(out.read_text())
+    r, rep = tracking_run(tmp_path, "--belt-speed", "200", "--rate", "40", "--duration", "8")
     assert rep["mode"] == "conveyor" and rep["belt_speed_mm_s"] == 200.0
     assert rep["arrived"] >= (1 if rep["faults"] else 2)  # (a fault ends the arrivals early)
     assert rep["picked"] + sum(rep["missed"].values()) == rep["arrived"]
@@ -98,11 +104,7 @@ def test_a_short_tracking_run_accounts_for_every_part(tmp_path):
 
 
 def test_encoder_lost_is_latched_with_a_quick_stop(tmp_path):
-    out = tmp_path / "report.json"
-    r = deltacell("run", "--sim", "--conveyor", "--duration", "6", "--inject", "encoder_lost:at=2.0",
-                  "--config", str(config_with(tmp_path, *LOADED)), "--report", str(out), timeout=300)
-    assert out.exists(), r.stderr
-    rep = json.loads(out.read_text())
+    r, rep = tracking_run(tmp_path, "--duration", "6", "--inject", "encoder_lost:at=2.0")
     f = rep["faults"][0]
     assert f["kind"] == "encoder_lost" and f["injected_at_s"] is not None
     assert f["detected_at_s"] is not None and f["detected_at_s"] >= f["injected_at_s"]
@@ -127,11 +129,7 @@ def test_calibrate_belt_recovers_the_true_scale_and_direction(tmp_path):
 def test_vacuum_lost_while_carrying_is_latched_with_a_quick_stop(tmp_path):
     """The next part gripped loses its seal mid-transfer: the tracker's watch of the chuck while it
     carries sees it and latches, as EXECUTE does (vacuum_loss, quick stop); the part is missed."""
-    out = tmp_path / "report.json"
-    r = deltacell("run", "--sim", "--conveyor", "--duration", "8", "--inject", "vacuum_loss:at=1.0",
-                  "--config", str(config_with(tmp_path, *LOADED)), "--report", str(out), timeout=300)
-    assert out.exists(), r.stderr
-    rep = json.loads(out.read_text())
+    r, rep = tracking_run(tmp_path, "--duration", "8", "--inject", "vacuum_loss:at=1.0")
     f = rep["faults"][0]
     assert f["kind"] == "vacuum_loss"
     assert rep["picked"] + sum(rep["missed"].values()) == rep["arrived"]
@@ -147,11 +145,7 @@ def test_a_grip_not_confirmed_misses_the_part_and_a_leaking_cup_latches(tmp_path
     """From 1 s on the cup never seals: a grip not confirmed misses its part (grip_failed) and the
     cell goes on to the next pick; the third in a row is taken for the cup, not the parts, and
     latched (a quick stop)."""
-    out = tmp_path / "report.json"
-    r = deltacell("run", "--sim", "--conveyor", "--duration", "10", "--inject", "chuck_leak:at=1.0",
-                  "--config", str(config_with(tmp_path, *LOADED)), "--report", str(out), timeout=300)
-    assert out.exists(), r.stderr
-    rep = json.loads(out.read_text())
+    r, rep = tracking_run(tmp_path, "--duration", "10", "--inject", "chuck_leak:at=1.0")
     f = rep["faults"][0]
     assert f["kind"] == "chuck_leak" and f["reaction"] == "quick_stop" and f["state"] == "FAULT"
     failed = [m for m in rep["controller_missed"] if m["reason"] == "grip_failed"]
