@@ -61,6 +61,9 @@ def main(argv: list[str] | None = None) -> int:
                                                    duration_s=args.duration, parts=args.parts),
                                    progress=lambda s: None)
             except UserError as exc:
+                if str(exc).startswith("--parts"):  # the command line's own mistake: no run can take it
+                    print(f"bench/conveyor.py: {exc}", file=sys.stderr)
+                    return 2
                 print(f"{speed:5.0f} mm/s {rate:5.0f}/min: refused: {exc}")
                 continue
             rep["load_1min"] = os.getloadavg()[0]
